@@ -1,0 +1,1 @@
+"""`trifinger-submit` CLI and Python client. Built in issue 5."""

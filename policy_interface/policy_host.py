@@ -1,0 +1,190 @@
+"""The policy process: loads the user's policy class and answers observations.
+
+Run as ``python -m trifinger_cluster.policy_interface.policy_host --read-fd R
+--write-fd W``. It is the only code that touches the user's policy object; the control
+loop talks to it through :mod:`.wire` and never imports user code itself. Everything
+the user prints goes to this process's stdout/stderr, which the worker captures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import traceback
+from typing import Any
+
+import numpy as np
+
+from .policy_base import ObservationType
+from .spaces import IMAGE_SHAPE, ObservationCodec, action_space, policy_observation_space
+from .tasks import N_JOINTS, get_task
+from .wire import FLAG_IMAGES, Channel, ChannelClosed, FrameKind
+
+# Stages named in ERROR frames, so the worker can tell the user where it broke.
+STAGE_IMPORT = "import"
+STAGE_CONFIG = "get_policy_config"
+STAGE_CONSTRUCTOR = "constructor"
+STAGE_RESET = "reset"
+STAGE_GET_ACTION = "get_action"
+
+
+class PolicyStageError(Exception):
+    def __init__(self, stage: str, message: str) -> None:
+        super().__init__(message)
+        self.stage = stage
+        self.message = message
+
+
+def load_policy_class(class_path: str) -> type:
+    module_name, _, class_name = class_path.rpartition(".")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as error:
+        traceback.print_exc()
+        raise PolicyStageError(
+            STAGE_IMPORT,
+            f"cannot import module {module_name!r} of policy {class_path!r}: "
+            f"{type(error).__name__}: {error}",
+        ) from None
+    policy_class = getattr(module, class_name, None)
+    if not isinstance(policy_class, type):
+        raise PolicyStageError(
+            STAGE_IMPORT,
+            f"module {module_name!r} has no class {class_name!r}; check the class path "
+            f"{class_path!r} in trifinger.toml",
+        )
+    return policy_class
+
+
+def action_to_wire(action: Any) -> np.ndarray:
+    """Check the type and shape of what get_action returned; range is the loop's job."""
+    try:
+        array = np.asarray(action)
+    except Exception as error:
+        raise PolicyStageError(
+            STAGE_GET_ACTION, f"get_action returned {type(action).__name__}, not an array: {error}"
+        ) from None
+    if array.dtype.kind not in "fiu":
+        raise PolicyStageError(
+            STAGE_GET_ACTION,
+            f"get_action returned an array of dtype {array.dtype}; expected floating point "
+            f"torques (float32 or float64)",
+        )
+    if array.shape != (N_JOINTS,):
+        raise PolicyStageError(
+            STAGE_GET_ACTION,
+            f"get_action returned shape {array.shape}; expected ({N_JOINTS},) joint torques",
+        )
+    return array.astype(np.float64)
+
+
+class PolicyHost:
+    def __init__(self, channel: Channel) -> None:
+        self.channel = channel
+        self.policy: Any = None
+        self.flatten_obs = True
+        self.image_obs = False
+        self.codec: ObservationCodec | None = None
+        self.images: np.ndarray | None = None
+
+    def start(self, hello: dict[str, Any]) -> None:
+        task = get_task(hello["task"])
+        self.codec = ObservationCodec(task)
+        policy_class = load_policy_class(hello["class_path"])
+        try:
+            config = policy_class.get_policy_config()
+            self.flatten_obs = bool(config.flatten_obs)
+            self.image_obs = bool(config.image_obs)
+        except Exception as error:
+            traceback.print_exc()
+            raise PolicyStageError(
+                STAGE_CONFIG, f"{hello['class_path']}.get_policy_config() raised {error!r}"
+            ) from None
+        space = policy_observation_space(task, self.flatten_obs, self.image_obs)
+        try:
+            self.policy = policy_class(action_space(), space, int(hello["episode_length"]))
+        except Exception as error:
+            traceback.print_exc()
+            raise PolicyStageError(
+                STAGE_CONSTRUCTOR,
+                f"constructing {hello['class_path']} raised {type(error).__name__}: {error} "
+                f"(see user_stderr.txt for the traceback)",
+            ) from None
+
+    def observation_from(self, flags: int, payload: bytes) -> ObservationType:
+        assert self.codec is not None
+        n_flat = self.codec.size * 8
+        flat = np.frombuffer(payload, dtype=np.float64, count=self.codec.size).copy()
+        if flags & FLAG_IMAGES:
+            self.images = np.frombuffer(payload, dtype=np.uint8, offset=n_flat).reshape(IMAGE_SHAPE)
+        if self.flatten_obs:
+            if self.image_obs:
+                assert self.images is not None
+                return flat, self.images.copy()
+            return flat
+        observation = self.codec.unflatten(flat)
+        if self.image_obs:
+            assert self.images is not None
+            observation["camera_observation"]["images"] = self.images.copy()
+        return observation
+
+    def serve(self) -> None:
+        while True:
+            frame = self.channel.recv()
+            if frame.kind is FrameKind.SHUTDOWN:
+                return
+            if frame.kind is FrameKind.RESET:
+                try:
+                    self.policy.reset()
+                except Exception as error:
+                    traceback.print_exc()
+                    raise PolicyStageError(STAGE_RESET, f"policy.reset() raised {error!r}") from None
+                self.channel.send(FrameKind.ACK, frame.step)
+            elif frame.kind is FrameKind.OBSERVATION:
+                observation = self.observation_from(frame.flags, frame.payload)
+                try:
+                    action = self.policy.get_action(observation)
+                except Exception as error:
+                    traceback.print_exc()
+                    raise PolicyStageError(
+                        STAGE_GET_ACTION,
+                        f"get_action raised {type(error).__name__}: {error} at step {frame.step} "
+                        f"(see user_stderr.txt for the traceback)",
+                    ) from None
+                self.channel.send_arrays(FrameKind.ACTION, frame.step, action_to_wire(action))
+            else:
+                raise PolicyStageError("protocol", f"unexpected {frame.kind.name} frame")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--read-fd", type=int, required=True)
+    parser.add_argument("--write-fd", type=int, required=True)
+    args = parser.parse_args(argv)
+    channel = Channel(args.read_fd, args.write_fd)
+    host = PolicyHost(channel)
+    step = 0
+    try:
+        hello = channel.recv().json()
+        host.start(hello)
+        channel.send_json(
+            FrameKind.READY, {"flatten_obs": host.flatten_obs, "image_obs": host.image_obs}
+        )
+        host.serve()
+    except PolicyStageError as error:
+        try:
+            channel.send_json(FrameKind.ERROR, {"stage": error.stage, "message": error.message}, step)
+        except ChannelClosed:
+            pass
+        return 1
+    except ChannelClosed:
+        return 0
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

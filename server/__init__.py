@@ -1,0 +1,1 @@
+"""The trifinger-cluster web API (FastAPI), database and dispatcher. Built in issue 4."""

@@ -1,0 +1,261 @@
+"""The fixed observation-delay control loop: one episode of a policy on a robot.
+
+Robot ticks at 1 kHz; one policy step is ``TICKS_PER_STEP`` = 20 ticks; the delay
+``d`` is 10 ticks (Push) or 2 (Lift). Semantics are those of
+``trifinger_rl_datasets.SimTriFingerCubeEnv.step``, plus honest lateness::
+
+    tick       t_obs            t_obs+d                         t_obs+20
+    on time    |-- a(k-1) ------|------------- a(k) -------------|  obs(k+1)
+    late by x  |-- a(k-1) ---------------|-------- a(k) ---------|  x ticks recorded
+    > 1 step   |-- a(k-1) held until a(k) arrives at t_a --------->|  a(k) at t_a+1,
+                                                                      obs(k+1) at t_a+1
+
+In ticks: a(k-1) is applied on t_obs+1 .. max(t_obs+d, t_a), a(k) from there until
+max(t_obs+20, t_a+1), where observation k+1 is taken. ``t_a`` is the tick by which
+the action had arrived: on the ``realtime`` clock the robot keeps ticking while the
+policy thinks; on the ``fast`` clock the simulator waits, and the policy's measured
+compute time, rounded up to whole ticks, is charged as ticks (``t_a = t_obs +
+ceil(latency)``), so a slow policy is penalised as on hardware. With charging off the
+loop is the reference's and bit-reproducible.
+
+Each step runs in a fixed order: observe -> hand to the policy -> wait for the action
+(the robot repeats the last one meanwhile) -> check the action -> check the robot ->
+apply -> log. The episode always ends with the robot at zero torque on failure, and
+its end is an :class:`~.records.EpisodeEnd`, never an exception escaping the loop.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from trifinger_cluster.policy_interface.spaces import ObservationCodec
+from trifinger_cluster.policy_interface.tasks import (
+    N_JOINTS,
+    TICKS_PER_SECOND,
+    TICKS_PER_STEP,
+    TORQUE_LIMIT_NM,
+    Task,
+)
+
+from .backend import Action, RobotBackend, RobotError, zero_torque
+from .metrics import reward
+from .observation import ObservationBuilder
+from .pacing import PacedRobot
+from .policy_process import PolicyFailure, PolicyProcess
+from .records import EpisodeEnd, EpisodeRecord, Goal
+
+#: The reference refuses actions outside its float32 action space; so do we.
+_TORQUE_LOW = np.float32(-TORQUE_LIMIT_NM)
+_TORQUE_HIGH = np.float32(TORQUE_LIMIT_NM)
+
+
+class ClockMode(str, enum.Enum):
+    REALTIME = "realtime"
+    FAST = "fast"
+
+
+@dataclass
+class ActionArrival:
+    values: np.ndarray
+    latency_s: float
+    #: the last tick that still had to run with the previous action
+    arrival_tick: int
+
+
+class FastClock:
+    """Ticks as fast as the simulator allows; charges the policy's compute time."""
+
+    def __init__(self, charge_policy_time: bool = True) -> None:
+        self.charge_policy_time = charge_policy_time
+
+    def await_action(
+        self, robot: RobotBackend, policy: PolicyProcess, step: int, t_obs: int, previous: Action, sent_s: float
+    ) -> ActionArrival:
+        values = policy.receive_action(step)
+        latency_s = time.perf_counter() - sent_s
+        ticks = math.ceil(latency_s * TICKS_PER_SECOND) if self.charge_policy_time else 0
+        return ActionArrival(values, latency_s, t_obs + ticks)
+
+
+class RealtimeClock:
+    """The robot keeps ticking on the wall clock while the policy computes."""
+
+    def __init__(self, robot: PacedRobot) -> None:
+        self.robot = robot
+
+    def await_action(
+        self, robot: RobotBackend, policy: PolicyProcess, step: int, t_obs: int, previous: Action, sent_s: float
+    ) -> ActionArrival:
+        while True:
+            next_due = self.robot.due_time(self.robot.get_current_timeindex() + 1)
+            if policy.action_ready(max(0.0, next_due - time.perf_counter())):
+                values = policy.receive_action(step)
+                return ActionArrival(values, time.perf_counter() - sent_s, robot.get_current_timeindex())
+            if time.perf_counter() - sent_s > policy.step_timeout_s:
+                # receive_action raises the timeout with the standard message
+                policy.receive_action(step, timeout_s=0.0)
+            self.robot.append_desired_action(previous)
+
+
+Clock = FastClock | RealtimeClock
+
+
+def check_action(values: np.ndarray, step: int) -> str | None:
+    """Why the action cannot be applied, or None. The message names step and value."""
+    if values.shape != (N_JOINTS,):
+        return f"step {step}: action has shape {values.shape}; expected ({N_JOINTS},)"
+    not_finite = np.flatnonzero(~np.isfinite(values))
+    if not_finite.size:
+        joint = int(not_finite[0])
+        return f"step {step}: action[{joint}] is {values[joint]}; torques must be finite numbers"
+    outside = np.flatnonzero((values < _TORQUE_LOW) | (values > _TORQUE_HIGH))
+    if outside.size:
+        joint = int(outside[0])
+        return (
+            f"step {step}: action[{joint}] = {values[joint]:.6g} Nm is outside "
+            f"±{TORQUE_LIMIT_NM} Nm; clip your torques in the policy (the robot does not)"
+        )
+    return None
+
+
+_FAILURE_KINDS = {
+    "error": EpisodeEnd.POLICY_ERROR,
+    "died": EpisodeEnd.POLICY_DIED,
+    "timeout": EpisodeEnd.POLICY_TIMEOUT,
+}
+
+
+@dataclass
+class StepProgress:
+    episode_index: int
+    step: int
+    episode_length: int
+    episode_return: float
+
+
+class ControlLoop:
+    """Runs episodes of one policy on one robot."""
+
+    def __init__(
+        self,
+        task: Task,
+        robot: RobotBackend,
+        policy: PolicyProcess,
+        clock: Clock,
+        episode_length: int | None = None,
+        should_stop: Callable[[], bool] = lambda: False,
+        on_progress: Callable[[StepProgress], None] | None = None,
+        progress_every: int = 50,
+    ) -> None:
+        self.task = task
+        self.robot = robot
+        self.policy = policy
+        self.clock = clock
+        self.episode_length = task.episode_length if episode_length is None else episode_length
+        self.delay = task.obs_action_delay
+        self.codec = ObservationCodec(task)
+        self.should_stop = should_stop
+        self.on_progress = on_progress
+        self.progress_every = progress_every
+        assert policy.info is not None, "start the policy process before the loop"
+        self.send_images = policy.info.image_obs
+
+    def run_episode(self, episode_index: int, goal: Goal, previous: Action) -> EpisodeRecord:
+        """One episode; ``previous`` is the action the robot holds when it starts."""
+        n = self.episode_length
+        observations = np.zeros((n, self.codec.size), dtype=np.float32)
+        actions = np.zeros((n, N_JOINTS))
+        rewards = np.zeros(n)
+        achieved = np.zeros(n, dtype=bool)
+        t_obs_log = np.zeros(n, dtype=np.int64)
+        t_action_log = np.zeros(n, dtype=np.int64)
+        latency_log = np.zeros(n)
+        late_log = np.zeros(n, dtype=np.int32)
+        started = time.perf_counter()
+        end, message, done = EpisodeEnd.COMPLETED, "", 0
+        builder = ObservationBuilder(self.task, self.robot, goal)
+        last_image_timestamp: float | None = None
+        episode_return = 0.0
+        try:
+            t_obs = self.robot.get_current_timeindex()
+            observation = builder.build(t_obs, np.zeros(N_JOINTS, dtype=np.float32))
+            for k in range(n):
+                if self.should_stop():
+                    end, message = EpisodeEnd.CANCELLED, f"cancelled at step {k}"
+                    break
+                flat = self.codec.flatten(observation)
+                images = None
+                camera = builder.camera
+                if self.send_images and camera is not None and camera.images is not None:
+                    if camera.timestamp_s != last_image_timestamp:
+                        images = np.ascontiguousarray(np.transpose(camera.images, (0, 3, 1, 2)))
+                        last_image_timestamp = camera.timestamp_s
+                self.policy.send_observation(k, flat, images)
+                arrival = self.clock.await_action(
+                    self.robot, self.policy, k, t_obs, previous, time.perf_counter()
+                )
+                problem = check_action(arrival.values, k)
+                if problem is not None:
+                    end, message = EpisodeEnd.INVALID_ACTION, problem
+                    break
+                action = Action(torque=arrival.values)
+                t_first_new = max(t_obs + self.delay, arrival.arrival_tick) + 1
+                while self.robot.get_current_timeindex() < t_first_new - 1:
+                    self.robot.append_desired_action(previous)
+                t = self.robot.append_desired_action(action)
+                while t < t_obs + TICKS_PER_STEP:
+                    t = self.robot.append_desired_action(action)
+                error = self.robot.get_error()
+                if error is not None:
+                    raise RobotError(error)
+                observations[k] = flat
+                actions[k] = arrival.values
+                t_obs_log[k] = t_obs
+                t_action_log[k] = t_first_new
+                latency_log[k] = arrival.latency_s
+                late_log[k] = t_first_new - (t_obs + self.delay + 1)
+                t_obs = t
+                observation = builder.build(t_obs, arrival.values)
+                rewards[k] = reward(self.task, observation["achieved_goal"], observation["desired_goal"])
+                achieved[k] = builder.achieved
+                episode_return += rewards[k]
+                previous = action
+                done = k + 1
+                if self.on_progress is not None and (done % self.progress_every == 0 or done == n):
+                    self.on_progress(StepProgress(episode_index, done, n, episode_return))
+        except PolicyFailure as failure:
+            end, message = _FAILURE_KINDS.get(failure.kind, EpisodeEnd.POLICY_ERROR), failure.message
+        except RobotError as error:
+            end, message = EpisodeEnd.ROBOT_ERROR, f"robot error: {error}"
+        if end is not EpisodeEnd.COMPLETED:
+            self._hold_zero_torque()
+        return EpisodeRecord(
+            episode_index=episode_index,
+            robot_id=self.robot.robot_id,
+            goal=goal,
+            observations=observations[:done],
+            actions=actions[:done],
+            rewards=rewards[:done],
+            achieved=achieved[:done],
+            t_obs=t_obs_log[:done],
+            t_action=t_action_log[:done],
+            policy_latency_s=latency_log[:done],
+            late_ticks=late_log[:done],
+            end=end,
+            message=message,
+            duration_s=time.perf_counter() - started,
+        )
+
+    def _hold_zero_torque(self) -> None:
+        # Best effort: a broken robot may refuse even this; the job runner reports it.
+        try:
+            for _ in range(TICKS_PER_STEP):
+                self.robot.append_desired_action(zero_torque())
+        except Exception:  # noqa: BLE001 - safety path must not raise over the real failure
+            pass

@@ -1,0 +1,459 @@
+"""The HDF5 episode log of a job (``episodes.hdf5``): its layout, writer and reader.
+
+This module is the only place that knows the layout; anything else reads the file through
+:func:`read_episodes`. Layout version 1::
+
+    /                        file attributes describe the layout (see LAYOUT_ATTRS below)
+    observations   (N, obs)  float32   D4RL keys, one row per policy step of all episodes
+    actions        (N, 9)    float32
+    rewards        (N,)      float32
+    timeouts       (N,)      bool      True on the last step of a COMPLETED episode only
+    terminals      (N,)      bool      always False (D4RL convention: terminals not set)
+    episode_ends   (E,)      int64     index of the last step of each episode
+    achieved       (N,)      bool      goal reached at the observation after action k
+    timing/t_obs             int64     tick at which observation k was taken
+    timing/t_action          int64     first tick at which action k was applied
+    timing/policy_latency_s  float64   wall time from observation sent to action back
+    timing/late_ticks        int32     how late action k was applied, 0 when on time
+    timing/late              bool      late_ticks > 0
+    episodes/index           int64     per episode, E rows
+    episodes/robot_id        int64
+    episodes/goal_position   (E, 3) float64
+    episodes/goal_orientation (E, 4) float64, quaternion x, y, z, w
+    episodes/first_step      int64     row of the episode's first step
+    episodes/n_steps         int64
+    episodes/end             str       an EpisodeEnd value ("completed", "policy_error", ...)
+    episodes/message         str
+    episodes/duration_s      float64
+    episodes/extra           str       JSON object of EpisodeRecord.extra
+
+Episodes that did not complete are written too (their ``episodes/end`` says why); they may
+be shorter than the task's episode length and even empty. D4RL readers that split on
+``timeouts`` should split on ``episode_ends`` instead, or keep only completed episodes: a
+failed episode's last step has ``timeouts`` False. For an empty episode ``episode_ends``
+repeats the previous episode's end (or is -1), so ``first_step`` and ``n_steps`` are the
+unambiguous way to find an episode's rows (:meth:`EpisodesLog.steps_of`).
+
+Crash safety: every :meth:`EpisodeLogWriter.write_episode` ends with a flush, and the
+per-episode datasets are grown last, ``episode_ends`` very last. The reader trusts only
+episodes that ``episode_ends`` lists and cuts every dataset to them, so a writer killed at
+any point after a flush leaves a file that reads as the episodes finished by then.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import h5py
+import numpy as np
+
+from trifinger_cluster.policy_interface.tasks import N_JOINTS, TICKS_PER_STEP, Task
+
+from .records import EpisodeEnd, EpisodeRecord, Goal
+
+LAYOUT_VERSION = 1
+FORMAT = "trifinger-cluster episodes"
+
+OBSERVATION_LAYOUT = (
+    "observations[k] is the flat observation the policy was given at step k: the dict "
+    "observation flattened as trifinger_rl_datasets flattens it (gymnasium.spaces.flatten, "
+    "keys sorted alphabetically at every level, camera images excluded), stored as float32."
+)
+TIMING_DOC = (
+    "Times are robot ticks (1 kHz time index t); row k is policy step k. "
+    "t_obs[k]: tick at which observation k is taken (the policy sees it). "
+    "t_action[k]: first tick at which action k is applied (t_obs[k] + obs_action_delay "
+    "when on time, later when late). "
+    "late_ticks[k]: how many ticks after its due tick action k was first applied; "
+    "0 when on time. late[k]: late_ticks[k] > 0. "
+    "policy_latency_s[k]: wall time from observation k sent to action k back. "
+    "rewards[k] and achieved[k] belong to the observation after action k."
+)
+
+_STRING = h5py.string_dtype(encoding="utf-8")
+# ~1 s of Push steps per chunk: big enough for gzip to pay off, small enough that a
+# flush after each episode does not rewrite much.
+_STEP_CHUNK_ROWS = 1024
+_EPISODE_CHUNK_ROWS = 64
+_COMPRESSION = "gzip"
+_COMPRESSION_LEVEL = 4
+
+
+@dataclass(frozen=True)
+class _Column:
+    name: str  # path inside the file
+    dtype: Any
+    inner: tuple[int, ...]  # shape of one row
+    description: str
+
+
+def _step_columns(obs_size: int) -> tuple[_Column, ...]:
+    return (
+        _Column("observations", np.float32, (obs_size,), "flat observation at step k, float32"),
+        _Column("actions", np.float32, (N_JOINTS,), "joint torques in Nm, as applied"),
+        _Column("rewards", np.float32, (), "reward of the observation after action k"),
+        _Column(
+            "timeouts",
+            np.bool_,
+            (),
+            "True on the last step of a COMPLETED episode only (D4RL)",
+        ),
+        _Column("terminals", np.bool_, (), "always False: terminals are not set (D4RL)"),
+        _Column("achieved", np.bool_, (), "goal reached at the observation after action k"),
+        _Column("timing/t_obs", np.int64, (), "tick at which observation k is taken"),
+        _Column("timing/t_action", np.int64, (), "first tick at which action k is applied"),
+        _Column(
+            "timing/policy_latency_s",
+            np.float64,
+            (),
+            "wall time in s from observation k sent to action k back",
+        ),
+        _Column("timing/late_ticks", np.int32, (), "ticks action k was late, 0 when on time"),
+        _Column("timing/late", np.bool_, (), "late_ticks > 0"),
+    )
+
+
+# Order matters: the reader trusts episode_ends, so it is grown last.
+_EPISODE_COLUMNS = (
+    _Column("episodes/index", np.int64, (), "episode index within the job"),
+    _Column("episodes/robot_id", np.int64, (), "robot that ran the episode"),
+    _Column("episodes/goal_position", np.float64, (3,), "goal position in m"),
+    _Column(
+        "episodes/goal_orientation",
+        np.float64,
+        (4,),
+        "goal orientation, quaternion x, y, z, w",
+    ),
+    _Column("episodes/first_step", np.int64, (), "row of the episode's first step"),
+    _Column("episodes/n_steps", np.int64, (), "steps run (short when the episode failed)"),
+    _Column("episodes/end", _STRING, (), "why the episode stopped (EpisodeEnd value)"),
+    _Column("episodes/message", _STRING, (), "human-readable detail of the end"),
+    _Column("episodes/duration_s", np.float64, (), "wall-clock duration in s"),
+    _Column("episodes/extra", _STRING, (), "JSON object of extra per-episode numbers"),
+    _Column("episode_ends", np.int64, (), "index of the last step of each episode"),
+)
+
+
+class EpisodeLogWriter:
+    """Appends finished episodes to a new ``episodes.hdf5``; use as a context manager.
+
+    The file must not exist yet: a job's log is written once, and silently replacing an
+    earlier attempt's log would lose data.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        task: Task,
+        robot_id: int,
+        obs_size: int,
+        file_attrs: dict[str, str | int | float] | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self.task = task
+        self.robot_id = int(robot_id)
+        self.obs_size = int(obs_size)
+        self._n_steps = 0
+        self._n_episodes = 0
+        # "w-" refuses to overwrite. The default (earliest) libver keeps the file readable
+        # after a crash; libver="latest" would mark it open-for-write until h5clear.
+        self._file: h5py.File | None = h5py.File(self.path, "w-")
+        try:
+            self._write_layout(file_attrs or {})
+            self._file.flush()
+        except BaseException:
+            self.close()
+            raise
+
+    def _write_layout(self, file_attrs: dict[str, str | int | float]) -> None:
+        f = self._require_open()
+        layout: dict[str, str | int | float] = {
+            "layout_version": LAYOUT_VERSION,
+            "format": FORMAT,
+            "task": self.task.name.value,
+            "robot_id": self.robot_id,
+            "episode_length": self.task.episode_length,
+            "obs_action_delay": self.task.obs_action_delay,
+            "ticks_per_step": TICKS_PER_STEP,
+            "obs_size": self.obs_size,
+            "observation_layout": OBSERVATION_LAYOUT,
+            "timing_doc": TIMING_DOC,
+            "timeouts_doc": (
+                "timeouts is True only on the last step of a COMPLETED episode; every "
+                "episode, failed ones included, is listed in episode_ends and episodes/*"
+            ),
+        }
+        clash = sorted(set(file_attrs) & set(layout))
+        if clash:
+            raise ValueError(
+                f"file_attrs {clash} would overwrite layout attributes; rename them"
+            )
+        for key, value in {**layout, **file_attrs}.items():
+            f.attrs[key] = value
+        f.create_group("timing").attrs["description"] = "per-step timing, row k = step k"
+        f.create_group("episodes").attrs["description"] = "per-episode data, row i = episode i"
+        for col in _step_columns(self.obs_size):
+            self._create(col, _STEP_CHUNK_ROWS, compress=True)
+        for col in _EPISODE_COLUMNS:
+            # gzip on variable-length strings compresses only heap pointers: pointless.
+            self._create(col, _EPISODE_CHUNK_ROWS, compress=col.dtype is not _STRING)
+
+    def _create(self, col: _Column, chunk_rows: int, *, compress: bool) -> None:
+        f = self._require_open()
+        ds = f.create_dataset(
+            col.name,
+            shape=(0, *col.inner),
+            maxshape=(None, *col.inner),
+            chunks=(chunk_rows, *col.inner),
+            dtype=col.dtype,
+            compression=_COMPRESSION if compress else None,
+            compression_opts=_COMPRESSION_LEVEL if compress else None,
+        )
+        ds.attrs["description"] = col.description
+
+    def _require_open(self) -> h5py.File:
+        if self._file is None:
+            raise ValueError(f"episode log {self.path} is closed")
+        return self._file
+
+    @property
+    def n_episodes(self) -> int:
+        return self._n_episodes
+
+    def write_episode(self, record: EpisodeRecord) -> None:
+        """Append one finished episode and flush it to disk."""
+        f = self._require_open()
+        n = record.n_steps
+        self._check_shapes(record, n)
+        first = self._n_steps
+        completed = record.end is EpisodeEnd.COMPLETED
+        timeouts = np.zeros(n, dtype=np.bool_)
+        if completed and n > 0:
+            timeouts[-1] = True
+        steps: dict[str, np.ndarray] = {
+            "observations": record.observations,
+            "actions": record.actions,
+            "rewards": record.rewards,
+            "timeouts": timeouts,
+            "terminals": np.zeros(n, dtype=np.bool_),
+            "achieved": record.achieved,
+            "timing/t_obs": record.t_obs,
+            "timing/t_action": record.t_action,
+            "timing/policy_latency_s": record.policy_latency_s,
+            "timing/late_ticks": record.late_ticks,
+            "timing/late": record.late,
+        }
+        for name, values in steps.items():
+            _append(f[name], values)
+        episode: dict[str, Any] = {
+            "episodes/index": record.episode_index,
+            "episodes/robot_id": record.robot_id,
+            "episodes/goal_position": np.asarray(record.goal.position, dtype=np.float64),
+            "episodes/goal_orientation": np.asarray(record.goal.orientation, dtype=np.float64),
+            "episodes/first_step": first,
+            "episodes/n_steps": n,
+            "episodes/end": record.end.value,
+            "episodes/message": record.message,
+            "episodes/duration_s": record.duration_s,
+            "episodes/extra": json.dumps({k: float(v) for k, v in record.extra.items()}),
+            "episode_ends": first + n - 1,
+        }
+        # Insertion order above follows _EPISODE_COLUMNS: episode_ends is written last.
+        for name, value in episode.items():
+            _append_row(f[name], value)
+        self._n_steps += n
+        self._n_episodes += 1
+        f.flush()
+
+    def _check_shapes(self, record: EpisodeRecord, n: int) -> None:
+        expected: dict[str, tuple[int, ...]] = {
+            "observations": (n, self.obs_size),
+            "actions": (n, N_JOINTS),
+            "achieved": (n,),
+            "t_obs": (n,),
+            "t_action": (n,),
+            "policy_latency_s": (n,),
+            "late_ticks": (n,),
+        }
+        wrong = [
+            f"{name} has shape {np.shape(getattr(record, name))}, expected {shape}"
+            for name, shape in expected.items()
+            if np.shape(getattr(record, name)) != shape
+        ]
+        if np.shape(record.goal.position) != (3,):
+            wrong.append(f"goal.position has shape {np.shape(record.goal.position)}")
+        if np.shape(record.goal.orientation) != (4,):
+            wrong.append(f"goal.orientation has shape {np.shape(record.goal.orientation)}")
+        if wrong:
+            raise ValueError(
+                f"episode {record.episode_index} ({n} steps by its rewards) cannot be logged: "
+                + "; ".join(wrong)
+            )
+
+    def close(self) -> None:
+        if self._file is not None:
+            try:
+                self._file.close()
+            finally:
+                self._file = None
+
+    def __enter__(self) -> EpisodeLogWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def _append(ds: h5py.Dataset, values: np.ndarray) -> None:
+    n = len(values)
+    if n == 0:
+        return
+    old = ds.shape[0]
+    ds.resize(old + n, axis=0)
+    ds[old:] = np.asarray(values).astype(ds.dtype, copy=False)
+
+
+def _append_row(ds: h5py.Dataset, value: Any) -> None:
+    old = ds.shape[0]
+    ds.resize(old + 1, axis=0)
+    ds[old] = value
+
+
+@dataclass
+class EpisodesLog:
+    """Everything in an ``episodes.hdf5``; per-step arrays have N rows, per-episode E."""
+
+    observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    timeouts: np.ndarray
+    terminals: np.ndarray
+    episode_ends: np.ndarray
+    achieved: np.ndarray
+    t_obs: np.ndarray
+    t_action: np.ndarray
+    policy_latency_s: np.ndarray
+    late_ticks: np.ndarray
+    late: np.ndarray
+    episode_index: np.ndarray
+    robot_id: np.ndarray
+    goal_position: np.ndarray
+    goal_orientation: np.ndarray
+    first_step: np.ndarray
+    n_steps: np.ndarray
+    end: list[EpisodeEnd]
+    message: list[str]
+    duration_s: np.ndarray
+    extra: list[dict[str, float]]
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.end)
+
+    def steps_of(self, i: int) -> slice:
+        """Rows of episode ``i`` (position in the file, not ``episode_index``)."""
+        start = int(self.first_step[i])
+        return slice(start, start + int(self.n_steps[i]))
+
+    def record(self, i: int) -> EpisodeRecord:
+        """Episode ``i`` as an EpisodeRecord (actions and rewards as float64 of the stored
+        float32), e.g. to recompute results from a log."""
+        s = self.steps_of(i)
+        return EpisodeRecord(
+            episode_index=int(self.episode_index[i]),
+            robot_id=int(self.robot_id[i]),
+            goal=Goal(
+                position=self.goal_position[i].copy(),
+                orientation=self.goal_orientation[i].copy(),
+            ),
+            observations=self.observations[s],
+            actions=self.actions[s].astype(np.float64),
+            rewards=self.rewards[s].astype(np.float64),
+            achieved=self.achieved[s],
+            t_obs=self.t_obs[s],
+            t_action=self.t_action[s],
+            policy_latency_s=self.policy_latency_s[s],
+            late_ticks=self.late_ticks[s],
+            end=self.end[i],
+            message=self.message[i],
+            duration_s=float(self.duration_s[i]),
+            extra=dict(self.extra[i]),
+        )
+
+
+def _plain(value: Any) -> Any:
+    """HDF5 attributes come back as numpy scalars; callers want JSON-ready values."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, bytes):
+        return value.decode("utf-8")
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value
+
+
+def read_episodes(path: Path) -> EpisodesLog:
+    """Read a whole log, also one whose writer died: only fully written episodes appear."""
+    with h5py.File(path, "r") as f:
+        attrs = {key: _plain(value) for key, value in f.attrs.items()}
+        if attrs.get("format") != FORMAT:
+            raise ValueError(f"{path} is not a {FORMAT} file (format={attrs.get('format')!r})")
+        version = attrs.get("layout_version")
+        if version != LAYOUT_VERSION:
+            raise ValueError(
+                f"{path} has layout_version {version!r}; this reader knows {LAYOUT_VERSION}"
+            )
+        # episode_ends is grown last, so its length counts the episodes written completely.
+        n_episodes = int(f["episode_ends"].shape[0])
+        first = np.asarray(f["episodes/first_step"][:n_episodes], dtype=np.int64)
+        counts = np.asarray(f["episodes/n_steps"][:n_episodes], dtype=np.int64)
+        n_total = int(first[-1] + counts[-1]) if n_episodes else 0
+
+        def steps(name: str) -> np.ndarray:
+            return np.asarray(f[name][:n_total])
+
+        def per_episode(name: str) -> np.ndarray:
+            return np.asarray(f[name][:n_episodes])
+
+        def strings(name: str) -> list[str]:
+            return [str(s) for s in f[name].asstr()[:n_episodes]]
+
+        return EpisodesLog(
+            observations=steps("observations"),
+            actions=steps("actions"),
+            rewards=steps("rewards"),
+            timeouts=steps("timeouts"),
+            terminals=steps("terminals"),
+            episode_ends=per_episode("episode_ends"),
+            achieved=steps("achieved"),
+            t_obs=steps("timing/t_obs"),
+            t_action=steps("timing/t_action"),
+            policy_latency_s=steps("timing/policy_latency_s"),
+            late_ticks=steps("timing/late_ticks"),
+            late=steps("timing/late"),
+            episode_index=per_episode("episodes/index"),
+            robot_id=per_episode("episodes/robot_id"),
+            goal_position=per_episode("episodes/goal_position"),
+            goal_orientation=per_episode("episodes/goal_orientation"),
+            first_step=first,
+            n_steps=counts,
+            end=[EpisodeEnd(s) for s in strings("episodes/end")],
+            message=strings("episodes/message"),
+            duration_s=per_episode("episodes/duration_s"),
+            extra=[
+                {k: float(v) for k, v in json.loads(s).items()}
+                for s in strings("episodes/extra")
+            ],
+            attrs=attrs,
+        )
+

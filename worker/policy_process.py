@@ -1,0 +1,263 @@
+"""The worker's side of the policy process: start it, talk to it, stop it.
+
+The policy runs in its own process (later inside a sandbox) and is reached only
+through :mod:`trifinger_cluster.policy_interface.wire`. Nothing it sends is trusted:
+frames are size-checked, actions are checked by the control loop.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from trifinger_cluster.policy_interface.tasks import N_JOINTS, Task
+from trifinger_cluster.policy_interface.wire import (
+    FLAG_IMAGES,
+    Channel,
+    ChannelClosed,
+    ChannelTimeout,
+    FrameKind,
+    ProtocolError,
+)
+
+#: Time for import and constructor of the user's policy (may load a model).
+DEFAULT_STARTUP_TIMEOUT_S = 120.0
+#: How long a single get_action may take before the policy counts as hung.
+DEFAULT_STEP_TIMEOUT_S = 10.0
+_SHUTDOWN_GRACE_S = 2.0
+
+
+class PolicyFailure(RuntimeError):
+    """The policy (user code) failed; ``stage`` says where, ``message`` what to fix."""
+
+    def __init__(self, stage: str, message: str, kind: str) -> None:
+        super().__init__(message)
+        self.stage = stage
+        self.message = message
+        #: "error" (raised or returned garbage), "died" (process gone), "timeout"
+        self.kind = kind
+
+
+@dataclass
+class PolicyInfo:
+    flatten_obs: bool
+    image_obs: bool
+
+
+def policy_host_command(python: str = sys.executable) -> list[str]:
+    return [python, "-m", "trifinger_cluster.policy_interface.policy_host"]
+
+
+def _describe_exit(returncode: int | None) -> str:
+    if returncode is None:
+        return "still running"
+    if returncode < 0:
+        try:
+            name = signal.Signals(-returncode).name
+        except ValueError:
+            name = f"signal {-returncode}"
+        return f"killed by {name}"
+    return f"exited with code {returncode}"
+
+
+class PolicyProcess:
+    """A running policy process and its channel."""
+
+    def __init__(
+        self,
+        process: subprocess.Popen[bytes],
+        channel: Channel,
+        startup_timeout_s: float,
+        step_timeout_s: float,
+    ) -> None:
+        self.process = process
+        self.channel = channel
+        self.startup_timeout_s = startup_timeout_s
+        self.step_timeout_s = step_timeout_s
+        self.info: PolicyInfo | None = None
+        self._action = np.zeros(N_JOINTS)
+
+    @classmethod
+    def start(
+        cls,
+        task: Task,
+        class_path: str,
+        episode_length: int,
+        *,
+        python_path: Sequence[Path] = (),
+        stdout: IO[bytes] | int | None = None,
+        stderr: IO[bytes] | int | None = None,
+        command_prefix: Sequence[str] = (),
+        python: str = sys.executable,
+        env: dict[str, str] | None = None,
+        startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
+        step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S,
+    ) -> PolicyProcess:
+        """Spawn the policy process and wait until the policy is constructed."""
+        to_policy_r, to_policy_w = os.pipe()
+        from_policy_r, from_policy_w = os.pipe()
+        child_env = dict(os.environ if env is None else env)
+        if python_path:
+            existing = child_env.get("PYTHONPATH")
+            parts = [str(p) for p in python_path] + ([existing] if existing else [])
+            child_env["PYTHONPATH"] = os.pathsep.join(parts)
+        # One thread is what the policy gets on a robot PC; it also keeps timing honest.
+        child_env.setdefault("OMP_NUM_THREADS", "1")
+        command = [
+            *command_prefix,
+            *policy_host_command(python),
+            "--read-fd",
+            str(to_policy_r),
+            "--write-fd",
+            str(from_policy_w),
+        ]
+        try:
+            process = subprocess.Popen(
+                command,
+                pass_fds=(to_policy_r, from_policy_w),
+                stdin=subprocess.DEVNULL,
+                stdout=stdout,
+                stderr=stderr,
+                env=child_env,
+                start_new_session=True,
+            )
+        finally:
+            os.close(to_policy_r)
+            os.close(from_policy_w)
+        channel = Channel(from_policy_r, to_policy_w)
+        policy = cls(process, channel, startup_timeout_s, step_timeout_s)
+        try:
+            policy._handshake(task, class_path, episode_length)
+        except BaseException:
+            policy.kill()
+            raise
+        return policy
+
+    def _handshake(self, task: Task, class_path: str, episode_length: int) -> None:
+        hello = {"task": task.name.value, "class_path": class_path, "episode_length": episode_length}
+        self._send_json(FrameKind.HELLO, hello)
+        frame = self._recv(self.startup_timeout_s, "startup (import and constructor)")
+        if frame.kind is FrameKind.READY:
+            document = self._control_json(frame.payload)
+            self.info = PolicyInfo(bool(document["flatten_obs"]), bool(document["image_obs"]))
+            return
+        self._raise_unexpected(frame.kind, frame.payload, "startup")
+
+    def _control_json(self, payload: bytes) -> dict[str, object]:
+        try:
+            document = json.loads(payload.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            raise PolicyFailure("protocol", "the policy process sent a malformed frame", "error") from None
+        if not isinstance(document, dict):
+            raise PolicyFailure("protocol", "the policy process sent a malformed frame", "error")
+        return document
+
+    def _raise_unexpected(self, kind: FrameKind, payload: bytes, stage: str) -> None:
+        if kind is FrameKind.ERROR:
+            document = self._control_json(payload)
+            raise PolicyFailure(str(document.get("stage", stage)), str(document.get("message", "")), "error")
+        raise PolicyFailure("protocol", f"the policy process sent {kind.name} during {stage}", "error")
+
+    def _send_json(self, kind: FrameKind, document: object) -> None:
+        try:
+            self.channel.send_json(kind, document)
+        except ChannelClosed:
+            raise self._died("startup") from None
+
+    def _died(self, stage: str) -> PolicyFailure:
+        try:
+            self.process.wait(timeout=1.0)
+        except subprocess.TimeoutExpired:
+            pass
+        return PolicyFailure(
+            stage,
+            f"the policy process {_describe_exit(self.process.poll())} during {stage} "
+            "(see user_stderr.txt)",
+            "died",
+        )
+
+    def _recv(self, timeout_s: float, stage: str):  # type: ignore[no-untyped-def]
+        try:
+            return self.channel.recv(timeout_s)
+        except ChannelTimeout:
+            raise PolicyFailure(
+                stage, f"the policy did not answer within {timeout_s:g} s during {stage}", "timeout"
+            ) from None
+        except ChannelClosed:
+            raise self._died(stage) from None
+        except ProtocolError as error:
+            raise PolicyFailure(stage, f"the policy process broke the protocol: {error}", "error") from None
+
+    # -- per episode / per step ---------------------------------------------------
+    def reset(self, episode_index: int) -> None:
+        try:
+            self.channel.send(FrameKind.RESET, episode_index)
+        except ChannelClosed:
+            raise self._died("reset") from None
+        frame = self._recv(self.startup_timeout_s, "reset")
+        if frame.kind is not FrameKind.ACK:
+            self._raise_unexpected(frame.kind, frame.payload, "reset")
+
+    def send_observation(self, step: int, flat: np.ndarray, images: np.ndarray | None) -> None:
+        try:
+            if images is None:
+                self.channel.send_arrays(FrameKind.OBSERVATION, step, flat)
+            else:
+                self.channel.send_arrays(FrameKind.OBSERVATION, step, flat, images, flags=FLAG_IMAGES)
+        except ChannelClosed:
+            raise self._died(f"step {step}") from None
+
+    def action_ready(self, timeout_s: float) -> bool:
+        return self.channel.poll(timeout_s)
+
+    def receive_action(self, step: int, timeout_s: float | None = None) -> np.ndarray:
+        """The action for ``step`` as 9 float64 values (not yet range-checked)."""
+        frame = self._recv(self.step_timeout_s if timeout_s is None else timeout_s, f"step {step}")
+        if frame.kind is not FrameKind.ACTION:
+            self._raise_unexpected(frame.kind, frame.payload, f"get_action at step {step}")
+        if frame.step != step or len(frame.payload) != N_JOINTS * 8:
+            raise PolicyFailure(
+                "protocol", f"the policy process answered step {step} with a malformed action", "error"
+            )
+        return np.frombuffer(frame.payload, dtype=np.float64).copy()
+
+    # -- stopping ----------------------------------------------------------------
+    def shutdown(self) -> int | None:
+        """Ask the policy to exit; kill it if it does not."""
+        if self.process.poll() is None:
+            try:
+                self.channel.send(FrameKind.SHUTDOWN)
+            except (ChannelClosed, OSError):
+                pass
+            try:
+                self.process.wait(timeout=_SHUTDOWN_GRACE_S)
+            except subprocess.TimeoutExpired:
+                pass
+        return self.kill()
+
+    def kill(self) -> int | None:
+        if self.process.poll() is None:
+            try:
+                # The whole session: a policy may have started children of its own.
+                os.killpg(self.process.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                self.process.kill()
+            try:
+                self.process.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                pass
+        self.channel.close()
+        return self.process.returncode
+
+    def describe_exit(self) -> str:
+        return _describe_exit(self.process.poll())

@@ -1,0 +1,52 @@
+"""Moves between episodes: fingers to the start pose, cube away from the barrier."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import trifinger_rl_datasets
+
+from trifinger_cluster.policy_interface.tasks import INITIAL_FINGER_POSITION
+
+from .backend import Action, RobotBackend
+
+#: Ticks of position control to bring the fingers to the start pose and let the cube
+#: settle (the seed's ``Evaluation._reset_time``).
+FINGER_RESET_TICKS = 500
+#: The seed's pre-recorded finger trajectory that pushes the cube off the barrier
+#: towards the centre; it plays the first 18,700 ticks at double speed.
+_CUBE_RESET_TRAJECTORY = (
+    Path(trifinger_rl_datasets.__file__).resolve().parent
+    / "data"
+    / "trifingerpro_shuffle_cube_trajectory_fast.npy"
+)
+CUBE_RESET_TRAJECTORY_LENGTH = 18700
+CUBE_RESET_STRIDE = 2
+
+
+def hold_position(robot: RobotBackend, position: np.ndarray, ticks: int) -> Action:
+    action = Action(position=np.asarray(position, dtype=np.float64))
+    for _ in range(ticks):
+        robot.append_desired_action(action)
+    return action
+
+
+def move_fingers_to_initial(robot: RobotBackend, ticks: int = FINGER_RESET_TICKS) -> Action:
+    """Position control to [0, 0.9, -2.0] x 3; returns the action the robot now holds."""
+    return hold_position(robot, np.array(INITIAL_FINGER_POSITION), ticks)
+
+
+def load_cube_reset_trajectory() -> np.ndarray:
+    trajectory = np.load(_CUBE_RESET_TRAJECTORY)
+    return np.asarray(trajectory[:CUBE_RESET_TRAJECTORY_LENGTH:CUBE_RESET_STRIDE], dtype=np.float64)
+
+
+def reset_cube(robot: RobotBackend, trajectory: np.ndarray | None = None) -> Action:
+    """Replay the recorded finger trajectory that moves the cube off the barrier."""
+    positions = load_cube_reset_trajectory() if trajectory is None else trajectory
+    action = Action(position=positions[0])
+    for position in positions:
+        action = Action(position=position)
+        robot.append_desired_action(action)
+    return action

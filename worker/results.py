@@ -1,0 +1,250 @@
+"""A job's results: per-episode metrics, their aggregate, ``results.json``, plot and table.
+
+Metric names and definitions are the seed's (``trifinger_rl_datasets.Evaluation``):
+
+- ``success``: 1 if the goal is achieved at the last step of a completed episode, else 0;
+- ``transient_success``: 1 if the goal is achieved at any step;
+- ``mean_momentary_success``: fraction of the steps run at which the goal is achieved;
+- ``return``: sum of rewards; ``max_reward``: largest reward (0.0 for an empty episode, as
+  the seed starts its maximum at 0).
+
+An episode that did not complete keeps its metrics over the steps it ran, but never counts
+as a success. Every value is a plain Python type, so ``json.dumps`` always works;
+non-finite floats become ``None`` because strict JSON has no NaN.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from rich.console import Console
+from rich.table import Table
+
+from trifinger_cluster.policy_interface.tasks import TICKS_PER_SECOND, TICKS_PER_STEP, Task
+
+from .records import EpisodeEnd, EpisodeRecord
+
+#: Metrics that are averaged over the episodes of a job.
+METRICS = ("success", "transient_success", "mean_momentary_success", "return", "max_reward")
+STEP_SECONDS = TICKS_PER_STEP / TICKS_PER_SECOND
+
+Summary = dict[str, Any]
+
+
+def _json_float(x: float | np.floating[Any]) -> float | None:
+    value = float(x)
+    return value if math.isfinite(value) else None
+
+
+def episode_summary(record: EpisodeRecord) -> Summary:
+    """The seed's metrics of one episode plus timing and identity; JSON-ready."""
+    n = record.n_steps
+    achieved = np.asarray(record.achieved, dtype=bool)
+    rewards = np.asarray(record.rewards, dtype=np.float64)
+    late_ticks = np.asarray(record.late_ticks)
+    completed = record.end is EpisodeEnd.COMPLETED
+    # Latencies of steps the policy never answered may be NaN; they are counted as late.
+    latency_ms = np.asarray(record.policy_latency_s, dtype=np.float64) * 1000.0
+    latency_ms = latency_ms[np.isfinite(latency_ms)]
+
+    def percentile(q: float) -> float | None:
+        return _json_float(np.percentile(latency_ms, q)) if latency_ms.size else None
+
+    return {
+        "episode_index": int(record.episode_index),
+        "robot_id": int(record.robot_id),
+        "success": int(completed and n > 0 and bool(achieved[-1])),
+        "transient_success": int(bool(achieved.any())),
+        "mean_momentary_success": float(achieved.mean()) if n else 0.0,
+        "return": _json_float(rewards.sum()),
+        "max_reward": _json_float(max(0.0, float(rewards.max()))) if n else 0.0,
+        "n_steps": int(n),
+        "late_steps": int(np.count_nonzero(late_ticks > 0)),
+        "max_late_ticks": max(0, int(late_ticks.max())) if n else 0,
+        "policy_latency_p50_ms": percentile(50),
+        "policy_latency_p99_ms": percentile(99),
+        "goal": {
+            "position": [float(v) for v in np.asarray(record.goal.position).ravel()],
+            "orientation": [float(v) for v in np.asarray(record.goal.orientation).ravel()],
+        },
+        "end": record.end.value,
+        "message": str(record.message),
+        "duration_s": _json_float(record.duration_s),
+    }
+
+
+def aggregate(summaries: list[Summary]) -> dict[str, Any]:
+    """Mean and population std (numpy's default) of each metric over all episodes.
+
+    Failed episodes are included (with success 0), so a policy that crashes is not
+    rewarded for it; ``n_completed`` tells how many ran to the end. Metrics that are
+    ``None`` in some episode (non-finite) are averaged over the others.
+    """
+    result: dict[str, Any] = {
+        "n_episodes": len(summaries),
+        "n_completed": sum(1 for s in summaries if s["end"] == EpisodeEnd.COMPLETED.value),
+        "late_steps": int(sum(int(s["late_steps"]) for s in summaries)),
+    }
+    for name in METRICS:
+        values = np.array([s[name] for s in summaries if s[name] is not None], dtype=np.float64)
+        if values.size:
+            result[name] = {
+                "mean": _json_float(values.mean()),
+                "std": _json_float(values.std()),
+            }
+        else:
+            result[name] = {"mean": None, "std": None}
+    return result
+
+
+def results_document(task: Task, robot_id: int, summaries: list[Summary]) -> dict[str, Any]:
+    return {
+        "task": task.name.value,
+        "robot_id": int(robot_id),
+        "episodes": summaries,
+        "aggregate": aggregate(summaries),
+    }
+
+
+def write_results(
+    path: Path, task: Task, robot_id: int, summaries: list[Summary]
+) -> dict[str, Any]:
+    """Write ``results.json`` at ``path`` (the file's path) atomically; return the document.
+
+    Readers (the uploader, the CLI) never see a half-written file: the JSON goes to a
+    temporary file in the same directory, which then replaces ``path``.
+    """
+    path = Path(path)
+    document = results_document(task, robot_id, summaries)
+    # allow_nan=False: a NaN that slipped through must fail here, not in a strict reader.
+    text = json.dumps(document, indent=2, allow_nan=False) + "\n"
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        # mkstemp makes the file 0600; results are meant to be read by the uploader and users.
+        os.fchmod(fd, 0o644)
+        with os.fdopen(fd, "w", encoding="utf-8") as tmp:
+            tmp.write(text)
+            tmp.flush()
+            os.fsync(tmp.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+    return document
+
+
+def plot_rewards(path: Path, records: list[EpisodeRecord], task: Task) -> None:
+    """PNG of reward over time, one line per episode; the legend says which succeeded.
+
+    A star marks the last step of a successful episode, a cross that of a failed one.
+    """
+    # Figure + Agg canvas instead of pyplot: no global backend state, nothing to close,
+    # and safe on a headless robot PC without ``matplotlib.use``.
+    fig = Figure(figsize=(10, 5), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    robot_ids = sorted({int(r.robot_id) for r in records})
+    robots = ", ".join(str(r) for r in robot_ids) if robot_ids else "-"
+    ax.set_title(f"{task.name.value}: reward per step, robot {robots}")
+    ax.set_xlabel("time in episode [s]")
+    ax.set_ylabel("reward")
+    # A little room on the right so the end markers of full episodes are not clipped.
+    ax.set_xlim(0.0, task.episode_length * STEP_SECONDS * 1.02)
+    ax.grid(True, alpha=0.3)
+    for record in records:
+        summary = episode_summary(record)
+        n = record.n_steps
+        t = np.arange(n) * STEP_SECONDS
+        rewards = np.asarray(record.rewards, dtype=np.float64)
+        if summary["success"]:
+            outcome = "success"
+        elif record.end is EpisodeEnd.COMPLETED:
+            outcome = "no success"
+        else:
+            outcome = record.end.value
+        (line,) = ax.plot(
+            t, rewards, linewidth=1.0, label=f"episode {record.episode_index}: {outcome}"
+        )
+        if n:
+            ax.plot(
+                t[-1],
+                rewards[-1],
+                marker="*" if summary["success"] else "X",
+                markersize=12,
+                color=line.get_color(),
+                markeredgecolor="black",
+            )
+    if records:
+        ax.legend(loc="upper left", fontsize="small")
+    else:
+        ax.text(0.5, 0.5, "no episodes", ha="center", va="center", transform=ax.transAxes)
+    fig.tight_layout()
+    fig.savefig(Path(path), format="png")
+
+
+def _fmt(value: Any, digits: int = 3) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def _mean_std(stat: dict[str, Any], digits: int = 3) -> str:
+    return f"{_fmt(stat['mean'], digits)} ± {_fmt(stat['std'], digits)}"
+
+
+def results_table(document: dict[str, Any]) -> Table:
+    """Per-episode rows and a mean ± std row, as the CLI shows at the end of a run."""
+    agg = document["aggregate"]
+    table = Table(
+        title=f"{document['task']} on robot {document['robot_id']}: "
+        f"{agg['n_completed']}/{agg['n_episodes']} episodes completed"
+    )
+    table.add_column("episode", justify="right")
+    table.add_column("end")
+    table.add_column("success", justify="right")
+    table.add_column("transient", justify="right")
+    table.add_column("mean momentary", justify="right")
+    table.add_column("return", justify="right")
+    table.add_column("late steps", justify="right")
+    for ep in document["episodes"]:
+        table.add_row(
+            str(ep["episode_index"]),
+            ep["end"],
+            str(ep["success"]),
+            str(ep["transient_success"]),
+            _fmt(ep["mean_momentary_success"]),
+            _fmt(ep["return"], 1),
+            str(ep["late_steps"]),
+        )
+    table.add_section()
+    table.add_row(
+        "mean ± std",
+        "",
+        _mean_std(agg["success"], 2),
+        _mean_std(agg["transient_success"], 2),
+        _mean_std(agg["mean_momentary_success"]),
+        _mean_std(agg["return"], 1),
+        f"{agg['late_steps']} total",
+        style="bold",
+    )
+    return table
+
+
+def format_results_table(document: dict[str, Any], width: int = 120) -> str:
+    """The table of :func:`results_table` as plain text (logs, ``--no-color`` output)."""
+    buffer = io.StringIO()
+    Console(file=buffer, width=width, no_color=True, color_system=None).print(
+        results_table(document)
+    )
+    return buffer.getvalue()

@@ -1,0 +1,172 @@
+"""The robot's self-test after every job.
+
+Checks and thresholds follow ``robot_fingers``' ``trifingerpro_post_submission``:
+joints must reach test poses within 0.2 (norm over all joints, rad) with fingertip
+sensors below 0.2 in free space, and must *not* reach poses behind the end stops
+(fingers against the floor or each other), where the sensors must report contact.
+The object tracker must see the cube (confidence) lying on the ground, with fresh
+camera frames. Every check keeps its value and threshold so operators can watch a
+joint degrade over days.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from trifinger_cluster.policy_interface.tasks import CUBE_WIDTH_M, TICKS_PER_SECOND
+
+from .backend import RobotBackend
+from .resets import hold_position
+
+POSITION_TOLERANCE_RAD = 0.2
+PUSH_SENSOR_THRESHOLD = 0.2
+POSE_TICKS = 1000
+#: Test poses of post_submission, with joint 0 kept inside the TriFingerPro limits
+#: [-0.33, 1.0] (the script's 1.3 and -0.8 are beyond them, and the simulator enforces
+#: the limits).
+REACHABLE_POSES = (
+    (0.75, 1.2, -2.3),
+    (0.9, 1.3, -2.5),
+    (0.0, 0.9, -1.7),
+    (-0.3, 1.2, -2.0),
+)
+SAFE_POSE = (0.0, 0.9, -1.7)
+#: Behind the end stops: fingers straight down into the floor, or stretched flat.
+UNREACHABLE_POSES = (
+    (0.0, 0.0, 0.0),
+    (0.0, 1.5, 0.0),
+)
+TRACKING_MIN_CONFIDENCE = 0.5
+#: The cube must lie on the floor: its centre half a width above it, within this.
+CUBE_ON_GROUND_TOLERANCE_M = 0.015
+#: Newest camera frame no older than this (the tracker runs at 10 Hz, ~100-200 ms late).
+MAX_CAMERA_AGE_S = 0.3
+TRACKING_SAMPLES = 10
+TRACKING_SAMPLE_TICKS = 100
+
+
+@dataclass
+class Check:
+    name: str
+    passed: bool
+    value: float
+    threshold: float
+    #: "max" when value must stay at or below threshold, "min" when at or above
+    bound: str
+    detail: str = ""
+
+
+@dataclass
+class SelfTestReport:
+    checks: list[Check] = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return bool(self.checks) and all(c.passed for c in self.checks)
+
+    @property
+    def failed_checks(self) -> list[Check]:
+        return [c for c in self.checks if not c.passed]
+
+    def summary(self) -> str:
+        if self.passed:
+            return f"self-test passed ({len(self.checks)} checks)"
+        parts = [
+            f"{c.name}: {c.value:.3g} ({'≤' if c.bound == 'max' else '≥'} {c.threshold:g} required)"
+            for c in self.failed_checks
+        ]
+        return "self-test failed: " + "; ".join(parts)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"passed": self.passed, "summary": self.summary(), "checks": [asdict(c) for c in self.checks]}
+
+
+def _max_check(name: str, value: float, threshold: float, detail: str = "") -> Check:
+    return Check(name, bool(value <= threshold), float(value), threshold, "max", detail)
+
+
+def _min_check(name: str, value: float, threshold: float, detail: str = "") -> Check:
+    return Check(name, bool(value >= threshold), float(value), threshold, "min", detail)
+
+
+def _fmt(values: np.ndarray) -> str:
+    return "[" + ", ".join(f"{v:.3f}" for v in values) + "]"
+
+
+def run_self_test(robot: RobotBackend) -> SelfTestReport:
+    report = SelfTestReport()
+    error = robot.get_error()
+    report.checks.append(Check("robot_driver", error is None, 0.0 if error is None else 1.0, 0.0, "max", error or ""))
+    for i, joints in enumerate(REACHABLE_POSES):
+        goal = np.array(joints * 3)
+        hold_position(robot, goal, POSE_TICKS)
+        observation = robot.get_robot_observation(robot.get_current_timeindex())
+        joint_error = goal - observation.position
+        report.checks.append(
+            _max_check(
+                f"reach_pose_{i}",
+                float(np.linalg.norm(joint_error)),
+                POSITION_TOLERANCE_RAD,
+                f"per-joint error {_fmt(joint_error)} rad",
+            )
+        )
+        report.checks.append(
+            _max_check(
+                f"tip_force_free_pose_{i}",
+                float(np.max(observation.tip_force)),
+                PUSH_SENSOR_THRESHOLD,
+                f"tip force {_fmt(observation.tip_force)}",
+            )
+        )
+    for i, joints in enumerate(UNREACHABLE_POSES):
+        hold_position(robot, np.array(SAFE_POSE * 3), POSE_TICKS)
+        goal = np.array(joints * 3)
+        hold_position(robot, goal, POSE_TICKS)
+        observation = robot.get_robot_observation(robot.get_current_timeindex())
+        report.checks.append(
+            _min_check(
+                f"end_stop_{i}",
+                float(np.linalg.norm(goal - observation.position)),
+                POSITION_TOLERANCE_RAD,
+                f"position {_fmt(observation.position)} rad",
+            )
+        )
+        report.checks.append(
+            _min_check(
+                f"tip_force_contact_{i}",
+                float(np.min(observation.tip_force)),
+                PUSH_SENSOR_THRESHOLD,
+                f"tip force {_fmt(observation.tip_force)}",
+            )
+        )
+    hold_position(robot, np.array(SAFE_POSE * 3), POSE_TICKS)
+    _check_object_tracking(robot, report)
+    return report
+
+
+def _check_object_tracking(robot: RobotBackend, report: SelfTestReport) -> None:
+    confidences, heights, ages = [], [], []
+    hold = np.array(SAFE_POSE * 3)
+    for _ in range(TRACKING_SAMPLES):
+        hold_position(robot, hold, TRACKING_SAMPLE_TICKS)
+        t = robot.get_current_timeindex()
+        camera = robot.get_camera_observation(t)
+        confidences.append(camera.object_pose.confidence)
+        heights.append(float(camera.object_pose.position[2]))
+        ages.append(t / TICKS_PER_SECOND - camera.timestamp_s)
+    report.checks.append(
+        _min_check("tracking_confidence", float(np.mean(confidences)), TRACKING_MIN_CONFIDENCE)
+    )
+    height_error = abs(float(np.median(heights)) - CUBE_WIDTH_M / 2)
+    report.checks.append(
+        _max_check(
+            "cube_on_ground",
+            height_error,
+            CUBE_ON_GROUND_TOLERANCE_M,
+            f"cube centre at z = {np.median(heights):.4f} m",
+        )
+    )
+    report.checks.append(_max_check("camera_frame_age", float(max(ages)), MAX_CAMERA_AGE_S, "seconds"))

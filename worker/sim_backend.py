@@ -1,0 +1,183 @@
+"""The simulated robot: ``trifinger_simulation.TriFingerPlatform`` (PyBullet, TriFingerPro).
+
+Object tracking runs at 10 Hz with ~90 ms delay, as the simulator models it. Faults
+from :mod:`.faults` can be injected for drills and self-test tests.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pybullet
+import trifinger_rl_datasets
+import trifinger_simulation
+from trifinger_simulation import camera as sim_camera
+
+from trifinger_cluster.policy_interface.tasks import CUBE_WIDTH_M, INITIAL_FINGER_POSITION, N_JOINTS
+
+from .backend import Action, CameraObservation, ObjectPose, RobotObservation
+from .faults import CameraDropout, Fault, LostTracking, StuckJoint, WeakJoint
+
+_CAMERA_CONFIG_DIR = Path(trifinger_rl_datasets.__file__).resolve().parent / "data"
+#: Robots whose camera calibration ships with trifinger_rl_datasets; others use robot 1's.
+_CALIBRATED_ROBOTS = (1, 3, 4, 5, 6, 7, 8)
+
+
+class _TinyRendererCameras:
+    """Calibrated cameras rendered in software (OpenGL needs a display we do not have)."""
+
+    def __init__(self, cameras: Any) -> None:
+        self.cameras = cameras
+
+    def get_images(self) -> Any:
+        return self.cameras.get_images(pybullet.ER_TINY_RENDERER)
+
+
+class SimRobot:
+    """A simulated TriFingerPro with a cube, one per job (a fresh PyBullet world)."""
+
+    def __init__(self, robot_id: int, render_cameras: bool = False) -> None:
+        self.robot_id = robot_id
+        self.render_cameras = render_cameras
+        initial_pose = trifinger_simulation.tasks.move_cube.Pose(
+            # the cube starts centred, a hair above the floor so no keypoint has z < 0
+            position=np.array([0.0, 0.0, CUBE_WIDTH_M / 2 + 0.0005]),
+            orientation=np.array([0.0, 0.0, 0.0, 1.0]),
+        )
+        self.platform = trifinger_simulation.TriFingerPlatform(
+            visualization=False,
+            initial_robot_position=np.array(INITIAL_FINGER_POSITION),
+            initial_object_pose=initial_pose,
+            enable_cameras=render_cameras,
+        )
+        if render_cameras:
+            self._install_calibrated_cameras()
+        self._finger = self.platform.simfinger
+        self._set_motor_torques = self._finger._SimFinger__set_pybullet_motor_torques
+        self._finger._SimFinger__set_pybullet_motor_torques = self._faulty_motor_torques
+        self.faults: list[Fault] = []
+        self._frozen_camera: CameraObservation | None = None
+        self._stuck_positions: dict[int, float] = {}
+        self._shut_down = False
+
+    def _install_calibrated_cameras(self) -> None:
+        calibrated = self.robot_id if self.robot_id in _CALIBRATED_ROBOTS else 1
+        cameras = sim_camera.create_trifinger_camera_array_from_config(
+            _CAMERA_CONFIG_DIR,
+            calib_filename_pattern=f"r{calibrated}_camera{{id}}.yml",
+            pybullet_client_id=self.platform.simfinger._pybullet_client_id,
+        )
+        self.platform.tricamera = _TinyRendererCameras(cameras)
+        first = self.platform._get_current_camera_observation(0)
+        self.platform._delayed_camera_observation = first
+        self.platform._camera_observation_t = first
+
+    # -- faults ------------------------------------------------------------------
+    def inject_fault(self, fault: Fault) -> None:
+        if isinstance(fault, (WeakJoint, StuckJoint)) and not 0 <= fault.joint < N_JOINTS:
+            raise ValueError(f"joint {fault.joint} does not exist; joints are 0..{N_JOINTS - 1}")
+        if isinstance(fault, StuckJoint):
+            position = self._joint_state()[0][fault.joint]
+            self._stuck_positions[fault.joint] = float(position)
+        self.faults.append(fault)
+
+    def clear_faults(self) -> None:
+        self.faults.clear()
+        self._stuck_positions.clear()
+        self._frozen_camera = None
+
+    def _faulty_motor_torques(self, torque: np.ndarray) -> None:
+        scaled = np.array(torque, dtype=np.float64)
+        for fault in self.faults:
+            if isinstance(fault, WeakJoint):
+                scaled[fault.joint] *= fault.torque_scale
+        self._set_motor_torques(scaled)
+
+    def _hold_stuck_joints(self) -> None:
+        for joint, position in self._stuck_positions.items():
+            pybullet.resetJointState(
+                self._finger.finger_id,
+                self._finger.pybullet_joint_indices[joint],
+                position,
+                0.0,
+                physicsClientId=self._finger._pybullet_client_id,
+            )
+
+    def _joint_state(self) -> tuple[np.ndarray, np.ndarray]:
+        states = pybullet.getJointStates(
+            self._finger.finger_id,
+            self._finger.pybullet_joint_indices,
+            physicsClientId=self._finger._pybullet_client_id,
+        )
+        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
+
+    # -- RobotBackend --------------------------------------------------------------
+    def append_desired_action(self, action: Action) -> int:
+        sim_action = self.platform.Action(torque=action.torque, position=action.position)
+        t = int(self.platform.append_desired_action(sim_action))
+        if self._stuck_positions:
+            self._hold_stuck_joints()
+        return t
+
+    def get_current_timeindex(self) -> int:
+        return int(self.platform.get_current_timeindex())
+
+    def get_robot_observation(self, t: int) -> RobotObservation:
+        observation = self.platform.get_robot_observation(t)
+        return RobotObservation(
+            position=np.asarray(observation.position),
+            velocity=np.asarray(observation.velocity),
+            torque=np.asarray(observation.torque),
+            tip_force=np.asarray(observation.tip_force),
+        )
+
+    def _camera_observation_now(self, t: int) -> CameraObservation:
+        observation = self.platform.get_camera_observation(t)
+        pose = observation.object_pose
+        images = None
+        if self.render_cameras and observation.cameras[0].image is not None:
+            images = np.stack([np.asarray(c.image) for c in observation.cameras])
+        return CameraObservation(
+            object_pose=ObjectPose(
+                position=np.asarray(pose.position),
+                orientation=np.asarray(pose.orientation),
+                confidence=float(pose.confidence),
+            ),
+            timestamp_s=float(observation.cameras[0].timestamp),
+            images=images,
+        )
+
+    def get_camera_observation(self, t: int) -> CameraObservation:
+        if self._frozen_camera is not None:
+            return self._frozen_camera
+        observation = self._camera_observation_now(t)
+        if any(isinstance(f, CameraDropout) for f in self.faults):
+            # The last frame before the dropout is all the tracker will ever have.
+            self._frozen_camera = observation
+            return observation
+        if any(isinstance(f, LostTracking) for f in self.faults):
+            observation.object_pose.confidence = 0.0
+        return observation
+
+    def forward_kinematics(
+        self, position: np.ndarray, velocity: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        tips, tip_velocities = self.platform.forward_kinematics(position, velocity)
+        return np.asarray(tips), np.asarray(tip_velocities)
+
+    def get_error(self) -> str | None:
+        return None
+
+    def shutdown(self) -> None:
+        if not self._shut_down:
+            self._shut_down = True
+            client = self._finger._pybullet_client_id
+            pybullet.disconnect(physicsClientId=client)
+            # PyBullet reuses client ids: without this, SimFinger.__del__ of this robot
+            # would later disconnect whichever world got the id next.
+            self._finger._pybullet_client_id = -1
+            cube = getattr(self.platform, "cube", None)
+            if cube is not None:
+                cube._pybullet_client_id = -1
