@@ -21,6 +21,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import trifinger_simulation.tasks.move_cube as move_cube
 from trifinger_rl_datasets import PolicyBase, SimTriFingerCubeEnv
 
 #: (difficulty, observation-action delay in ms, time budget in ms) per task.
@@ -55,9 +56,7 @@ def cube_goal_distance(obs: dict[str, Any]) -> float:
     return float(np.linalg.norm(obs["camera_observation"]["object_position"] - goal_position))
 
 
-def run_episode(
-    env: SimTriFingerCubeEnv, policy: PolicyBase, flatten: bool
-) -> EpisodeResult:
+def run_episode(env: SimTriFingerCubeEnv, policy: PolicyBase, flatten: bool) -> EpisodeResult:
     obs, _ = env.reset()
     policy.reset()
     initial_distance = cube_goal_distance(obs)
@@ -90,8 +89,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     difficulty, delay_ms, budget_ms = TASK_SETTINGS[args.task]
-    # The environment samples the initial cube pose and the goal from numpy's global RNG.
+    # The initial cube pose comes from numpy's global RNG, the goal from the RNG of
+    # trifinger_simulation's move_cube module: seed both for a repeatable run.
     np.random.seed(args.seed)
+    move_cube.seed(args.seed)
     env = SimTriFingerCubeEnv(
         episode_length=args.steps,
         difficulty=difficulty,

@@ -61,9 +61,7 @@ def parse_experiment_config(text: str, source: str = CONFIG_FILE_NAME) -> Experi
         raise ExperimentConfigError(f"{source} is not valid TOML: {error}") from None
     section = data.get(SECTION)
     if not isinstance(section, dict):
-        raise ExperimentConfigError(
-            f"{source} has no [{SECTION}] section; add one with {_EXAMPLE}"
-        )
+        raise ExperimentConfigError(f"{source} has no [{SECTION}] section; add one with {_EXAMPLE}")
     known_keys = {"task"} | {t.toml_policy_key for t in TASKS.values()}
     unknown = sorted(set(section) - known_keys)
     if unknown:

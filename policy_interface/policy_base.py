@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
-from typing import Any, Union
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-ObservationType = Union[np.ndarray, dict[str, Any], tuple[np.ndarray, np.ndarray]]
+ObservationType = np.ndarray | dict[str, Any] | tuple[np.ndarray, np.ndarray]
 
 
 @dataclass
@@ -39,13 +39,13 @@ class PolicyBase(abc.ABC):
     def __init__(
         self, action_space: gym.Space[Any], observation_space: gym.Space[Any], episode_length: int
     ) -> None:
-        pass
+        return None
 
     @staticmethod
     def get_policy_config() -> PolicyConfig:
         return PolicyConfig()
 
-    def reset(self) -> None:
+    def reset(self) -> None:  # noqa: B027 - optional to override
         """Called at the beginning of each episode."""
 
     @abc.abstractmethod

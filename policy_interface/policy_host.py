@@ -9,6 +9,7 @@ the user prints goes to this process's stdout/stderr, which the worker captures.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import sys
 import traceback
@@ -139,7 +140,9 @@ class PolicyHost:
                     self.policy.reset()
                 except Exception as error:
                     traceback.print_exc()
-                    raise PolicyStageError(STAGE_RESET, f"policy.reset() raised {error!r}") from None
+                    raise PolicyStageError(
+                        STAGE_RESET, f"policy.reset() raised {error!r}"
+                    ) from None
                 self.channel.send(FrameKind.ACK, frame.step)
             elif frame.kind is FrameKind.OBSERVATION:
                 observation = self.observation_from(frame.flags, frame.payload)
@@ -173,10 +176,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         host.serve()
     except PolicyStageError as error:
-        try:
-            channel.send_json(FrameKind.ERROR, {"stage": error.stage, "message": error.message}, step)
-        except ChannelClosed:
-            pass
+        with contextlib.suppress(ChannelClosed):
+            channel.send_json(
+                FrameKind.ERROR, {"stage": error.stage, "message": error.message}, step
+            )
         return 1
     except ChannelClosed:
         return 0

@@ -38,7 +38,13 @@ def action_space() -> gym.spaces.Box:
     )
 
 
-def _box(low: Any, high: Any, shape: tuple[int, ...] | None = None, dtype: Any = np.float32) -> gym.spaces.Box:
+def _box(
+    low: Any, high: Any, shape: tuple[int, ...] | None = None, dtype: Any = np.float32
+) -> gym.spaces.Box:
+    # Casting here gives the same Box gymnasium builds from float64 bounds, minus its
+    # "precision lowered" warning on every construction.
+    if shape is None:
+        low, high = np.asarray(low, dtype=dtype), np.asarray(high, dtype=dtype)
     return gym.spaces.Box(low=low, high=high, shape=shape, dtype=dtype)
 
 

@@ -33,7 +33,7 @@ CUBE_WIDTH_M = 0.065
 N_KEYPOINTS = 8
 
 
-class TaskName(str, enum.Enum):
+class TaskName(enum.StrEnum):
     PUSH = "push"
     LIFT = "lift"
 

@@ -22,6 +22,7 @@ Session::
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import json
 import os
@@ -90,7 +91,9 @@ class Channel:
         self._header = bytearray(HEADER.size)
 
     # -- sending -------------------------------------------------------------------
-    def send(self, kind: FrameKind, step: int = 0, payload: bytes | memoryview = b"", flags: int = 0) -> None:
+    def send(
+        self, kind: FrameKind, step: int = 0, payload: bytes | memoryview = b"", flags: int = 0
+    ) -> None:
         header = HEADER.pack(MAGIC, kind, flags, step, len(payload))
         if len(payload) == 0:
             self._write_all(header)
@@ -164,7 +167,5 @@ class Channel:
 
     def close(self) -> None:
         for fd in (self.read_fd, self.write_fd):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass

@@ -55,7 +55,7 @@ _TORQUE_LOW = np.float32(-TORQUE_LIMIT_NM)
 _TORQUE_HIGH = np.float32(TORQUE_LIMIT_NM)
 
 
-class ClockMode(str, enum.Enum):
+class ClockMode(enum.StrEnum):
     REALTIME = "realtime"
     FAST = "fast"
 
@@ -75,7 +75,13 @@ class FastClock:
         self.charge_policy_time = charge_policy_time
 
     def await_action(
-        self, robot: RobotBackend, policy: PolicyProcess, step: int, t_obs: int, previous: Action, sent_s: float
+        self,
+        robot: RobotBackend,
+        policy: PolicyProcess,
+        step: int,
+        t_obs: int,
+        previous: Action,
+        sent_s: float,
     ) -> ActionArrival:
         values = policy.receive_action(step)
         latency_s = time.perf_counter() - sent_s
@@ -90,13 +96,21 @@ class RealtimeClock:
         self.robot = robot
 
     def await_action(
-        self, robot: RobotBackend, policy: PolicyProcess, step: int, t_obs: int, previous: Action, sent_s: float
+        self,
+        robot: RobotBackend,
+        policy: PolicyProcess,
+        step: int,
+        t_obs: int,
+        previous: Action,
+        sent_s: float,
     ) -> ActionArrival:
         while True:
             next_due = self.robot.due_time(self.robot.get_current_timeindex() + 1)
             if policy.action_ready(max(0.0, next_due - time.perf_counter())):
                 values = policy.receive_action(step)
-                return ActionArrival(values, time.perf_counter() - sent_s, robot.get_current_timeindex())
+                return ActionArrival(
+                    values, time.perf_counter() - sent_s, robot.get_current_timeindex()
+                )
             if time.perf_counter() - sent_s > policy.step_timeout_s:
                 # receive_action raises the timeout with the standard message
                 policy.receive_action(step, timeout_s=0.0)
@@ -192,10 +206,17 @@ class ControlLoop:
                 flat = self.codec.flatten(observation)
                 images = None
                 camera = builder.camera
-                if self.send_images and camera is not None and camera.images is not None:
-                    if camera.timestamp_s != last_image_timestamp:
-                        images = np.ascontiguousarray(np.transpose(camera.images, (0, 3, 1, 2)))
-                        last_image_timestamp = camera.timestamp_s
+                # Images go over the wire only when the 10 Hz camera made a new frame.
+                fresh_frame = (
+                    self.send_images
+                    and camera is not None
+                    and camera.images is not None
+                    and camera.timestamp_s != last_image_timestamp
+                )
+                if fresh_frame:
+                    assert camera is not None and camera.images is not None
+                    images = np.ascontiguousarray(np.transpose(camera.images, (0, 3, 1, 2)))
+                    last_image_timestamp = camera.timestamp_s
                 self.policy.send_observation(k, flat, images)
                 arrival = self.clock.await_action(
                     self.robot, self.policy, k, t_obs, previous, time.perf_counter()
@@ -222,7 +243,9 @@ class ControlLoop:
                 late_log[k] = t_first_new - (t_obs + self.delay + 1)
                 t_obs = t
                 observation = builder.build(t_obs, arrival.values)
-                rewards[k] = reward(self.task, observation["achieved_goal"], observation["desired_goal"])
+                rewards[k] = reward(
+                    self.task, observation["achieved_goal"], observation["desired_goal"]
+                )
                 achieved[k] = builder.achieved
                 episode_return += rewards[k]
                 previous = action
@@ -230,7 +253,10 @@ class ControlLoop:
                 if self.on_progress is not None and (done % self.progress_every == 0 or done == n):
                     self.on_progress(StepProgress(episode_index, done, n, episode_return))
         except PolicyFailure as failure:
-            end, message = _FAILURE_KINDS.get(failure.kind, EpisodeEnd.POLICY_ERROR), failure.message
+            end, message = (
+                _FAILURE_KINDS.get(failure.kind, EpisodeEnd.POLICY_ERROR),
+                failure.message,
+            )
         except RobotError as error:
             end, message = EpisodeEnd.ROBOT_ERROR, f"robot error: {error}"
         if end is not EpisodeEnd.COMPLETED:
@@ -257,5 +283,5 @@ class ControlLoop:
         try:
             for _ in range(TICKS_PER_STEP):
                 self.robot.append_desired_action(zero_torque())
-        except Exception:  # noqa: BLE001 - safety path must not raise over the real failure
+        except Exception:
             pass

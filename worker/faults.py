@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Union
 
 
 @dataclass(frozen=True)
@@ -31,7 +30,7 @@ class LostTracking:
     """Frames arrive but the tracker cannot find the cube (confidence 0)."""
 
 
-Fault = Union[WeakJoint, StuckJoint, CameraDropout, LostTracking]
+Fault = WeakJoint | StuckJoint | CameraDropout | LostTracking
 
 
 def parse_fault(text: str) -> Fault:

@@ -189,9 +189,7 @@ class EpisodeLogWriter:
         }
         clash = sorted(set(file_attrs) & set(layout))
         if clash:
-            raise ValueError(
-                f"file_attrs {clash} would overwrite layout attributes; rename them"
-            )
+            raise ValueError(f"file_attrs {clash} would overwrite layout attributes; rename them")
         for key, value in {**layout, **file_attrs}.items():
             f.attrs[key] = value
         f.create_group("timing").attrs["description"] = "per-step timing, row k = step k"
@@ -451,9 +449,7 @@ def read_episodes(path: Path) -> EpisodesLog:
             message=strings("episodes/message"),
             duration_s=per_episode("episodes/duration_s"),
             extra=[
-                {k: float(v) for k, v in json.loads(s).items()}
-                for s in strings("episodes/extra")
+                {k: float(v) for k, v in json.loads(s).items()} for s in strings("episodes/extra")
             ],
             attrs=attrs,
         )
-

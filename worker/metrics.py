@@ -49,7 +49,9 @@ def kernel_reward(achieved: np.ndarray, desired: np.ndarray) -> float:
     )
 
 
-def reward(task: Task, achieved_goal: dict[str, np.ndarray], desired_goal: dict[str, np.ndarray]) -> float:
+def reward(
+    task: Task, achieved_goal: dict[str, np.ndarray], desired_goal: dict[str, np.ndarray]
+) -> float:
     key = "object_keypoints" if task.checks_orientation else "object_position"
     return kernel_reward(achieved_goal[key], desired_goal[key])
 
@@ -68,7 +70,9 @@ def has_achieved(
     goal_orientation: np.ndarray,
 ) -> bool:
     """Position within 2 cm; for Lift also orientation within 22 degrees."""
-    position_ok = bool(np.linalg.norm(goal_position - achieved_position) < SUCCESS_POSITION_THRESHOLD_M)
+    position_ok = bool(
+        np.linalg.norm(goal_position - achieved_position) < SUCCESS_POSITION_THRESHOLD_M
+    )
     if not task.checks_orientation:
         return position_ok
     angle = orientation_error_rad(goal_orientation, achieved_orientation)

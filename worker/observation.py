@@ -22,7 +22,13 @@ from .records import Goal
 def _clip_in_place(observation: dict[str, Any], space: gym.spaces.Dict) -> None:
     for key, subspace in space.spaces.items():
         if isinstance(subspace, gym.spaces.Box):
-            np.clip(observation[key], subspace.low, subspace.high, dtype=subspace.dtype, out=observation[key])
+            np.clip(
+                observation[key],
+                subspace.low,
+                subspace.high,
+                dtype=subspace.dtype,
+                out=observation[key],
+            )
         else:
             assert isinstance(subspace, gym.spaces.Dict)
             _clip_in_place(observation[key], subspace)
@@ -55,10 +61,10 @@ class ObservationBuilder:
         self.camera = camera
         pose = camera.object_pose
         orientation = pose.orientation.astype(np.float32)
-        if self._previous_orientation is not None:
-            # The tracker's quaternion may flip sign between frames; keep it continuous.
-            if np.linalg.norm(self._previous_orientation + orientation) < 0.2:
-                orientation = -orientation
+        # The tracker's quaternion may flip sign between frames; keep it continuous.
+        previous = self._previous_orientation
+        if previous is not None and np.linalg.norm(previous + orientation) < 0.2:
+            orientation = -orientation
         position = pose.position.astype(np.float32)
         object_keypoints = keypoints(pose.position, pose.orientation)
         camera_obs = {

@@ -7,12 +7,12 @@ frames are size-checked, actions are checked by the control loop.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -144,7 +144,11 @@ class PolicyProcess:
         return policy
 
     def _handshake(self, task: Task, class_path: str, episode_length: int) -> None:
-        hello = {"task": task.name.value, "class_path": class_path, "episode_length": episode_length}
+        hello = {
+            "task": task.name.value,
+            "class_path": class_path,
+            "episode_length": episode_length,
+        }
         self._send_json(FrameKind.HELLO, hello)
         frame = self._recv(self.startup_timeout_s, "startup (import and constructor)")
         if frame.kind is FrameKind.READY:
@@ -157,7 +161,9 @@ class PolicyProcess:
         try:
             document = json.loads(payload.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError):
-            raise PolicyFailure("protocol", "the policy process sent a malformed frame", "error") from None
+            raise PolicyFailure(
+                "protocol", "the policy process sent a malformed frame", "error"
+            ) from None
         if not isinstance(document, dict):
             raise PolicyFailure("protocol", "the policy process sent a malformed frame", "error")
         return document
@@ -165,8 +171,12 @@ class PolicyProcess:
     def _raise_unexpected(self, kind: FrameKind, payload: bytes, stage: str) -> None:
         if kind is FrameKind.ERROR:
             document = self._control_json(payload)
-            raise PolicyFailure(str(document.get("stage", stage)), str(document.get("message", "")), "error")
-        raise PolicyFailure("protocol", f"the policy process sent {kind.name} during {stage}", "error")
+            raise PolicyFailure(
+                str(document.get("stage", stage)), str(document.get("message", "")), "error"
+            )
+        raise PolicyFailure(
+            "protocol", f"the policy process sent {kind.name} during {stage}", "error"
+        )
 
     def _send_json(self, kind: FrameKind, document: object) -> None:
         try:
@@ -175,10 +185,8 @@ class PolicyProcess:
             raise self._died("startup") from None
 
     def _died(self, stage: str) -> PolicyFailure:
-        try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
             self.process.wait(timeout=1.0)
-        except subprocess.TimeoutExpired:
-            pass
         return PolicyFailure(
             stage,
             f"the policy process {_describe_exit(self.process.poll())} during {stage} "
@@ -196,7 +204,9 @@ class PolicyProcess:
         except ChannelClosed:
             raise self._died(stage) from None
         except ProtocolError as error:
-            raise PolicyFailure(stage, f"the policy process broke the protocol: {error}", "error") from None
+            raise PolicyFailure(
+                stage, f"the policy process broke the protocol: {error}", "error"
+            ) from None
 
     # -- per episode / per step ---------------------------------------------------
     def reset(self, episode_index: int) -> None:
@@ -213,7 +223,9 @@ class PolicyProcess:
             if images is None:
                 self.channel.send_arrays(FrameKind.OBSERVATION, step, flat)
             else:
-                self.channel.send_arrays(FrameKind.OBSERVATION, step, flat, images, flags=FLAG_IMAGES)
+                self.channel.send_arrays(
+                    FrameKind.OBSERVATION, step, flat, images, flags=FLAG_IMAGES
+                )
         except ChannelClosed:
             raise self._died(f"step {step}") from None
 
@@ -227,7 +239,9 @@ class PolicyProcess:
             self._raise_unexpected(frame.kind, frame.payload, f"get_action at step {step}")
         if frame.step != step or len(frame.payload) != N_JOINTS * 8:
             raise PolicyFailure(
-                "protocol", f"the policy process answered step {step} with a malformed action", "error"
+                "protocol",
+                f"the policy process answered step {step} with a malformed action",
+                "error",
             )
         return np.frombuffer(frame.payload, dtype=np.float64).copy()
 
@@ -235,14 +249,10 @@ class PolicyProcess:
     def shutdown(self) -> int | None:
         """Ask the policy to exit; kill it if it does not."""
         if self.process.poll() is None:
-            try:
+            with contextlib.suppress(ChannelClosed, OSError):
                 self.channel.send(FrameKind.SHUTDOWN)
-            except (ChannelClosed, OSError):
-                pass
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 self.process.wait(timeout=_SHUTDOWN_GRACE_S)
-            except subprocess.TimeoutExpired:
-                pass
         return self.kill()
 
     def kill(self) -> int | None:
@@ -252,10 +262,8 @@ class PolicyProcess:
                 os.killpg(self.process.pid, signal.SIGKILL)
             except (ProcessLookupError, PermissionError):
                 self.process.kill()
-            try:
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 self.process.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                pass
         self.channel.close()
         return self.process.returncode
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
-class EpisodeEnd(str, enum.Enum):
+class EpisodeEnd(enum.StrEnum):
     """Why an episode stopped. Normal ends first, then failures (user, then host)."""
 
     COMPLETED = "completed"

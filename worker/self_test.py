@@ -81,7 +81,11 @@ class SelfTestReport:
         return "self-test failed: " + "; ".join(parts)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"passed": self.passed, "summary": self.summary(), "checks": [asdict(c) for c in self.checks]}
+        return {
+            "passed": self.passed,
+            "summary": self.summary(),
+            "checks": [asdict(c) for c in self.checks],
+        }
 
 
 def _max_check(name: str, value: float, threshold: float, detail: str = "") -> Check:
@@ -99,7 +103,9 @@ def _fmt(values: np.ndarray) -> str:
 def run_self_test(robot: RobotBackend) -> SelfTestReport:
     report = SelfTestReport()
     error = robot.get_error()
-    report.checks.append(Check("robot_driver", error is None, 0.0 if error is None else 1.0, 0.0, "max", error or ""))
+    report.checks.append(
+        Check("robot_driver", error is None, 0.0 if error is None else 1.0, 0.0, "max", error or "")
+    )
     for i, joints in enumerate(REACHABLE_POSES):
         goal = np.array(joints * 3)
         hold_position(robot, goal, POSE_TICKS)
@@ -169,4 +175,6 @@ def _check_object_tracking(robot: RobotBackend, report: SelfTestReport) -> None:
             f"cube centre at z = {np.median(heights):.4f} m",
         )
     )
-    report.checks.append(_max_check("camera_frame_age", float(max(ages)), MAX_CAMERA_AGE_S, "seconds"))
+    report.checks.append(
+        _max_check("camera_frame_age", float(max(ages)), MAX_CAMERA_AGE_S, "seconds")
+    )

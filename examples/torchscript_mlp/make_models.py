@@ -91,8 +91,10 @@ def main() -> None:
     for task in TASKS:
         path = build(task, args.seed)
         digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-        print(f"{path.relative_to(Path.cwd()) if path.is_relative_to(Path.cwd()) else path}"
-              f"  {path.stat().st_size / 1024:.0f} KiB  sha256 {digest}")
+        print(
+            f"{path.relative_to(Path.cwd()) if path.is_relative_to(Path.cwd()) else path}"
+            f"  {path.stat().st_size / 1024:.0f} KiB  sha256 {digest}"
+        )
 
 
 if __name__ == "__main__":

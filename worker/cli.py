@@ -1,0 +1,191 @@
+"""``trifinger-worker``: the robot worker's command line."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeElapsedColumn,
+)
+
+from trifinger_cluster.policy_interface.experiment_config import (
+    ExperimentConfigError,
+    load_experiment_config,
+)
+from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.tasks import UnknownTaskError
+
+from .control_loop import ClockMode, StepProgress
+from .faults import Fault, parse_fault
+from .job import JobSpec, PolicyLaunch, run_job
+from .results import results_table
+
+app = typer.Typer(
+    help="Robot worker of trifinger-cluster.", no_args_is_help=True, add_completion=False
+)
+console = Console(stderr=True)
+
+#: Exit codes: 0 succeeded, 1 the policy failed, 2 usage error, 4 cancelled, 5 host error.
+EXIT_CODES = {
+    JobStatus.SUCCEEDED: 0,
+    JobStatus.FAILED: 1,
+    JobStatus.CANCELLED: 4,
+    JobStatus.TIMED_OUT: 4,
+    JobStatus.HOST_ERROR: 5,
+}
+EXIT_USAGE = 2
+
+
+@app.callback()
+def main() -> None:
+    """Robot worker of trifinger-cluster."""
+
+
+class ProgressObserver:
+    """Shows episode k/N and the steps of the current episode."""
+
+    def __init__(self, progress: Progress, n_episodes: int) -> None:
+        self.progress = progress
+        self.episodes: TaskID = progress.add_task("episodes", total=n_episodes)
+        self.steps: TaskID | None = None
+
+    def on_status(self, status: JobStatus, message: str) -> None:
+        self.progress.console.log(f"[bold]{status.value}[/bold] {message}")
+
+    def on_episode_start(self, episode_index: int, n_episodes: int) -> None:
+        if self.steps is not None:
+            self.progress.remove_task(self.steps)
+        self.steps = self.progress.add_task(f"episode {episode_index + 1}/{n_episodes}", total=None)
+
+    def on_step(self, progress: StepProgress) -> None:
+        if self.steps is not None:
+            self.progress.update(
+                self.steps,
+                completed=progress.step,
+                total=progress.episode_length,
+                description=(
+                    f"episode {progress.episode_index + 1} return {progress.episode_return:.1f}"
+                ),
+            )
+
+    def on_episode_end(self, summary: dict[str, Any]) -> None:
+        self.progress.advance(self.episodes)
+        verdict = "[green]success[/green]" if summary["success"] else "[yellow]no success[/yellow]"
+        if summary["end"] != "completed":
+            verdict = f"[red]{summary['end']}[/red]: {summary['message']}"
+        self.progress.console.log(
+            f"episode {summary['episode_index'] + 1}: return {summary['return']:.2f}, {verdict}"
+        )
+
+
+def _usage_error(message: str) -> typer.Exit:
+    console.print(f"[red]error:[/red] {message}")
+    return typer.Exit(EXIT_USAGE)
+
+
+@app.command("run-local")
+def run_local(
+    path: Annotated[Path, typer.Argument(help="Policy directory with a trifinger.toml.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for the job's outputs.")],
+    task: Annotated[
+        str | None, typer.Option(help="push or lift (default: trifinger.toml's task).")
+    ] = None,
+    robot_id: Annotated[
+        int, typer.Option("--robot-id", help="Simulated robot id; fixes the goals.")
+    ] = 1,
+    episodes: Annotated[int | None, typer.Option(help="Episodes (default 8 Push, 6 Lift).")] = None,
+    clock: Annotated[
+        ClockMode, typer.Option(help="realtime: 1 kHz wall clock; fast: as fast as PyBullet.")
+    ] = ClockMode.REALTIME,
+    charge_policy_time: Annotated[
+        bool, typer.Option(help="fast clock: charge the policy's compute time as robot ticks.")
+    ] = True,
+    episode_length: Annotated[
+        int | None, typer.Option(help="Steps per episode (tests, drills).")
+    ] = None,
+    fault: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Inject a fault: weak_joint:J[:SCALE], stuck_joint:J, camera_dropout, "
+            "lost_tracking."
+        ),
+    ] = None,
+    step_timeout: Annotated[
+        float, typer.Option(help="Seconds a get_action may take before the policy counts as hung.")
+    ] = 10.0,
+    startup_timeout: Annotated[
+        float, typer.Option(help="Seconds for the policy's import and constructor.")
+    ] = 120.0,
+) -> None:
+    """Run one job of a local policy directory on a simulated robot, without a server."""
+    logging.basicConfig(
+        level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s %(message)s"
+    )
+    if not path.is_dir():
+        raise _usage_error(f"{path} is not a directory; pass the policy repository folder")
+    try:
+        config = load_experiment_config(path)
+        resolved_task = config.resolve_task(task)
+        faults: list[Fault] = [parse_fault(f) for f in fault or []]
+    except (ExperimentConfigError, UnknownTaskError, ValueError) as error:
+        raise _usage_error(str(error)) from None
+    if episodes is not None and episodes < 1:
+        raise _usage_error("--episodes must be at least 1")
+    if episode_length is not None and episode_length < 1:
+        raise _usage_error("--episode-length must be at least 1")
+    n_episodes = episodes or resolved_task.default_episodes_per_job
+    spec = JobSpec(
+        task=resolved_task,
+        robot_id=robot_id,
+        policy_class=config.policy_for(resolved_task),
+        n_episodes=n_episodes,
+        clock=clock,
+        charge_policy_time=charge_policy_time,
+        episode_length=episode_length,
+        startup_timeout_s=startup_timeout,
+        step_timeout_s=step_timeout,
+        faults=faults,
+        info={"repository": str(path.resolve()), "commit": None},
+    )
+    source = path.resolve()
+    python_path = [source / "src", source] if (source / "src").is_dir() else [source]
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+    ) as progress:
+        observer = ProgressObserver(progress, n_episodes)
+        outcome = run_job(
+            spec, out, launch=PolicyLaunch(python_path=python_path), observer=observer
+        )
+    results = outcome.report
+    out_console = Console()
+    import json
+
+    document = (
+        json.loads((out / "results.json").read_text()) if (out / "results.json").exists() else None
+    )
+    if document and document.get("episodes"):
+        out_console.print(results_table(document))
+    colour = "green" if outcome.status is JobStatus.SUCCEEDED else "red"
+    out_console.print(f"[{colour}]{outcome.status.value}[/{colour}]: {outcome.message}")
+    if results.get("self_test") and not results["self_test"]["passed"]:
+        out_console.print(f"[red]{results['self_test']['summary']}[/red]")
+    out_console.print(f"outputs in {out}")
+    raise typer.Exit(EXIT_CODES.get(outcome.status, 1))
+
+
+if __name__ == "__main__":
+    sys.exit(app())

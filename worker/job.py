@@ -1,0 +1,368 @@
+"""A job on one robot: start the policy, run its episodes, reset, self-test, report.
+
+Order (DESIGN.md, "A job on one robot"): for each episode, fingers to the start pose,
+the deterministic goal of (robot, episode), the episode, the cube moved off the barrier;
+then the self-test and the cube re-centred. ``report.json`` is written last: its
+presence means the job's outputs are complete.
+
+The robot is acquired only once the policy process is ready, so a policy that cannot
+even start never moves the robot. Once the robot has moved, whatever happens, it ends
+at zero torque and gets its self-test.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Protocol
+
+from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.spaces import flat_size
+from trifinger_cluster.policy_interface.tasks import Task
+
+from .backend import RobotBackend
+from .control_loop import ClockMode, ControlLoop, FastClock, RealtimeClock, StepProgress
+from .faults import Fault
+from .goals import goal_for
+from .hdf5_log import EpisodeLogWriter
+from .pacing import PacedRobot
+from .policy_process import (
+    DEFAULT_STARTUP_TIMEOUT_S,
+    DEFAULT_STEP_TIMEOUT_S,
+    PolicyFailure,
+    PolicyProcess,
+)
+from .records import EpisodeEnd, EpisodeRecord
+from .resets import load_cube_reset_trajectory, move_fingers_to_initial, reset_cube
+from .results import episode_summary, plot_rewards, write_results
+from .self_test import SelfTestReport, run_self_test
+from .sim_backend import SimRobot
+
+log = logging.getLogger(__name__)
+
+INFO_FILE = "info.json"
+BUILD_OUTPUT_FILE = "build_output.txt"
+USER_STDOUT_FILE = "user_stdout.txt"
+USER_STDERR_FILE = "user_stderr.txt"
+RESULTS_FILE = "results.json"
+EPISODES_FILE = "episodes.hdf5"
+REWARD_PLOT_FILE = "reward.png"
+REPORT_FILE = "report.json"
+
+IMAGE_OBS_REALTIME_MESSAGE = (
+    "the policy asks for camera images (PolicyConfig.image_obs = True), but rendering "
+    "three cameras on the CPU takes about 0.3 s a frame, far too slow for the realtime "
+    "clock; run it on the fast clock (--clock fast) or set image_obs = False"
+)
+
+
+@dataclass
+class JobSpec:
+    task: Task
+    robot_id: int
+    policy_class: str
+    n_episodes: int
+    clock: ClockMode = ClockMode.REALTIME
+    charge_policy_time: bool = True
+    #: steps per episode; None is the task's (750 Push, 1500 Lift)
+    episode_length: int | None = None
+    startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S
+    step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S
+    faults: Sequence[Fault] = ()
+    #: repository, commit, user, ... copied into info.json
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class PolicyLaunch:
+    """How to start the policy process (the sandbox wraps this in a later stage)."""
+
+    python_path: Sequence[Path] = ()
+    command_prefix: Sequence[str] = ()
+    python: str | None = None
+    env: dict[str, str] | None = None
+
+
+class JobObserver(Protocol):
+    def on_status(self, status: JobStatus, message: str) -> None: ...
+
+    def on_episode_start(self, episode_index: int, n_episodes: int) -> None: ...
+
+    def on_step(self, progress: StepProgress) -> None: ...
+
+    def on_episode_end(self, summary: dict[str, Any]) -> None: ...
+
+
+class SilentObserver:
+    def on_status(self, status: JobStatus, message: str) -> None:
+        pass
+
+    def on_episode_start(self, episode_index: int, n_episodes: int) -> None:
+        pass
+
+    def on_step(self, progress: StepProgress) -> None:
+        pass
+
+    def on_episode_end(self, summary: dict[str, Any]) -> None:
+        pass
+
+
+@dataclass
+class JobOutcome:
+    status: JobStatus
+    message: str
+    report: dict[str, Any]
+    out_dir: Path
+
+
+def _now() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
+
+
+def _write_json(path: Path, document: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(document, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def sha256_of(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _status_of_episode_end(end: EpisodeEnd) -> JobStatus:
+    if end.is_user_failure:
+        return JobStatus.FAILED
+    if end.is_host_failure:
+        return JobStatus.HOST_ERROR
+    if end is EpisodeEnd.CANCELLED:
+        return JobStatus.CANCELLED
+    return JobStatus.SUCCEEDED
+
+
+RobotFactory = Callable[[int, bool], RobotBackend]
+
+
+def sim_robot_factory(faults: Sequence[Fault] = ()) -> RobotFactory:
+    def make(robot_id: int, render_cameras: bool) -> RobotBackend:
+        robot = SimRobot(robot_id, render_cameras=render_cameras)
+        for fault in faults:
+            robot.inject_fault(fault)
+        return robot
+
+    return make
+
+
+class JobRunner:
+    def __init__(
+        self,
+        spec: JobSpec,
+        out_dir: Path,
+        launch: PolicyLaunch | None = None,
+        observer: JobObserver | None = None,
+        should_stop: Callable[[], bool] = lambda: False,
+        robot_factory: RobotFactory | None = None,
+    ) -> None:
+        self.spec = spec
+        self.out_dir = Path(out_dir)
+        self.launch = launch or PolicyLaunch()
+        self.observer = observer or SilentObserver()
+        self.should_stop = should_stop
+        self.robot_factory = robot_factory or sim_robot_factory(spec.faults)
+        self.records: list[EpisodeRecord] = []
+        self.summaries: list[dict[str, Any]] = []
+        self.self_test: SelfTestReport | None = None
+        self.started_at = _now()
+
+    # -- entry point ---------------------------------------------------------------
+    def run(self) -> JobOutcome:
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self._write_info()
+        status, message = JobStatus.HOST_ERROR, "job runner did not finish"
+        try:
+            status, message = self._run()
+        except Exception as error:
+            log.exception("event=job_crashed robot=%s", self.spec.robot_id)
+            status, message = JobStatus.HOST_ERROR, f"worker error: {type(error).__name__}: {error}"
+        report = self._write_report(status, message)
+        self.observer.on_status(status, message)
+        return JobOutcome(status, message, report, self.out_dir)
+
+    def _run(self) -> tuple[JobStatus, str]:
+        spec = self.spec
+        if not (self.out_dir / BUILD_OUTPUT_FILE).exists():
+            (self.out_dir / BUILD_OUTPUT_FILE).write_text(
+                "no build step: the policy was imported from its source directory\n",
+                encoding="utf-8",
+            )
+        self.observer.on_status(JobStatus.PREPARING, "starting the policy process")
+        with (
+            (self.out_dir / USER_STDOUT_FILE).open("wb") as stdout,
+            (self.out_dir / USER_STDERR_FILE).open("wb") as stderr,
+        ):
+            try:
+                policy = PolicyProcess.start(
+                    spec.task,
+                    spec.policy_class,
+                    spec.episode_length or spec.task.episode_length,
+                    python_path=self.launch.python_path,
+                    command_prefix=self.launch.command_prefix,
+                    **({"python": self.launch.python} if self.launch.python else {}),
+                    env=self.launch.env,
+                    stdout=stdout,
+                    stderr=stderr,
+                    startup_timeout_s=spec.startup_timeout_s,
+                    step_timeout_s=spec.step_timeout_s,
+                )
+            except PolicyFailure as failure:
+                return (
+                    JobStatus.FAILED,
+                    f"policy failed to start ({failure.stage}): {failure.message}",
+                )
+            try:
+                assert policy.info is not None
+                if policy.info.image_obs and spec.clock is ClockMode.REALTIME:
+                    return JobStatus.FAILED, IMAGE_OBS_REALTIME_MESSAGE
+                return self._run_on_robot(policy)
+            finally:
+                policy.shutdown()
+
+    def _run_on_robot(self, policy: PolicyProcess) -> tuple[JobStatus, str]:
+        spec = self.spec
+        assert policy.info is not None
+        robot = self.robot_factory(spec.robot_id, policy.info.image_obs)
+        try:
+            status, message = self._run_episodes(robot, policy)
+            policy.shutdown()
+            self.observer.on_status(JobStatus.SELF_TEST, "self-test")
+            self.self_test = run_self_test(robot)
+            reset_cube(robot)
+            if not self.self_test.passed:
+                summary = self.self_test.summary()
+                log.warning("event=self_test_failed robot=%s %s", spec.robot_id, summary)
+                if status is JobStatus.SUCCEEDED or status is JobStatus.HOST_ERROR:
+                    return JobStatus.HOST_ERROR, summary
+                return status, f"{message}; {summary}"
+            return status, message
+        finally:
+            robot.shutdown()
+
+    def _run_episodes(self, robot: RobotBackend, policy: PolicyProcess) -> tuple[JobStatus, str]:
+        spec = self.spec
+        if spec.clock is ClockMode.REALTIME:
+            paced = PacedRobot(robot)
+            robot = paced
+            clock: FastClock | RealtimeClock = RealtimeClock(paced)
+        else:
+            paced = None
+            clock = FastClock(spec.charge_policy_time)
+        loop = ControlLoop(
+            spec.task,
+            robot,
+            policy,
+            clock,
+            episode_length=spec.episode_length,
+            should_stop=self.should_stop,
+            on_progress=self.observer.on_step,
+        )
+        trajectory = load_cube_reset_trajectory()
+        self.observer.on_status(JobStatus.RUNNING, f"{spec.n_episodes} episodes")
+        status, message = JobStatus.SUCCEEDED, f"{spec.n_episodes} episodes completed"
+        with EpisodeLogWriter(
+            self.out_dir / EPISODES_FILE,
+            spec.task,
+            spec.robot_id,
+            flat_size(spec.task),
+            file_attrs={"clock": spec.clock.value, "policy_class": spec.policy_class},
+        ) as writer:
+            for index in range(spec.n_episodes):
+                self.observer.on_episode_start(index, spec.n_episodes)
+                holding = move_fingers_to_initial(robot)
+                goal = goal_for(spec.task, spec.robot_id, index)
+                try:
+                    policy.reset(index)
+                except PolicyFailure as failure:
+                    return JobStatus.FAILED, f"episode {index}: {failure.message}"
+                if paced is not None:
+                    paced.restart_clock()
+                record = loop.run_episode(index, goal, holding)
+                writer.write_episode(record)
+                self.records.append(record)
+                summary = episode_summary(record)
+                self.summaries.append(summary)
+                self.observer.on_episode_end(summary)
+                log.info(
+                    "event=episode_end robot=%s episode=%d end=%s return=%.3f late_steps=%d",
+                    spec.robot_id,
+                    index,
+                    record.end.value,
+                    summary["return"],
+                    summary["late_steps"],
+                )
+                if record.end is not EpisodeEnd.COMPLETED:
+                    status = _status_of_episode_end(record.end)
+                    message = f"episode {index}: {record.message}"
+                    break
+                if index < spec.n_episodes - 1:
+                    reset_cube(robot, trajectory)
+        return status, message
+
+    # -- outputs -----------------------------------------------------------------
+    def _write_info(self) -> None:
+        spec = self.spec
+        info = {
+            **spec.info,
+            "task": spec.task.name.value,
+            "robot_id": spec.robot_id,
+            "policy_class": spec.policy_class,
+            "n_episodes": spec.n_episodes,
+            "episode_length": spec.episode_length or spec.task.episode_length,
+            "clock": spec.clock.value,
+            "charge_policy_time": spec.charge_policy_time,
+            "faults": [repr(f) for f in spec.faults],
+            "started_at": self.started_at,
+        }
+        _write_json(self.out_dir / INFO_FILE, info)
+
+    def _write_report(self, status: JobStatus, message: str) -> dict[str, Any]:
+        spec = self.spec
+        artifacts: dict[str, Any] = {}
+        results = write_results(
+            self.out_dir / RESULTS_FILE, spec.task, spec.robot_id, self.summaries
+        )
+        if self.records:
+            try:
+                plot_rewards(self.out_dir / REWARD_PLOT_FILE, self.records, spec.task)
+            except Exception:
+                log.exception("event=plot_failed robot=%s", spec.robot_id)
+        for path in sorted(self.out_dir.iterdir()):
+            if path.is_file() and path.name != REPORT_FILE and not path.name.endswith(".tmp"):
+                artifacts[path.name] = {"sha256": sha256_of(path), "size": path.stat().st_size}
+        report = {
+            "status": status.value,
+            "message": message,
+            "task": spec.task.name.value,
+            "robot_id": spec.robot_id,
+            "episodes_completed": sum(1 for r in self.records if r.end is EpisodeEnd.COMPLETED),
+            "episodes_requested": spec.n_episodes,
+            "self_test": None if self.self_test is None else self.self_test.to_dict(),
+            "started_at": self.started_at,
+            "finished_at": _now(),
+            "aggregate": results["aggregate"],
+            "artifacts": artifacts,
+        }
+        _write_json(self.out_dir / REPORT_FILE, report)
+        return report
+
+
+def run_job(spec: JobSpec, out_dir: Path, **kwargs: Any) -> JobOutcome:
+    return JobRunner(spec, out_dir, **kwargs).run()
