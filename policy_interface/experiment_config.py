@@ -49,7 +49,7 @@ class ExperimentConfig:
                 f"no task given and {CONFIG_FILE_NAME} sets none; pass --task push|lift or "
                 f'add task = "push" to the [{SECTION}] section'
             )
-        task = get_task(requested if requested is not None else self.default_task)  # type: ignore[arg-type]
+        task = get_task(requested if requested is not None else self.default_task)
         self.policy_for(task)
         return task
 

@@ -37,7 +37,7 @@ class PolicyStageError(Exception):
         self.message = message
 
 
-def load_policy_class(class_path: str) -> type:
+def load_policy_class(class_path: str) -> Any:
     module_name, _, class_name = class_path.rpartition(".")
     try:
         module = importlib.import_module(module_name)

@@ -116,7 +116,9 @@ def without_images(space: gym.spaces.Dict) -> gym.spaces.Dict:
 
 def flat_observation_space(task: Task) -> gym.spaces.Box:
     """The flat space a ``flatten_obs`` policy is constructed with (images excluded)."""
-    return gym.spaces.flatten_space(observation_space(task, image_obs=False))
+    flat = gym.spaces.flatten_space(observation_space(task, image_obs=False))
+    assert isinstance(flat, gym.spaces.Box)
+    return flat
 
 
 def policy_observation_space(task: Task, flatten_obs: bool, image_obs: bool) -> gym.Space[Any]:
@@ -133,7 +135,9 @@ def flatten_observation(task: Task, observation: DictObservation) -> FlatObserva
 
 
 def flat_size(task: Task) -> int:
-    return int(flat_observation_space(task).shape[0])
+    shape = flat_observation_space(task).shape
+    assert shape is not None
+    return int(shape[0])
 
 
 class ObservationCodec:
@@ -142,7 +146,7 @@ class ObservationCodec:
     def __init__(self, task: Task) -> None:
         self.task = task
         self.space = observation_space(task, image_obs=False)
-        self.size = int(gym.spaces.flatten_space(self.space).shape[0])
+        self.size = flat_size(task)
 
     def flatten(self, observation: DictObservation) -> FlatObservation:
         return np.asarray(gym.spaces.flatten(self.space, observation))

@@ -109,7 +109,7 @@ class Channel:
         self.send(kind, step, json.dumps(document).encode("utf-8"))
 
     def send_arrays(self, kind: FrameKind, step: int, *arrays: np.ndarray, flags: int = 0) -> None:
-        buffers = [memoryview(np.ascontiguousarray(a)).cast("B") for a in arrays]
+        buffers = [memoryview(np.ascontiguousarray(a).data).cast("B") for a in arrays]
         length = sum(len(b) for b in buffers)
         header = HEADER.pack(MAGIC, kind, flags, step, length)
         pieces: list[bytes | memoryview] = [header, *buffers]

@@ -33,7 +33,7 @@ def goal_for(task: Task, robot_id: int, episode_index: int) -> Goal:
         saved = move_cube.random
         move_cube.random = np.random.RandomState(goal_seed(robot_id, episode_index))
         try:
-            pose = move_cube.sample_goal(difficulty=task.difficulty)
+            pose = move_cube.sample_goal(difficulty=task.difficulty)  # type: ignore[no-untyped-call]
         finally:
             move_cube.random = saved
     return Goal(

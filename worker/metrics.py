@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import quaternion  # numpy-quaternion: the same arithmetic as the reference
 
@@ -26,8 +28,8 @@ _LOCAL_CORNERS = np.array(
 )
 
 
-def _as_quaternion(xyzw: np.ndarray) -> quaternion.quaternion:
-    return np.quaternion(xyzw[3], xyzw[0], xyzw[1], xyzw[2])
+def _as_quaternion(xyzw: np.ndarray) -> Any:
+    return quaternion.quaternion(xyzw[3], xyzw[0], xyzw[1], xyzw[2])
 
 
 def keypoints(position: np.ndarray, orientation: np.ndarray) -> np.ndarray:
@@ -36,7 +38,8 @@ def keypoints(position: np.ndarray, orientation: np.ndarray) -> np.ndarray:
     corners = quaternion.from_vector_part(_LOCAL_CORNERS)
     rotated = rotation * corners * rotation.conjugate()
     world = np.asarray(position, dtype=np.float64) + quaternion.as_vector_part(rotated)
-    return world.astype(np.float32)
+    result: np.ndarray = world.astype(np.float32)
+    return result
 
 
 def kernel_reward(achieved: np.ndarray, desired: np.ndarray) -> float:

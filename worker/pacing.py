@@ -36,8 +36,8 @@ class PacedRobot:
     def due_time(self, t: int) -> float:
         """Wall-clock time (perf_counter) at which tick ``t`` is applied."""
         if self._origin_s is None:
-            return time.perf_counter()
-        return self._origin_s + (t - self._origin_tick) * TICK_PERIOD_S
+            return float(time.perf_counter())
+        return float(self._origin_s + (t - self._origin_tick) * TICK_PERIOD_S)
 
     def restart_clock(self) -> None:
         """Re-anchor the schedule (between episodes: resets need not keep pace)."""

@@ -230,7 +230,7 @@ class PolicyProcess:
             raise self._died(f"step {step}") from None
 
     def action_ready(self, timeout_s: float) -> bool:
-        return self.channel.poll(timeout_s)
+        return bool(self.channel.poll(timeout_s))
 
     def receive_action(self, step: int, timeout_s: float | None = None) -> np.ndarray:
         """The action for ``step`` as 9 float64 values (not yet range-checked)."""

@@ -12,8 +12,9 @@ from typing import Any
 import numpy as np
 import pybullet
 import trifinger_rl_datasets
-import trifinger_simulation
+import trifinger_simulation.tasks.move_cube as move_cube
 from trifinger_simulation import camera as sim_camera
+from trifinger_simulation.trifinger_platform import TriFingerPlatform
 
 from trifinger_cluster.policy_interface.tasks import CUBE_WIDTH_M, INITIAL_FINGER_POSITION, N_JOINTS
 
@@ -23,6 +24,8 @@ from .faults import CameraDropout, Fault, LostTracking, StuckJoint, WeakJoint
 _CAMERA_CONFIG_DIR = Path(trifinger_rl_datasets.__file__).resolve().parent / "data"
 #: Robots whose camera calibration ships with trifinger_rl_datasets; others use robot 1's.
 _CALIBRATED_ROBOTS = (1, 3, 4, 5, 6, 7, 8)
+#: SimFinger's private method that sends torques to PyBullet (name-mangled).
+_MOTOR_TORQUE_HOOK = "_SimFinger__set_pybullet_motor_torques"
 
 
 class _TinyRendererCameras:
@@ -41,22 +44,24 @@ class SimRobot:
     def __init__(self, robot_id: int, render_cameras: bool = False) -> None:
         self.robot_id = robot_id
         self.render_cameras = render_cameras
-        initial_pose = trifinger_simulation.tasks.move_cube.Pose(
+        initial_pose = move_cube.Pose(  # type: ignore[no-untyped-call]
             # the cube starts centred, a hair above the floor so no keypoint has z < 0
             position=np.array([0.0, 0.0, CUBE_WIDTH_M / 2 + 0.0005]),
             orientation=np.array([0.0, 0.0, 0.0, 1.0]),
         )
-        self.platform = trifinger_simulation.TriFingerPlatform(
+        self.platform: Any = TriFingerPlatform(
             visualization=False,
-            initial_robot_position=np.array(INITIAL_FINGER_POSITION),
+            initial_robot_position=list(INITIAL_FINGER_POSITION),
             initial_object_pose=initial_pose,
             enable_cameras=render_cameras,
         )
         if render_cameras:
             self._install_calibrated_cameras()
-        self._finger = self.platform.simfinger
-        self._set_motor_torques = self._finger._SimFinger__set_pybullet_motor_torques
-        self._finger._SimFinger__set_pybullet_motor_torques = self._faulty_motor_torques
+        self._finger: Any = self.platform.simfinger
+        # Motor faults act where the simulator hands torques to PyBullet, so they hit
+        # torque and position control alike.
+        self._set_motor_torques = getattr(self._finger, _MOTOR_TORQUE_HOOK)
+        setattr(self._finger, _MOTOR_TORQUE_HOOK, self._faulty_motor_torques)
         self.faults: list[Fault] = []
         self._frozen_camera: CameraObservation | None = None
         self._stuck_positions: dict[int, float] = {}
@@ -134,7 +139,7 @@ class SimRobot:
         )
 
     def _camera_observation_now(self, t: int) -> CameraObservation:
-        observation = self.platform.get_camera_observation(t)
+        observation: Any = self.platform.get_camera_observation(t)
         pose = observation.object_pose
         images = None
         if self.render_cameras and observation.cameras[0].image is not None:
