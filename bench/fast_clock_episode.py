@@ -1,0 +1,205 @@
+"""Fast clock: wall time of a 750-step Push episode, ours vs the reference simulator.
+
+Ours: ControlLoop on SimRobot(1) with FastClock(charge_policy_time=True), a zero
+policy in its own process (PolicyProcess, wire protocol). Reference:
+trifinger_rl_datasets.SimTriFingerCubeEnv(episode_length=750, difficulty=1,
+keypoint_obs=True, obs_action_delay=10) stepping the same policy in-process.
+Reset/startup is excluded everywhere: only the 750 steps are timed. Repetitions
+alternate (ours, reference, ...) in one run; medians and the ratio are reported.
+The physical floor is 15,000 raw PyBullet ticks.
+
+    python bench/fast_clock_episode.py [--reps 3] [--profile cprofile|pyinstrument]
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import pstats
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common  # noqa: E402
+
+import gymnasium as gym  # noqa: E402
+import pybullet  # noqa: E402
+import trifinger_simulation  # noqa: E402
+from trifinger_rl_datasets import SimTriFingerCubeEnv  # noqa: E402
+
+from trifinger_cluster.policy_interface.tasks import (  # noqa: E402
+    CUBE_WIDTH_M,
+    INITIAL_FINGER_POSITION,
+    PUSH,
+)
+from trifinger_cluster.worker.control_loop import ControlLoop, FastClock  # noqa: E402
+from trifinger_cluster.worker.goals import goal_for  # noqa: E402
+from trifinger_cluster.worker.policy_process import PolicyProcess  # noqa: E402
+from trifinger_cluster.worker.records import EpisodeEnd  # noqa: E402
+from trifinger_cluster.worker.resets import move_fingers_to_initial  # noqa: E402
+from trifinger_cluster.worker.sim_backend import SimRobot  # noqa: E402
+
+STEPS = 750
+TICKS = STEPS * 20
+
+
+def run_ours(policy: PolicyProcess, profiler=None):  # type: ignore[no-untyped-def]
+    robot = SimRobot(1)
+    try:
+        loop = ControlLoop(PUSH, robot, policy, FastClock(True))
+        previous = move_fingers_to_initial(robot)
+        policy.reset(0)
+        goal = goal_for(PUSH, 1, 0)
+        t0_tick = robot.get_current_timeindex()
+        if profiler is not None:
+            profiler.start()
+        start = time.perf_counter()
+        record = loop.run_episode(0, goal, previous)
+        elapsed = time.perf_counter() - start
+        if profiler is not None:
+            profiler.stop()
+        ticks = robot.get_current_timeindex() - t0_tick
+        assert record.end is EpisodeEnd.COMPLETED, (record.end, record.message)
+        assert len(record.rewards) == STEPS
+        return elapsed, ticks, record
+    finally:
+        robot.shutdown()
+
+
+def run_reference(zero_policy_class, flatten: bool):  # type: ignore[no-untyped-def]
+    env = SimTriFingerCubeEnv(
+        episode_length=STEPS, difficulty=1, keypoint_obs=True, obs_action_delay=10
+    )
+    policy = zero_policy_class(env.action_space, env.observation_space, STEPS)
+    obs, _ = env.reset()
+    policy.reset()
+    space = env.observation_space
+    t0_tick = env.platform.get_current_timeindex()
+    start = time.perf_counter()
+    for _ in range(STEPS):
+        policy_obs = gym.spaces.flatten(space, obs) if flatten else obs
+        action = policy.get_action(policy_obs)
+        obs, _, _, _, _ = env.step(action)
+    elapsed = time.perf_counter() - start
+    ticks = env.platform.get_current_timeindex() - t0_tick
+    del env.platform
+    return elapsed, ticks
+
+
+def _fresh_platform():  # type: ignore[no-untyped-def]
+    return trifinger_simulation.TriFingerPlatform(
+        visualization=False,
+        initial_robot_position=np.array(INITIAL_FINGER_POSITION),
+        initial_object_pose=trifinger_simulation.tasks.move_cube.Pose(
+            position=np.array([0.0, 0.0, CUBE_WIDTH_M / 2 + 0.0005]),
+            orientation=np.array([0.0, 0.0, 0.0, 1.0]),
+        ),
+    )
+
+
+def run_floor():  # type: ignore[no-untyped-def]
+    platform = _fresh_platform()
+    action = platform.Action(torque=np.zeros(9))
+    start = time.perf_counter()
+    for _ in range(TICKS):
+        platform.append_desired_action(action)
+    append_s = time.perf_counter() - start
+    client = platform.simfinger._pybullet_client_id
+    start = time.perf_counter()
+    for _ in range(TICKS):
+        pybullet.stepSimulation(physicsClientId=client)
+    step_s = time.perf_counter() - start
+    pybullet.disconnect(physicsClientId=client)
+    platform.simfinger._pybullet_client_id = -1
+    platform.cube._pybullet_client_id = -1
+    return append_s, step_s
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--reps", type=int, default=3)
+    parser.add_argument("--profile", choices=("none", "cprofile", "pyinstrument"),
+                        default="none", help="profile one extra episode of ours")
+    parser.add_argument("--no-floor", action="store_true")
+    args = parser.parse_args()
+
+    root = _common.make_policy_dir()
+    policies = _common.import_policies(root)
+    policy = PolicyProcess.start(PUSH, _common.ZERO_POLICY, STEPS, python_path=[root])
+    ours, ref_flat, ref_dict = [], [], []
+    try:
+        for rep in range(args.reps):
+            s, ticks, _ = run_ours(policy)
+            ours.append(s)
+            print(f"rep {rep}: ours            {s:7.3f} s  ({ticks} ticks)", flush=True)
+            s, ticks = run_reference(policies.ZeroPolicy, flatten=True)
+            ref_flat.append(s)
+            print(f"rep {rep}: reference+flat  {s:7.3f} s  ({ticks} ticks)", flush=True)
+            s, ticks = run_reference(policies.ZeroPolicy, flatten=False)
+            ref_dict.append(s)
+            print(f"rep {rep}: reference(dict) {s:7.3f} s  ({ticks} ticks)", flush=True)
+        if args.profile != "none":
+            profile_ours(policy, args.profile)
+    finally:
+        policy.shutdown()
+
+    m_ours = statistics.median(ours)
+    m_flat = statistics.median(ref_flat)
+    m_dict = statistics.median(ref_dict)
+    print()
+    print(f"median ours            : {m_ours:.3f} s  ({m_ours / TICKS * 1e6:.1f} us/tick)")
+    print(f"median reference+flat  : {m_flat:.3f} s  (policy gets gym.spaces.flatten(obs), "
+          "as a flatten_obs policy needs)")
+    print(f"median reference(dict) : {m_dict:.3f} s  (policy gets the dict, no flatten)")
+    ratio = m_ours / m_flat
+    print(f"ratio ours/reference+flat : {ratio:.3f}  (target <= 1.10: "
+          f"{'MET' if ratio <= 1.10 else 'NOT MET'})")
+    print(f"ratio ours/reference(dict): {m_ours / m_dict:.3f}")
+    if not args.no_floor:
+        append_s, step_s = run_floor()
+        print(f"floor: {TICKS} x TriFingerPlatform.append_desired_action(zero torque): "
+              f"{append_s:.3f} s ({append_s / TICKS * 1e6:.1f} us/tick)")
+        print(f"floor: {TICKS} x pybullet.stepSimulation: {step_s:.3f} s "
+              f"({step_s / TICKS * 1e6:.1f} us/tick)")
+        print(f"ours / append floor: {m_ours / append_s:.3f}")
+    _common.print_footer()
+    return 0
+
+
+def profile_ours(policy: PolicyProcess, which: str) -> None:
+    if which == "pyinstrument":
+        from pyinstrument import Profiler
+
+        profiler = Profiler(interval=0.0005)
+        s, _, _ = run_ours(policy, profiler)
+        print(f"\nprofiled episode (pyinstrument): {s:.3f} s")
+        print(profiler.output_text(unicode=False, color=False, show_all=False))
+        return
+
+    class _CP:
+        def __init__(self) -> None:
+            self.p = cProfile.Profile()
+
+        def start(self) -> None:
+            self.p.enable()
+
+        def stop(self) -> None:
+            self.p.disable()
+
+    cp = _CP()
+    s, _, _ = run_ours(policy, cp)
+    print(f"\nprofiled episode (cProfile, inflated by the profiler): {s:.3f} s")
+    out = io.StringIO()
+    stats = pstats.Stats(cp.p, stream=out)
+    stats.sort_stats("tottime").print_stats(25)
+    stats.sort_stats("cumulative").print_stats(40)
+    print(out.getvalue())
+
+
+if __name__ == "__main__":
+    sys.exit(main())
