@@ -76,11 +76,20 @@ def reproduce_command() -> str:
     )
 
 
+def proc_peak_rss_mib(pid: int) -> float:
+    """Peak RSS (VmHWM) of a live process; read it before the process exits."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 def print_footer() -> None:
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    print(f"peak RSS: self {own / 1024:.1f} MiB, children (largest waited-for) "
-          f"{children / 1024:.1f} MiB")
+    print(f"peak RSS: self {own / 1024:.1f} MiB (RUSAGE_SELF), children {children / 1024:.1f}"
+          " MiB (RUSAGE_CHILDREN: largest waited-for child; Linux counts the parent's"
+          " image at fork, so this is an upper bound)")
     print(f"load average at end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(f"reproduce: {reproduce_command()}")
 

@@ -27,6 +27,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402
 
+import warnings  # noqa: E402
+
 import gymnasium as gym  # noqa: E402
 import pybullet  # noqa: E402
 import trifinger_simulation  # noqa: E402
@@ -48,6 +50,40 @@ STEPS = 750
 TICKS = STEPS * 20
 
 
+class _PhysicsTimer:
+    """Wraps pybullet.stepSimulation to separate physics time from everything else.
+
+    The wrapper costs two perf_counter calls per tick (~3 ms per episode), equally
+    for ours and the reference.
+    """
+
+    def __init__(self) -> None:
+        self.total_s = 0.0
+        self.calls = 0
+        self._step = pybullet.stepSimulation
+
+    def install(self) -> None:
+        step = self._step
+        clock = time.perf_counter
+
+        def timed_step(*args, **kwargs):  # type: ignore[no-untyped-def]
+            t0 = clock()
+            result = step(*args, **kwargs)
+            self.total_s += clock() - t0
+            self.calls += 1
+            return result
+
+        pybullet.stepSimulation = timed_step
+
+    def take(self) -> tuple[float, int]:
+        value = (self.total_s, self.calls)
+        self.total_s, self.calls = 0.0, 0
+        return value
+
+
+PHYSICS = _PhysicsTimer()
+
+
 def run_ours(policy: PolicyProcess, profiler=None):  # type: ignore[no-untyped-def]
     robot = SimRobot(1)
     try:
@@ -58,37 +94,48 @@ def run_ours(policy: PolicyProcess, profiler=None):  # type: ignore[no-untyped-d
         t0_tick = robot.get_current_timeindex()
         if profiler is not None:
             profiler.start()
+        PHYSICS.take()
         start = time.perf_counter()
         record = loop.run_episode(0, goal, previous)
         elapsed = time.perf_counter() - start
+        physics_s, _ = PHYSICS.take()
         if profiler is not None:
             profiler.stop()
         ticks = robot.get_current_timeindex() - t0_tick
         assert record.end is EpisodeEnd.COMPLETED, (record.end, record.message)
         assert len(record.rewards) == STEPS
-        return elapsed, ticks, record
+        return elapsed, ticks, physics_s, record
     finally:
         robot.shutdown()
 
 
-def run_reference(zero_policy_class, flatten: bool):  # type: ignore[no-untyped-def]
+def run_reference(zero_policy_class, flatten: bool, profiler=None):  # type: ignore[no-untyped-def]
     env = SimTriFingerCubeEnv(
         episode_length=STEPS, difficulty=1, keypoint_obs=True, obs_action_delay=10
     )
     policy = zero_policy_class(env.action_space, env.observation_space, STEPS)
+    # The reference draws the initial cube pose from numpy's global RNG: the same pose
+    # every repetition keeps its physics cost comparable between repetitions.
+    np.random.seed(0)
     obs, _ = env.reset()
     policy.reset()
     space = env.observation_space
     t0_tick = env.platform.get_current_timeindex()
+    PHYSICS.take()
+    if profiler is not None:
+        profiler.start()
     start = time.perf_counter()
     for _ in range(STEPS):
         policy_obs = gym.spaces.flatten(space, obs) if flatten else obs
         action = policy.get_action(policy_obs)
         obs, _, _, _, _ = env.step(action)
     elapsed = time.perf_counter() - start
+    if profiler is not None:
+        profiler.stop()
+    physics_s, _ = PHYSICS.take()
     ticks = env.platform.get_current_timeindex() - t0_tick
     del env.platform
-    return elapsed, ticks
+    return elapsed, ticks, physics_s
 
 
 def _fresh_platform():  # type: ignore[no-untyped-def]
@@ -110,9 +157,10 @@ def run_floor():  # type: ignore[no-untyped-def]
         platform.append_desired_action(action)
     append_s = time.perf_counter() - start
     client = platform.simfinger._pybullet_client_id
+    raw_step = PHYSICS._step
     start = time.perf_counter()
     for _ in range(TICKS):
-        pybullet.stepSimulation(physicsClientId=client)
+        raw_step(physicsClientId=client)
     step_s = time.perf_counter() - start
     pybullet.disconnect(physicsClientId=client)
     platform.simfinger._pybullet_client_id = -1
@@ -127,27 +175,41 @@ def main() -> int:
                         default="none", help="profile one extra episode of ours")
     parser.add_argument("--no-floor", action="store_true")
     args = parser.parse_args()
+    warnings.filterwarnings("ignore", module="gymnasium")
 
+    PHYSICS.install()
     root = _common.make_policy_dir()
     policies = _common.import_policies(root)
     policy = PolicyProcess.start(PUSH, _common.ZERO_POLICY, STEPS, python_path=[root])
     ours, ref_flat, ref_dict = [], [], []
+    rest: dict[str, list[float]] = {"ours": [], "flat": [], "dict": []}
+
+    def show(rep: int, name: str, s: float, ticks: int, physics: float) -> None:
+        print(f"rep {rep}: {name:15s} {s:7.3f} s  ({ticks} ticks; stepSimulation "
+              f"{physics:.3f} s, everything else {s - physics:.3f} s)", flush=True)
+
     try:
         for rep in range(args.reps):
-            s, ticks, _ = run_ours(policy)
+            s, ticks, physics, _ = run_ours(policy)
             ours.append(s)
-            print(f"rep {rep}: ours            {s:7.3f} s  ({ticks} ticks)", flush=True)
-            s, ticks = run_reference(policies.ZeroPolicy, flatten=True)
+            rest["ours"].append(s - physics)
+            show(rep, "ours", s, ticks, physics)
+            s, ticks, physics = run_reference(policies.ZeroPolicy, flatten=True)
             ref_flat.append(s)
-            print(f"rep {rep}: reference+flat  {s:7.3f} s  ({ticks} ticks)", flush=True)
-            s, ticks = run_reference(policies.ZeroPolicy, flatten=False)
+            rest["flat"].append(s - physics)
+            show(rep, "reference+flat", s, ticks, physics)
+            s, ticks, physics = run_reference(policies.ZeroPolicy, flatten=False)
             ref_dict.append(s)
-            print(f"rep {rep}: reference(dict) {s:7.3f} s  ({ticks} ticks)", flush=True)
+            rest["dict"].append(s - physics)
+            show(rep, "reference(dict)", s, ticks, physics)
         if args.profile != "none":
-            profile_ours(policy, args.profile)
+            profile_ours(policy, args.profile, policies.ZeroPolicy)
     finally:
         policy.shutdown()
 
+    if not ours:
+        _common.print_footer()
+        return 0
     m_ours = statistics.median(ours)
     m_flat = statistics.median(ref_flat)
     m_dict = statistics.median(ref_dict)
@@ -160,6 +222,11 @@ def main() -> int:
     print(f"ratio ours/reference+flat : {ratio:.3f}  (target <= 1.10: "
           f"{'MET' if ratio <= 1.10 else 'NOT MET'})")
     print(f"ratio ours/reference(dict): {m_ours / m_dict:.3f}")
+    r_ours, r_flat, r_dict = (statistics.median(rest[k]) for k in ("ours", "flat", "dict"))
+    print(f"median time outside pybullet.stepSimulation: ours {r_ours:.3f} s, "
+          f"reference+flat {r_flat:.3f} s, reference(dict) {r_dict:.3f} s "
+          f"(ours - reference+flat = {r_ours - r_flat:+.3f} s per episode, "
+          f"{(r_ours - r_flat) / STEPS * 1e6:+.0f} us per step)")
     if not args.no_floor:
         append_s, step_s = run_floor()
         print(f"floor: {TICKS} x TriFingerPlatform.append_desired_action(zero torque): "
@@ -171,13 +238,18 @@ def main() -> int:
     return 0
 
 
-def profile_ours(policy: PolicyProcess, which: str) -> None:
+def profile_ours(policy: PolicyProcess, which: str, zero_policy_class) -> None:  # type: ignore[no-untyped-def]
+    """Profile one episode of ours, then one of the reference (+flatten)."""
     if which == "pyinstrument":
         from pyinstrument import Profiler
 
         profiler = Profiler(interval=0.0005)
-        s, _, _ = run_ours(policy, profiler)
-        print(f"\nprofiled episode (pyinstrument): {s:.3f} s")
+        s, _, _, _ = run_ours(policy, profiler)
+        print(f"\nprofiled episode of ours (pyinstrument): {s:.3f} s")
+        print(profiler.output_text(unicode=False, color=False, show_all=False))
+        profiler = Profiler(interval=0.0005)
+        s, _, _ = run_reference(zero_policy_class, True, profiler)
+        print(f"\nprofiled episode of the reference+flat (pyinstrument): {s:.3f} s")
         print(profiler.output_text(unicode=False, color=False, show_all=False))
         return
 
@@ -192,7 +264,7 @@ def profile_ours(policy: PolicyProcess, which: str) -> None:
             self.p.disable()
 
     cp = _CP()
-    s, _, _ = run_ours(policy, cp)
+    s, _, _, _ = run_ours(policy, cp)
     print(f"\nprofiled episode (cProfile, inflated by the profiler): {s:.3f} s")
     out = io.StringIO()
     stats = pstats.Stats(cp.p, stream=out)

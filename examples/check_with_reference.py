@@ -6,8 +6,10 @@ Uses ``trifinger_rl_datasets.SimTriFingerCubeEnv`` with the settings of the real
 benchmark (keypoint observations; Push: difficulty 1 with a 10 ms observation-action
 delay, Lift: difficulty 4 with 2 ms), flattens observations for policies that ask for
 it exactly as the datasets do, and prints the return, the cube's distance to the goal
-and how long ``get_action`` took. The reference simulator waits for the policy, so a slow
-policy is never late here; on a robot it would be: compare the timing with the budget.
+and how long ``get_action`` took. (``reset()`` already takes the first step, so an
+episode of N steps calls the policy N - 1 times.) The reference simulator waits for
+the policy, so a slow policy is never late here; on a robot it would be: compare the
+timing with the budget.
 """
 
 from __future__ import annotations

@@ -18,7 +18,13 @@ from typing import Any
 import numpy as np
 
 from .policy_base import ObservationType
-from .spaces import IMAGE_SHAPE, ObservationCodec, action_space, policy_observation_space
+from .spaces import (
+    IMAGE_SHAPE,
+    ObservationCodec,
+    action_space,
+    in_reference_key_order,
+    policy_observation_space,
+)
 from .tasks import N_JOINTS, get_task
 from .wire import FLAG_IMAGES, Channel, ChannelClosed, FrameKind
 
@@ -60,6 +66,10 @@ def load_policy_class(class_path: str) -> Any:
 
 def action_to_wire(action: Any) -> np.ndarray:
     """Check the type and shape of what get_action returned; range is the loop's job."""
+    if action is None:
+        raise PolicyStageError(
+            STAGE_GET_ACTION, f"get_action returned None; expected ({N_JOINTS},) joint torques"
+        )
     try:
         array = np.asarray(action)
     except Exception as error:
@@ -128,7 +138,8 @@ class PolicyHost:
         if self.image_obs:
             assert self.images is not None
             observation["camera_observation"]["images"] = self.images.copy()
-        return observation
+        # A dict policy may iterate the dict: give it the reference's key order.
+        return in_reference_key_order(observation)
 
     def serve(self) -> None:
         while True:
@@ -155,7 +166,14 @@ class PolicyHost:
                         f"get_action raised {type(error).__name__}: {error} at step {frame.step} "
                         f"(see user_stderr.txt for the traceback)",
                     ) from None
-                self.channel.send_arrays(FrameKind.ACTION, frame.step, action_to_wire(action))
+                try:
+                    wire_action = action_to_wire(action)
+                except PolicyStageError as error:
+                    # Name the step, as the loop's own action checks do.
+                    raise PolicyStageError(
+                        error.stage, f"step {frame.step}: {error.message}"
+                    ) from None
+                self.channel.send_arrays(FrameKind.ACTION, frame.step, wire_action)
             else:
                 raise PolicyStageError("protocol", f"unexpected {frame.kind.name} frame")
 

@@ -104,6 +104,43 @@ def observation_space(task: Task, image_obs: bool = False) -> gym.spaces.Dict:
     )
 
 
+#: The key order of the dict observation the reference environment hands to a dict
+#: policy (its insertion order, not the sorted order of the space).
+_DICT_KEY_ORDER: dict[str, Any] = {
+    "robot_observation": (
+        "position",
+        "velocity",
+        "torque",
+        "fingertip_force",
+        "fingertip_position",
+        "fingertip_velocity",
+        "robot_id",
+    ),
+    "camera_observation": (
+        "object_position",
+        "object_orientation",
+        "delay",
+        "confidence",
+        "images",
+        "object_keypoints",
+    ),
+    "action": None,
+    "desired_goal": None,
+    "achieved_goal": None,
+}
+
+
+def in_reference_key_order(observation: DictObservation) -> DictObservation:
+    """The same dict with its keys in the order the reference environment uses."""
+    ordered: DictObservation = {}
+    for key, inner_order in _DICT_KEY_ORDER.items():
+        value = observation[key]
+        if inner_order is not None:
+            value = {k: value[k] for k in inner_order if k in value}
+        ordered[key] = value
+    return ordered
+
+
 def without_images(space: gym.spaces.Dict) -> gym.spaces.Dict:
     """The space with ``camera_observation/images`` removed (images travel apart)."""
     camera = space["camera_observation"]

@@ -183,6 +183,11 @@ class SimRobot:
             # PyBullet reuses client ids: without this, SimFinger.__del__ of this robot
             # would later disconnect whichever world got the id next.
             self._finger._pybullet_client_id = -1
-            cube = getattr(self.platform, "cube", None)
-            if cube is not None:
-                cube._pybullet_client_id = -1
+            # Likewise the collision objects' __del__ (removeBody): the table of a
+            # collected robot would otherwise vanish from the next robot's world.
+            for body in (
+                getattr(self.platform, "cube", None),
+                getattr(self._finger, "_table_id", None),
+            ):
+                if body is not None:
+                    body._pybullet_client_id = -1

@@ -35,8 +35,8 @@ UPPER_JOINTS = (
 CUBE_HALF_WIDTH = 0.0325
 #: Radius of the fingertip sphere around the tip frame, plus a little clearance.
 TIP_RADIUS = 0.01
-#: Tip height while travelling: above the cube (6.5 cm), low enough to reach far out.
-TRAVEL_HEIGHT = 0.085
+#: Tip height while travelling: well above the cube (6.5 cm); lower travel knocks it.
+TRAVEL_HEIGHT = 0.10
 #: Tip height while pushing: below the cube's centre so the push does not tip it over.
 PUSH_HEIGHT = 0.025
 #: Sideways offset of the two pushing fingers from the push line: two contacts keep the

@@ -1,0 +1,125 @@
+"""Helpers that write small policy packages (``trifinger.toml`` + package) into a temp dir.
+
+A policy directory looks like a user's repository::
+
+    <dir>/trifinger.toml            [trifinger_rl_experiment] task + <task>_policy
+    <dir>/<package>/__init__.py
+    <dir>/<package>/policies.py     class Policy(PolicyBase) with the given get_action
+
+The policy runs in a real policy process (``PolicyProcess``), so everything it wants to
+tell a test goes through files: ``POLICY_DIR`` (the package folder) is defined in the
+generated module for that purpose.
+"""
+
+from __future__ import annotations
+
+import textwrap
+from dataclasses import dataclass
+from pathlib import Path
+
+PACKAGE = "test_policy_pkg"
+CLASS_NAME = "Policy"
+
+_HEADER = '''\
+"""A policy written by the tests."""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from trifinger_cluster.policy_interface.policy_base import PolicyBase, PolicyConfig
+
+POLICY_DIR = Path(__file__).resolve().parent
+'''
+
+_CLASS_TEMPLATE = """
+class {class_name}(PolicyBase):
+    def __init__(self, action_space, observation_space, episode_length):
+        self.action_space = action_space
+        self.observation_space = observation_space
+        self.episode_length = episode_length
+        self.step = 0
+        self.episode = -1
+
+    @staticmethod
+    def get_policy_config():
+        return {config}
+
+    def reset(self):
+        self.episode += 1
+        self.step = 0
+
+    def get_action(self, observation):
+        try:
+{body}
+        finally:
+            self.step += 1
+"""
+
+
+@dataclass(frozen=True)
+class PolicyDir:
+    """A policy repository written into a temp dir."""
+
+    #: the repository folder (holds trifinger.toml, goes on PYTHONPATH)
+    path: Path
+    #: ``package.module.Class``
+    class_path: str
+    #: the package folder, where the policy may write what it saw
+    package_dir: Path
+
+
+def write_policy(
+    tmp_path: Path,
+    body: str,
+    task: str = "push",
+    config: str | None = None,
+    name: str = "policy",
+    extra: str = "",
+    toml: str | None = None,
+) -> PolicyDir:
+    """Write a policy package into ``tmp_path / name``.
+
+    ``body`` is either the body of ``get_action(self, observation)`` (it may use
+    ``self.step``, the step within the episode, and ``self.episode``, counted by
+    ``reset``) or, when it contains ``class Policy``, the full source of the class.
+    ``config`` is a Python expression for ``get_policy_config()``, e.g.
+    ``"PolicyConfig(flatten_obs=False)"``. ``extra`` is module-level code placed
+    before the class. ``toml`` replaces the generated ``trifinger.toml``.
+    """
+    root = tmp_path / name
+    package_dir = root / PACKAGE
+    package_dir.mkdir(parents=True)
+    (package_dir / "__init__.py").write_text("", encoding="utf-8")
+    body = textwrap.dedent(body).strip("\n")
+    if f"class {CLASS_NAME}" in body:
+        class_source = "\n" + body + "\n"
+    else:
+        class_source = _CLASS_TEMPLATE.format(
+            class_name=CLASS_NAME,
+            config=config or "PolicyConfig()",
+            body=textwrap.indent(body, " " * 12),
+        )
+    source = _HEADER + "\n" + textwrap.dedent(extra) + "\n" + class_source
+    (package_dir / "policies.py").write_text(source, encoding="utf-8")
+    class_path = f"{PACKAGE}.policies.{CLASS_NAME}"
+    if toml is None:
+        toml = f'[trifinger_rl_experiment]\ntask = "{task}"\n{task}_policy = "{class_path}"\n'
+    (root / "trifinger.toml").write_text(toml, encoding="utf-8")
+    return PolicyDir(path=root, class_path=class_path, package_dir=package_dir)
+
+
+#: get_action bodies used by several test files
+ZERO_TORQUE = "return np.zeros(9)"
+#: a deterministic closed-loop policy (flat observations): its torques depend on the step
+#: and on what it observes, so any difference between two runs grows
+DETERMINISTIC = """
+phase = np.sin(0.3 * self.step + np.arange(9))
+action = 0.2 * phase - 0.05 * np.tanh(observation[:9])
+return np.clip(action, -0.397, 0.397)
+"""

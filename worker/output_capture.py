@@ -1,0 +1,80 @@
+"""Capture a child's stdout/stderr into a file, capped in size.
+
+A policy that prints a gigabyte must not fill the robot PC's disk, and must not block
+either: past the cap the output is still read (and dropped), and the file says where
+and how much was cut.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+from types import TracebackType
+
+#: Default cap of each of user_stdout.txt, user_stderr.txt and build_output.txt.
+DEFAULT_CAP_BYTES = 10 * 1024 * 1024
+_CHUNK = 1 << 16
+
+
+class CappedCapture:
+    """Owns a pipe; the write end goes to the child, a thread drains the read end."""
+
+    def __init__(self, path: Path, cap_bytes: int = DEFAULT_CAP_BYTES) -> None:
+        self.path = Path(path)
+        self.cap_bytes = cap_bytes
+        self.written = 0
+        self.dropped = 0
+        self._read_fd, self.write_fd = os.pipe()
+        self._file = self.path.open("ab")
+        self._thread = threading.Thread(target=self._drain, name=f"capture-{self.path.name}", daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                chunk = os.read(self._read_fd, _CHUNK)
+            except OSError:
+                break
+            if not chunk:
+                break
+            room = self.cap_bytes - self.written
+            if room > 0:
+                kept = chunk[:room]
+                self._file.write(kept)
+                self.written += len(kept)
+                if len(kept) < len(chunk):
+                    self._file.write(
+                        f"\n[trifinger-cluster: output cut here at {self.cap_bytes} bytes]\n".encode()
+                    )
+                self.dropped += len(chunk) - len(kept)
+            else:
+                self.dropped += len(chunk)
+            self._file.flush()
+        os.close(self._read_fd)
+
+    def close_write_end(self) -> None:
+        """Call once the child has the write end (after spawning it)."""
+        if self.write_fd >= 0:
+            os.close(self.write_fd)
+            self.write_fd = -1
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        self.close_write_end()
+        self._thread.join(timeout_s)
+        if self.dropped:
+            self._file.write(
+                f"[trifinger-cluster: {self.dropped} more bytes of output were discarded]\n".encode()
+            )
+        self._file.close()
+
+    def __enter__(self) -> CappedCapture:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        self.close()

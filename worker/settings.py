@@ -1,0 +1,64 @@
+"""Settings of a robot worker: one validated place, read from ``TRIFINGER_WORKER_*``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from trifinger_cluster.policy_interface.repository_url import RepositoryPolicy
+
+from .fetch import FetchLimits
+from .output_capture import DEFAULT_CAP_BYTES
+from .policy_process import DEFAULT_STARTUP_TIMEOUT_S, DEFAULT_STEP_TIMEOUT_S
+from .sandbox import SandboxLimits
+
+
+class WorkerSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="TRIFINGER_WORKER_", extra="forbid")
+
+    #: Folder under which each job gets its own folder.
+    work_dir: Path = Path("/var/lib/trifinger-worker/jobs")
+    #: https hosts policy repositories may come from.
+    allowed_hosts: tuple[str, ...] = ("github.com",)
+    #: file:// URLs and local paths (development and tests only).
+    allow_local_repositories: bool = False
+    allow_ssh: bool = False
+    clone_timeout_s: float = 300.0
+    max_repository_bytes: int = 512 * 1024**2
+    max_repository_files: int = 20_000
+    build_timeout_s: float = 600.0
+    startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S
+    step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S
+    #: Whole job (build, episodes, resets, self-test); then the job is timed_out.
+    job_wall_time_s: float = 3600.0
+    output_cap_bytes: int = DEFAULT_CAP_BYTES
+    sandbox_address_space_bytes: int = Field(default=4 * 1024**3, gt=0)
+    sandbox_cpu_time_s: int = Field(default=7200, gt=0)
+    sandbox_max_processes: int = Field(default=256, gt=0)
+    sandbox_file_size_bytes: int = Field(default=2 * 1024**3, gt=0)
+    #: Development only: run user code without bubblewrap. Never the default.
+    allow_unsandboxed: bool = False
+
+    def repository_policy(self) -> RepositoryPolicy:
+        return RepositoryPolicy(
+            allowed_hosts=tuple(h.lower() for h in self.allowed_hosts),
+            allow_local=self.allow_local_repositories,
+            allow_ssh=self.allow_ssh,
+        )
+
+    def fetch_limits(self) -> FetchLimits:
+        return FetchLimits(
+            timeout_s=self.clone_timeout_s,
+            max_bytes=self.max_repository_bytes,
+            max_files=self.max_repository_files,
+        )
+
+    def sandbox_limits(self) -> SandboxLimits:
+        return SandboxLimits(
+            address_space_bytes=self.sandbox_address_space_bytes,
+            cpu_time_s=self.sandbox_cpu_time_s,
+            max_processes=self.sandbox_max_processes,
+            file_size_bytes=self.sandbox_file_size_bytes,
+        )
