@@ -181,6 +181,8 @@ def main() -> int:
     root = _common.make_policy_dir()
     policies = _common.import_policies(root)
     policy = PolicyProcess.start(PUSH, _common.ZERO_POLICY, STEPS, python_path=[root])
+    load = _common.MachineLoad()
+    load.track(policy.process.pid)
     ours, ref_flat, ref_dict = [], [], []
     rest: dict[str, list[float]] = {"ours": [], "flat": [], "dict": []}
 
@@ -204,9 +206,13 @@ def main() -> int:
             show(rep, "reference(dict)", s, ticks, physics)
         if args.profile != "none":
             profile_ours(policy, args.profile, policies.ZeroPolicy)
+        load_text = load.report(load.sample_tracked())
+        child_peak = _common.proc_peak_rss_mib(policy.process.pid)
     finally:
         policy.shutdown()
 
+    print(load_text)
+    print(f"policy process peak RSS (VmHWM): {child_peak:.1f} MiB")
     if not ours:
         _common.print_footer()
         return 0

@@ -49,13 +49,18 @@ def main() -> int:
     root = _common.make_policy_dir()
     env = dict(os.environ, BENCH_BUSY_WAIT_S=repr(busy_s))
     policy = PolicyProcess.start(task, _common.BUSY_POLICY, steps, python_path=[root], env=env)
+    sends = _common.time_sends(policy)
     sim = SimRobot(1)
+    load = _common.MachineLoad()
     try:
         paced = PacedRobot(sim)
         loop = ControlLoop(task, paced, policy, RealtimeClock(paced), episode_length=steps)
         previous = move_fingers_to_initial(paced)
         policy.reset(0)
         paced.restart_clock()
+        sends.clear()
+        load.start()
+        load.track(policy.process.pid)
         overruns_before, ticks_before = paced.overruns, paced.ticks
         t_start = sim.get_current_timeindex()
         start = time.perf_counter()
@@ -65,6 +70,7 @@ def main() -> int:
         ticks = paced.ticks - ticks_before
         t_end = sim.get_current_timeindex()
         child_peak = _common.proc_peak_rss_mib(policy.process.pid)
+        load_text = load.report(load.sample_tracked())
     finally:
         policy.shutdown()
         sim.shutdown()
@@ -94,6 +100,10 @@ def main() -> int:
           f"p99 {np.percentile(overhead, 99):.3f}  max {overhead.max():.3f}")
     step_ticks = np.diff(record.t_obs)
     print(f"ticks between observations: min {step_ticks.min()} max {step_ticks.max()}")
+    print(_common.describe_sends(sends))
+    print(f"steps whose recorded latency < busy wait ({busy_s * 1e3:g} ms), i.e. the policy "
+          f"ran while send_observation blocked: {int((latency_ms < busy_s * 1e3).sum())}")
+    print(load_text)
     print(f"policy process peak RSS (VmHWM): {child_peak:.1f} MiB")
     _common.print_footer()
     return 0

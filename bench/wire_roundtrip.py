@@ -163,12 +163,15 @@ def main() -> int:
     obs = np.random.default_rng(0).standard_normal(OBS_FLOATS)
 
     policy = PolicyProcess.start(LIFT, _common.ZERO_POLICY, 1500, python_path=[root])
+    load = _common.MachineLoad()
+    load.track(policy.process.pid)
     try:
         if args.pin:
             os.sched_setaffinity(policy.process.pid, {1})
         policy.reset(0)
         wire = bench_wire(policy, obs, args.steps, args.warmup)
         child_peak = _common.proc_peak_rss_mib(policy.process.pid)
+        load_text = load.report(load.sample_tracked())
     finally:
         policy.shutdown()
     local = bench_in_process(policies.ZeroPolicy(None, None, 1500), obs, args.steps, args.warmup)
@@ -206,6 +209,7 @@ def main() -> int:
     for limit in (100, 500, 1000, 2000):
         n = int((wire > limit * 1000).sum())
         print(f"round trips over {limit:5d} us: {n} of {args.steps}")
+    print(f"during the wire measurement: {load_text}")
     print(f"policy process peak RSS (VmHWM): {child_peak:.1f} MiB")
     _common.print_footer()
     return 0

@@ -49,7 +49,9 @@ class ExperimentConfig:
                 f"no task given and {CONFIG_FILE_NAME} sets none; pass --task push|lift or "
                 f'add task = "push" to the [{SECTION}] section'
             )
-        task = get_task(requested if requested is not None else self.default_task)
+        name = requested if requested is not None else self.default_task
+        assert name is not None
+        task = get_task(name)
         self.policy_for(task)
         return task
 

@@ -77,6 +77,11 @@ def _refuse_bad_characters(url: str) -> None:
         raise RepositoryUrlError(
             "bad_url", f"the repository URL is longer than {_MAX_URL_LENGTH} characters"
         )
+    if url.startswith("-"):
+        # git would read "--upload-pack=..." as an option, not as a URL.
+        raise RepositoryUrlError(
+            "bad_url", "the repository URL starts with '-'; give an https:// URL"
+        )
     for ch in url:
         # Category C* = control/format/unassigned: newlines would smuggle extra lines into
         # git's config or credential protocol; zero-width characters hide what the URL is.
@@ -89,11 +94,6 @@ def _refuse_bad_characters(url: str) -> None:
     if "\\" in url:
         # Python and git/curl disagree about backslashes in the authority part.
         raise RepositoryUrlError("bad_url", "the repository URL contains a backslash")
-    if url.startswith("-"):
-        # git would read "--upload-pack=..." as an option, not as a URL.
-        raise RepositoryUrlError(
-            "bad_url", "the repository URL starts with '-'; give an https:// URL"
-        )
 
 
 def _allowed(policy: RepositoryPolicy) -> frozenset[str]:

@@ -9,6 +9,7 @@ from typing import Annotated, Any
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -60,7 +61,7 @@ class ProgressObserver:
         self.steps: TaskID | None = None
 
     def on_status(self, status: JobStatus, message: str) -> None:
-        self.progress.console.log(f"[bold]{status.value}[/bold] {message}")
+        self.progress.console.log(f"[bold]{status.value}[/bold] {escape(message)}")
 
     def on_episode_start(self, episode_index: int, n_episodes: int) -> None:
         if self.steps is not None:
@@ -82,14 +83,14 @@ class ProgressObserver:
         self.progress.advance(self.episodes)
         verdict = "[green]success[/green]" if summary["success"] else "[yellow]no success[/yellow]"
         if summary["end"] != "completed":
-            verdict = f"[red]{summary['end']}[/red]: {summary['message']}"
+            verdict = f"[red]{summary['end']}[/red]: {escape(summary['message'])}"
         self.progress.console.log(
             f"episode {summary['episode_index'] + 1}: return {summary['return']:.2f}, {verdict}"
         )
 
 
 def _usage_error(message: str) -> typer.Exit:
-    console.print(f"[red]error:[/red] {message}")
+    console.print(f"[red]error:[/red] {escape(message)}")
     return typer.Exit(EXIT_USAGE)
 
 
@@ -180,10 +181,10 @@ def run_local(
     if document and document.get("episodes"):
         out_console.print(results_table(document))
     colour = "green" if outcome.status is JobStatus.SUCCEEDED else "red"
-    out_console.print(f"[{colour}]{outcome.status.value}[/{colour}]: {outcome.message}")
+    out_console.print(f"[{colour}]{outcome.status.value}[/{colour}]: {escape(outcome.message)}")
     if results.get("self_test") and not results["self_test"]["passed"]:
-        out_console.print(f"[red]{results['self_test']['summary']}[/red]")
-    out_console.print(f"outputs in {out}")
+        out_console.print(f"[red]{escape(results['self_test']['summary'])}[/red]")
+    out_console.print(f"outputs in {escape(str(out))}")
     raise typer.Exit(EXIT_CODES.get(outcome.status, 1))
 
 

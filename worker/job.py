@@ -16,6 +16,7 @@ import hashlib
 import json
 import logging
 import os
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -31,6 +32,7 @@ from .control_loop import ClockMode, ControlLoop, FastClock, RealtimeClock, Step
 from .faults import Fault
 from .goals import goal_for
 from .hdf5_log import EpisodeLogWriter
+from .output_capture import DEFAULT_CAP_BYTES, CappedCapture
 from .pacing import PacedRobot
 from .policy_process import (
     DEFAULT_STARTUP_TIMEOUT_S,
@@ -75,18 +77,46 @@ class JobSpec:
     startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S
     step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S
     faults: Sequence[Fault] = ()
+    #: the whole job's wall time (policy start, episodes); past it the episodes stop,
+    #: the robot is reset and self-tested, and the job is timed_out
+    wall_time_s: float | None = None
     #: repository, commit, user, ... copied into info.json
     info: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
 class PolicyLaunch:
-    """How to start the policy process (the sandbox wraps this in a later stage)."""
+    """How to start the policy process: which Python, inside which sandbox."""
 
     python_path: Sequence[Path] = ()
+    #: e.g. the bubblewrap command line, ending in ``--``
     command_prefix: Sequence[str] = ()
     python: str | None = None
     env: dict[str, str] | None = None
+    #: applied in the child before exec (rlimits)
+    preexec_fn: Callable[[], None] | None = None
+    cwd: Path | None = None
+
+
+class PreparationFailed(Exception):
+    """Fetching, checking or building the policy failed; the job ends with ``status``."""
+
+    def __init__(self, status: JobStatus, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+        self.message = message
+
+
+@dataclass
+class Prepared:
+    launch: PolicyLaunch
+    policy_class: str
+    #: added to info.json (resolved commit, ...)
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+#: Fetch and build a policy into a launchable form; runs as the job's first stage.
+Preparer = Callable[[], Prepared]
 
 
 class JobObserver(Protocol):
@@ -171,6 +201,8 @@ class JobRunner:
         observer: JobObserver | None = None,
         should_stop: Callable[[], bool] = lambda: False,
         robot_factory: RobotFactory | None = None,
+        prepare: Preparer | None = None,
+        output_cap_bytes: int = DEFAULT_CAP_BYTES,
     ) -> None:
         self.spec = spec
         self.out_dir = Path(out_dir)
@@ -178,10 +210,19 @@ class JobRunner:
         self.observer = observer or SilentObserver()
         self.should_stop = should_stop
         self.robot_factory = robot_factory or sim_robot_factory(spec.faults)
+        self.prepare = prepare
+        self.output_cap_bytes = output_cap_bytes
         self.records: list[EpisodeRecord] = []
         self.summaries: list[dict[str, Any]] = []
         self.self_test: SelfTestReport | None = None
         self.started_at = _now()
+        self._deadline = None if spec.wall_time_s is None else time.monotonic() + spec.wall_time_s
+
+    def _timed_out(self) -> bool:
+        return self._deadline is not None and time.monotonic() > self._deadline
+
+    def _stop_requested(self) -> bool:
+        return self.should_stop() or self._timed_out()
 
     # -- entry point ---------------------------------------------------------------
     def run(self) -> JobOutcome:
@@ -199,15 +240,28 @@ class JobRunner:
 
     def _run(self) -> tuple[JobStatus, str]:
         spec = self.spec
+        self.observer.on_status(JobStatus.PREPARING, "preparing the policy")
+        if self.prepare is not None:
+            try:
+                prepared = self.prepare()
+            except PreparationFailed as failure:
+                return failure.status, failure.message
+            self.launch = prepared.launch
+            spec.policy_class = prepared.policy_class
+            spec.info.update(prepared.info)
+            self._write_info()
         if not (self.out_dir / BUILD_OUTPUT_FILE).exists():
             (self.out_dir / BUILD_OUTPUT_FILE).write_text(
                 "no build step: the policy was imported from its source directory\n",
                 encoding="utf-8",
             )
-        self.observer.on_status(JobStatus.PREPARING, "starting the policy process")
+        if self._timed_out():
+            return JobStatus.TIMED_OUT, (
+                f"the job exceeded its wall-time limit of {spec.wall_time_s:g} s while preparing"
+            )
         with (
-            (self.out_dir / USER_STDOUT_FILE).open("wb") as stdout,
-            (self.out_dir / USER_STDERR_FILE).open("wb") as stderr,
+            CappedCapture(self.out_dir / USER_STDOUT_FILE, self.output_cap_bytes) as stdout,
+            CappedCapture(self.out_dir / USER_STDERR_FILE, self.output_cap_bytes) as stderr,
         ):
             try:
                 policy = PolicyProcess.start(
@@ -218,16 +272,23 @@ class JobRunner:
                     command_prefix=self.launch.command_prefix,
                     **({"python": self.launch.python} if self.launch.python else {}),
                     env=self.launch.env,
-                    stdout=stdout,
-                    stderr=stderr,
+                    preexec_fn=self.launch.preexec_fn,
+                    cwd=self.launch.cwd,
+                    stdout=stdout.write_fd,
+                    stderr=stderr.write_fd,
                     startup_timeout_s=spec.startup_timeout_s,
                     step_timeout_s=spec.step_timeout_s,
                 )
             except PolicyFailure as failure:
+                stdout.close_write_end()
+                stderr.close_write_end()
                 return (
                     JobStatus.FAILED,
                     f"policy failed to start ({failure.stage}): {failure.message}",
                 )
+            # Only the policy holds the write ends now: its exit ends the capture.
+            stdout.close_write_end()
+            stderr.close_write_end()
             try:
                 assert policy.info is not None
                 if policy.info.image_obs and spec.clock is ClockMode.REALTIME:
@@ -271,7 +332,7 @@ class JobRunner:
             policy,
             clock,
             episode_length=spec.episode_length,
-            should_stop=self.should_stop,
+            should_stop=self._stop_requested,
             on_progress=self.observer.on_step,
         )
         trajectory = load_cube_reset_trajectory()
@@ -311,6 +372,16 @@ class JobRunner:
                 if record.end is not EpisodeEnd.COMPLETED:
                     status = _status_of_episode_end(record.end)
                     message = f"episode {index}: {record.message}"
+                    if record.end is EpisodeEnd.CANCELLED and self._timed_out():
+                        status = JobStatus.TIMED_OUT
+                        message = (
+                            f"the job exceeded its wall-time limit of {spec.wall_time_s:g} s "
+                            f"(episode {index}, after {record.n_steps} steps)"
+                        )
+                    break
+                if self._stop_requested():
+                    status = JobStatus.TIMED_OUT if self._timed_out() else JobStatus.CANCELLED
+                    message = f"stopped after episode {index}"
                     break
                 if index < spec.n_episodes - 1:
                     reset_cube(robot, trajectory)

@@ -27,7 +27,9 @@ class CappedCapture:
         self.dropped = 0
         self._read_fd, self.write_fd = os.pipe()
         self._file = self.path.open("ab")
-        self._thread = threading.Thread(target=self._drain, name=f"capture-{self.path.name}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._drain, name=f"capture-{self.path.name}", daemon=True
+        )
         self._thread.start()
 
     def _drain(self) -> None:
@@ -44,9 +46,8 @@ class CappedCapture:
                 self._file.write(kept)
                 self.written += len(kept)
                 if len(kept) < len(chunk):
-                    self._file.write(
-                        f"\n[trifinger-cluster: output cut here at {self.cap_bytes} bytes]\n".encode()
-                    )
+                    note = f"\n[trifinger-cluster: output cut here at {self.cap_bytes} bytes]\n"
+                    self._file.write(note.encode())
                 self.dropped += len(chunk) - len(kept)
             else:
                 self.dropped += len(chunk)
@@ -63,9 +64,8 @@ class CappedCapture:
         self.close_write_end()
         self._thread.join(timeout_s)
         if self.dropped:
-            self._file.write(
-                f"[trifinger-cluster: {self.dropped} more bytes of output were discarded]\n".encode()
-            )
+            note = f"[trifinger-cluster: {self.dropped} more bytes of output were discarded]\n"
+            self._file.write(note.encode())
         self._file.close()
 
     def __enter__(self) -> CappedCapture:

@@ -13,7 +13,7 @@ import os
 import signal
 import subprocess
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
@@ -100,6 +100,8 @@ class PolicyProcess:
         command_prefix: Sequence[str] = (),
         python: str = sys.executable,
         env: dict[str, str] | None = None,
+        preexec_fn: Callable[[], None] | None = None,
+        cwd: Path | None = None,
         startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
         step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S,
     ) -> PolicyProcess:
@@ -129,6 +131,8 @@ class PolicyProcess:
                 stdout=stdout,
                 stderr=stderr,
                 env=child_env,
+                preexec_fn=preexec_fn,
+                cwd=cwd,
                 start_new_session=True,
             )
         finally:
