@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import atexit
 import os
-import shutil
 import resource
 import shlex
+import shutil
 import sys
 import tempfile
 import textwrap
@@ -129,7 +129,7 @@ class MachineLoad:
         return r.ru_utime + r.ru_stime
 
     def report(self, tracked_s: float = 0.0) -> str:
-        busy1, total1 = _machine_cpu_s()
+        busy1, _total1 = _machine_cpu_s()
         busy = busy1 - self._machine[0]
         wall = time.perf_counter() - self._wall
         ours = self._own_s() - self._self + tracked_s

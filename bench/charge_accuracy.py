@@ -20,14 +20,14 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _common  # noqa: E402
+import _common
 
-from trifinger_cluster.policy_interface.tasks import PUSH  # noqa: E402
-from trifinger_cluster.worker.control_loop import ControlLoop, FastClock  # noqa: E402
-from trifinger_cluster.worker.goals import goal_for  # noqa: E402
-from trifinger_cluster.worker.policy_process import PolicyProcess  # noqa: E402
-from trifinger_cluster.worker.resets import move_fingers_to_initial  # noqa: E402
-from trifinger_cluster.worker.sim_backend import SimRobot  # noqa: E402
+from trifinger_cluster.policy_interface.tasks import PUSH
+from trifinger_cluster.worker.control_loop import ControlLoop, FastClock
+from trifinger_cluster.worker.goals import goal_for
+from trifinger_cluster.worker.policy_process import PolicyProcess
+from trifinger_cluster.worker.resets import move_fingers_to_initial
+from trifinger_cluster.worker.sim_backend import SimRobot
 
 
 def main() -> int:

@@ -25,26 +25,25 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _common  # noqa: E402
+import warnings
 
-import warnings  # noqa: E402
+import _common
+import gymnasium as gym
+import pybullet
+import trifinger_simulation
+from trifinger_rl_datasets import SimTriFingerCubeEnv
 
-import gymnasium as gym  # noqa: E402
-import pybullet  # noqa: E402
-import trifinger_simulation  # noqa: E402
-from trifinger_rl_datasets import SimTriFingerCubeEnv  # noqa: E402
-
-from trifinger_cluster.policy_interface.tasks import (  # noqa: E402
+from trifinger_cluster.policy_interface.tasks import (
     CUBE_WIDTH_M,
     INITIAL_FINGER_POSITION,
     PUSH,
 )
-from trifinger_cluster.worker.control_loop import ControlLoop, FastClock  # noqa: E402
-from trifinger_cluster.worker.goals import goal_for  # noqa: E402
-from trifinger_cluster.worker.policy_process import PolicyProcess  # noqa: E402
-from trifinger_cluster.worker.records import EpisodeEnd  # noqa: E402
-from trifinger_cluster.worker.resets import move_fingers_to_initial  # noqa: E402
-from trifinger_cluster.worker.sim_backend import SimRobot  # noqa: E402
+from trifinger_cluster.worker.control_loop import ControlLoop, FastClock
+from trifinger_cluster.worker.goals import goal_for
+from trifinger_cluster.worker.policy_process import PolicyProcess
+from trifinger_cluster.worker.records import EpisodeEnd
+from trifinger_cluster.worker.resets import move_fingers_to_initial
+from trifinger_cluster.worker.sim_backend import SimRobot
 
 STEPS = 750
 TICKS = STEPS * 20

@@ -21,16 +21,17 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _common  # noqa: E402
+import _common
 
-from trifinger_cluster.policy_interface.tasks import TICKS_PER_STEP, get_task  # noqa: E402
-from trifinger_cluster.worker.control_loop import ControlLoop, RealtimeClock  # noqa: E402
-from trifinger_cluster.worker.goals import goal_for  # noqa: E402
-from trifinger_cluster.worker.pacing import PacedRobot  # noqa: E402
-from trifinger_cluster.worker.policy_process import PolicyProcess  # noqa: E402
-from trifinger_cluster.worker.records import EpisodeEnd  # noqa: E402
-from trifinger_cluster.worker.resets import move_fingers_to_initial  # noqa: E402
-from trifinger_cluster.worker.sim_backend import SimRobot  # noqa: E402
+from trifinger_cluster.policy_interface.tasks import TICKS_PER_STEP, get_task
+from trifinger_cluster.worker.control_loop import ControlLoop, RealtimeClock
+from trifinger_cluster.worker.goals import goal_for
+from trifinger_cluster.worker.pacing import PacedRobot
+from trifinger_cluster.worker.policy_process import PolicyProcess
+from trifinger_cluster.worker.realtime_priority import realtime_priority
+from trifinger_cluster.worker.records import EpisodeEnd
+from trifinger_cluster.worker.resets import move_fingers_to_initial
+from trifinger_cluster.worker.sim_backend import SimRobot
 
 
 def main() -> int:
@@ -64,7 +65,10 @@ def main() -> int:
         overruns_before, ticks_before = paced.overruns, paced.ticks
         t_start = sim.get_current_timeindex()
         start = time.perf_counter()
-        record = loop.run_episode(0, goal_for(task, 1, 0), previous)
+        # as the job runner does on the realtime clock
+        with realtime_priority() as got_priority:
+            record = loop.run_episode(0, goal_for(task, 1, 0), previous)
+        print(f"loop ran with real-time priority (SCHED_FIFO): {got_priority}")
         wall_s = time.perf_counter() - start
         overruns = paced.overruns - overruns_before
         ticks = paced.ticks - ticks_before

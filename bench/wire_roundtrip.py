@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _common  # noqa: E402
+import _common
 
-from trifinger_cluster.policy_interface.spaces import flat_size  # noqa: E402
-from trifinger_cluster.policy_interface.tasks import LIFT  # noqa: E402
-from trifinger_cluster.worker.policy_process import PolicyProcess  # noqa: E402
+from trifinger_cluster.policy_interface.spaces import flat_size
+from trifinger_cluster.policy_interface.tasks import LIFT
+from trifinger_cluster.worker.policy_process import PolicyProcess
 
 OBS_FLOATS = flat_size(LIFT)
 assert OBS_FLOATS == 139, OBS_FLOATS

@@ -217,9 +217,12 @@ class ControlLoop:
                     assert camera is not None and camera.images is not None
                     images = np.ascontiguousarray(np.transpose(camera.images, (0, 3, 1, 2)))
                     last_image_timestamp = camera.timestamp_s
+                # The clock starts before the send: waking the policy may hand it this
+                # CPU right away, and that time is the policy's too.
+                sent_s = time.perf_counter()
                 self.policy.send_observation(k, flat, images)
                 arrival = self.clock.await_action(
-                    self.robot, self.policy, k, t_obs, previous, time.perf_counter()
+                    self.robot, self.policy, k, t_obs, previous, sent_s
                 )
                 problem = check_action(arrival.values, k)
                 if problem is not None:

@@ -12,6 +12,7 @@ at zero torque and gets its self-test.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -40,6 +41,7 @@ from .policy_process import (
     PolicyFailure,
     PolicyProcess,
 )
+from .realtime_priority import realtime_priority
 from .records import EpisodeEnd, EpisodeRecord
 from .resets import load_cube_reset_trajectory, move_fingers_to_initial, reset_cube
 from .results import episode_summary, plot_rewards, write_results
@@ -355,7 +357,9 @@ class JobRunner:
                     return JobStatus.FAILED, f"episode {index}: {failure.message}"
                 if paced is not None:
                     paced.restart_clock()
-                record = loop.run_episode(index, goal, holding)
+                priority = realtime_priority() if paced is not None else contextlib.nullcontext()
+                with priority:
+                    record = loop.run_episode(index, goal, holding)
                 writer.write_episode(record)
                 self.records.append(record)
                 summary = episode_summary(record)
