@@ -14,7 +14,9 @@ def test_policy_interface_imports_only_numpy_and_gymnasium() -> None:
         "import trifinger_cluster.policy_interface.experiment_config\n"
         f"print(','.join(m for m in {HEAVY!r} if m in sys.modules))\n"
     )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    )
     assert result.stdout.strip() == ""
 
 
@@ -25,5 +27,7 @@ def test_policy_interface_never_imports_worker_or_server() -> None:
         "print(','.join(m for m in sys.modules if m.startswith(('trifinger_cluster.worker', "
         "'trifinger_cluster.server', 'trifinger_cluster.client'))))\n"
     )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    )
     assert result.stdout.strip() == ""

@@ -66,6 +66,8 @@ class SimRobot:
         self._frozen_camera: CameraObservation | None = None
         self._stuck_positions: dict[int, float] = {}
         self._shut_down = False
+        self._last_action: Action | None = None
+        self._last_sim_action: Any = None
 
     def _install_calibrated_cameras(self) -> None:
         calibrated = self.robot_id if self.robot_id in _CALIBRATED_ROBOTS else 1
@@ -94,10 +96,13 @@ class SimRobot:
         self._frozen_camera = None
 
     def _faulty_motor_torques(self, torque: np.ndarray) -> None:
+        weak = [f for f in self.faults if isinstance(f, WeakJoint)]
+        if not weak:
+            self._set_motor_torques(torque)
+            return
         scaled = np.array(torque, dtype=np.float64)
-        for fault in self.faults:
-            if isinstance(fault, WeakJoint):
-                scaled[fault.joint] *= fault.torque_scale
+        for fault in weak:
+            scaled[fault.joint] *= fault.torque_scale
         self._set_motor_torques(scaled)
 
     def _hold_stuck_joints(self) -> None:
@@ -120,7 +125,13 @@ class SimRobot:
 
     # -- RobotBackend --------------------------------------------------------------
     def append_desired_action(self, action: Action) -> int:
-        sim_action = self.platform.Action(torque=action.torque, position=action.position)
+        # The loop repeats one Action for many ticks; convert it once.
+        if action is not self._last_action:
+            self._last_action = action
+            self._last_sim_action = self.platform.Action(
+                torque=action.torque, position=action.position
+            )
+        sim_action = self._last_sim_action
         t = int(self.platform.append_desired_action(sim_action))
         if self._stuck_positions:
             self._hold_stuck_joints()
