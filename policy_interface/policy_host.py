@@ -34,6 +34,8 @@ STAGE_CONFIG = "get_policy_config"
 STAGE_CONSTRUCTOR = "constructor"
 STAGE_RESET = "reset"
 STAGE_GET_ACTION = "get_action"
+#: get_action returned something that is not 9 torques (the worker calls it invalid_action)
+STAGE_INVALID_ACTION = "invalid_action"
 
 
 class PolicyStageError(Exception):
@@ -68,23 +70,24 @@ def action_to_wire(action: Any) -> np.ndarray:
     """Check the type and shape of what get_action returned; range is the loop's job."""
     if action is None:
         raise PolicyStageError(
-            STAGE_GET_ACTION, f"get_action returned None; expected ({N_JOINTS},) joint torques"
+            STAGE_INVALID_ACTION, f"get_action returned None; expected ({N_JOINTS},) joint torques"
         )
     try:
         array = np.asarray(action)
     except Exception as error:
         raise PolicyStageError(
-            STAGE_GET_ACTION, f"get_action returned {type(action).__name__}, not an array: {error}"
+            STAGE_INVALID_ACTION,
+            f"get_action returned {type(action).__name__}, not an array: {error}",
         ) from None
     if array.dtype.kind not in "fiu":
         raise PolicyStageError(
-            STAGE_GET_ACTION,
+            STAGE_INVALID_ACTION,
             f"get_action returned an array of dtype {array.dtype}; expected floating point "
             f"torques (float32 or float64)",
         )
     if array.shape != (N_JOINTS,):
         raise PolicyStageError(
-            STAGE_GET_ACTION,
+            STAGE_INVALID_ACTION,
             f"get_action returned shape {array.shape}; expected ({N_JOINTS},) joint torques",
         )
     return array.astype(np.float64)

@@ -264,7 +264,23 @@ def flat_leaves(value, prefix=""):
 """
 
 
-def test_dict_observations_are_nested_sorted_and_typed(tmp_path, run_episodes):
+#: The key order of the reference environment's dict observation (its insertion order,
+#: which a policy iterating the dict sees; the spaces and the flat layout are sorted).
+TOP_KEYS = ["robot_observation", "camera_observation", "action", "desired_goal", "achieved_goal"]
+ROBOT_KEYS = [
+    "position",
+    "velocity",
+    "torque",
+    "fingertip_force",
+    "fingertip_position",
+    "fingertip_velocity",
+    "robot_id",
+]
+CAMERA_KEYS = ["object_position", "object_orientation", "delay", "confidence", "object_keypoints"]
+CAMERA_KEYS_WITH_IMAGES = [*CAMERA_KEYS[:4], "images", CAMERA_KEYS[4]]
+
+
+def test_dict_observations_are_nested_in_reference_order_and_typed(tmp_path, run_episodes):
     body = """
     (POLICY_DIR / f"obs_{self.step}.json").write_text(json.dumps(describe(observation)))
     leaves = flat_leaves(observation)
@@ -277,34 +293,16 @@ def test_dict_observations_are_nested_sorted_and_typed(tmp_path, run_episodes):
     (record,) = run_episodes(policy, episode_length=3)
     assert record.end is EpisodeEnd.COMPLETED, record.message
 
-    def check_sorted(description: dict[str, Any]) -> None:
-        if "keys" in description:
-            assert description["keys"] == sorted(description["keys"])
-            for child in description["items"].values():
-                check_sorted(child)
-
     for k in range(3):
         description = json.loads((policy.package_dir / f"obs_{k}.json").read_text())
-        assert description["keys"] == [
-            "achieved_goal",
-            "action",
-            "camera_observation",
-            "desired_goal",
-            "robot_observation",
-        ]
-        check_sorted(description)
+        assert description["keys"] == TOP_KEYS
+        assert description["items"]["robot_observation"]["keys"] == ROBOT_KEYS
         robot = description["items"]["robot_observation"]["items"]
         assert robot["robot_id"]["dtype"] == "int64"
         assert robot["position"] == {"type": "ndarray", "dtype": "float32", "shape": [9]}
         assert robot["fingertip_position"]["shape"] == [3, 3]
         camera = description["items"]["camera_observation"]
-        assert camera["keys"] == [
-            "confidence",
-            "delay",
-            "object_keypoints",
-            "object_orientation",
-            "object_position",
-        ]
+        assert camera["keys"] == CAMERA_KEYS
         assert camera["items"]["object_keypoints"]["shape"] == [8, 3]
         assert description["items"]["desired_goal"]["keys"] == ["object_position"]
         leaves = [v for v in camera["items"].values()] + list(robot.values())
@@ -376,7 +374,7 @@ def test_image_observations_on_the_fast_clock(tmp_path, run_episodes, flatten_ob
             assert images == image_leaf
         else:
             camera = description["items"]["camera_observation"]
-            assert camera["keys"] == sorted(camera["keys"])
+            assert camera["keys"] == CAMERA_KEYS_WITH_IMAGES
             assert camera["items"]["images"] == image_leaf
         images = np.load(policy.package_dir / f"images_{k}.npy")
         assert images.shape == IMAGE_SHAPE and images.dtype == np.uint8
@@ -414,25 +412,25 @@ BAD_ACTIONS = {
     ),
     "wrong_shape": (
         "return np.zeros(3) if self.step == 1 else np.zeros(9)",
-        EpisodeEnd.POLICY_ERROR,
+        EpisodeEnd.INVALID_ACTION,
         1,
         ["step 1", "shape (3,)", "(9,)"],
     ),
     "strings": (
         "return np.array(['a'] * 9) if self.step == 2 else np.zeros(9)",
-        EpisodeEnd.POLICY_ERROR,
+        EpisodeEnd.INVALID_ACTION,
         2,
         ["step 2", "dtype <U1", "float"],
     ),
     "objects": (
         "return np.array([object()] * 9) if self.step == 1 else np.zeros(9)",
-        EpisodeEnd.POLICY_ERROR,
+        EpisodeEnd.INVALID_ACTION,
         1,
         ["step 1", "dtype object", "float"],
     ),
     "none": (
         "return None if self.step == 1 else np.zeros(9)",
-        EpisodeEnd.POLICY_ERROR,
+        EpisodeEnd.INVALID_ACTION,
         1,
         ["step 1", "None"],
     ),

@@ -79,6 +79,12 @@ class RobotBackend(Protocol):
         """Fingertip positions (3, 3) and velocities (3, 3) in the world frame."""
         ...
 
+    def set_camera_images(self, enabled: bool) -> None:
+        """Whether camera observations carry images. Rendering them is costly in the
+        simulator (~0.3 s a frame), so resets and the self-test switch it off; a real
+        robot's cameras always run and it ignores this."""
+        ...
+
     def get_error(self) -> str | None:
         """A driver error message, or None while the robot is healthy."""
         ...

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import logging
+import shutil
 import sys
+import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, NoReturn
 
 import typer
 from rich.console import Console
@@ -24,12 +28,14 @@ from trifinger_cluster.policy_interface.experiment_config import (
     load_experiment_config,
 )
 from trifinger_cluster.policy_interface.job_status import JobStatus
-from trifinger_cluster.policy_interface.tasks import UnknownTaskError
+from trifinger_cluster.policy_interface.tasks import UnknownTaskError, get_task
 
 from .control_loop import ClockMode, StepProgress
 from .faults import Fault, parse_fault
-from .job import JobSpec, PolicyLaunch, run_job
+from .job import RESULTS_FILE, JobOutcome, JobSpec, PolicyLaunch, run_job
+from .repository_job import RepositoryJobRequest, run_repository_job
 from .results import results_table
+from .settings import WorkerSettings
 
 app = typer.Typer(
     help="Robot worker of trifinger-cluster.", no_args_is_help=True, add_completion=False
@@ -160,6 +166,19 @@ def run_local(
     )
     source = path.resolve()
     python_path = [source / "src", source] if (source / "src").is_dir() else [source]
+    outcome = _run_with_progress(
+        n_episodes,
+        lambda observer: run_job(
+            spec, out, launch=PolicyLaunch(python_path=python_path), observer=observer
+        ),
+    )
+    _finish(outcome)
+
+
+Runner = Callable[[ProgressObserver], JobOutcome]
+
+
+def _run_with_progress(n_episodes: int, run: Runner) -> JobOutcome:
     with Progress(
         TextColumn("{task.description}"),
         BarColumn(),
@@ -167,25 +186,90 @@ def run_local(
         TimeElapsedColumn(),
         console=console,
     ) as progress:
-        observer = ProgressObserver(progress, n_episodes)
-        outcome = run_job(
-            spec, out, launch=PolicyLaunch(python_path=python_path), observer=observer
-        )
-    results = outcome.report
-    out_console = Console()
-    import json
+        return run(ProgressObserver(progress, n_episodes))
 
-    document = (
-        json.loads((out / "results.json").read_text()) if (out / "results.json").exists() else None
-    )
+
+def _finish(outcome: JobOutcome) -> NoReturn:
+    """Print the results table and the verdict; exit with the status's code."""
+    out_console = Console()
+    results_path = outcome.out_dir / RESULTS_FILE
+    document = json.loads(results_path.read_text()) if results_path.exists() else None
     if document and document.get("episodes"):
         out_console.print(results_table(document))
     colour = "green" if outcome.status is JobStatus.SUCCEEDED else "red"
     out_console.print(f"[{colour}]{outcome.status.value}[/{colour}]: {escape(outcome.message)}")
-    if results.get("self_test") and not results["self_test"]["passed"]:
-        out_console.print(f"[red]{escape(results['self_test']['summary'])}[/red]")
-    out_console.print(f"outputs in {escape(str(out))}")
+    self_test = outcome.report.get("self_test")
+    if self_test and not self_test["passed"]:
+        out_console.print(f"[red]{escape(self_test['summary'])}[/red]")
+    out_console.print(f"outputs in {escape(str(outcome.out_dir))}")
     raise typer.Exit(EXIT_CODES.get(outcome.status, 1))
+
+
+@app.command("run-job")
+def run_job_command(
+    repo: Annotated[str, typer.Option("--repo", help="Repository URL (https; file:// in dev).")],
+    ref: Annotated[str, typer.Option("--ref", help="Branch, tag or commit to run.")],
+    task: Annotated[str, typer.Option(help="push or lift.")],
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Folder for the outputs (default: JOB/output).")
+    ] = None,
+    robot_id: Annotated[int, typer.Option("--robot-id", help="Simulated robot id.")] = 1,
+    episodes: Annotated[int | None, typer.Option(help="Episodes (default 8 Push, 6 Lift).")] = None,
+    clock: Annotated[ClockMode, typer.Option(help="realtime or fast.")] = ClockMode.REALTIME,
+    charge_policy_time: Annotated[
+        bool, typer.Option(help="fast clock: charge the policy's compute time as robot ticks.")
+    ] = True,
+    episode_length: Annotated[int | None, typer.Option(help="Steps per episode.")] = None,
+    fault: Annotated[list[str] | None, typer.Option(help="Inject a sim fault.")] = None,
+    job_dir: Annotated[
+        Path | None, typer.Option("--job-dir", help="Job folder (default: a new one in work_dir).")
+    ] = None,
+    allow_local_repositories: Annotated[
+        bool | None, typer.Option(help="Allow file:// and local paths (development).")
+    ] = None,
+    keep_sandbox: Annotated[bool, typer.Option(help="Keep the checkout and venv.")] = False,
+) -> None:
+    """Fetch a repository at a ref, build it and run it sandboxed on a simulated robot.
+
+    The same job runner the queue calls. Settings come from TRIFINGER_WORKER_* variables.
+    """
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s")
+    overrides: dict[str, Any] = {}
+    if allow_local_repositories is not None:
+        overrides["allow_local_repositories"] = allow_local_repositories
+    try:
+        settings = WorkerSettings(**overrides)
+        resolved_task = get_task(task)
+        faults: list[Fault] = [parse_fault(f) for f in fault or []]
+    except (UnknownTaskError, ValueError) as error:
+        raise _usage_error(str(error)) from None
+    if episodes is not None and episodes < 1:
+        raise _usage_error("--episodes must be at least 1")
+    n_episodes = episodes or resolved_task.default_episodes_per_job
+    if job_dir is None:
+        settings.work_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
+        job_dir = Path(tempfile.mkdtemp(prefix="job-", dir=settings.work_dir))
+    spec = JobSpec(
+        task=resolved_task,
+        robot_id=robot_id,
+        policy_class="",
+        n_episodes=n_episodes,
+        clock=clock,
+        charge_policy_time=charge_policy_time,
+        episode_length=episode_length,
+        faults=faults,
+    )
+    request = RepositoryJobRequest(repository=repo, ref=ref, spec=spec)
+    outcome = _run_with_progress(
+        n_episodes,
+        lambda observer: run_repository_job(
+            request, job_dir, settings, observer=observer, keep_sandbox_dir=keep_sandbox
+        ),
+    )
+    if out is not None and out.resolve() != outcome.out_dir.resolve():
+        shutil.copytree(outcome.out_dir, out, dirs_exist_ok=True)
+        outcome.out_dir = out
+    _finish(outcome)
 
 
 if __name__ == "__main__":

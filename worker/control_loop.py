@@ -140,6 +140,7 @@ def check_action(values: np.ndarray, step: int) -> str | None:
 
 _FAILURE_KINDS = {
     "error": EpisodeEnd.POLICY_ERROR,
+    "invalid_action": EpisodeEnd.INVALID_ACTION,
     "died": EpisodeEnd.POLICY_DIED,
     "timeout": EpisodeEnd.POLICY_TIMEOUT,
 }

@@ -98,6 +98,8 @@ class PolicyLaunch:
     #: applied in the child before exec (rlimits)
     preexec_fn: Callable[[], None] | None = None
     cwd: Path | None = None
+    #: turns the policy command into the sandboxed command line (and its preexec_fn)
+    wrap_command: Callable[[list[str]], tuple[list[str], Callable[[], None] | None]] | None = None
 
 
 class PreparationFailed(Exception):
@@ -275,6 +277,7 @@ class JobRunner:
                     **({"python": self.launch.python} if self.launch.python else {}),
                     env=self.launch.env,
                     preexec_fn=self.launch.preexec_fn,
+                    wrap_command=self.launch.wrap_command,
                     cwd=self.launch.cwd,
                     stdout=stdout.write_fd,
                     stderr=stderr.write_fd,
@@ -303,6 +306,7 @@ class JobRunner:
         spec = self.spec
         assert policy.info is not None
         robot = self.robot_factory(spec.robot_id, policy.info.image_obs)
+        robot.set_camera_images(False)
         try:
             status, message = self._run_episodes(robot, policy)
             policy.shutdown()
@@ -357,9 +361,11 @@ class JobRunner:
                     return JobStatus.FAILED, f"episode {index}: {failure.message}"
                 if paced is not None:
                     paced.restart_clock()
+                robot.set_camera_images(True)
                 priority = realtime_priority() if paced is not None else contextlib.nullcontext()
                 with priority:
                     record = loop.run_episode(index, goal, holding)
+                robot.set_camera_images(False)
                 writer.write_episode(record)
                 self.records.append(record)
                 summary = episode_summary(record)

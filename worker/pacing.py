@@ -80,6 +80,9 @@ class PacedRobot:
     ) -> tuple[np.ndarray, np.ndarray]:
         return self.robot.forward_kinematics(position, velocity)
 
+    def set_camera_images(self, enabled: bool) -> None:
+        self.robot.set_camera_images(enabled)
+
     def get_error(self) -> str | None:
         return self.robot.get_error()
 

@@ -20,6 +20,7 @@ from typing import IO
 
 import numpy as np
 
+from trifinger_cluster.policy_interface.policy_host import STAGE_INVALID_ACTION
 from trifinger_cluster.policy_interface.tasks import N_JOINTS, Task
 from trifinger_cluster.policy_interface.wire import (
     FLAG_IMAGES,
@@ -44,7 +45,8 @@ class PolicyFailure(RuntimeError):
         super().__init__(message)
         self.stage = stage
         self.message = message
-        #: "error" (raised or returned garbage), "died" (process gone), "timeout"
+        #: "error" (raised), "invalid_action" (returned something that is not 9 torques),
+        #: "died" (process gone), "timeout"
         self.kind = kind
 
 
@@ -102,6 +104,8 @@ class PolicyProcess:
         env: dict[str, str] | None = None,
         preexec_fn: Callable[[], None] | None = None,
         cwd: Path | None = None,
+        wrap_command: Callable[[list[str]], tuple[list[str], Callable[[], None] | None]]
+        | None = None,
         startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
         step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S,
     ) -> PolicyProcess:
@@ -123,6 +127,9 @@ class PolicyProcess:
             "--write-fd",
             str(from_policy_w),
         ]
+        if wrap_command is not None:
+            command, wrapped_preexec = wrap_command(command)
+            preexec_fn = wrapped_preexec or preexec_fn
         try:
             process = subprocess.Popen(
                 command,
@@ -175,9 +182,9 @@ class PolicyProcess:
     def _raise_unexpected(self, kind: FrameKind, payload: bytes, stage: str) -> None:
         if kind is FrameKind.ERROR:
             document = self._control_json(payload)
-            raise PolicyFailure(
-                str(document.get("stage", stage)), str(document.get("message", "")), "error"
-            )
+            failed_stage = str(document.get("stage", stage))
+            failure_kind = "invalid_action" if failed_stage == STAGE_INVALID_ACTION else "error"
+            raise PolicyFailure(failed_stage, str(document.get("message", "")), failure_kind)
         raise PolicyFailure(
             "protocol", f"the policy process sent {kind.name} during {stage}", "error"
         )

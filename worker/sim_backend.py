@@ -183,6 +183,9 @@ class SimRobot:
         tips, tip_velocities = self.platform.forward_kinematics(position, velocity)
         return np.asarray(tips), np.asarray(tip_velocities)
 
+    def set_camera_images(self, enabled: bool) -> None:
+        self.platform.enable_cameras = enabled and self.render_cameras
+
     def get_error(self) -> str | None:
         return None
 

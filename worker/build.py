@@ -1,0 +1,102 @@
+"""Build a submitted policy repository in its job venv, inside the sandbox.
+
+``pip install --no-deps --no-build-isolation --no-index``: nothing is downloaded (the
+robot has no network) and the build backend comes from the runtime. ``setup.py`` is
+user code, so the build runs sandboxed like the policy itself. A repository without
+packaging metadata is not installed; its root goes on the policy's path instead.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+from .output_capture import DEFAULT_CAP_BYTES, CappedCapture
+from .sandbox import Sandbox, SandboxSpec
+
+PACKAGING_FILES = ("pyproject.toml", "setup.py", "setup.cfg")
+DEFAULT_BUILD_TIMEOUT_S = 600.0
+
+
+class BuildError(RuntimeError):
+    """The user's package did not build; the message says why and where to look."""
+
+
+@dataclass(frozen=True)
+class BuildResult:
+    installed: bool
+    #: extra entries for the policy's PYTHONPATH (a repository without packaging)
+    python_path: tuple[Path, ...]
+    duration_s: float
+
+
+def is_installable(repository: Path) -> bool:
+    return any((repository / name).is_file() for name in PACKAGING_FILES)
+
+
+def _tail(path: Path, lines: int = 15) -> str:
+    with path.open("r", encoding="utf-8", errors="replace") as handle:
+        return "".join(deque(handle, maxlen=lines)).rstrip()
+
+
+def build_repository(
+    repository: Path,
+    venv_python: Path,
+    sandbox: Sandbox,
+    spec: SandboxSpec,
+    build_output: Path,
+    timeout_s: float = DEFAULT_BUILD_TIMEOUT_S,
+    cap_bytes: int = DEFAULT_CAP_BYTES,
+) -> BuildResult:
+    started = time.monotonic()
+    if not is_installable(repository):
+        build_output.write_text(
+            "no pyproject.toml, setup.py or setup.cfg: nothing to install; the repository "
+            "root is put on the policy's import path\n",
+            encoding="utf-8",
+        )
+        return BuildResult(False, (repository,), time.monotonic() - started)
+    command = [
+        str(venv_python),
+        "-m",
+        "pip",
+        "install",
+        "--no-deps",
+        "--no-build-isolation",
+        "--no-index",
+        "--no-cache-dir",
+        "--disable-pip-version-check",
+        "--no-input",
+        str(repository),
+    ]
+    argv, preexec = sandbox.wrap(spec, command)
+    with CappedCapture(build_output, cap_bytes) as capture:
+        process = subprocess.Popen(
+            argv,
+            preexec_fn=preexec,
+            stdin=subprocess.DEVNULL,
+            stdout=capture.write_fd,
+            stderr=capture.write_fd,
+            start_new_session=True,
+        )
+        capture.close_write_end()
+        try:
+            returncode = process.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+            raise BuildError(
+                f"the build did not finish within {timeout_s:g} s (see build_output.txt)"
+            ) from None
+    if returncode != 0:
+        raise BuildError(
+            f"pip install of the repository failed (exit {returncode}); the build runs "
+            "offline with --no-deps: every dependency must come with the runtime. "
+            f"Last lines of build_output.txt:\n{_tail(build_output)}"
+        )
+    return BuildResult(True, (), time.monotonic() - started)
