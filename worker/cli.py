@@ -36,6 +36,7 @@ from .job import RESULTS_FILE, JobOutcome, JobSpec, PolicyLaunch, run_job
 from .repository_job import RepositoryJobRequest, run_repository_job
 from .results import results_table
 from .settings import WorkerSettings
+from .validate import report_json, validate_policy
 
 app = typer.Typer(
     help="Robot worker of trifinger-cluster.", no_args_is_help=True, add_completion=False
@@ -270,6 +271,35 @@ def run_job_command(
         shutil.copytree(outcome.out_dir, out, dirs_exist_ok=True)
         outcome.out_dir = out
     _finish(outcome)
+
+
+@app.command("validate")
+def validate_command(
+    path: Annotated[Path, typer.Argument(help="Policy repository folder.")] = Path("."),
+    task: Annotated[
+        str | None, typer.Option(help="push or lift (default: trifinger.toml's).")
+    ] = None,
+    steps: Annotated[int, typer.Option(help="Steps to run on the simulated robot.")] = 20,
+    as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+) -> None:
+    """Check a policy repository before submitting: toml, sandboxed build, load, a few steps."""
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s")
+    if not path.is_dir():
+        raise _usage_error(f"{path} is not a directory; pass the policy repository folder")
+    if steps < 1:
+        raise _usage_error("--steps must be at least 1")
+    settings = WorkerSettings(work_dir=Path(tempfile.gettempdir()))
+    report = validate_policy(path, task, settings, steps=steps)
+    if as_json:
+        typer.echo(report_json(report))
+    else:
+        out_console = Console()
+        for check in report.checks:
+            mark = "[green]ok[/green]  " if check.passed else "[red]FAIL[/red]"
+            out_console.print(f"{mark} {escape(check.name)}: {escape(check.detail)}")
+        verdict = "[green]ready to submit[/green]" if report.passed else "[red]not ready[/red]"
+        out_console.print(verdict)
+    raise typer.Exit(0 if report.passed else 1)
 
 
 if __name__ == "__main__":

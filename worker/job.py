@@ -82,6 +82,9 @@ class JobSpec:
     #: the whole job's wall time (policy start, episodes); past it the episodes stop,
     #: the robot is reset and self-tested, and the job is timed_out
     wall_time_s: float | None = None
+    #: self-test and cube re-centring after the episodes; off only for the local
+    #: validator, whose simulated robot is discarded
+    post_job_checks: bool = True
     #: repository, commit, user, ... copied into info.json
     info: dict[str, Any] = field(default_factory=dict)
 
@@ -310,6 +313,9 @@ class JobRunner:
         try:
             status, message = self._run_episodes(robot, policy)
             policy.shutdown()
+            if not spec.post_job_checks:
+                # the local validator: a simulated robot thrown away afterwards
+                return status, message
             self.observer.on_status(JobStatus.SELF_TEST, "self-test")
             self.self_test = run_self_test(robot)
             reset_cube(robot)

@@ -57,6 +57,8 @@ class RepositoryJobRequest:
     ref: str
     spec: JobSpec
     submodules: bool = False
+    #: validator only: copy this local folder instead of fetching ``repository``
+    local_source: Path | None = None
     extra_info: dict[str, Any] = field(default_factory=dict)
 
 
@@ -86,6 +88,8 @@ class RepositoryPreparer:
 
     def __call__(self) -> Prepared:
         request, settings = self.request, self.settings
+        if request.local_source is not None:
+            return self._prepare(self._copy_local(request.local_source))
         try:
             url = check_repository_url(request.repository, settings.repository_policy())
             ref = check_ref(request.ref)
@@ -115,9 +119,25 @@ class RepositoryPreparer:
             "repository_files": fetched.n_files,
             **request.extra_info,
         }
+        return self._prepare(info)
+
+    def _copy_local(self, source: Path) -> dict[str, Any]:
+        repo_dir = self.sandbox_dir / "repo"
+        self.sandbox_dir.mkdir(parents=True, exist_ok=True)
+        shutil.copytree(
+            source,
+            repo_dir,
+            symlinks=True,
+            ignore=shutil.ignore_patterns(".git", "build", "*.egg-info", "__pycache__"),
+        )
+        return {"repository": str(source.resolve()), "ref": None, "commit": None}
+
+    def _prepare(self, info: dict[str, Any]) -> Prepared:
+        settings = self.settings
+        repo_dir = self.sandbox_dir / "repo"
         try:
             config = load_experiment_config(repo_dir)
-            task = request.spec.task
+            task = self.request.spec.task
             policy_class = config.policy_for(task)
         except ExperimentConfigError as error:
             raise PreparationFailed(JobStatus.FAILED, str(error)) from None
