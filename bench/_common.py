@@ -135,17 +135,21 @@ class MachineLoad:
         ours = self._own_s() - self._self + tracked_s
         others = max(0.0, busy - ours)
         ncpu = os.cpu_count() or 1
-        return (f"machine load over {wall:.1f} s: all CPUs busy {busy:.1f} CPU-s of "
-                f"{wall * ncpu:.1f}; this benchmark {ours:.1f} CPU-s; other processes "
-                f"{others:.1f} CPU-s ({others / wall:.2f} cores on average)")
+        return (
+            f"machine load over {wall:.1f} s: all CPUs busy {busy:.1f} CPU-s of "
+            f"{wall * ncpu:.1f}; this benchmark {ours:.1f} CPU-s; other processes "
+            f"{others:.1f} CPU-s ({others / wall:.2f} cores on average)"
+        )
 
 
 def print_footer() -> None:
     own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    print(f"peak RSS: self {own / 1024:.1f} MiB (RUSAGE_SELF), children {children / 1024:.1f}"
-          " MiB (RUSAGE_CHILDREN: largest waited-for child; Linux counts the parent's"
-          " image at fork, so this is an upper bound)")
+    print(
+        f"peak RSS: self {own / 1024:.1f} MiB (RUSAGE_SELF), children {children / 1024:.1f}"
+        " MiB (RUSAGE_CHILDREN: largest waited-for child; Linux counts the parent's"
+        " image at fork, so this is an upper bound)"
+    )
     print(f"load average at end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(f"reproduce: {reproduce_command()}")
 
@@ -154,8 +158,11 @@ def percentiles_us(values_ns, qs=(50, 99)):  # type: ignore[no-untyped-def]
     import numpy as np
 
     a = np.asarray(values_ns, dtype=np.float64) / 1000.0
-    return {**{f"p{q}": float(np.percentile(a, q)) for q in qs}, "max": float(a.max()),
-            "mean": float(a.mean())}
+    return {
+        **{f"p{q}": float(np.percentile(a, q)) for q in qs},
+        "max": float(a.max()),
+        "mean": float(a.mean()),
+    }
 
 
 def time_sends(policy):  # type: ignore[no-untyped-def]
@@ -182,6 +189,8 @@ def describe_sends(durations) -> str:  # type: ignore[no-untyped-def]
     if not durations:
         return "send_observation: no calls"
     a = np.asarray(durations) * 1e6
-    return (f"send_observation blocked: p50 {np.percentile(a, 50):.1f} us, p99 "
-            f"{np.percentile(a, 99):.1f} us, max {a.max():.1f} us; calls > 1 ms: "
-            f"{int((a > 1000).sum())} of {a.size} (this time is NOT in policy_latency_s)")
+    return (
+        f"send_observation blocked: p50 {np.percentile(a, 50):.1f} us, p99 "
+        f"{np.percentile(a, 99):.1f} us, max {a.max():.1f} us; calls > 1 ms: "
+        f"{int((a > 1000).sum())} of {a.size} (this time is NOT in policy_latency_s)"
+    )

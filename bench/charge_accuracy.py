@@ -37,8 +37,7 @@ def main() -> int:
     args = parser.parse_args()
     root = _common.make_policy_dir()
     env = dict(os.environ, BENCH_BUSY_WAIT_S=repr(args.busy_ms / 1000))
-    policy = PolicyProcess.start(PUSH, _common.BUSY_POLICY, args.steps, python_path=[root],
-                                 env=env)
+    policy = PolicyProcess.start(PUSH, _common.BUSY_POLICY, args.steps, python_path=[root], env=env)
     sends = _common.time_sends(policy)
     robot = SimRobot(1)
     load = _common.MachineLoad()
@@ -58,14 +57,22 @@ def main() -> int:
     late = record.late_ticks
     under = int((late < expected_late).sum())
     lat = record.policy_latency_s * 1e3
-    print(f"Push, FastClock(charge_policy_time=True), policy busy-waits {args.busy_ms:g} ms, "
-          f"{len(late)} steps; every step should be late by >= {expected_late} ticks")
-    print(f"steps charged less than the busy wait: {under} of {len(late)} "
-          f"({'OK' if under == 0 else 'UNDER-CHARGED'})")
-    print("late_ticks histogram: " + ", ".join(
-        f"{k}: {v}" for k, v in sorted(Counter(int(x) for x in late).items())))
-    print(f"recorded policy_latency_s ms: min {lat.min():.3f}  p50 {np.percentile(lat, 50):.3f}"
-          f"  max {lat.max():.3f}")
+    print(
+        f"Push, FastClock(charge_policy_time=True), policy busy-waits {args.busy_ms:g} ms, "
+        f"{len(late)} steps; every step should be late by >= {expected_late} ticks"
+    )
+    print(
+        f"steps charged less than the busy wait: {under} of {len(late)} "
+        f"({'OK' if under == 0 else 'UNDER-CHARGED'})"
+    )
+    print(
+        "late_ticks histogram: "
+        + ", ".join(f"{k}: {v}" for k, v in sorted(Counter(int(x) for x in late).items()))
+    )
+    print(
+        f"recorded policy_latency_s ms: min {lat.min():.3f}  p50 {np.percentile(lat, 50):.3f}"
+        f"  max {lat.max():.3f}"
+    )
     print(_common.describe_sends(sends))
     print(load_text)
     _common.print_footer()

@@ -39,6 +39,7 @@ from trifinger_cluster.policy_interface.tasks import (
     PUSH,
 )
 from trifinger_cluster.worker.control_loop import ControlLoop, FastClock
+from trifinger_cluster.worker.cpu_affinity import pinned, shared_cpu
 from trifinger_cluster.worker.goals import goal_for
 from trifinger_cluster.worker.policy_process import PolicyProcess
 from trifinger_cluster.worker.records import EpisodeEnd
@@ -95,7 +96,8 @@ def run_ours(policy: PolicyProcess, profiler=None):  # type: ignore[no-untyped-d
             profiler.start()
         PHYSICS.take()
         start = time.perf_counter()
-        record = loop.run_episode(0, goal, previous)
+        with pinned(shared_cpu()):
+            record = loop.run_episode(0, goal, previous)
         elapsed = time.perf_counter() - start
         physics_s, _ = PHYSICS.take()
         if profiler is not None:
@@ -170,8 +172,12 @@ def run_floor():  # type: ignore[no-untyped-def]
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reps", type=int, default=3)
-    parser.add_argument("--profile", choices=("none", "cprofile", "pyinstrument"),
-                        default="none", help="profile one extra episode of ours")
+    parser.add_argument(
+        "--profile",
+        choices=("none", "cprofile", "pyinstrument"),
+        default="none",
+        help="profile one extra episode of ours",
+    )
     parser.add_argument("--no-floor", action="store_true")
     args = parser.parse_args()
     warnings.filterwarnings("ignore", module="gymnasium")
@@ -179,15 +185,20 @@ def main() -> int:
     PHYSICS.install()
     root = _common.make_policy_dir()
     policies = _common.import_policies(root)
-    policy = PolicyProcess.start(PUSH, _common.ZERO_POLICY, STEPS, python_path=[root])
+    # as the worker on the fast clock: loop and policy share one CPU
+    cpu = shared_cpu()
+    policy = PolicyProcess.start(PUSH, _common.ZERO_POLICY, STEPS, python_path=[root], cpu=cpu)
     load = _common.MachineLoad()
     load.track(policy.process.pid)
     ours, ref_flat, ref_dict = [], [], []
     rest: dict[str, list[float]] = {"ours": [], "flat": [], "dict": []}
 
     def show(rep: int, name: str, s: float, ticks: int, physics: float) -> None:
-        print(f"rep {rep}: {name:15s} {s:7.3f} s  ({ticks} ticks; stepSimulation "
-              f"{physics:.3f} s, everything else {s - physics:.3f} s)", flush=True)
+        print(
+            f"rep {rep}: {name:15s} {s:7.3f} s  ({ticks} ticks; stepSimulation "
+            f"{physics:.3f} s, everything else {s - physics:.3f} s)",
+            flush=True,
+        )
 
     try:
         for rep in range(args.reps):
@@ -220,24 +231,34 @@ def main() -> int:
     m_dict = statistics.median(ref_dict)
     print()
     print(f"median ours            : {m_ours:.3f} s  ({m_ours / TICKS * 1e6:.1f} us/tick)")
-    print(f"median reference+flat  : {m_flat:.3f} s  (policy gets gym.spaces.flatten(obs), "
-          "as a flatten_obs policy needs)")
+    print(
+        f"median reference+flat  : {m_flat:.3f} s  (policy gets gym.spaces.flatten(obs), "
+        "as a flatten_obs policy needs)"
+    )
     print(f"median reference(dict) : {m_dict:.3f} s  (policy gets the dict, no flatten)")
     ratio = m_ours / m_flat
-    print(f"ratio ours/reference+flat : {ratio:.3f}  (target <= 1.10: "
-          f"{'MET' if ratio <= 1.10 else 'NOT MET'})")
+    print(
+        f"ratio ours/reference+flat : {ratio:.3f}  (target <= 1.10: "
+        f"{'MET' if ratio <= 1.10 else 'NOT MET'})"
+    )
     print(f"ratio ours/reference(dict): {m_ours / m_dict:.3f}")
     r_ours, r_flat, r_dict = (statistics.median(rest[k]) for k in ("ours", "flat", "dict"))
-    print(f"median time outside pybullet.stepSimulation: ours {r_ours:.3f} s, "
-          f"reference+flat {r_flat:.3f} s, reference(dict) {r_dict:.3f} s "
-          f"(ours - reference+flat = {r_ours - r_flat:+.3f} s per episode, "
-          f"{(r_ours - r_flat) / STEPS * 1e6:+.0f} us per step)")
+    print(
+        f"median time outside pybullet.stepSimulation: ours {r_ours:.3f} s, "
+        f"reference+flat {r_flat:.3f} s, reference(dict) {r_dict:.3f} s "
+        f"(ours - reference+flat = {r_ours - r_flat:+.3f} s per episode, "
+        f"{(r_ours - r_flat) / STEPS * 1e6:+.0f} us per step)"
+    )
     if not args.no_floor:
         append_s, step_s = run_floor()
-        print(f"floor: {TICKS} x TriFingerPlatform.append_desired_action(zero torque): "
-              f"{append_s:.3f} s ({append_s / TICKS * 1e6:.1f} us/tick)")
-        print(f"floor: {TICKS} x pybullet.stepSimulation: {step_s:.3f} s "
-              f"({step_s / TICKS * 1e6:.1f} us/tick)")
+        print(
+            f"floor: {TICKS} x TriFingerPlatform.append_desired_action(zero torque): "
+            f"{append_s:.3f} s ({append_s / TICKS * 1e6:.1f} us/tick)"
+        )
+        print(
+            f"floor: {TICKS} x pybullet.stepSimulation: {step_s:.3f} s "
+            f"({step_s / TICKS * 1e6:.1f} us/tick)"
+        )
         print(f"ours / append floor: {m_ours / append_s:.3f}")
     _common.print_footer()
     return 0

@@ -37,8 +37,12 @@ from trifinger_cluster.worker.sim_backend import SimRobot
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", choices=("push", "lift"), default="push")
-    parser.add_argument("--budget-fraction", type=float, default=0.5,
-                        help="busy-wait this fraction of the delay in get_action")
+    parser.add_argument(
+        "--budget-fraction",
+        type=float,
+        default=0.5,
+        help="busy-wait this fraction of the delay in get_action",
+    )
     parser.add_argument("--steps", type=int, default=None, help="default: the task's")
     args = parser.parse_args()
 
@@ -85,28 +89,40 @@ def main() -> int:
     latency_ms = record.policy_latency_s * 1e3
     p50, p90, p99, p999 = np.percentile(latency_ms, [50, 90, 99, 99.9])
     error = (wall_s - expected_s) / expected_s
-    print(f"task {task.name.value}: {steps} steps, delay {task.obs_action_delay} ticks, policy "
-          f"busy-waits {busy_s * 1e3:g} ms ({args.budget_fraction:g} of the budget)")
-    print(f"episode wall duration: {wall_s:.4f} s (record.duration_s {record.duration_s:.4f} s); "
-          f"expected {expected_s:.3f} s; error {error * 100:+.3f} %  "
-          f"(target +-1 %: {'MET' if abs(error) <= 0.01 else 'NOT MET'})")
+    print(
+        f"task {task.name.value}: {steps} steps, delay {task.obs_action_delay} ticks, policy "
+        f"busy-waits {busy_s * 1e3:g} ms ({args.budget_fraction:g} of the budget)"
+    )
+    print(
+        f"episode wall duration: {wall_s:.4f} s (record.duration_s {record.duration_s:.4f} s); "
+        f"expected {expected_s:.3f} s; error {error * 100:+.3f} %  "
+        f"(target +-1 %: {'MET' if abs(error) <= 0.01 else 'NOT MET'})"
+    )
     print(f"robot ticks in the episode: {t_end - t_start} (paced appends {ticks})")
-    print(f"steps with late_ticks == 0: {on_time * 100:.2f} % ({int((late == 0).sum())} of "
-          f"{len(late)})  (target >= 99.5 %: {'MET' if on_time >= 0.995 else 'NOT MET'})")
+    print(
+        f"steps with late_ticks == 0: {on_time * 100:.2f} % ({int((late == 0).sum())} of "
+        f"{len(late)})  (target >= 99.5 %: {'MET' if on_time >= 0.995 else 'NOT MET'})"
+    )
     counts = Counter(int(x) for x in late)
     print("late_ticks histogram: " + ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())))
     print(f"paced robot overruns (> 0.5 ms late tick) in the episode: {overruns} of {ticks} ticks")
-    print(f"policy latency (send -> action seen by the loop) ms: p50 {p50:.3f}  p90 {p90:.3f}  "
-          f"p99 {p99:.3f}  p99.9 {p999:.3f}  max {latency_ms.max():.3f}  "
-          f"min {latency_ms.min():.3f}")
+    print(
+        f"policy latency (send -> action seen by the loop) ms: p50 {p50:.3f}  p90 {p90:.3f}  "
+        f"p99 {p99:.3f}  p99.9 {p999:.3f}  max {latency_ms.max():.3f}  "
+        f"min {latency_ms.min():.3f}"
+    )
     overhead = latency_ms - busy_s * 1e3
-    print(f"latency minus busy wait ms: p50 {np.percentile(overhead, 50):.3f}  "
-          f"p99 {np.percentile(overhead, 99):.3f}  max {overhead.max():.3f}")
+    print(
+        f"latency minus busy wait ms: p50 {np.percentile(overhead, 50):.3f}  "
+        f"p99 {np.percentile(overhead, 99):.3f}  max {overhead.max():.3f}"
+    )
     step_ticks = np.diff(record.t_obs)
     print(f"ticks between observations: min {step_ticks.min()} max {step_ticks.max()}")
     print(_common.describe_sends(sends))
-    print(f"steps whose recorded latency < busy wait ({busy_s * 1e3:g} ms), i.e. the policy "
-          f"ran while send_observation blocked: {int((latency_ms < busy_s * 1e3).sum())}")
+    print(
+        f"steps whose recorded latency < busy wait ({busy_s * 1e3:g} ms), i.e. the policy "
+        f"ran while send_observation blocked: {int((latency_ms < busy_s * 1e3).sum())}"
+    )
     print(load_text)
     print(f"policy process peak RSS (VmHWM): {child_peak:.1f} MiB")
     _common.print_footer()

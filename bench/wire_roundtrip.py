@@ -24,6 +24,7 @@ import _common
 
 from trifinger_cluster.policy_interface.spaces import flat_size
 from trifinger_cluster.policy_interface.tasks import LIFT
+from trifinger_cluster.worker.cpu_affinity import pinned, shared_cpu
 from trifinger_cluster.worker.policy_process import PolicyProcess
 
 OBS_FLOATS = flat_size(LIFT)
@@ -73,12 +74,14 @@ def bench_same_process(root: Path, obs: np.ndarray, steps: int, warmup: int) -> 
     a_r, a_w = os.pipe()
     b_r, b_w = os.pipe()
     loop = PolicyProcess(
-        subprocess.Popen(["true"]), Channel(b_r, a_w), 10.0, 10.0  # process unused
+        subprocess.Popen(["true"]),
+        Channel(b_r, a_w),
+        10.0,
+        10.0,  # process unused
     )
     loop.process.wait()
     host = PolicyHost(Channel(a_r, b_w))
-    host.start({"task": LIFT.name.value, "class_path": _common.ZERO_POLICY,
-                "episode_length": 1500})
+    host.start({"task": LIFT.name.value, "class_path": _common.ZERO_POLICY, "episode_length": 1500})
     clock = time.perf_counter_ns
     samples = np.empty(steps, dtype=np.int64)
     for k in range(warmup + steps):
@@ -144,17 +147,50 @@ def bench_bare_pipe(steps: int, warmup: int, pin: bool) -> np.ndarray:
 
 
 def fmt(name: str, stats: dict[str, float]) -> str:
-    return (f"{name:28s} p50 {stats['p50']:8.1f} us  p99 {stats['p99']:8.1f} us  "
-            f"max {stats['max']:9.1f} us  mean {stats['mean']:8.1f} us")
+    return (
+        f"{name:28s} p50 {stats['p50']:8.1f} us  p99 {stats['p99']:8.1f} us  "
+        f"max {stats['max']:9.1f} us  mean {stats['mean']:8.1f} us"
+    )
+
+
+def _sandbox_wrapper(root: Path):  # type: ignore[no-untyped-def]
+    """The policy process inside the same sandbox a job's policy gets."""
+    import tempfile
+
+    from trifinger_cluster.worker.repository_job import sandbox_env
+    from trifinger_cluster.worker.runtime import PolicyRuntime
+    from trifinger_cluster.worker.sandbox import Sandbox, SandboxSpec
+
+    # mkdtemp makes 0700 folders; the sandboxed uid must read the policy package
+    root.chmod(0o755)
+    runtime = PolicyRuntime.current()
+    sandbox = Sandbox.create(runtime_paths=list(runtime.read_only_paths))
+    job_dir = Path(tempfile.mkdtemp(prefix="trifinger-bench-job-"))
+    env = {**sandbox_env(), "PYTHONPATH": str(root)}
+    spec = SandboxSpec(job_dir=job_dir, read_only=[*runtime.read_only_paths, root], env=env)
+    return lambda command: sandbox.wrap(spec, command)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=10_000)
     parser.add_argument("--warmup", type=int, default=500)
-    parser.add_argument("--pin", action="store_true",
-                        help="pin this process to CPU 0 and the peer process to CPU 1")
+    parser.add_argument(
+        "--sandbox",
+        action="store_true",
+        help="run the policy process inside bubblewrap, as on a robot",
+    )
+    parser.add_argument(
+        "--pin", action="store_true", help="pin this process to CPU 0 and the peer process to CPU 1"
+    )
+    parser.add_argument(
+        "--free",
+        action="store_true",
+        help="leave placement to the OS instead of sharing one CPU, which is "
+        "what the worker does on the fast clock",
+    )
     args = parser.parse_args()
+    cpu = None if (args.pin or args.free) else shared_cpu()
 
     if args.pin:
         os.sched_setaffinity(0, {0})
@@ -162,14 +198,20 @@ def main() -> int:
     policies = _common.import_policies(root)
     obs = np.random.default_rng(0).standard_normal(OBS_FLOATS)
 
-    policy = PolicyProcess.start(LIFT, _common.ZERO_POLICY, 1500, python_path=[root])
+    wrap = None
+    if args.sandbox:
+        wrap = _sandbox_wrapper(root)
+    policy = PolicyProcess.start(
+        LIFT, _common.ZERO_POLICY, 1500, python_path=[root], wrap_command=wrap, cpu=cpu
+    )
     load = _common.MachineLoad()
     load.track(policy.process.pid)
     try:
         if args.pin:
             os.sched_setaffinity(policy.process.pid, {1})
         policy.reset(0)
-        wire = bench_wire(policy, obs, args.steps, args.warmup)
+        with pinned(cpu):
+            wire = bench_wire(policy, obs, args.steps, args.warmup)
         child_peak = _common.proc_peak_rss_mib(policy.process.pid)
         load_text = load.report(load.sample_tracked())
     finally:
@@ -190,22 +232,32 @@ def main() -> int:
     s_wire = _common.percentiles_us(wire, qs)
     s_local = _common.percentiles_us(local, qs)
     s_bare = _common.percentiles_us(bare, qs)
-    print(f"{args.steps} steps after {args.warmup} warm-up, Lift observation of "
-          f"{OBS_FLOATS} float64, zero policy{', pinned' if args.pin else ''}")
+    print(
+        f"{args.steps} steps after {args.warmup} warm-up, Lift observation of "
+        f"{OBS_FLOATS} float64, zero policy{', pinned apart' if args.pin else ''}"
+        f"{f', loop and policy share CPU {cpu} (as the worker on the fast clock)' if cpu is not None else ''}"
+        f"{', policy inside bubblewrap' if args.sandbox else ''}"
+    )
     print(fmt("wire round trip (ours)", s_wire))
     print(fmt("in-process get_action", s_local))
     print(fmt("bare pipe round trip (floor)", s_bare))
     if bare_pinned is not None:
         print(fmt("bare pipe, peers on 2 CPUs", _common.percentiles_us(bare_pinned, qs)))
     print(fmt("protocol code, one process", _common.percentiles_us(same, qs)))
-    print(f"p99.9: ours {s_wire['p99.9']:.1f} us, in-process {s_local['p99.9']:.1f} us, "
-          f"bare pipe {s_bare['p99.9']:.1f} us")
+    print(
+        f"p99.9: ours {s_wire['p99.9']:.1f} us, in-process {s_local['p99.9']:.1f} us, "
+        f"bare pipe {s_bare['p99.9']:.1f} us"
+    )
     over = {k: s_wire[k] - s_local[k] for k in ("p50", "p99", "max")}
-    print(f"overhead ours - in-process: p50 {over['p50']:.1f} us, p99 {over['p99']:.1f} us, "
-          f"max {over['max']:.1f} us  (target p99 <= 50 us: "
-          f"{'MET' if over['p99'] <= 50 else 'NOT MET'})")
-    print(f"ours - bare pipe: p50 {s_wire['p50'] - s_bare['p50']:.1f} us, "
-          f"p99 {s_wire['p99'] - s_bare['p99']:.1f} us")
+    print(
+        f"overhead ours - in-process: p50 {over['p50']:.1f} us, p99 {over['p99']:.1f} us, "
+        f"max {over['max']:.1f} us  (target p99 <= 50 us: "
+        f"{'MET' if over['p99'] <= 50 else 'NOT MET'})"
+    )
+    print(
+        f"ours - bare pipe: p50 {s_wire['p50'] - s_bare['p50']:.1f} us, "
+        f"p99 {s_wire['p99'] - s_bare['p99']:.1f} us"
+    )
     for limit in (100, 500, 1000, 2000):
         n = int((wire > limit * 1000).sum())
         print(f"round trips over {limit:5d} us: {n} of {args.steps}")

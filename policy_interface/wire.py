@@ -41,6 +41,8 @@ PROTOCOL_VERSION = 1
 FLAG_IMAGES = 0x01
 #: Upper bound of any payload; a flat observation plus three images is ~0.66 MB.
 MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
+#: One read takes up to this much; enough for any frame but an image observation.
+_READ_SIZE = 4096
 #: Control frames (JSON) from the policy side are small; bound what we accept.
 MAX_CONTROL_PAYLOAD_BYTES = 64 * 1024
 
@@ -88,7 +90,8 @@ class Channel:
         self.max_payload = max_payload
         self._poller = select.poll()
         self._poller.register(read_fd, select.POLLIN | select.POLLHUP | select.POLLERR)
-        self._header = bytearray(HEADER.size)
+        #: bytes read but not yet returned as frames
+        self._pending = bytearray()
 
     # -- sending -------------------------------------------------------------------
     def send(
@@ -136,8 +139,8 @@ class Channel:
     def recv(self, timeout_s: float | None = None) -> Frame:
         """Read one frame; raise ChannelTimeout, ChannelClosed or ProtocolError."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        self._read_exact_into(memoryview(self._header), deadline)
-        magic, kind, flags, step, length = HEADER.unpack(self._header)
+        self._fill(HEADER.size, deadline)
+        magic, kind, flags, step, length = HEADER.unpack_from(self._pending)
         if magic != MAGIC:
             raise ProtocolError(f"bad frame magic {magic!r}")
         try:
@@ -149,21 +152,24 @@ class Channel:
             limit = MAX_CONTROL_PAYLOAD_BYTES
         if length > limit:
             raise ProtocolError(f"{frame_kind.name} frame of {length} bytes exceeds {limit}")
-        payload = bytearray(length)
-        if length:
-            self._read_exact_into(memoryview(payload), deadline)
-        return Frame(frame_kind, flags, step, bytes(payload))
+        end = HEADER.size + length
+        self._fill(end, deadline)
+        payload = bytes(self._pending[HEADER.size : end])
+        del self._pending[:end]
+        return Frame(frame_kind, flags, step, payload)
 
-    def _read_exact_into(self, view: memoryview, deadline: float | None) -> None:
-        while view:
+    def _fill(self, size: int, deadline: float | None) -> None:
+        """Buffer at least ``size`` bytes. A small frame arrives whole (one writev of
+        at most PIPE_BUF bytes is atomic), so one read usually brings header and payload."""
+        while len(self._pending) < size:
             if deadline is not None:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0 or not self.poll(remaining):
                     raise ChannelTimeout("no answer from the policy process in time")
-            n = os.readv(self.read_fd, [view])
-            if n == 0:
+            chunk = os.read(self.read_fd, max(size - len(self._pending), _READ_SIZE))
+            if not chunk:
                 raise ChannelClosed("the other side closed the channel")
-            view = view[n:]
+            self._pending += chunk
 
     def close(self) -> None:
         for fd in (self.read_fd, self.write_fd):

@@ -30,6 +30,7 @@ from trifinger_cluster.policy_interface.tasks import Task
 
 from .backend import RobotBackend
 from .control_loop import ClockMode, ControlLoop, FastClock, RealtimeClock, StepProgress
+from .cpu_affinity import pinned, shared_cpu
 from .faults import Fault
 from .goals import goal_for
 from .hdf5_log import EpisodeLogWriter
@@ -218,6 +219,8 @@ class JobRunner:
         self.should_stop = should_stop
         self.robot_factory = robot_factory or sim_robot_factory(spec.faults)
         self.prepare = prepare
+        #: fast clock: loop and policy share one CPU (see cpu_affinity)
+        self.cpu = shared_cpu() if spec.clock is ClockMode.FAST else None
         self.output_cap_bytes = output_cap_bytes
         self.records: list[EpisodeRecord] = []
         self.summaries: list[dict[str, Any]] = []
@@ -281,6 +284,7 @@ class JobRunner:
                     env=self.launch.env,
                     preexec_fn=self.launch.preexec_fn,
                     wrap_command=self.launch.wrap_command,
+                    cpu=self.cpu,
                     cwd=self.launch.cwd,
                     stdout=stdout.write_fd,
                     stderr=stderr.write_fd,
@@ -369,7 +373,7 @@ class JobRunner:
                     paced.restart_clock()
                 robot.set_camera_images(True)
                 priority = realtime_priority() if paced is not None else contextlib.nullcontext()
-                with priority:
+                with priority, pinned(self.cpu):
                     record = loop.run_episode(index, goal, holding)
                 robot.set_camera_images(False)
                 writer.write_episode(record)

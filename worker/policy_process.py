@@ -31,6 +31,8 @@ from trifinger_cluster.policy_interface.wire import (
     ProtocolError,
 )
 
+from .cpu_affinity import pin_in_child
+
 #: Time for import and constructor of the user's policy (may load a model).
 DEFAULT_STARTUP_TIMEOUT_S = 120.0
 #: How long a single get_action may take before the policy counts as hung.
@@ -106,6 +108,7 @@ class PolicyProcess:
         cwd: Path | None = None,
         wrap_command: Callable[[list[str]], tuple[list[str], Callable[[], None] | None]]
         | None = None,
+        cpu: int | None = None,
         startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
         step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S,
     ) -> PolicyProcess:
@@ -130,6 +133,8 @@ class PolicyProcess:
         if wrap_command is not None:
             command, wrapped_preexec = wrap_command(command)
             preexec_fn = wrapped_preexec or preexec_fn
+        if cpu is not None:
+            preexec_fn = pin_in_child(cpu, preexec_fn)
         try:
             process = subprocess.Popen(
                 command,
