@@ -232,10 +232,15 @@ def main() -> int:
     s_wire = _common.percentiles_us(wire, qs)
     s_local = _common.percentiles_us(local, qs)
     s_bare = _common.percentiles_us(bare, qs)
+    placement = (
+        f", loop and policy share CPU {cpu} (as the worker on the fast clock)"
+        if cpu is not None
+        else ""
+    )
     print(
         f"{args.steps} steps after {args.warmup} warm-up, Lift observation of "
         f"{OBS_FLOATS} float64, zero policy{', pinned apart' if args.pin else ''}"
-        f"{f', loop and policy share CPU {cpu} (as the worker on the fast clock)' if cpu is not None else ''}"
+        f"{placement}"
         f"{', policy inside bubblewrap' if args.sandbox else ''}"
     )
     print(fmt("wire round trip (ours)", s_wire))
