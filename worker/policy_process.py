@@ -62,15 +62,21 @@ def policy_host_command(python: str = sys.executable) -> list[str]:
     return [python, "-m", "trifinger_cluster.policy_interface.policy_host"]
 
 
-def _describe_exit(returncode: int | None) -> str:
+def _signal_name(number: int) -> str:
+    try:
+        return signal.Signals(number).name
+    except ValueError:
+        return f"signal {number}"
+
+
+def _describe_exit(returncode: int | None, sandboxed: bool = False) -> str:
     if returncode is None:
         return "still running"
     if returncode < 0:
-        try:
-            name = signal.Signals(-returncode).name
-        except ValueError:
-            name = f"signal {-returncode}"
-        return f"killed by {name}"
+        return f"killed by {_signal_name(-returncode)}"
+    if sandboxed and 128 < returncode < 128 + signal.NSIG:
+        # bubblewrap reports a child killed by signal N as exit code 128 + N
+        return f"killed by {_signal_name(returncode - 128)} (sandbox exit code {returncode})"
     return f"exited with code {returncode}"
 
 
@@ -89,6 +95,8 @@ class PolicyProcess:
         self.startup_timeout_s = startup_timeout_s
         self.step_timeout_s = step_timeout_s
         self.info: PolicyInfo | None = None
+        #: started through a sandbox wrapper, whose exit code encodes a signal as 128 + N
+        self.sandboxed = False
         self._action = np.zeros(N_JOINTS)
 
     @classmethod
@@ -152,6 +160,7 @@ class PolicyProcess:
             os.close(from_policy_w)
         channel = Channel(from_policy_r, to_policy_w)
         policy = cls(process, channel, startup_timeout_s, step_timeout_s)
+        policy.sandboxed = wrap_command is not None
         try:
             policy._handshake(task, class_path, episode_length)
         except BaseException:
@@ -205,7 +214,7 @@ class PolicyProcess:
             self.process.wait(timeout=1.0)
         return PolicyFailure(
             stage,
-            f"the policy process {_describe_exit(self.process.poll())} during {stage} "
+            f"the policy process {self.describe_exit()} during {stage} "
             "(see user_stderr.txt)",
             "died",
         )
@@ -284,4 +293,4 @@ class PolicyProcess:
         return self.process.returncode
 
     def describe_exit(self) -> str:
-        return _describe_exit(self.process.poll())
+        return _describe_exit(self.process.poll(), self.sandboxed)
