@@ -200,8 +200,13 @@ def policy_files(
     return files
 
 
-def policy_repo(path: Path, get_action: str = "return np.zeros(9)", init: str = "",
-                extra: str = "", **kwargs: Any) -> GitRepo:
+def policy_repo(
+    path: Path,
+    get_action: str = "return np.zeros(9)",
+    init: str = "",
+    extra: str = "",
+    **kwargs: Any,
+) -> GitRepo:
     return git_repo(path, policy_files(get_action, init, extra, **kwargs))
 
 

@@ -40,17 +40,18 @@ class CappedCapture:
                 break
             if not chunk:
                 break
-            room = self.cap_bytes - self.written
-            if room > 0:
-                kept = chunk[:room]
+            room = max(0, self.cap_bytes - self.written)
+            kept = chunk[:room]
+            if kept:
                 self._file.write(kept)
                 self.written += len(kept)
-                if len(kept) < len(chunk):
+            if len(kept) < len(chunk):
+                # once, where the first byte is dropped (also when the cap falls exactly
+                # on a chunk boundary)
+                if not self.dropped:
                     note = f"\n[trifinger-cluster: output cut here at {self.cap_bytes} bytes]\n"
                     self._file.write(note.encode())
                 self.dropped += len(chunk) - len(kept)
-            else:
-                self.dropped += len(chunk)
             self._file.flush()
         os.close(self._read_fd)
 

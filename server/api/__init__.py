@@ -1,0 +1,1 @@
+"""HTTP routes of the server; thin: each calls a service."""

@@ -1,0 +1,33 @@
+"""Evaluation routes."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, status
+
+from .. import evaluations as service
+from ..models import User
+from ..schemas import EvaluationCreate, EvaluationPublic
+from .deps import CurrentUser, SessionDep, SettingsDep, WriteSessionDep
+
+router = APIRouter(prefix="/evaluations", tags=["evaluations"])
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=EvaluationPublic,
+    operation_id="create_evaluation",
+)
+def create_evaluation(
+    body: EvaluationCreate, session: WriteSessionDep, user: CurrentUser, settings: SettingsDep
+) -> EvaluationPublic:
+    owner = session.get(User, user.id)
+    assert owner is not None
+    evaluation = service.create_evaluation(session, owner, body, settings)
+    session.flush()
+    return service.evaluation_public(session, evaluation)
+
+
+@router.get("/{evaluation_id}", response_model=EvaluationPublic, operation_id="get_evaluation")
+def get_evaluation(evaluation_id: int, session: SessionDep, user: CurrentUser) -> EvaluationPublic:
+    return service.evaluation_public(session, service.get_evaluation(session, user, evaluation_id))

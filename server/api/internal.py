@@ -1,0 +1,174 @@
+"""Internal routes for robot workers, authenticated with a robot's own token.
+
+A robot can act only on jobs dispatched to it; it holds no database credentials.
+"""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Header, Request, status
+from pydantic import BaseModel
+
+from .. import robots as robot_service
+from ..artifacts import check_artifact_name, record_artifact
+from ..errors import Invalid
+from ..models import Robot, RobotState
+from ..schemas import (
+    JobClaimed,
+    LogReport,
+    ProgressReport,
+    RobotRegister,
+    SelfTestReportIn,
+    StateReport,
+)
+from .deps import CurrentRobot, DatabaseDep, SettingsDep, StoreDep, WriteSessionDep
+
+router = APIRouter(prefix="/internal", tags=["internal"])
+
+
+class HeartbeatAnswer(BaseModel):
+    robot: str
+    state: str
+    job_id: int | None
+    cancel_requested: bool
+
+
+class ArtifactStored(BaseModel):
+    name: str
+    size: int
+    sha256: str
+
+
+def _robot_in(session: WriteSessionDep, robot: Robot) -> Robot:
+    merged = session.get(Robot, robot.id)
+    assert merged is not None
+    return merged
+
+
+@router.post("/robots/register", response_model=HeartbeatAnswer, operation_id="register_robot")
+def register(body: RobotRegister, session: WriteSessionDep, robot: CurrentRobot) -> HeartbeatAnswer:
+    row = _robot_in(session, robot)
+    row.backend = body.backend
+    job = robot_service.heartbeat(session, row)
+    return HeartbeatAnswer(
+        robot=row.name,
+        state=row.state.value,
+        job_id=None if job is None else job.id,
+        cancel_requested=bool(job and job.cancel_requested),
+    )
+
+
+@router.post("/robots/heartbeat", response_model=HeartbeatAnswer, operation_id="robot_heartbeat")
+def heartbeat(session: WriteSessionDep, robot: CurrentRobot) -> HeartbeatAnswer:
+    row = _robot_in(session, robot)
+    job = robot_service.heartbeat(session, row)
+    return HeartbeatAnswer(
+        robot=row.name,
+        state=row.state.value,
+        job_id=None if job is None else job.id,
+        cancel_requested=bool(job is not None and job.cancel_requested),
+    )
+
+
+@router.post("/jobs/{job_id}/claim", response_model=JobClaimed, operation_id="claim_job")
+def claim(job_id: int, session: WriteSessionDep, robot: CurrentRobot) -> JobClaimed:
+    row = _robot_in(session, robot)
+    job = robot_service.claim(session, row, job_id)
+    return JobClaimed(
+        id=job.id,
+        task=job.task,
+        repository=job.repository,
+        ref=job.ref,
+        n_episodes=job.n_episodes,
+        episode_length=job.episode_length,
+        clock=job.clock,  # type: ignore[arg-type]
+        attempt=job.attempt,
+        wall_time_s=job.wall_time_s,
+        robot_id=row.id,
+    )
+
+
+@router.post(
+    "/jobs/{job_id}/state", status_code=status.HTTP_204_NO_CONTENT, operation_id="report_state"
+)
+def report_state(
+    job_id: int,
+    body: StateReport,
+    session: WriteSessionDep,
+    robot: CurrentRobot,
+    settings: SettingsDep,
+) -> None:
+    robot_service.report_state(
+        session,
+        _robot_in(session, robot),
+        job_id,
+        body.state,
+        body.message,
+        body.commit,
+        body.results,
+        settings,
+    )
+
+
+@router.post(
+    "/jobs/{job_id}/progress",
+    status_code=status.HTTP_204_NO_CONTENT,
+    operation_id="report_progress",
+)
+def report_progress(
+    job_id: int, body: ProgressReport, session: WriteSessionDep, robot: CurrentRobot
+) -> None:
+    robot_service.report_progress(session, _robot_in(session, robot), job_id, body.model_dump())
+
+
+@router.post(
+    "/jobs/{job_id}/logs", status_code=status.HTTP_204_NO_CONTENT, operation_id="report_logs"
+)
+def report_logs(
+    job_id: int, body: LogReport, session: WriteSessionDep, robot: CurrentRobot
+) -> None:
+    robot_service.report_logs(session, _robot_in(session, robot), job_id, body.lines)
+
+
+@router.post(
+    "/robots/self-test", status_code=status.HTTP_204_NO_CONTENT, operation_id="report_self_test"
+)
+def report_self_test(
+    body: SelfTestReportIn, session: WriteSessionDep, robot: CurrentRobot, job_id: int | None = None
+) -> None:
+    row = _robot_in(session, robot)
+    if job_id is not None:
+        robot_service.own_job(session, row, job_id)
+    robot_service.record_self_test(session, row, job_id, body.passed, body.summary, body.checks)
+
+
+@router.put(
+    "/jobs/{job_id}/artifacts/{name}", response_model=ArtifactStored, operation_id="upload_artifact"
+)
+async def upload_artifact(
+    job_id: int,
+    name: str,
+    attempt: int,
+    request: Request,
+    db: DatabaseDep,
+    robot: CurrentRobot,
+    store: StoreDep,
+    settings: SettingsDep,
+    x_checksum_sha256: str | None = Header(default=None),
+) -> ArtifactStored:
+    check_artifact_name(name)
+    with db.read() as session:
+        robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
+    size, sha256 = await store.save(
+        job_id, attempt, name, request.stream(), settings.max_artifact_bytes
+    )
+    if x_checksum_sha256 is not None and x_checksum_sha256.lower() != sha256:
+        raise Invalid(
+            f"artifact {name}: checksum mismatch (sent {x_checksum_sha256}, got {sha256})"
+        )
+    with db.write() as session:
+        job = robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
+        record_artifact(session, job, attempt, name, size, sha256)
+    return ArtifactStored(name=name, size=size, sha256=sha256)
+
+
+__all__ = ["RobotState", "router"]

@@ -1,0 +1,168 @@
+"""Public job routes: submit, list, read, cancel, live events, artifacts."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import AsyncIterator
+
+from fastapi import APIRouter, Query, Request, status
+from fastapi.responses import FileResponse, StreamingResponse
+from sqlalchemy import select
+
+from trifinger_cluster.policy_interface.job_status import JobStatus
+
+from .. import artifacts as artifact_service
+from .. import jobs as job_service
+from ..job_states import FINAL_STATES
+from ..models import JobEvent, User
+from ..schemas import (
+    ArtifactPublic,
+    ArtifactsPublic,
+    EventPublic,
+    JobCreate,
+    JobPublic,
+    JobsPublic,
+    JobSubmitted,
+)
+from .deps import CurrentUser, DatabaseDep, SessionDep, SettingsDep, StoreDep, WriteSessionDep
+
+router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+#: How often the event stream looks for new events, and how long it stays open.
+_EVENT_POLL_S = 0.25
+_EVENT_KEEPALIVE_S = 15.0
+
+
+def _user_in(session: SessionDep | WriteSessionDep, user: User) -> User:
+    merged = session.get(User, user.id)
+    assert merged is not None
+    return merged
+
+
+@router.post(
+    "", status_code=status.HTTP_202_ACCEPTED, response_model=JobSubmitted, operation_id="submit_job"
+)
+def submit_job(
+    body: JobCreate, session: WriteSessionDep, user: CurrentUser, settings: SettingsDep
+) -> JobSubmitted:
+    job = job_service.submit_job(session, _user_in(session, user), body, settings)
+    session.flush()
+    position = job_service.QueueSnapshot(session).position(job)
+    return JobSubmitted(id=job.id, state=job.state, queue_position=position or 0)
+
+
+@router.get("", response_model=JobsPublic, operation_id="list_jobs")
+def list_jobs(
+    session: SessionDep,
+    user: CurrentUser,
+    state: JobStatus | None = None,
+    user_name: str | None = Query(default=None, alias="user"),
+    offset: int = Query(default=0, ge=0),
+    limit: int = Query(default=50, ge=1, le=500),
+) -> JobsPublic:
+    rows, count = job_service.list_jobs(session, user, state, user_name, offset, limit)
+    queue = job_service.QueueSnapshot(session)
+    return JobsPublic(data=[job_service.job_public(j, queue) for j in rows], count=count)
+
+
+@router.get("/{job_id}", response_model=JobPublic, operation_id="get_job")
+def get_job(job_id: int, session: SessionDep, user: CurrentUser) -> JobPublic:
+    job = job_service.get_job(session, user, job_id)
+    return job_service.job_public(job, job_service.QueueSnapshot(session))
+
+
+@router.post("/{job_id}/cancel", response_model=JobPublic, operation_id="cancel_job")
+def cancel_job(job_id: int, session: WriteSessionDep, user: CurrentUser) -> JobPublic:
+    job = job_service.cancel_job(session, _user_in(session, user), job_id)
+    return job_service.job_public(job)
+
+
+@router.get("/{job_id}/events", operation_id="job_events")
+async def job_events(
+    job_id: int,
+    request: Request,
+    db: DatabaseDep,
+    user: CurrentUser,
+    after: int = Query(default=0, ge=0, description="Only events with a larger id"),
+) -> StreamingResponse:
+    """Server-sent events: state changes, progress and log lines, until the job ends."""
+    with db.read() as session:
+        job_service.get_job(session, user, job_id)
+    last_id = int(request.headers.get("last-event-id", after) or after)
+
+    async def stream() -> AsyncIterator[str]:
+        nonlocal last_id
+        idle = 0.0
+        while True:
+            with db.read() as session:
+                events = session.scalars(
+                    select(JobEvent)
+                    .where(JobEvent.job_id == job_id, JobEvent.id > last_id)
+                    .order_by(JobEvent.id)
+                    .limit(500)
+                ).all()
+                job = job_service.get_job(session, user, job_id)
+                finished = job.state in FINAL_STATES
+                payloads = [
+                    EventPublic(id=e.id, kind=e.kind, created_at=e.created_at, data=e.data)
+                    for e in events
+                ]
+            for event in payloads:
+                last_id = event.id
+                yield f"id: {event.id}\nevent: {event.kind}\ndata: {event.model_dump_json()}\n\n"
+            if finished and not payloads:
+                yield f"event: end\ndata: {json.dumps({'state': job.state.value})}\n\n"
+                return
+            if await request.is_disconnected():
+                return
+            idle = 0.0 if payloads else idle + _EVENT_POLL_S
+            if idle >= _EVENT_KEEPALIVE_S:
+                idle = 0.0
+                yield ": keep-alive\n\n"
+            await asyncio.sleep(_EVENT_POLL_S)
+
+    return StreamingResponse(
+        stream(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )
+
+
+@router.get("/{job_id}/artifacts", response_model=ArtifactsPublic, operation_id="list_artifacts")
+def list_artifacts(
+    job_id: int, session: SessionDep, user: CurrentUser, attempt: int | None = None
+) -> ArtifactsPublic:
+    job = job_service.get_job(session, user, job_id)
+    rows = artifact_service.list_artifacts(session, job, attempt)
+    data = [
+        ArtifactPublic(
+            name=a.name,
+            size=a.size,
+            sha256=a.sha256,
+            attempt=a.attempt,
+            url=f"/api/v1/jobs/{job_id}/artifacts/{a.name}?attempt={a.attempt}",
+        )
+        for a in rows
+    ]
+    return ArtifactsPublic(data=data, count=len(data))
+
+
+@router.get("/{job_id}/artifacts/{name}", operation_id="download_artifact")
+def download_artifact(
+    job_id: int,
+    name: str,
+    session: SessionDep,
+    user: CurrentUser,
+    store: StoreDep,
+    attempt: int | None = None,
+) -> FileResponse:
+    """The file; supports Range requests; its sha256 in the X-Checksum-Sha256 header."""
+    job = job_service.get_job(session, user, job_id)
+    artifact = artifact_service.get_artifact(session, job, name, attempt)
+    path = store.path(job.id, artifact.attempt, artifact.name)
+    return FileResponse(
+        path,
+        filename=artifact.name,
+        headers={"X-Checksum-Sha256": artifact.sha256, "Accept-Ranges": "bytes"},
+    )

@@ -1,0 +1,98 @@
+"""The FastAPI application: ``create_app(settings)``; routes live in ``api/``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from .api import evaluations, internal, jobs, robots
+from .artifacts import ArtifactStore
+from .db import Database
+from .errors import ServiceError
+from .settings import ServerSettings
+
+API_PREFIX = "/api/v1"
+#: Routes whose bodies may exceed the general limit (artifact uploads from workers).
+_LARGE_BODY_PREFIX = f"{API_PREFIX}/internal/jobs/"
+
+
+class BodySizeLimit:
+    """Refuses request bodies over the limit, whether or not Content-Length is honest."""
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or (
+            scope["path"].startswith(_LARGE_BODY_PREFIX) and "/artifacts/" in scope["path"]
+        ):
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope.get("headers", [])).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.max_bytes:
+            await _too_large(send, self.max_bytes)
+            return
+        seen = 0
+
+        async def limited() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _BodyTooLarge
+            return message
+
+        try:
+            await self.app(scope, limited, send)
+        except _BodyTooLarge:
+            await _too_large(send, self.max_bytes)
+
+
+class _BodyTooLarge(Exception):
+    pass
+
+
+async def _too_large(send: Send, limit: int) -> None:
+    body = f'{{"detail": "request body over the limit of {limit} bytes"}}'.encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": 413,
+            "headers": [(b"content-type", b"application/json")],
+        }
+    )
+    await send({"type": "http.response.body", "body": body})
+
+
+def create_app(settings: ServerSettings | None = None, db: Database | None = None) -> FastAPI:
+    settings = settings or ServerSettings()
+    app = FastAPI(
+        title="trifinger-cluster",
+        version="0.1.0",
+        description="Job submission service of a TriFinger robot cluster.",
+    )
+    app.state.settings = settings
+    app.state.db = db or Database(settings.database_url)
+    app.state.store = ArtifactStore(settings.artifact_dir)
+
+    @app.exception_handler(ServiceError)
+    async def _service_error(_request: Request, error: ServiceError) -> JSONResponse:
+        return JSONResponse(status_code=error.status_code, content={"detail": error.message})
+
+    app.include_router(jobs.router, prefix=API_PREFIX)
+    app.include_router(evaluations.router, prefix=API_PREFIX)
+    app.include_router(robots.router, prefix=API_PREFIX)
+    app.include_router(internal.router, prefix=API_PREFIX)
+    app.include_router(robots.health)
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_request_bytes)
+    return app
+
+
+def app_factory() -> Any:
+    """For ``uvicorn --factory trifinger_cluster.server.app:app_factory``."""
+    return create_app()

@@ -1,0 +1,56 @@
+"""API tokens: random, shown once, stored as keyed hashes; roles."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from .models import ApiToken, Robot, Role, User
+
+TOKEN_PREFIX_USER = "tfc_"
+TOKEN_PREFIX_ROBOT = "tfr_"
+_TOKEN_BYTES = 32
+
+
+def hash_token(token: str, pepper: str) -> str:
+    # Tokens carry 256 random bits, so a keyed fast hash is enough (no password stretching).
+    return hmac.new(pepper.encode(), token.encode(), hashlib.sha256).hexdigest()
+
+
+def _new_token(prefix: str) -> str:
+    return prefix + secrets.token_urlsafe(_TOKEN_BYTES)
+
+
+def issue_user_token(session: Session, user: User, pepper: str) -> str:
+    """A new token for ``user``; the plain token is returned once and never stored."""
+    token = _new_token(TOKEN_PREFIX_USER)
+    session.add(ApiToken(token_hash=hash_token(token, pepper), prefix=token[:8], user_id=user.id))
+    return token
+
+
+def issue_robot_token(session: Session, robot: Robot, pepper: str) -> str:
+    token = _new_token(TOKEN_PREFIX_ROBOT)
+    session.add(ApiToken(token_hash=hash_token(token, pepper), prefix=token[:8], robot_id=robot.id))
+    return token
+
+
+def lookup_token(session: Session, token: str, pepper: str) -> ApiToken | None:
+    row = session.scalar(select(ApiToken).where(ApiToken.token_hash == hash_token(token, pepper)))
+    if row is None or row.revoked_at is not None:
+        return None
+    return row
+
+
+def create_user(session: Session, name: str, role: Role, email: str | None = None) -> User:
+    user = User(name=name, role=role, email=email)
+    session.add(user)
+    session.flush()
+    return user
+
+
+def may_see_all_jobs(user: User) -> bool:
+    return user.role in (Role.OPERATOR, Role.ADMIN)

@@ -1,0 +1,153 @@
+"""The scheduler: which queued job goes to which idle robot.
+
+Fair share: users take turns, least recently served first; each user's own jobs go in
+submission order. A user at the running-jobs limit waits for a turn until one ends.
+The dispatcher only writes the assignment; sending ``run_job(job_id)`` to the robot's
+Celery queue happens after the commit, and a job dispatched but never claimed (a lost
+message) is sent again.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from trifinger_cluster.policy_interface.job_status import JobStatus
+
+from .job_states import ACTIVE_STATES
+from .models import Job, Robot, RobotState, User, utcnow
+from .robots import set_robot_state
+from .settings import ServerSettings
+
+#: A dispatched job not claimed within this time is sent again.
+RESEND_AFTER_S = 30.0
+
+
+@dataclass(frozen=True)
+class Assignment:
+    job_id: int
+    robot_name: str
+
+
+def _timestamp(moment: datetime | None) -> float:
+    if moment is None:
+        return 0.0
+    if moment.tzinfo is None:  # SQLite returns naive datetimes (stored as UTC)
+        moment = moment.replace(tzinfo=UTC)
+    return moment.timestamp()
+
+
+def _fresh(robot: Robot, now: datetime, settings: ServerSettings) -> bool:
+    if robot.last_heartbeat_at is None:
+        return False
+    return now.timestamp() - _timestamp(robot.last_heartbeat_at) <= settings.heartbeat_timeout_s
+
+
+def assign(
+    session: Session, settings: ServerSettings, max_assignments: int | None = None
+) -> list[Assignment]:
+    """Give queued jobs to idle robots, fairly. Takes the caller's session; no commit."""
+    now = utcnow()
+    idle = [
+        r
+        for r in session.scalars(
+            select(Robot).where(Robot.state == RobotState.IDLE, Robot.current_job_id.is_(None))
+        ).all()
+        if _fresh(r, now, settings)
+    ]
+    # A robot dispatched a job but not yet claimed is not idle.
+    pending = set(
+        session.scalars(
+            select(Job.robot_id).where(Job.state == JobStatus.QUEUED, Job.robot_id.is_not(None))
+        ).all()
+    )
+    idle = [r for r in idle if r.id not in pending]
+    if not idle:
+        return []
+    running = dict(
+        session.execute(
+            select(Job.user_id, func.count())
+            .where(
+                Job.state.in_(list(ACTIVE_STATES))
+                | ((Job.state == JobStatus.QUEUED) & Job.robot_id.is_not(None))
+            )
+            .group_by(Job.user_id)
+        ).all()
+    )
+    waiting_users: list[User] = list(
+        session.execute(
+            select(User)
+            .join(Job, Job.user_id == User.id)
+            .where(Job.state == JobStatus.QUEUED, Job.robot_id.is_(None))
+            .group_by(User.id)
+            .order_by(User.last_served_at.asc().nulls_first(), User.id)
+        )
+        .scalars()
+        .all()
+    )
+    assignments: list[Assignment] = []
+    progress = True
+    while idle and progress and (max_assignments is None or len(assignments) < max_assignments):
+        progress = False
+        for user in list(waiting_users):
+            if not idle:
+                break
+            if running.get(user.id, 0) >= settings.max_running_jobs_per_user:
+                continue
+            match = _next_job_for(session, user, idle)
+            if match is None:
+                waiting_users.remove(user)
+                continue
+            job, robot = match
+            job.robot_id = robot.id
+            job.dispatched_at = now
+            robot.current_job_id = None  # set when the worker claims it
+            set_robot_state(robot, RobotState.BUSY, f"job {job.id} dispatched", "dispatcher")
+            user.last_served_at = now
+            running[user.id] = running.get(user.id, 0) + 1
+            idle.remove(robot)
+            assignments.append(Assignment(job.id, robot.name))
+            progress = True
+        # users served this round move to the back, in the order they were served
+        waiting_users = sorted(waiting_users, key=lambda u: (_timestamp(u.last_served_at), u.id))
+    return assignments
+
+
+def _next_job_for(session: Session, user: User, idle: list[Robot]) -> tuple[Job, Robot] | None:
+    """The user's oldest queued job that one of the idle robots may run."""
+    jobs = session.scalars(
+        select(Job)
+        .where(Job.user_id == user.id, Job.state == JobStatus.QUEUED, Job.robot_id.is_(None))
+        .order_by(Job.id)
+        .limit(50)
+    ).all()
+    for job in jobs:
+        for robot in idle:
+            if job.requested_robot_id is not None and job.requested_robot_id != robot.id:
+                continue
+            if robot.id in (job.excluded_robot_ids or []):
+                continue
+            return job, robot
+    return None
+
+
+def unclaimed(session: Session) -> list[Assignment]:
+    """Dispatched jobs nobody claimed in time (the message may be lost): send again."""
+    cutoff = utcnow() - timedelta(seconds=RESEND_AFTER_S)
+    rows = session.execute(
+        select(Job, Robot)
+        .join(Robot, Job.robot_id == Robot.id)
+        .where(Job.state == JobStatus.QUEUED, Job.dispatched_at < cutoff)
+    ).all()
+    resend = []
+    for job, robot in rows:
+        job.dispatched_at = utcnow()
+        resend.append(Assignment(job.id, robot.name))
+    return resend
+
+
+Sender = Callable[[Assignment], None]

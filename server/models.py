@@ -1,0 +1,212 @@
+"""Database tables (SQLAlchemy 2.x). The API's schemas live apart, in ``schemas.py``."""
+
+from __future__ import annotations
+
+import enum
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    DateTime,
+    Enum,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+from trifinger_cluster.policy_interface.job_status import JobStatus
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class Role(enum.StrEnum):
+    RESEARCHER = "researcher"
+    OPERATOR = "operator"
+    ADMIN = "admin"
+
+
+class RobotState(enum.StrEnum):
+    IDLE = "idle"
+    BUSY = "busy"
+    #: finishes its current job, takes no new one
+    DRAINING = "draining"
+    #: self-test failed or an operator said so
+    DEACTIVATED = "deactivated"
+    #: no heartbeat
+    OFFLINE = "offline"
+
+
+def _enum(enum_class: type[enum.Enum], name: str) -> Enum:
+    # Store the values ("queued"), not the member names, and as plain strings so that
+    # adding a state needs no ALTER TYPE on PostgreSQL.
+    return Enum(
+        enum_class,
+        name=name,
+        native_enum=False,
+        length=32,
+        values_callable=lambda e: [m.value for m in e],
+        validate_strings=True,
+    )
+
+
+class User(Base):
+    __tablename__ = "users"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(64), unique=True)
+    role: Mapped[Role] = mapped_column(_enum(Role, "role"))
+    email: Mapped[str | None] = mapped_column(String(256))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    #: when the dispatcher last gave this user's job a robot (fair share)
+    last_served_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class ApiToken(Base):
+    """A bearer token, stored as a hash. Either a user's or a robot's."""
+
+    __tablename__ = "api_tokens"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    token_hash: Mapped[str] = mapped_column(String(128), unique=True, index=True)
+    #: first characters of the token, to tell tokens apart in listings
+    prefix: Mapped[str] = mapped_column(String(16))
+    user_id: Mapped[int | None] = mapped_column(ForeignKey("users.id"), index=True)
+    robot_id: Mapped[int | None] = mapped_column(ForeignKey("robots.id"), index=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+    user: Mapped[User | None] = relationship()
+    robot: Mapped[Robot | None] = relationship()
+
+
+class Robot(Base):
+    __tablename__ = "robots"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(64), unique=True)
+    #: "sim", "real" or "kinematic"
+    backend: Mapped[str] = mapped_column(String(16), default="sim")
+    state: Mapped[RobotState] = mapped_column(
+        _enum(RobotState, "robot_state"), default=RobotState.OFFLINE, index=True
+    )
+    state_reason: Mapped[str | None] = mapped_column(Text)
+    state_changed_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    state_changed_by: Mapped[str | None] = mapped_column(String(64))
+    last_heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    current_job_id: Mapped[int | None] = mapped_column(
+        ForeignKey("jobs.id", use_alter=True, name="fk_robot_current_job")
+    )
+
+
+class Evaluation(Base):
+    """One submission fanned out to K robots with the seed's fixed goals."""
+
+    __tablename__ = "evaluations"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id"), index=True)
+    task: Mapped[str] = mapped_column(String(16))
+    repository: Mapped[str] = mapped_column(Text)
+    ref: Mapped[str] = mapped_column(String(256))
+    n_robots: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Job(Base):
+    __tablename__ = "jobs"
+    __table_args__ = (
+        Index("ix_jobs_state_created", "state", "created_at"),
+        Index("ix_jobs_user_state", "user_id", "state"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id"))
+    state: Mapped[JobStatus] = mapped_column(_enum(JobStatus, "job_status"))
+    task: Mapped[str] = mapped_column(String(16))
+    repository: Mapped[str] = mapped_column(Text)
+    ref: Mapped[str] = mapped_column(String(256))
+    commit: Mapped[str | None] = mapped_column(String(64))
+    n_episodes: Mapped[int] = mapped_column(Integer)
+    #: steps per episode; None is the task's
+    episode_length: Mapped[int | None] = mapped_column(Integer)
+    clock: Mapped[str] = mapped_column(String(16), default="realtime")
+    #: the robot the user asked for, if any
+    requested_robot_id: Mapped[int | None] = mapped_column(ForeignKey("robots.id"))
+    #: the robot it is (or was last) assigned to
+    robot_id: Mapped[int | None] = mapped_column(ForeignKey("robots.id"), index=True)
+    #: robots this job already failed on with a host error (not tried again)
+    excluded_robot_ids: Mapped[list[int]] = mapped_column(JSON, default=list)
+    #: when the dispatcher sent it to its robot's queue (re-sent if never claimed)
+    dispatched_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    evaluation_id: Mapped[int | None] = mapped_column(ForeignKey("evaluations.id"), index=True)
+    #: 1 for the first run, 2 after a host-error retry, ...
+    attempt: Mapped[int] = mapped_column(Integer, default=1)
+    host_errors: Mapped[int] = mapped_column(Integer, default=0)
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    progress_episode: Mapped[int] = mapped_column(Integer, default=0)
+    progress_step: Mapped[int] = mapped_column(Integer, default=0)
+    progress_episode_length: Mapped[int] = mapped_column(Integer, default=0)
+    error: Mapped[str | None] = mapped_column(Text)
+    results_summary: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    queued_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    state_changed_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    wall_time_s: Mapped[float] = mapped_column(Float, default=3600.0)
+
+    user: Mapped[User] = relationship()
+    robot: Mapped[Robot | None] = relationship(foreign_keys=[robot_id])
+
+
+class JobEvent(Base):
+    """State changes, progress and log lines of a job, in order (the live stream)."""
+
+    __tablename__ = "job_events"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id"), index=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    #: "state", "progress", "log"
+    kind: Mapped[str] = mapped_column(String(16))
+    data: Mapped[dict[str, Any]] = mapped_column(JSON)
+
+
+class SelfTestRecord(Base):
+    __tablename__ = "self_tests"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    robot_id: Mapped[int] = mapped_column(ForeignKey("robots.id"), index=True)
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id"))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    passed: Mapped[bool] = mapped_column(Boolean)
+    summary: Mapped[str] = mapped_column(Text)
+    checks: Mapped[list[dict[str, Any]]] = mapped_column(JSON)
+
+
+class Artifact(Base):
+    __tablename__ = "artifacts"
+    __table_args__ = (UniqueConstraint("job_id", "attempt", "name"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id"), index=True)
+    #: artifacts of a failed attempt are kept apart from the final ones
+    attempt: Mapped[int] = mapped_column(Integer)
+    name: Mapped[str] = mapped_column(String(128))
+    size: Mapped[int] = mapped_column(BigInteger)
+    sha256: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

@@ -1,0 +1,60 @@
+"""Server settings: one pydantic-settings class, validated at start (``TRIFINGER_*``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from trifinger_cluster.policy_interface.repository_url import RepositoryPolicy
+
+#: Names that must never reach production as secrets.
+_PLACEHOLDERS = {"", "changeme", "change-me", "secret", "development"}
+
+
+class ServerSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="TRIFINGER_", extra="ignore")
+
+    #: "development" allows embedded defaults; "production" refuses placeholders.
+    environment: str = "development"
+    #: SQLite file by default (embedded); postgresql+psycopg://... in production.
+    database_url: str = "sqlite:///./trifinger-cluster.db"
+    #: Celery broker: a SQLite-backed kombu transport needs no daemon; redis:// in production.
+    broker_url: str = "sqla+sqlite:///./trifinger-cluster-broker.db"
+    artifact_dir: Path = Path("./trifinger-artifacts")
+    #: Secret mixed into token hashes; must be set outside development.
+    token_pepper: str = "development"
+    allowed_hosts: tuple[str, ...] = ("github.com",)
+    allow_local_repositories: bool = False
+    max_queued_jobs_per_user: int = 20
+    max_running_jobs_per_user: int = 4
+    #: Whole job, from claim to final state; then timed_out.
+    job_wall_time_s: float = 3600.0
+    #: A robot silent this long is offline; its running job is re-queued.
+    heartbeat_timeout_s: float = 30.0
+    #: A job at most this many host errors before it counts as failed.
+    max_host_errors: int = 2
+    max_request_bytes: int = 1024 * 1024
+    #: Uploads from workers (artifacts) may be larger.
+    max_artifact_bytes: int = 2 * 1024**3
+    #: Seconds the dispatcher sleeps between rounds.
+    dispatch_interval_s: float = 0.2
+
+    @model_validator(mode="after")
+    def _refuse_placeholders(self) -> ServerSettings:
+        if self.environment != "development" and self.token_pepper.lower() in _PLACEHOLDERS:
+            raise ValueError(
+                "TRIFINGER_TOKEN_PEPPER is a placeholder; set a long random secret outside "
+                "development"
+            )
+        return self
+
+    def repository_policy(self) -> RepositoryPolicy:
+        return RepositoryPolicy(
+            allowed_hosts=tuple(h.lower() for h in self.allowed_hosts),
+            allow_local=self.allow_local_repositories,
+        )
+
+    def robot_queue(self, robot_name: str) -> str:
+        return f"robot.{robot_name}"
