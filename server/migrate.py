@@ -11,6 +11,7 @@ already at the newest revision, so every process may call it at start.
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 from alembic import command
@@ -22,6 +23,9 @@ from sqlalchemy import create_engine, pool
 _HERE = Path(__file__).resolve().parent
 ALEMBIC_INI = _HERE / "alembic.ini"
 MIGRATIONS_DIR = _HERE / "migrations"
+#: Alembic's ``context`` and ``op`` are module globals: one migration at a time per process.
+#: (Across processes, PostgreSQL migrations take an advisory lock; see migrations/env.py.)
+_LOCK = threading.Lock()
 
 
 def alembic_config(database_url: str | None = None) -> Config:
@@ -41,12 +45,14 @@ def alembic_config(database_url: str | None = None) -> Config:
 
 def upgrade(database_url: str, revision: str = "head") -> None:
     """Migrate the database at ``database_url`` to ``revision`` (the newest by default)."""
-    command.upgrade(alembic_config(database_url), revision)
+    with _LOCK:
+        command.upgrade(alembic_config(database_url), revision)
 
 
 def downgrade(database_url: str, revision: str) -> None:
     """Migrate down to ``revision`` (``"base"`` drops every table). For tests and rescues."""
-    command.downgrade(alembic_config(database_url), revision)
+    with _LOCK:
+        command.downgrade(alembic_config(database_url), revision)
 
 
 def head() -> str:

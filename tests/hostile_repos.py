@@ -150,8 +150,9 @@ class GitRepo:
 
 
 def git_repo(path: Path, files: Mapping[str, str | bytes], message: str = "initial") -> GitRepo:
-    """A new repository at ``path`` (branch ``main``) with ``files`` committed."""
-    path.mkdir(parents=True)
+    """A new repository at ``path`` (branch ``main``) with ``files`` and whatever the
+    folder already holds committed."""
+    path.mkdir(parents=True, exist_ok=True)
     _git(path, "init", "-q", "-b", "main")
     repo = GitRepo(path)
     repo.write(files)

@@ -84,8 +84,7 @@ def find_postgres_bin(search: tuple[str, ...] = DEFAULT_SEARCH) -> Path:
     if override:
         if not complete(Path(override)):
             raise PostgresNotInstalled(
-                f"{BIN_DIR_ENV}={override} holds no executable initdb and postgres; "
-                + INSTALL_HINT
+                f"{BIN_DIR_ENV}={override} holds no executable initdb and postgres; " + INSTALL_HINT
             )
         return Path(override)
     candidates = sorted(
