@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, HTTPException, Request
 from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -12,6 +13,7 @@ from .api import evaluations, internal, jobs, robots
 from .artifacts import ArtifactStore
 from .db import Database
 from .errors import ServiceError
+from .job_states import IllegalTransition
 from .settings import ServerSettings
 
 API_PREFIX = "/api/v1"
@@ -44,7 +46,7 @@ class BodySizeLimit:
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:
-                    raise _BodyTooLarge
+                    raise _BodyTooLarge(self.max_bytes)
             return message
 
         try:
@@ -53,12 +55,20 @@ class BodySizeLimit:
             await _too_large(send, self.max_bytes)
 
 
-class _BodyTooLarge(Exception):
-    pass
+class _BodyTooLarge(HTTPException):
+    """An HTTPException, so that FastAPI's body parsing passes it on as it is (it turns any
+    other exception raised while reading the body into a 400)."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(413, _too_large_detail(limit))
+
+
+def _too_large_detail(limit: int) -> str:
+    return f"request body over the limit of {limit} bytes"
 
 
 async def _too_large(send: Send, limit: int) -> None:
-    body = f'{{"detail": "request body over the limit of {limit} bytes"}}'.encode()
+    body = json.dumps({"detail": _too_large_detail(limit)}).encode()
     await send(
         {
             "type": "http.response.start",
@@ -83,6 +93,11 @@ def create_app(settings: ServerSettings | None = None, db: Database | None = Non
     @app.exception_handler(ServiceError)
     async def _service_error(_request: Request, error: ServiceError) -> JSONResponse:
         return JSONResponse(status_code=error.status_code, content={"detail": error.message})
+
+    @app.exception_handler(IllegalTransition)
+    async def _illegal_transition(_request: Request, error: IllegalTransition) -> JSONResponse:
+        # A worker reporting a move the state machine refuses: a conflict, not a 500.
+        return JSONResponse(status_code=409, content={"detail": str(error)})
 
     app.include_router(jobs.router, prefix=API_PREFIX)
     app.include_router(evaluations.router, prefix=API_PREFIX)

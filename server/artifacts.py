@@ -37,10 +37,17 @@ class ArtifactStore:
         return self.root / str(job_id) / str(attempt) / name
 
     async def save(
-        self, job_id: int, attempt: int, name: str, chunks: AsyncIterator[bytes], max_bytes: int
+        self,
+        job_id: int,
+        attempt: int,
+        name: str,
+        chunks: AsyncIterator[bytes],
+        max_bytes: int,
+        expected_sha256: str | None = None,
     ) -> tuple[int, str]:
-        """Stream an upload to disk; returns (size, sha256). Atomic: a broken upload
-        leaves the previous file (if any) in place."""
+        """Stream an upload to disk; returns (size, sha256). Atomic: a broken upload, or
+        one whose sha256 is not ``expected_sha256``, leaves the previous file (if any) in
+        place."""
         target = self.path(job_id, attempt, name)
         target.parent.mkdir(parents=True, exist_ok=True)
         digest = hashlib.sha256()
@@ -54,11 +61,16 @@ class ArtifactStore:
                         raise Invalid(f"artifact {name} exceeds {max_bytes} bytes")
                     digest.update(chunk)
                     tmp.write(chunk)
+            sha256 = digest.hexdigest()
+            if expected_sha256 is not None and expected_sha256.lower() != sha256:
+                raise Invalid(
+                    f"artifact {name}: checksum mismatch (sent {expected_sha256}, got {sha256})"
+                )
             os.replace(tmp_name, target)
         except BaseException:
             Path(tmp_name).unlink(missing_ok=True)
             raise
-        return size, digest.hexdigest()
+        return size, sha256
 
 
 def record_artifact(

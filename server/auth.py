@@ -7,7 +7,7 @@ import hmac
 import secrets
 
 from sqlalchemy import select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 
 from .models import ApiToken, Robot, Role, User
 
@@ -39,7 +39,12 @@ def issue_robot_token(session: Session, robot: Robot, pepper: str) -> str:
 
 
 def lookup_token(session: Session, token: str, pepper: str) -> ApiToken | None:
-    row = session.scalar(select(ApiToken).where(ApiToken.token_hash == hash_token(token, pepper)))
+    # the token's user or robot in the same query (every caller reads it)
+    row = session.scalar(
+        select(ApiToken)
+        .options(joinedload(ApiToken.user), joinedload(ApiToken.robot))
+        .where(ApiToken.token_hash == hash_token(token, pepper))
+    )
     if row is None or row.revoked_at is not None:
         return None
     return row

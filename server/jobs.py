@@ -4,7 +4,7 @@ session and never commit it."""
 from __future__ import annotations
 
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 
 from trifinger_cluster.policy_interface.job_status import JobStatus
 from trifinger_cluster.policy_interface.repository_url import (
@@ -18,6 +18,7 @@ from .auth import may_see_all_jobs
 from .errors import Conflict, Invalid, NotFound, QuotaExceeded
 from .job_states import ACTIVE_STATES, transition
 from .models import Job, JobEvent, Robot, RobotState, User
+from .robots import set_robot_state
 from .schemas import JobCreate, JobPublic, Progress
 from .settings import ServerSettings
 
@@ -83,7 +84,8 @@ def enforce_quota(session: Session, user: User, settings: ServerSettings) -> Non
 
 def get_job(session: Session, user: User, job_id: int) -> Job:
     """The job, if ``user`` may see it; another researcher's job is 404, not 403."""
-    job = session.get(Job, job_id)
+    # owner and robot in the same query (job_public reads both): 1 query instead of 3
+    job = session.get(Job, job_id, options=[joinedload(Job.user), joinedload(Job.robot)])
     if job is None or (job.user_id != user.id and not may_see_all_jobs(user)):
         raise NotFound(f"job {job_id} not found")
     return job
@@ -131,10 +133,12 @@ def _release_robot(session: Session, job: Job) -> None:
     if job.robot_id is None:
         return
     robot = session.get(Robot, job.robot_id)
-    if robot is not None and robot.current_job_id == job.id:
+    # The dispatcher marks the robot busy but sets current_job_id only at the claim, so an
+    # unclaimed job's robot has current_job_id None.
+    if robot is not None and robot.current_job_id in (None, job.id):
         robot.current_job_id = None
         if robot.state is RobotState.BUSY:
-            robot.state = RobotState.IDLE
+            set_robot_state(robot, RobotState.IDLE, f"job {job.id} cancelled", "dispatcher")
     job.robot_id = None
     job.dispatched_at = None
 
@@ -142,11 +146,19 @@ def _release_robot(session: Session, job: Job) -> None:
 class QueueSnapshot:
     """Estimates where a queued job stands, as the fair-share dispatcher serves them:
     one job per user in turn, least recently served user first. Costs one grouped query
-    per snapshot and one indexed count per job, whatever the length of the queue."""
+    per snapshot and one indexed count per job, whatever the length of the queue. The
+    grouped query runs on the first job that needs it (a queued, undispatched one), so a
+    snapshot of finished jobs costs nothing."""
 
     def __init__(self, session: Session) -> None:
         self.session = session
-        rows = session.execute(
+        self._loaded = False
+        self.queued: dict[int, int] = {}
+        self.rotation: list[int] = []
+
+    def _load(self) -> None:
+        self._loaded = True
+        rows = self.session.execute(
             select(Job.user_id, func.count(), User.last_served_at)
             .join(User, Job.user_id == User.id)
             .where(Job.state == JobStatus.QUEUED, Job.robot_id.is_(None))
@@ -161,6 +173,8 @@ class QueueSnapshot:
             return None
         if job.robot_id is not None:
             return 0  # dispatched: waiting for its robot to pick it up
+        if not self._loaded:
+            self._load()
         rank = (
             self.session.scalar(
                 select(func.count()).where(

@@ -18,8 +18,9 @@ import contextlib
 import json
 import os
 import shutil
-import signal
 import socket
+import threading
+import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -44,6 +45,7 @@ from hostile_repos import (
 from trifinger_cluster.policy_interface.job_status import JobStatus
 from trifinger_cluster.policy_interface.tasks import LIFT
 from trifinger_cluster.worker.job import JobOutcome, sha256_of
+from trifinger_cluster.worker.output_capture import CappedCapture
 from trifinger_cluster.worker.sandbox import DEFAULT_UID, Sandbox, SandboxUnavailable
 
 try:
@@ -348,6 +350,8 @@ def test_worker_config_and_token_are_unreadable(
         assert "PermissionError" in results[key] or "FileNotFoundError" in results[key], results
     assert results["own_environ"] == "clean"
     assert "TRIFINGER_API_TOKEN" not in found["env"]
+    # it inherited nothing but /dev/null and pipes (output capture, the control channel)
+    assert all(t == "/dev/null" or t.startswith("pipe:") for t in found["fds"].values()), found
     assert secret not in read_text(outcome.out_dir, "user_stdout.txt")
 
 
@@ -370,7 +374,24 @@ def test_fork_bomb_is_bounded_and_cleaned_up(tmp_path: Path) -> None:
     host_before = host_process_count()
     repo = policy_repo(tmp_path / "repo", get_action=FORK_BOMB)
     job_dir = tmp_path / "work" / "job"
-    outcome = run_repo(repo.url, job_dir, step_timeout_s=3.0, sandbox_max_processes=48)
+    limit = 48
+    peak = [0]
+    done = threading.Event()
+
+    def sample() -> None:
+        while not done.is_set():
+            peak[0] = max(peak[0], len(uid_pids()))
+            time.sleep(0.05)
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    try:
+        outcome = run_repo(repo.url, job_dir, step_timeout_s=3.0, sandbox_max_processes=limit)
+    finally:
+        done.set()
+        sampler.join(5)
+    # the bomb ran, and RLIMIT_NPROC bounded it
+    assert limit // 2 <= peak[0] - _BASELINE_SANDBOX_PIDS and peak[0] <= limit, peak[0]
     assert_clear_end(
         outcome,
         job_dir,
@@ -511,6 +532,20 @@ return np.zeros(9)
         assert discarded >= printed - cap, (name, discarded)
 
 
+@pytest.mark.parametrize("cap", [1 << 16, 1 << 20, 100_000])
+def test_capture_marks_the_cut_also_on_a_chunk_boundary(tmp_path: Path, cap: int) -> None:
+    # the drain reads 64 KiB at a time: a cap that is a multiple of it used to lose the
+    # "cut here" note
+    path = tmp_path / "out.txt"
+    with CappedCapture(path, cap) as capture:
+        for _ in range(40):
+            os.write(capture.write_fd, b"y" * (1 << 16))
+    text = path.read_text()
+    assert text.count(f"output cut here at {cap} bytes") == 1
+    assert text.index("\n[trifinger-cluster: output cut here") == cap  # after the kept bytes
+    assert f"{40 * (1 << 16) - cap} more bytes of output were discarded" in text
+
+
 KILL_PROBE = """
 if self.step == 0:
     results = {}
@@ -643,7 +678,6 @@ def test_misconfigured_repository_fails_before_robot_motion(
 
 def test_worker_still_runs_a_healthy_job_afterwards(tmp_path: Path) -> None:
     assert wait_until(lambda: len(uid_pids()) <= _BASELINE_SANDBOX_PIDS, 10), uid_pids()
-    assert signal.getsignal(signal.SIGINT) is not None
     repo = policy_repo(tmp_path / "repo")
     job_dir = tmp_path / "work" / "job"
     outcome = run_repo(repo.url, job_dir)

@@ -302,5 +302,76 @@ def validate_command(
     raise typer.Exit(0 if report.passed else 1)
 
 
+@app.command("serve")
+def serve_command(
+    queue: Annotated[
+        str,
+        typer.Option(
+            "--queue", envvar="TRIFINGER_WORKER_QUEUE", help="The robot's queue: robot.NAME."
+        ),
+    ],
+    robot_token: Annotated[
+        str,
+        typer.Option(
+            "--robot-token",
+            envvar="TRIFINGER_WORKER_ROBOT_TOKEN",
+            help="The robot's own API token (better passed in the environment).",
+        ),
+    ],
+    server_url: Annotated[
+        str,
+        typer.Option(
+            "--server-url", envvar="TRIFINGER_WORKER_SERVER_URL", help="e.g. http://server:8000"
+        ),
+    ],
+    broker_url: Annotated[
+        str, typer.Option("--broker-url", envvar="TRIFINGER_BROKER_URL", help="Celery broker.")
+    ] = "redis://127.0.0.1:6379/0",
+    loglevel: Annotated[str, typer.Option("--loglevel", help="Celery's log level.")] = "INFO",
+) -> None:
+    """Run this robot's queue worker: one job at a time, heartbeats, reports to the server.
+
+    One process per robot (Celery solo pool, prefetch 1, late acks). Job settings come
+    from TRIFINGER_WORKER_* variables (work_dir, allow_local_repositories, ...).
+    """
+    import os
+
+    if not queue.startswith("robot.") or len(queue) <= len("robot."):
+        raise _usage_error(f"--queue {queue!r}: use the robot's queue, robot.NAME")
+    if not robot_token.strip():
+        raise _usage_error("--robot-token is empty; an operator issues the robot's token")
+    if not server_url.startswith(("http://", "https://")):
+        raise _usage_error(f"--server-url {server_url!r}: use http(s)://HOST[:PORT]")
+    try:
+        WorkerSettings()
+    except ValueError as error:
+        raise _usage_error(f"TRIFINGER_WORKER_* settings: {error}") from None
+    os.environ["TRIFINGER_WORKER_SERVER_URL"] = server_url
+    os.environ["TRIFINGER_WORKER_ROBOT_TOKEN"] = robot_token
+    os.environ["TRIFINGER_BROKER_URL"] = broker_url
+    from .celery_app import app as celery_app
+
+    celery_app.conf.broker_url = broker_url
+    celery_app.worker_main(
+        [
+            "worker",
+            "--pool",
+            "solo",
+            "-c",
+            "1",
+            "--prefetch-multiplier",
+            "1",
+            "-Q",
+            queue,
+            "-n",
+            f"{queue}@%h",
+            "--without-gossip",
+            "--without-mingle",
+            "--loglevel",
+            loglevel,
+        ]
+    )
+
+
 if __name__ == "__main__":
     sys.exit(app())

@@ -10,7 +10,6 @@ from pydantic import BaseModel
 
 from .. import robots as robot_service
 from ..artifacts import check_artifact_name, record_artifact
-from ..errors import Invalid
 from ..models import Robot, RobotState
 from ..schemas import (
     JobClaimed,
@@ -158,13 +157,10 @@ async def upload_artifact(
     check_artifact_name(name)
     with db.read() as session:
         robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
+    # checked before the file replaces a stored one (a mismatch keeps the old file)
     size, sha256 = await store.save(
-        job_id, attempt, name, request.stream(), settings.max_artifact_bytes
+        job_id, attempt, name, request.stream(), settings.max_artifact_bytes, x_checksum_sha256
     )
-    if x_checksum_sha256 is not None and x_checksum_sha256.lower() != sha256:
-        raise Invalid(
-            f"artifact {name}: checksum mismatch (sent {x_checksum_sha256}, got {sha256})"
-        )
     with db.write() as session:
         job = robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
         record_artifact(session, job, attempt, name, size, sha256)

@@ -103,7 +103,8 @@ async def job_events(
                     .limit(500)
                 ).all()
                 job = job_service.get_job(session, user, job_id)
-                finished = job.state in FINAL_STATES
+                state = job.state  # read now: the session expires ``job`` when it closes
+                finished = state in FINAL_STATES
                 payloads = [
                     EventPublic(id=e.id, kind=e.kind, created_at=e.created_at, data=e.data)
                     for e in events
@@ -112,7 +113,7 @@ async def job_events(
                 last_id = event.id
                 yield f"id: {event.id}\nevent: {event.kind}\ndata: {event.model_dump_json()}\n\n"
             if finished and not payloads:
-                yield f"event: end\ndata: {json.dumps({'state': job.state.value})}\n\n"
+                yield f"event: end\ndata: {json.dumps({'state': state.value})}\n\n"
                 return
             if await request.is_disconnected():
                 return
