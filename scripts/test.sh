@@ -3,16 +3,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-bash scripts/install-system-deps.sh
-
-PYTHON="${PYTHON:-python3}"
-if [ ! -x .venv/bin/python ]; then
-    "$PYTHON" -m venv .venv
-fi
-.venv/bin/python -m pip install --quiet --upgrade pip
-# torch==2.13.0 (CPU) is the policy runtime's; see pyproject.toml's "torch" extra.
-.venv/bin/python -m pip install --quiet -e '.[test,torch]'
-
+bash scripts/install.sh "test,torch"
 .venv/bin/ruff check .
 .venv/bin/mypy
 .venv/bin/pytest -q "$@"
