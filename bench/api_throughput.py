@@ -300,6 +300,9 @@ class ApiServer:
             "--log-level",
             "warning",
             "--no-access-log",
+            # above the client's idle gaps: no race between a reused connection and its close
+            "--timeout-keep-alive",
+            "60",
         ]
         self.log_path = workdir / "uvicorn.log"
         self.log = open(self.log_path, "wb")  # noqa: SIM115
@@ -390,10 +393,14 @@ async def _get_open_loop(
     seed: int,
     server_pid: int,
     warmup_s: float,
+    connections: int,
 ) -> LoadResult:
     rng = random.Random(seed)
     users = sorted(fixture.jobs)
-    limits = httpx.Limits(max_connections=200, max_keepalive_connections=200)
+    # Few connections: httpx's pool costs CPU per open connection (1.5 ms of client CPU per
+    # request with 8, 4.5 ms with 100, measured here), and one uvicorn worker serves them
+    # in turn anyway. Requests beyond them wait in the pool; that wait is in the latency.
+    limits = httpx.Limits(max_connections=connections, max_keepalive_connections=connections)
     result = LoadResult(0, 0, {}, [], [])
     loop = asyncio.get_running_loop()
 
@@ -637,7 +644,14 @@ def run_size(backend: Backend, n_jobs: int, args: argparse.Namespace, plans: boo
     try:
         get = asyncio.run(
             _get_open_loop(
-                server.base_url, fixture, args.rate, args.seconds, args.seed, server.pid, args.warmup
+                server.base_url,
+                fixture,
+                args.rate,
+                args.seconds,
+                args.seed,
+                server.pid,
+                args.warmup,
+                args.connections,
             )
         )
         post = asyncio.run(
@@ -659,7 +673,7 @@ def report_size(n_jobs: int, get: LoadResult, post: LoadResult, args: argparse.N
     lat_a = np.asarray(get.latency) * 1000
     print(
         f"GET /api/v1/jobs/{{id}} open loop, target {args.rate:.0f} req/s for {args.seconds:.0f} s "
-        f"(after {args.warmup:.0f} s warm-up): sent {get.sent}, ok {get.ok}, achieved "
+        f"(after {args.warmup:.0f} s warm-up; {args.connections} keep-alive connections): sent {get.sent}, ok {get.ok}, achieved "
         f"{get.rate:.1f} req/s, errors {sum(get.errors.values())} {get.errors or ''}"
     )
     print(
@@ -699,6 +713,7 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=200.0, help="GET requests per second")
     parser.add_argument("--seconds", type=float, default=20.0, help="GET measurement length")
     parser.add_argument("--warmup", type=float, default=3.0, help="GET warm-up at the same rate")
+    parser.add_argument("--connections", type=int, default=8, help="GET client pool size")
     parser.add_argument("--queued-per-user", type=int, default=5)
     parser.add_argument("--post-clients", type=int, default=4)
     parser.add_argument("--post-per-client", type=int, default=250)

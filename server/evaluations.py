@@ -8,6 +8,10 @@ import statistics
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from trifinger_cluster.policy_interface.repository_url import (
+    RepositoryUrlError,
+    check_repository_url,
+)
 from trifinger_cluster.policy_interface.tasks import get_task
 
 from .auth import may_see_all_jobs
@@ -25,19 +29,25 @@ def create_evaluation(
     session: Session, user: User, request: EvaluationCreate, settings: ServerSettings
 ) -> Evaluation:
     robots = session.scalars(
-        select(Robot).where(Robot.state != RobotState.DEACTIVATED).order_by(Robot.name)
+        select(Robot)
+        .where(Robot.state.in_([RobotState.IDLE, RobotState.BUSY, RobotState.OFFLINE]))
+        .order_by(Robot.name)
     ).all()
     if len(robots) < request.n_robots:
         raise Invalid(
             f"an evaluation on {request.n_robots} robots needs {request.n_robots} robots in "
             f"service; the cluster has {len(robots)}"
         )
+    try:
+        repository = check_repository_url(request.repository, settings.repository_policy())
+    except RepositoryUrlError as error:
+        raise Invalid(str(error)) from None
     enforce_quota(session, user, settings)
     task = get_task(request.task)
     evaluation = Evaluation(
         user_id=user.id,
         task=task.name.value,
-        repository=request.repository,
+        repository=repository,
         ref=request.ref,
         n_robots=request.n_robots,
     )

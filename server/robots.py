@@ -84,7 +84,10 @@ def record_host_error(
     transition(session, job, JobStatus.HOST_ERROR, reason=reason)
     job.host_errors += 1
     if robot is not None:
-        job.excluded_robot_ids = sorted({*job.excluded_robot_ids, robot.id})
+        # A job pinned to this robot (an evaluation's: its goals belong to the robot)
+        # waits for the robot to be back in service; any other job avoids it.
+        if job.requested_robot_id != robot.id:
+            job.excluded_robot_ids = sorted({*job.excluded_robot_ids, robot.id})
         free_robot(robot, job)
     if job.host_errors >= settings.max_host_errors:
         transition(

@@ -205,12 +205,14 @@ def test_reaper_takes_silent_robots_offline_and_requeues_their_jobs(cluster: Clu
     assert [e["to"] for e in cluster.events(running, "state")][-2:] == ["host_error", "queued"]
     assert cluster.robot_row(r2.id).state is RobotState.IDLE
 
-    # the job was pinned to r1; when r1 comes back it is excluded there, so it waits.
+    # a job pinned to r1 (as an evaluation's are: its goals belong to r1) is not moved
+    # elsewhere; it waits for r1, and a heartbeat brings r1 back
+    assert cluster.job_row(running).excluded_robot_ids == []
     r1.heartbeat()
     assert cluster.robot_row(r1.id).state is RobotState.IDLE
-    assert cluster.dispatch() == []
-    # the worker, back from a power cut, may still report: the job is no longer its own
-    assert r1.report(running, "succeeded").status_code == 404
+    assert cluster.dispatch() == [Assignment(running, "r1")]
+    # the old run, back from a power cut, may still report: the job is a new attempt now
+    assert r1.report(running, "succeeded").status_code == 409
 
 
 def test_reaper_releases_dispatched_jobs_of_a_silent_robot(cluster: Cluster) -> None:

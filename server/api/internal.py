@@ -10,6 +10,7 @@ from pydantic import BaseModel
 
 from .. import robots as robot_service
 from ..artifacts import check_artifact_name, record_artifact
+from ..errors import Invalid
 from ..models import Robot, RobotState
 from ..schemas import (
     JobClaimed,
@@ -156,7 +157,9 @@ async def upload_artifact(
 ) -> ArtifactStored:
     check_artifact_name(name)
     with db.read() as session:
-        robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
+        job = robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
+        if attempt != job.attempt:
+            raise Invalid(f"job {job_id} is at attempt {job.attempt}, not {attempt}")
     # checked before the file replaces a stored one (a mismatch keeps the old file)
     size, sha256 = await store.save(
         job_id, attempt, name, request.stream(), settings.max_artifact_bytes, x_checksum_sha256
