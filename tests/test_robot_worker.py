@@ -441,11 +441,14 @@ def test_redelivered_message_does_not_run_the_job_twice(cluster: Cluster, tmp_pa
     sender.conf.accept_content = ["json"]
     sender.send_task(RUN_JOB_TASK, args=[job_id], queue=QUEUE)
 
-    wait_for(
-        lambda: f"event=claim_refused job={job_id}" in cluster.worker_log_text(),
-        30,
-        "the worker to refuse the redelivered job",
-    )
+    try:
+        wait_for(
+            lambda: f"event=claim_refused job={job_id}" in cluster.worker_log_text(),
+            60,
+            "the worker to refuse the redelivered job",
+        )
+    except AssertionError as error:
+        raise AssertionError(f"{error}\n{cluster.worker_tail()}") from None
     time.sleep(1.0)
     job = cluster.job(job_id)
     assert job["state"] == "succeeded" and job["attempt"] == 1

@@ -265,6 +265,8 @@ class JobRunner:
                 "no build step: the policy was imported from its source directory\n",
                 encoding="utf-8",
             )
+        if self.should_stop():
+            return JobStatus.CANCELLED, "cancelled before the policy started"
         if self._timed_out():
             return JobStatus.TIMED_OUT, (
                 f"the job exceeded its wall-time limit of {spec.wall_time_s:g} s while preparing"
