@@ -31,6 +31,7 @@ from trifinger_cluster.policy_interface.repository_url import (
     check_repository_url,
 )
 
+from .backend import RobotBackend
 from .build import BuildError, build_repository
 from .fetch import FetchError, fetch_repository
 from .job import (
@@ -43,6 +44,7 @@ from .job import (
     PreparationFailed,
     Prepared,
 )
+from .kinematic_backend import KinematicRobot
 from .runtime import PolicyRuntime, create_job_venv
 from .sandbox import Sandbox, SandboxSpec, SandboxUnavailable
 from .settings import WorkerSettings
@@ -213,6 +215,14 @@ def run_repository_job(
             raise PreparationFailed(JobStatus.HOST_ERROR, message)
 
         preparer = refuse
+    robot_factory = None
+    if settings.robot_backend == "kinematic":
+        # queue scale tests: no physics, so no meaningful self-test either
+        spec.post_job_checks = False
+
+        def robot_factory(robot_id: int, _render_cameras: bool) -> RobotBackend:
+            return KinematicRobot(robot_id)
+
     runner = JobRunner(
         spec,
         output_dir,
@@ -220,6 +230,7 @@ def run_repository_job(
         should_stop=should_stop,
         prepare=preparer,
         output_cap_bytes=settings.output_cap_bytes,
+        robot_factory=robot_factory,
     )
     try:
         return runner.run()

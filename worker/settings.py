@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -40,6 +41,9 @@ class WorkerSettings(BaseSettings):
     sandbox_file_size_bytes: int = Field(default=2 * 1024**3, gt=0)
     #: Development only: run user code without bubblewrap. Never the default.
     allow_unsandboxed: bool = False
+    #: "sim" (PyBullet TriFingerPro) or "kinematic" (no physics, no self-test: for
+    #: scale tests of the queue only; its results mean nothing about a policy)
+    robot_backend: Literal["sim", "kinematic"] = "sim"
 
     def repository_policy(self) -> RepositoryPolicy:
         return RepositoryPolicy(
