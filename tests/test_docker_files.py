@@ -29,7 +29,7 @@ def _compose() -> dict[str, Any]:
 
 def test_compose_has_the_stack_with_health_checks() -> None:
     services = _compose()["services"]
-    assert REQUIRED_SERVICES <= set(services)
+    assert set(services) >= REQUIRED_SERVICES
     for name in REQUIRED_SERVICES - {"dispatcher"}:
         assert "healthcheck" in services[name], f"{name} has no health check"
         assert services[name]["healthcheck"]["test"], name
