@@ -42,7 +42,7 @@ def test_api_waits_for_healthy_database_and_broker_and_migrates() -> None:
     assert depends["redis"]["condition"] == "service_healthy"
     start = (DOCKER / "start-api.sh").read_text()
     assert "trifinger-cluster db upgrade" in start
-    assert start.index("db upgrade") < start.index("serve")
+    assert start.index("db upgrade") < start.index("exec trifinger-cluster serve")
 
 
 def test_workers_get_no_database_credentials() -> None:
