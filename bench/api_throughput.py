@@ -246,7 +246,9 @@ def fill_api_db(url: str, n_jobs: int, queued_per_user: int, seed: int) -> Fixtu
             if r < 0.95
             else JobStatus.CANCELLED
         )
-        rows.append(job_row(rng.choice(user_ids), state, start + i * step, rng.choice(robot_ids), rng))
+        rows.append(
+            job_row(rng.choice(user_ids), state, start + i * step, rng.choice(robot_ids), rng)
+        )
     for i in range(n_queued):  # the newest jobs: queued_per_user per user, interleaved
         created = start + (n_finished + i) * step
         rows.append(job_row(user_ids[i % N_USERS], JobStatus.QUEUED, created, None, rng))
@@ -375,7 +377,11 @@ def _ms(values: list[float]) -> dict[str, float]:
     if not values:
         return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
     a = np.asarray(values) * 1000
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+    }
 
 
 def _cpu_self() -> float:
@@ -401,6 +407,7 @@ async def _get_open_loop(
     # request with 8, 4.5 ms with 100, measured here), and one uvicorn worker serves them
     # in turn anyway. Requests beyond them wait in the pool; that wait is in the latency.
     limits = httpx.Limits(max_connections=connections, max_keepalive_connections=connections)
+    gate = asyncio.Semaphore(connections)
     result = LoadResult(0, 0, {}, [], [])
     loop = asyncio.get_running_loop()
 
@@ -408,14 +415,17 @@ async def _get_open_loop(
         user = rng.choice(users)
         job_id, state = rng.choice(fixture.jobs[user])
         headers = {"Authorization": f"Bearer {fixture.tokens[user]}"}
-        sent = loop.time()
         try:
-            response = await client.get(f"/api/v1/jobs/{job_id}", headers=headers)
+            # wait for a free connection here, cheaply: httpcore's pool costs CPU per
+            # request waiting in it, which starves the server once a backlog builds up
+            async with gate:
+                sent = loop.time()
+                response = await client.get(f"/api/v1/jobs/{job_id}", headers=headers)
             done = loop.time()
             ok = response.status_code == 200 and response.json()["id"] == job_id
             error = None if ok else f"HTTP {response.status_code}"
         except httpx.HTTPError as exc:
-            done = loop.time()
+            done = sent = loop.time()
             error = type(exc).__name__
         if not record:
             return
@@ -565,8 +575,10 @@ def show_query_plans(url: str, fixture: Fixture) -> list[str]:
     user = min(fixture.jobs)
     queued = next(j for j, s in fixture.jobs[user] if s is JobStatus.QUEUED)
     finished = next((j for j, s in fixture.jobs[user] if s is not JobStatus.QUEUED), queued)
-    print(f"\nquery plans ({db.engine.dialect.name}, {fixture.n_jobs} jobs; captured from the "
-          "engine while the real service functions ran):")
+    print(
+        f"\nquery plans ({db.engine.dialect.name}, {fixture.n_jobs} jobs; captured from the "
+        "engine while the real service functions ran):"
+    )
     with db.read() as session:
         for label, job_id in (("queued", queued), ("finished", finished)):
             with SqlCapture(db) as capture:
@@ -667,18 +679,22 @@ def run_size(backend: Backend, n_jobs: int, args: argparse.Namespace, plans: boo
     return SizeResult(n_jobs, fixture.n_queued, fixture.fill_s, get, post, rss, server_cpu)
 
 
-def report_size(n_jobs: int, get: LoadResult, post: LoadResult, args: argparse.Namespace, rss: float) -> None:
+def report_size(
+    n_jobs: int, get: LoadResult, post: LoadResult, args: argparse.Namespace, rss: float
+) -> None:
     lat, svc = _ms(get.latency), _ms(get.service)
     kinds = np.asarray(get.kinds)
     lat_a = np.asarray(get.latency) * 1000
     print(
         f"GET /api/v1/jobs/{{id}} open loop, target {args.rate:.0f} req/s for {args.seconds:.0f} s "
-        f"(after {args.warmup:.0f} s warm-up; {args.connections} keep-alive connections): sent {get.sent}, ok {get.ok}, achieved "
+        f"(after {args.warmup:.0f} s warm-up; {args.connections} keep-alive connections): "
+        f"sent {get.sent}, ok {get.ok}, achieved "
         f"{get.rate:.1f} req/s, errors {sum(get.errors.values())} {get.errors or ''}"
     )
     print(
         f"  latency from scheduled send: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, "
-        f"max {lat['max']:.2f} ms; from actual send: p50 {svc['p50']:.2f} ms, p99 "
+        f"max {lat['max']:.2f} ms; from actual send (a connection free): p50 "
+        f"{svc['p50']:.2f} ms, p99 "
         f"{svc['p99']:.2f} ms"
     )
     for kind in ("queued", "finished"):
@@ -694,19 +710,25 @@ def report_size(n_jobs: int, get: LoadResult, post: LoadResult, args: argparse.N
     )
     target_ok = get.rate >= 0.98 * args.rate and lat["p99"] <= 50 and not get.errors
     if n_jobs == 10_000 and args.rate == 200:
-        print(f"  target GET p99 <= 50 ms at 200 req/s with 10,000 jobs: {'MET' if target_ok else 'NOT MET'}")
+        print(
+            "  target GET p99 <= 50 ms at 200 req/s with 10,000 jobs: "
+            + ("MET" if target_ok else "NOT MET")
+        )
     p = _ms(post.latency)
     print(
         f"POST /api/v1/jobs closed loop, {args.post_clients} clients (one user each) x "
         f"{args.post_per_client}: {post.ok} ok, {post.rate:.1f} req/s, p50 {p['p50']:.2f} ms, "
         f"p99 {p['p99']:.2f} ms, max {p['max']:.2f} ms, errors {sum(post.errors.values())} "
-        f"{post.errors or ''}; server CPU {1000 * post.server_cpu_s / max(1, post.sent):.2f} ms per request"
+        f"{post.errors or ''}; server CPU "
+        f"{1000 * post.server_cpu_s / max(1, post.sent):.2f} ms per request"
     )
     print(f"  server peak RSS (VmHWM of the uvicorn process): {rss:.1f} MiB")
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--database", choices=("sqlite", "postgresql"), default="sqlite")
     parser.add_argument("--jobs", type=int, default=10_000)
     parser.add_argument("--sweep", action="store_true", help="1,000 / 10,000 / 100,000 jobs")
@@ -722,8 +744,10 @@ def main() -> None:
     args = parser.parse_args()
 
     load = _common.MachineLoad()
-    print(f"api_throughput: {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}, "
-          f"{os.cpu_count()} CPUs, load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(
+        f"api_throughput: {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}, "
+        f"{os.cpu_count()} CPUs, load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}"
+    )
     try:
         backend = Backend(args.database)
     except RuntimeError as error:
@@ -745,13 +769,21 @@ def main() -> None:
         results = []
         for n in sizes:
             tracker = _common.MachineLoad()
-            results.append(run_size(backend, n, args, plans=not args.no_plans and (n == max(sizes))))
-            print(f"  {tracker.report(tracked_s=results[-1].server_cpu_s)} (server counted as ours)")
+            results.append(
+                run_size(backend, n, args, plans=not args.no_plans and (n == max(sizes)))
+            )
+            print(
+                f"  {tracker.report(tracked_s=results[-1].server_cpu_s)} (server counted as ours)"
+            )
         if len(results) > 1:
-            print(f"\nsweep ({backend.kind}; GET open loop at {args.rate:.0f} req/s, "
-                  f"{args.queued_per_user * N_USERS} queued jobs at every size):")
-            print("| jobs | fill s | GET req/s | GET p50 ms | GET p99 ms | GET max ms | errors | "
-                  "server CPU ms/GET | POST req/s | POST p50 ms | POST p99 ms | server CPU ms/POST |")
+            print(
+                f"\nsweep ({backend.kind}; GET open loop at {args.rate:.0f} req/s, "
+                f"{args.queued_per_user * N_USERS} queued jobs at every size):"
+            )
+            print(
+                "| jobs | fill s | GET req/s | GET p50 ms | GET p99 ms | GET max ms | errors | "
+                "server CPU ms/GET | POST req/s | POST p50 ms | POST p99 ms | server CPU ms/POST |"
+            )
             print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
             for r in results:
                 g, p = _ms(r.get.latency), _ms(r.post.latency)

@@ -39,7 +39,15 @@ from sqlalchemy import func, select
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common
-from api_throughput import Backend, analyze, bulk_insert_jobs, create_tables, job_row, make_robots, make_users
+from api_throughput import (
+    Backend,
+    analyze,
+    bulk_insert_jobs,
+    create_tables,
+    job_row,
+    make_robots,
+    make_users,
+)
 
 from trifinger_cluster.policy_interface.job_status import JobStatus
 from trifinger_cluster.server import robots as robot_service
@@ -112,7 +120,14 @@ def finish(db: Database, robot_id: int, job_id: int, settings: ServerSettings) -
         robot_service.claim(session, session.get(Robot, robot_id), job_id)
     with db.write() as session:
         robot_service.report_state(
-            session, session.get(Robot, robot_id), job_id, JobStatus.RUNNING, None, None, None, settings
+            session,
+            session.get(Robot, robot_id),
+            job_id,
+            JobStatus.RUNNING,
+            None,
+            None,
+            None,
+            settings,
         )
     with db.write() as session:
         robot_service.report_state(
@@ -136,7 +151,9 @@ def heartbeats(db: Database, robot_ids: list[int]) -> None:
 def run(backend: Backend, args: argparse.Namespace) -> dict[str, float]:
     url = backend.new_url(f"dispatch_{args.max_running or 'default'}_{os.getpid()}")
     t_setup = time.perf_counter()
-    db, demand, owner_of, robot_ids = setup(url, args.users, args.robots, args.jobs, args.zipf, args.seed)
+    db, demand, owner_of, robot_ids = setup(
+        url, args.users, args.robots, args.jobs, args.zipf, args.seed
+    )
     t_setup = time.perf_counter() - t_setup
     settings_kwargs = {"database_url": url, "token_pepper": "bench"}
     if args.max_running is not None:
@@ -212,8 +229,12 @@ def run(backend: Backend, args: argparse.Namespace) -> dict[str, float]:
     full = sum(1 for k in per_round if k == args.robots)
     print(
         f"  robot utilisation: {n / (len(per_round) * args.robots):.1%} of robot-rounds; "
-        f"{full} of {len(per_round)} rounds used all {args.robots} robots (the rest were held "
-        f"back by the per-user running cap once few users had work left)"
+        f"{full} of {len(per_round)} rounds used all {args.robots} robots"
+        + (
+            " (in the others, the users with work left were at the per-user running cap)"
+            if full < len(per_round)
+            else ""
+        )
     )
 
     # -- fairness --
@@ -275,7 +296,10 @@ def main() -> None:
     parser.add_argument("--users", type=int, default=50)
     parser.add_argument("--zipf", type=float, default=1.0, help="demand ~ 1/rank^s")
     parser.add_argument(
-        "--max-running", type=int, default=None, help="max_running_jobs_per_user (default: server's)"
+        "--max-running",
+        type=int,
+        default=None,
+        help="max_running_jobs_per_user (default: server's)",
     )
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args()

@@ -90,6 +90,8 @@ def assign(
         .all()
     )
     assignments: list[Assignment] = []
+    #: each user's oldest queued jobs, fetched once per call (not once per assignment)
+    candidates: dict[int, list[Job]] = {}
     progress = True
     while idle and progress and (max_assignments is None or len(assignments) < max_assignments):
         progress = False
@@ -98,7 +100,7 @@ def assign(
                 break
             if running.get(user.id, 0) >= settings.max_running_jobs_per_user:
                 continue
-            match = _next_job_for(session, user, idle)
+            match = _next_job_for(session, user, idle, candidates)
             if match is None:
                 waiting_users.remove(user)
                 continue
@@ -117,22 +119,45 @@ def assign(
     return assignments
 
 
-def _next_job_for(session: Session, user: User, idle: list[Robot]) -> tuple[Job, Robot] | None:
-    """The user's oldest queued job that one of the idle robots may run."""
-    jobs = session.scalars(
-        select(Job)
-        .where(Job.user_id == user.id, Job.state == JobStatus.QUEUED, Job.robot_id.is_(None))
-        .order_by(Job.id)
-        .limit(50)
-    ).all()
-    for job in jobs:
-        for robot in idle:
-            if job.requested_robot_id is not None and job.requested_robot_id != robot.id:
-                continue
-            if robot.id in (job.excluded_robot_ids or []):
-                continue
-            return job, robot
-    return None
+def _next_job_for(
+    session: Session,
+    user: User,
+    idle: list[Robot],
+    candidates: dict[int, list[Job]] | None = None,
+) -> tuple[Job, Robot] | None:
+    """The user's oldest queued job that one of the idle robots may run.
+
+    ``candidates`` caches the user's 50 oldest unassigned jobs across calls; the jobs it
+    returns are taken out of it. Without a match in a partly used cache it queries again,
+    so the answer is the same as querying on every call."""
+    cache: dict[int, list[Job]] = {} if candidates is None else candidates
+    fresh = user.id not in cache or not cache[user.id]
+    while True:
+        if fresh:
+            cache[user.id] = list(
+                session.scalars(
+                    select(Job)
+                    .where(
+                        Job.user_id == user.id,
+                        Job.state == JobStatus.QUEUED,
+                        Job.robot_id.is_(None),
+                    )
+                    .order_by(Job.id)
+                    .limit(50)
+                ).all()
+            )
+        jobs = cache[user.id]
+        for job in jobs:
+            for robot in idle:
+                if job.requested_robot_id is not None and job.requested_robot_id != robot.id:
+                    continue
+                if robot.id in (job.excluded_robot_ids or []):
+                    continue
+                jobs.remove(job)
+                return job, robot
+        if fresh:
+            return None
+        fresh = True
 
 
 def unclaimed(session: Session) -> list[Assignment]:
