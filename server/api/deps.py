@@ -16,20 +16,22 @@ from ..models import Robot, Role, User
 from ..settings import ServerSettings
 
 _bearer = HTTPBearer(auto_error=False)
+# The trivial dependencies are async on purpose: FastAPI runs sync ones in a thread pool,
+# and each hand-off costs more than the work itself.
 _LOGIN_HINT = "pass an API token as 'Authorization: Bearer <token>' (trifinger-submit login)"
 
 
-def get_settings(request: Request) -> ServerSettings:
+async def get_settings(request: Request) -> ServerSettings:
     settings: ServerSettings = request.app.state.settings
     return settings
 
 
-def get_database(request: Request) -> Database:
+async def get_database(request: Request) -> Database:
     db: Database = request.app.state.db
     return db
 
 
-def get_store(request: Request) -> ArtifactStore:
+async def get_store(request: Request) -> ArtifactStore:
     store: ArtifactStore = request.app.state.store
     return store
 
