@@ -12,9 +12,10 @@ it again after a lost answer could do the thing twice.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -178,3 +179,36 @@ class HttpClient:
                 raise ApiError(response.status_code, _detail(response), method, url)
             return response
         raise AssertionError("unreachable")  # pragma: no cover
+
+    @contextlib.contextmanager
+    def stream(
+        self,
+        method: str,
+        path: str,
+        *,
+        params: Mapping[str, str | int | float | bool] | None = None,
+        headers: Mapping[str, str] | None = None,
+        timeout: httpx.Timeout | float | None = None,
+    ) -> Iterator[httpx.Response]:
+        """One streamed request (no retries: the caller resumes, e.g. with
+        ``Last-Event-ID`` or ``Range``). Yields a 2xx/3xx response whose body is not read
+        yet; raises :class:`ApiError` for an error answer and :class:`ServerUnreachable`
+        when no connection could be made. Errors while reading the body are httpx's own
+        ``TransportError`` for the caller to resume from."""
+        method = method.upper()
+        url = self.url_of(path)
+        try:
+            with self._client.stream(
+                method,
+                path if path.startswith("/") else f"/{path}",
+                params=params,
+                headers=headers,
+                timeout=timeout if timeout is not None else httpx.USE_CLIENT_DEFAULT,
+            ) as response:
+                if response.status_code >= 400:
+                    response.read()
+                    raise ApiError(response.status_code, _detail(response), method, url)
+                yield response
+        except (httpx.ConnectError, httpx.ConnectTimeout) as error:
+            cause = f"{type(error).__name__}: {error}" if str(error) else type(error).__name__
+            raise ServerUnreachable(method, url, cause) from error

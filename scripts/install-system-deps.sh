@@ -4,7 +4,7 @@
 # redis-server and PostgreSQL (the queue and the production database).
 set -euo pipefail
 
-PACKAGES=(bubblewrap git util-linux redis-server postgresql)
+PACKAGES=(bubblewrap git util-linux redis-server postgresql chromium)
 missing=()
 for package in "${PACKAGES[@]}"; do
     dpkg-query -W -f='${Status}' "$package" 2>/dev/null | grep -q "install ok installed" \

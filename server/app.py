@@ -3,17 +3,23 @@
 from __future__ import annotations
 
 import json
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from .api import evaluations, internal, jobs, robots
+from .api import dashboard, evaluations, internal, jobs, operators, robots
 from .artifacts import ArtifactStore
 from .db import Database
 from .errors import ServiceError
 from .job_states import IllegalTransition
+from .metrics import registry
+from .notify import Notifier
+from .robot_states import IllegalRobotTransition
 from .settings import ServerSettings
 
 API_PREFIX = "/api/v1"
@@ -81,14 +87,31 @@ async def _too_large(send: Send, limit: int) -> None:
 
 def create_app(settings: ServerSettings | None = None, db: Database | None = None) -> FastAPI:
     settings = settings or ServerSettings()
+    database = db or Database(settings.database_url)
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        # alert deliveries are sent from a thread, never inside a request
+        notifier = None
+        if settings.alert_delivery_interval_s > 0:
+            notifier = Notifier(database, settings, settings.alert_delivery_interval_s)
+            notifier.start()
+        try:
+            yield
+        finally:
+            if notifier is not None:
+                notifier.stop()
+
     app = FastAPI(
         title="trifinger-cluster",
         version="0.1.0",
         description="Job submission service of a TriFinger robot cluster.",
+        lifespan=lifespan,
     )
     app.state.settings = settings
-    app.state.db = db or Database(settings.database_url)
+    app.state.db = database
     app.state.store = ArtifactStore(settings.artifact_dir)
+    metrics_registry = registry(database, settings)
 
     @app.exception_handler(ServiceError)
     async def _service_error(_request: Request, error: ServiceError) -> JSONResponse:
@@ -99,11 +122,24 @@ def create_app(settings: ServerSettings | None = None, db: Database | None = Non
         # A worker reporting a move the state machine refuses: a conflict, not a 500.
         return JSONResponse(status_code=409, content={"detail": str(error)})
 
+    @app.exception_handler(IllegalRobotTransition)
+    async def _illegal_robot_transition(
+        _request: Request, error: IllegalRobotTransition
+    ) -> JSONResponse:
+        return JSONResponse(status_code=409, content={"detail": str(error)})
+
+    @app.get("/metrics", include_in_schema=False)
+    def metrics() -> Response:
+        """Prometheus text format, read from the database now (no authentication)."""
+        return Response(generate_latest(metrics_registry), media_type=CONTENT_TYPE_LATEST)
+
     app.include_router(jobs.router, prefix=API_PREFIX)
     app.include_router(evaluations.router, prefix=API_PREFIX)
     app.include_router(robots.router, prefix=API_PREFIX)
     app.include_router(internal.router, prefix=API_PREFIX)
+    app.include_router(operators.router, prefix=API_PREFIX)
     app.include_router(robots.health)
+    app.include_router(dashboard.router)  # pages at /dashboard, stream at /api/v1/dashboard
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_request_bytes)
     return app
 

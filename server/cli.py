@@ -12,7 +12,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -27,8 +27,10 @@ app = typer.Typer(help="The trifinger-cluster service.", no_args_is_help=True, a
 users_app = typer.Typer(help="Users and their API tokens.", no_args_is_help=True)
 robots_app = typer.Typer(help="Robots and their worker tokens.", no_args_is_help=True)
 db_app = typer.Typer(help="The database.", no_args_is_help=True)
+alerts_app = typer.Typer(help="Operator alerts (over the API).", no_args_is_help=True)
 app.add_typer(users_app, name="users")
 app.add_typer(robots_app, name="robots")
+app.add_typer(alerts_app, name="alerts")
 app.add_typer(db_app, name="db")
 console = Console(stderr=True)
 
@@ -201,6 +203,12 @@ def up(
             )
         )
 
+    def _interrupt(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    # SIGTERM (systemd, docker, kill) stops the children too, as Ctrl-C does; the default
+    # action would end this process at once and leave them running.
+    signal.signal(signal.SIGTERM, _interrupt)
     start("api", [str(exe / "trifinger-cluster"), "serve", "--port", str(port)])
     try:
         _wait_ready(url)
@@ -234,14 +242,363 @@ def up(
     except KeyboardInterrupt:
         pass
     finally:
-        for child in children:
-            if child.poll() is None:
-                child.terminate()
-        for child in children:
+        # Workers first (their last reports need the API), then the dispatcher, the API.
+        for group in (children[2:], children[1:2], children[:1]):
+            for child in group:
+                if child.poll() is None:
+                    child.terminate()
+            for child in group:
+                try:
+                    child.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    child.kill()
+                    child.wait()
+
+
+@app.command("notifier")
+def notifier(
+    interval: Annotated[float, typer.Option(help="Seconds between delivery rounds.")] = 2.0,
+) -> None:
+    """Send pending alert deliveries (e-mail, webhook), retrying failures with backoff.
+
+    The API process does this itself unless TRIFINGER_ALERT_DELIVERY_INTERVAL_S=0; run this
+    instead when the API runs with several replicas (claims make double sends impossible
+    either way)."""
+    from .notify import Notifier
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    settings = ServerSettings()
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    loop = Notifier(_database(settings), settings, interval)
+    with contextlib.suppress(KeyboardInterrupt):
+        loop.start()
+        while not stop.wait(1.0):
+            pass
+    loop.stop()
+
+
+# -- operator commands over the API ---------------------------------------------------------
+
+#: exit codes of the operator commands
+EXIT_REFUSED = 2  # the API said no: 4xx (not an operator, no such robot, not allowed)
+EXIT_UNREACHABLE = 3  # no answer from the API
+EXIT_FAILED = 1  # the action ran and failed (a resume whose self-test failed)
+EXIT_TIMEOUT = 4  # --wait gave up
+
+UrlOption = Annotated[
+    str,
+    typer.Option(
+        "--url", envvar="TRIFINGER_URL", help="The API, e.g. http://server:8000 (TRIFINGER_URL)."
+    ),
+]
+TokenOption = Annotated[
+    str,
+    typer.Option(
+        "--token", envvar="TRIFINGER_TOKEN", help="An operator's API token (TRIFINGER_TOKEN)."
+    ),
+]
+JsonOption = Annotated[bool, typer.Option("--json", help="Print JSON (for scripts).")]
+
+
+class _Api:
+    def __init__(self, url: str, token: str) -> None:
+        import httpx
+
+        if not token:
+            console.print("[red]error:[/red] no token: pass --token or set TRIFINGER_TOKEN")
+            raise typer.Exit(EXIT_REFUSED)
+        base = url.rstrip("/")
+        self.base = base if base.endswith("/api/v1") else base + "/api/v1"
+        self.client = httpx.Client(
+            headers={"Authorization": f"Bearer {token}"}, timeout=httpx.Timeout(30.0)
+        )
+
+    def call(self, method: str, path: str, **kwargs: Any) -> Any:
+        import httpx
+
+        try:
+            response = self.client.request(method, self.base + path, **kwargs)
+        except httpx.HTTPError as error:
+            console.print(f"[red]error:[/red] no answer from {self.base}: {error}")
+            raise typer.Exit(EXIT_UNREACHABLE) from None
+        if response.status_code >= 400:
             try:
-                child.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                child.kill()
+                detail = response.json().get("detail", response.text)
+            except ValueError:
+                detail = response.text
+            console.print(f"[red]error {response.status_code}:[/red] {detail}")
+            raise typer.Exit(EXIT_UNREACHABLE if response.status_code >= 500 else EXIT_REFUSED)
+        return response.json() if response.content else None
+
+
+def _print_table(title: str, columns: list[str], rows: list[list[str]]) -> None:
+    from rich.table import Table
+
+    table = Table(title=title)
+    for column in columns:
+        table.add_column(column)
+    for row in rows:
+        table.add_row(*row)
+    Console().print(table)
+
+
+def _short_time(value: str | None) -> str:
+    return "-" if not value else value.replace("T", " ")[:19]
+
+
+@robots_app.command("list")
+def robots_list(
+    url: UrlOption = "http://127.0.0.1:8000", token: TokenOption = "", json_out: JsonOption = False
+) -> None:
+    """The fleet: state, reason, current job, last self-test, open alerts."""
+    fleet = _Api(url, token).call("GET", "/operators/robots")
+    if json_out:
+        typer.echo(json.dumps(fleet, indent=2))
+        return
+    rows = []
+    for robot in fleet["data"]:
+        job = robot["current_job"]
+        test = robot["last_self_test"]
+        rows.append(
+            [
+                robot["name"],
+                robot["backend"],
+                robot["state"],
+                (robot["state_reason"] or "")[:60],
+                "-"
+                if job is None
+                else f"{job['id']} {job['state']} ep {job['episode']}/{job['n_episodes']}",
+                "-" if test is None else ("passed" if test["passed"] else "FAILED"),
+                str(robot["open_alerts"]),
+                _short_time(robot["last_heartbeat_at"]),
+            ]
+        )
+    _print_table(
+        f"{fleet['count']} robots",
+        ["robot", "backend", "state", "reason", "job", "self-test", "alerts", "heartbeat"],
+        rows,
+    )
+
+
+def _robot_action(
+    url: str, token: str, name: str, action: str, body: dict[str, Any] | None, json_out: bool
+) -> dict[str, Any]:
+    done: dict[str, Any] = _Api(url, token).call("POST", f"/robots/{name}/{action}", json=body)
+    if json_out:
+        typer.echo(json.dumps(done))
+    else:
+        console.print(f"{done['robot']}: {done['state']}; {done['message']}")
+    return done
+
+
+ReasonOption = Annotated[str | None, typer.Option(help="Why (recorded with the state).")]
+
+
+@robots_app.command("drain")
+def robots_drain(
+    name: str,
+    reason: ReasonOption = None,
+    url: UrlOption = "http://127.0.0.1:8000",
+    token: TokenOption = "",
+    json_out: JsonOption = False,
+) -> None:
+    """Let the robot finish its current job and take no new one."""
+    _robot_action(url, token, name, "drain", {"reason": reason}, json_out)
+
+
+@robots_app.command("deactivate")
+def robots_deactivate(
+    name: str,
+    reason: ReasonOption = None,
+    url: UrlOption = "http://127.0.0.1:8000",
+    token: TokenOption = "",
+    json_out: JsonOption = False,
+) -> None:
+    """Take the robot out of service (resume runs its self-test first)."""
+    _robot_action(url, token, name, "deactivate", {"reason": reason}, json_out)
+
+
+def _wait_command(api: _Api, name: str, command_id: int, timeout_s: float) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for command in api.call("GET", f"/robots/{name}/commands")["data"]:
+            if command["id"] == command_id and command["acked_at"] is not None:
+                found: dict[str, Any] = command
+                return found
+        time.sleep(1.0)
+    console.print(
+        f"[yellow]timeout:[/yellow] robot {name}'s worker has not run command {command_id} "
+        f"within {timeout_s:g} s (is it online and idle?)"
+    )
+    raise typer.Exit(EXIT_TIMEOUT)
+
+
+WaitOption = Annotated[
+    bool, typer.Option("--wait/--no-wait", help="Wait for the self-test's outcome.")
+]
+TimeoutOption = Annotated[float, typer.Option(help="Seconds to wait.")]
+
+
+def _self_test_command(
+    url: str, token: str, name: str, action: str, wait: bool, timeout: float, json_out: bool
+) -> None:
+    api = _Api(url, token)
+    done = api.call("POST", f"/robots/{name}/{action}")
+    command_id = done.get("command_id")
+    if not wait or command_id is None:
+        if json_out:
+            typer.echo(json.dumps(done))
+        else:
+            console.print(f"{done['robot']}: {done['state']}; {done['message']}")
+        return
+    if not json_out:
+        console.print(f"{name}: {done['message']}; waiting for the self-test ...")
+    command = _wait_command(api, name, command_id, timeout)
+    result = command.get("result") or {}
+    robot = next(r for r in api.call("GET", "/operators/robots")["data"] if r["name"] == name)
+    if json_out:
+        typer.echo(json.dumps({"command": command, "state": robot["state"]}))
+    elif result.get("passed"):
+        console.print(f"[green]{name}: self-test passed[/green]; robot is {robot['state']}")
+    else:
+        console.print(
+            f"[red]{name}: {result.get('summary') or result.get('error') or 'self-test failed'}"
+            f"[/red]; robot is {robot['state']}"
+        )
+    if not result.get("passed"):
+        raise typer.Exit(EXIT_FAILED)
+
+
+@robots_app.command("resume")
+def robots_resume(
+    name: str,
+    wait: WaitOption = True,
+    timeout: TimeoutOption = 600.0,
+    url: UrlOption = "http://127.0.0.1:8000",
+    token: TokenOption = "",
+    json_out: JsonOption = False,
+) -> None:
+    """Back into service: a drained robot at once, a deactivated one only after its
+    self-test passes (exit 1 when it fails)."""
+    _self_test_command(url, token, name, "resume", wait, timeout, json_out)
+
+
+@robots_app.command("selftest")
+def robots_selftest(
+    name: str,
+    wait: WaitOption = True,
+    timeout: TimeoutOption = 600.0,
+    url: UrlOption = "http://127.0.0.1:8000",
+    token: TokenOption = "",
+    json_out: JsonOption = False,
+) -> None:
+    """Run the robot's self-test when it is idle (a failure deactivates it)."""
+    _self_test_command(url, token, name, "selftest", wait, timeout, json_out)
+
+
+@robots_app.command("inject-fault")
+def robots_inject_fault(
+    name: str,
+    fault: Annotated[
+        str | None,
+        typer.Argument(help="weak_joint:J[:SCALE], stuck_joint:J, camera_dropout, lost_tracking"),
+    ] = None,
+    clear: Annotated[bool, typer.Option("--clear", help="Remove every injected fault.")] = False,
+    url: UrlOption = "http://127.0.0.1:8000",
+    token: TokenOption = "",
+    json_out: JsonOption = False,
+) -> None:
+    """Simulated robots only (drills, tests): a fault for every following job and
+    self-test, until --clear."""
+    if (fault is None) == (not clear):
+        console.print("[red]error:[/red] give a FAULT or --clear")
+        raise typer.Exit(EXIT_REFUSED)
+    body: dict[str, Any] = {"clear": True} if clear else {"fault": fault}
+    _robot_action(url, token, name, "inject-fault", body, json_out)
+
+
+@robots_app.command("self-tests")
+def robots_self_tests(
+    name: str,
+    limit: Annotated[int, typer.Option(help="Newest N.")] = 20,
+    url: UrlOption = "http://127.0.0.1:8000",
+    token: TokenOption = "",
+    json_out: JsonOption = False,
+) -> None:
+    """The robot's self-test history with every check's value and threshold."""
+    history = _Api(url, token).call("GET", f"/robots/{name}/self-tests", params={"limit": limit})
+    if json_out:
+        typer.echo(json.dumps(history, indent=2))
+        return
+    rows = []
+    for record in history["data"]:
+        failed = [c for c in record["checks"] if c.get("passed") is False]
+        rows.append(
+            [
+                str(record["id"]),
+                _short_time(record["created_at"]),
+                "passed" if record["passed"] else "FAILED",
+                str(record["job_id"] or "-"),
+                "; ".join(
+                    f"{c['name']} {c.get('value', 0):.3g} vs {c.get('threshold')}" for c in failed
+                )[:80],
+            ]
+        )
+    _print_table(f"self-tests of {name}", ["id", "at", "result", "job", "failed checks"], rows)
+
+
+@alerts_app.command("list")
+def alerts_list(
+    all_alerts: Annotated[bool, typer.Option("--all", help="Acknowledged ones too.")] = False,
+    url: UrlOption = "http://127.0.0.1:8000",
+    token: TokenOption = "",
+    json_out: JsonOption = False,
+) -> None:
+    """Open alerts (--all: acknowledged too), with each channel's delivery status."""
+    params = {} if all_alerts else {"open": "true"}
+    found = _Api(url, token).call("GET", "/alerts", params=params)
+    if json_out:
+        typer.echo(json.dumps(found, indent=2))
+        return
+    rows = []
+    for alert in found["data"]:
+        deliveries = ", ".join(
+            f"{d['channel']} {d['status']}" + (f" ({d['attempts']})" if d["attempts"] > 1 else "")
+            for d in alert["deliveries"]
+        )
+        rows.append(
+            [
+                str(alert["id"]),
+                alert["robot"],
+                alert["kind"],
+                alert["title"][:60],
+                str(alert["count"]),
+                _short_time(alert["last_seen_at"]),
+                deliveries or "-",
+                "-" if alert["acknowledged_by"] is None else alert["acknowledged_by"],
+            ]
+        )
+    _print_table(
+        f"{found['count']} alerts",
+        ["id", "robot", "kind", "title", "count", "last seen", "delivery", "acked by"],
+        rows,
+    )
+
+
+@alerts_app.command("ack")
+def alerts_ack(
+    alert_id: int,
+    url: UrlOption = "http://127.0.0.1:8000",
+    token: TokenOption = "",
+    json_out: JsonOption = False,
+) -> None:
+    """Acknowledge an alert (the next repeat opens a new one)."""
+    alert = _Api(url, token).call("POST", f"/alerts/{alert_id}/ack")
+    if json_out:
+        typer.echo(json.dumps(alert))
+    else:
+        console.print(f"alert {alert['id']} acknowledged by {alert['acknowledged_by']}")
 
 
 if __name__ == "__main__":

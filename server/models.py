@@ -236,3 +236,94 @@ class Artifact(Base):
     size: Mapped[int] = mapped_column(BigInteger)
     sha256: Mapped[str] = mapped_column(String(64))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+
+class RobotEvent(Base):
+    """A robot's history: state changes (from, to, reason, who), commands, host errors."""
+
+    __tablename__ = "robot_events"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    robot_id: Mapped[int] = mapped_column(ForeignKey("robots.id"), index=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    #: "state", "command", "host_error"
+    kind: Mapped[str] = mapped_column(String(16))
+    #: who: "operator:olga", "self-test", "reaper", "worker", "dispatcher"
+    by: Mapped[str | None] = mapped_column(String(64))
+    reason: Mapped[str | None] = mapped_column(Text)
+    data: Mapped[dict[str, Any]] = mapped_column(JSON)
+
+
+class RobotCommand(Base):
+    """An operator's command to a robot's worker, delivered in heartbeat answers until the
+    worker acknowledges it (so it runs once): ``selftest``, ``inject_fault``,
+    ``clear_faults``."""
+
+    __tablename__ = "robot_commands"
+    __table_args__ = (Index("ix_robot_commands_robot_open", "robot_id", "acked_at"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    robot_id: Mapped[int] = mapped_column(ForeignKey("robots.id"))
+    kind: Mapped[str] = mapped_column(String(32))
+    payload: Mapped[dict[str, Any]] = mapped_column(JSON)
+    #: "resume": a passing self-test for this command brings a deactivated robot back
+    purpose: Mapped[str | None] = mapped_column(String(32))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    created_by: Mapped[str] = mapped_column(String(64))
+    #: first handed to the worker in a heartbeat answer
+    delivered_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    acked_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+
+
+class Alert(Base):
+    """An operator alert; one open alert per robot and kind (repeats count up)."""
+
+    __tablename__ = "alerts"
+    __table_args__ = (Index("ix_alerts_robot_kind", "robot_id", "kind"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    robot_id: Mapped[int] = mapped_column(ForeignKey("robots.id"))
+    #: "self_test_failed", "robot_offline", "host_errors"
+    kind: Mapped[str] = mapped_column(String(32))
+    title: Mapped[str] = mapped_column(String(256))
+    message: Mapped[str] = mapped_column(Text)
+    #: what failed: checks with value, threshold and bound; the job; counts
+    details: Mapped[dict[str, Any]] = mapped_column(JSON)
+    job_id: Mapped[int | None] = mapped_column(ForeignKey("jobs.id"))
+    count: Mapped[int] = mapped_column(Integer, default=1)
+    first_seen_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    last_seen_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    #: when deliveries were last queued for it (the dedupe cooldown counts from here)
+    last_notified_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    #: the condition cleared (robot back online, self-test passed); still shown until acked
+    resolved_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    acknowledged_at: Mapped[datetime | None] = mapped_column(UTCDateTime(), index=True)
+    acknowledged_by: Mapped[str | None] = mapped_column(String(64))
+
+    robot: Mapped[Robot] = relationship()
+    deliveries: Mapped[list[AlertDelivery]] = relationship(
+        back_populates="alert", order_by="AlertDelivery.id"
+    )
+
+
+class AlertDelivery(Base):
+    """One sending of an alert on one channel (``email``, ``webhook``), retried with
+    backoff: ``pending`` -> ``sent``, or ``retrying`` -> ... -> ``gave_up``."""
+
+    __tablename__ = "alert_deliveries"
+    __table_args__ = (Index("ix_alert_deliveries_due", "status", "next_attempt_at"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    alert_id: Mapped[int] = mapped_column(ForeignKey("alerts.id"), index=True)
+    channel: Mapped[str] = mapped_column(String(16))
+    status: Mapped[str] = mapped_column(String(16))
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    last_error: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    next_attempt_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    #: a sender holds the delivery until then (another process leaves it alone)
+    claimed_until: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    sent_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+
+    alert: Mapped[Alert] = relationship(back_populates="deliveries")

@@ -6,6 +6,7 @@ authenticated with the robot's own token, and acts only on that robot's jobs.
 
 from __future__ import annotations
 
+import re
 from datetime import timedelta
 from typing import Any
 
@@ -14,20 +15,37 @@ from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.job_status import JobStatus
 
-from .errors import Conflict, NotFound
+from . import alerts
+from .errors import Conflict, Invalid, NotFound
 from .job_states import ACTIVE_STATES, FINAL_STATES, transition
-from .models import Job, JobEvent, Robot, RobotState, SelfTestRecord, utcnow
+from .models import (
+    Job,
+    JobEvent,
+    Robot,
+    RobotCommand,
+    RobotEvent,
+    RobotState,
+    SelfTestRecord,
+    utcnow,
+)
+from .robot_states import UNAVAILABLE as UNAVAILABLE
+from .robot_states import record_event, set_state
 from .settings import ServerSettings
 
-#: Robot states in which a robot accepts no new job.
-UNAVAILABLE = frozenset({RobotState.DRAINING, RobotState.DEACTIVATED, RobotState.OFFLINE})
+#: Commands a worker understands (see ``worker/queue_worker.py``'s CommandHandler).
+SELFTEST = "selftest"
+INJECT_FAULT = "inject_fault"
+CLEAR_FAULTS = "clear_faults"
+#: The sim faults of ``worker/faults.py`` (the server imports no worker code).
+_FAULT = re.compile(
+    r"^(weak_joint:[0-8](:\d+(\.\d+)?)?|stuck_joint:[0-8]|camera_dropout|lost_tracking)$"
+)
 
 
 def set_robot_state(robot: Robot, state: RobotState, reason: str | None, by: str) -> None:
-    robot.state = state
-    robot.state_reason = reason
-    robot.state_changed_at = utcnow()
-    robot.state_changed_by = by
+    """Through the state machine (``robot_states.set_state``): refuses an illegal move and
+    records an event in the robot's session."""
+    set_state(robot, state, reason=reason, by=by)
 
 
 def heartbeat(session: Session, robot: Robot) -> Job | None:
@@ -36,6 +54,7 @@ def heartbeat(session: Session, robot: Robot) -> Job | None:
     if robot.state is RobotState.OFFLINE:
         busy = robot.current_job_id is not None
         set_robot_state(robot, RobotState.BUSY if busy else RobotState.IDLE, "heartbeat", "worker")
+        alerts.resolve(session, robot.id, alerts.ROBOT_OFFLINE)
     if robot.current_job_id is None:
         return None
     return session.get(Job, robot.current_job_id)
@@ -84,6 +103,7 @@ def record_host_error(
     transition(session, job, JobStatus.HOST_ERROR, reason=reason)
     job.host_errors += 1
     if robot is not None:
+        _count_host_error(session, robot, job, reason, settings)
         # A job pinned to this robot (an evaluation's: its goals belong to the robot)
         # waits for the robot to be back in service; any other job avoids it.
         if job.requested_robot_id != robot.id:
@@ -147,6 +167,27 @@ def report_logs(session: Session, robot: Robot, job_id: int, lines: list[str]) -
         session.add(JobEvent(job_id=job.id, kind="log", data={"line": line[:2000]}))
 
 
+def _count_host_error(
+    session: Session, robot: Robot, job: Job, reason: str, settings: ServerSettings
+) -> None:
+    """Every host error goes into the robot's history; N within the window alert."""
+    record_event(session, robot, "host_error", by="server", reason=reason, data={"job": job.id})
+    session.flush()
+    since = utcnow() - timedelta(seconds=settings.host_error_alert_window_s)
+    recent = session.scalars(
+        select(RobotEvent)
+        .where(
+            RobotEvent.robot_id == robot.id,
+            RobotEvent.kind == "host_error",
+            RobotEvent.created_at >= since,
+        )
+        .order_by(RobotEvent.id.desc())
+    ).all()
+    if len(recent) >= settings.host_error_alert_count:
+        reasons = [e.reason or "?" for e in recent[:10]]
+        alerts.host_errors(session, robot, job.id, len(recent), reasons, settings)
+
+
 def record_self_test(
     session: Session,
     robot: Robot,
@@ -154,15 +195,173 @@ def record_self_test(
     passed: bool,
     summary: str,
     checks: list[dict[str, Any]],
+    settings: ServerSettings | None = None,
+    command_id: int | None = None,
 ) -> SelfTestRecord:
+    """Keep the self-test with all its check values. A failed one deactivates the robot
+    (again, with the new values, if it already was) and alerts the operators; a passing
+    one run for a ``resume`` brings a deactivated robot back to idle."""
+    settings = settings or ServerSettings()
+    command = None if command_id is None else _own_command(session, robot, command_id)
     record = SelfTestRecord(
         robot_id=robot.id, job_id=job_id, passed=passed, summary=summary, checks=checks
     )
     session.add(record)
+    if command is not None and command.acked_at is None:
+        command.acked_at = utcnow()
+        command.result = {"passed": passed, "summary": summary}
     if not passed:
         # A failed self-test takes the robot out of service until an operator acts.
         set_robot_state(robot, RobotState.DEACTIVATED, summary, "self-test")
+        alerts.self_test_failed(
+            session, robot, job_id or robot.current_job_id, summary, checks, settings
+        )
+        return record
+    alerts.resolve(session, robot.id, alerts.SELF_TEST_FAILED)
+    if (
+        command is not None
+        and command.purpose == "resume"
+        and robot.state is RobotState.DEACTIVATED
+    ):
+        busy = robot.current_job_id is not None
+        set_state(
+            robot,
+            RobotState.BUSY if busy else RobotState.IDLE,
+            reason=f"resumed: {summary}",
+            by=command.created_by,
+            data={"command": command.id},
+        )
     return record
+
+
+# -- operators' actions ----------------------------------------------------------------
+
+
+def by_name(session: Session, name: str) -> Robot:
+    robot = session.scalar(select(Robot).where(Robot.name == name))
+    if robot is None:
+        raise NotFound(f"no robot {name!r}; see 'trifinger-cluster robots list'")
+    return robot
+
+
+def drain(session: Session, robot: Robot, by: str, reason: str | None) -> None:
+    """Finish the current job, take no new one. A job dispatched but not yet claimed
+    goes back to the queue (it has not started)."""
+    if robot.state is RobotState.DRAINING:
+        return
+    if robot.state is RobotState.DEACTIVATED:
+        raise Conflict(f"robot {robot.name} is deactivated; it takes no jobs anyway")
+    set_state(robot, RobotState.DRAINING, reason=reason or "drained by an operator", by=by)
+    for queued in session.scalars(
+        select(Job).where(Job.robot_id == robot.id, Job.state == JobStatus.QUEUED)
+    ).all():
+        queued.robot_id = None
+        queued.dispatched_at = None
+
+
+def deactivate(session: Session, robot: Robot, by: str, reason: str | None) -> None:
+    """Out of service at once (a running job still ends on its own; no new one)."""
+    set_state(robot, RobotState.DEACTIVATED, reason=reason or "deactivated by an operator", by=by)
+    for queued in session.scalars(
+        select(Job).where(Job.robot_id == robot.id, Job.state == JobStatus.QUEUED)
+    ).all():
+        queued.robot_id = None
+        queued.dispatched_at = None
+
+
+def resume(session: Session, robot: Robot, by: str) -> RobotCommand | None:
+    """Back into service. A drained robot returns at once; a deactivated one only after
+    a passing self-test: this queues the self-test (None when nothing was needed)."""
+    if robot.state is RobotState.DRAINING:
+        busy = robot.current_job_id is not None
+        set_state(robot, RobotState.BUSY if busy else RobotState.IDLE, reason="resumed", by=by)
+        return None
+    if robot.state is RobotState.DEACTIVATED:
+        return add_command(session, robot, SELFTEST, {}, by, purpose="resume")
+    if robot.state is RobotState.OFFLINE:
+        raise Conflict(f"robot {robot.name} is offline; start its worker first")
+    return None
+
+
+def request_self_test(session: Session, robot: Robot, by: str) -> RobotCommand:
+    return add_command(session, robot, SELFTEST, {}, by)
+
+
+def inject_fault(
+    session: Session, robot: Robot, by: str, fault: str | None, clear: bool
+) -> RobotCommand:
+    """Drills and tests: sim robots only."""
+    if robot.backend != "sim":
+        raise Conflict(
+            f"robot {robot.name} has backend {robot.backend!r}; faults can be injected "
+            "only into simulated robots (backend 'sim')"
+        )
+    if clear:
+        return add_command(session, robot, CLEAR_FAULTS, {}, by)
+    if fault is None or not _FAULT.match(fault):
+        raise Invalid(
+            f"bad fault {fault!r}; use weak_joint:J[:SCALE], stuck_joint:J, camera_dropout "
+            'or lost_tracking (J = joint 0..8), or {"clear": true}'
+        )
+    return add_command(session, robot, INJECT_FAULT, {"fault": fault}, by)
+
+
+def add_command(
+    session: Session,
+    robot: Robot,
+    kind: str,
+    payload: dict[str, Any],
+    by: str,
+    purpose: str | None = None,
+) -> RobotCommand:
+    command = RobotCommand(
+        robot_id=robot.id,
+        kind=kind,
+        payload={**payload, "robot_id": robot.id},
+        purpose=purpose,
+        created_by=by,
+    )
+    session.add(command)
+    session.flush()
+    record_event(
+        session, robot, "command", by=by, data={"command": command.id, "kind": kind, **payload}
+    )
+    return command
+
+
+def pending_commands(session: Session, robot: Robot) -> list[dict[str, Any]]:
+    """The robot's commands not yet acknowledged, oldest first, for a heartbeat answer.
+    Repeated in every answer until acknowledged (the worker runs each id once)."""
+    commands = session.scalars(
+        select(RobotCommand)
+        .where(RobotCommand.robot_id == robot.id, RobotCommand.acked_at.is_(None))
+        .order_by(RobotCommand.id)
+        .limit(20)
+    ).all()
+    now = utcnow()
+    answer = []
+    for command in commands:
+        if command.delivered_at is None:
+            command.delivered_at = now
+        answer.append({**command.payload, "id": command.id, "kind": command.kind})
+    return answer
+
+
+def _own_command(session: Session, robot: Robot, command_id: int) -> RobotCommand:
+    command = session.get(RobotCommand, command_id)
+    if command is None or command.robot_id != robot.id:
+        raise NotFound(f"command {command_id} is not robot {robot.name}'s")
+    return command
+
+
+def ack_command(
+    session: Session, robot: Robot, command_id: int, result: dict[str, Any] | None
+) -> RobotCommand:
+    command = _own_command(session, robot, command_id)
+    if command.acked_at is None:
+        command.acked_at = utcnow()
+        command.result = result
+    return command
 
 
 def reap(session: Session, settings: ServerSettings) -> list[Robot]:
@@ -182,6 +381,9 @@ def reap(session: Session, settings: ServerSettings) -> list[Robot]:
         ).all()
         if robot.state is not RobotState.DEACTIVATED:
             set_robot_state(robot, RobotState.OFFLINE, "no heartbeat", "reaper")
+            assert robot.last_heartbeat_at is not None
+            silent_s = (utcnow() - robot.last_heartbeat_at).total_seconds()
+            alerts.robot_offline(session, robot, robot.current_job_id, silent_s, settings)
         if job is not None and job.state in ACTIVE_STATES:
             record_host_error(
                 session, job, robot, f"robot {robot.name} stopped sending heartbeats", settings

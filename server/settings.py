@@ -41,6 +41,38 @@ class ServerSettings(BaseSettings):
     #: Seconds the dispatcher sleeps between rounds.
     dispatch_interval_s: float = 0.2
 
+    # -- alerts (server/alerts.py, server/notify.py) --------------------------------------
+    #: SMTP server for alert mails; no mail is sent while it is empty
+    smtp_host: str = ""
+    smtp_port: int = 587
+    #: STARTTLS after connecting (port 587), or TLS from the start (``smtp_ssl``, port 465;
+    #: then ``smtp_starttls`` is not used)
+    smtp_starttls: bool = True
+    smtp_ssl: bool = False
+    smtp_username: str = ""
+    smtp_password: str = ""
+    smtp_timeout_s: float = 10.0
+    alert_email_from: str = "trifinger-cluster@localhost"
+    #: recipients (JSON list in the environment: '["ops@example.org"]')
+    alert_email_to: tuple[str, ...] = ()
+    #: JSON POST with a Slack-compatible "text" field; none while empty
+    alert_webhook_url: str = ""
+    alert_webhook_timeout_s: float = 10.0
+    #: a repeat of an open alert (same robot, same kind) is mailed again at most this often
+    alert_cooldown_s: float = 3600.0
+    #: this many host errors on one robot within the window raise an alert
+    host_error_alert_count: int = 2
+    host_error_alert_window_s: float = 3600.0
+    #: failed deliveries are retried after 5 s, 10 s, 20 s, ... up to the maximum
+    alert_retry_base_s: float = 5.0
+    alert_retry_max_s: float = 600.0
+    alert_max_attempts: int = 10
+    #: the API process sends pending deliveries from a background thread this often
+    #: (0 switches the thread off, e.g. when ``trifinger-cluster notifier`` runs instead)
+    alert_delivery_interval_s: float = 2.0
+    #: how far back /metrics looks at finished jobs for the duration/latency histograms
+    metrics_window_s: float = 7 * 24 * 3600.0
+
     @model_validator(mode="after")
     def _refuse_placeholders(self) -> ServerSettings:
         if self.environment != "development" and self.token_pepper.lower() in _PLACEHOLDERS:

@@ -307,6 +307,7 @@ def test_cancel_running_goes_through_the_worker(cluster: Cluster) -> None:
         "state": "busy",
         "job_id": job_id,
         "cancel_requested": False,
+        "commands": [],
     }
     response = cluster.cancel(alice, job_id)
     assert response.status_code == 200
@@ -323,6 +324,7 @@ def test_cancel_running_goes_through_the_worker(cluster: Cluster) -> None:
         "state": "idle",
         "job_id": None,
         "cancel_requested": False,
+        "commands": [],
     }
     assert r1.report(job_id, "running").status_code == 409  # no more reports
     assert cluster.cancel(alice, job_id).status_code == 200

@@ -27,7 +27,7 @@ from trifinger_cluster.server.models import Base, Job, Robot, Role, User
 postgres_server = pg.postgres_server
 postgres_url = pg.postgres_url
 
-HEAD = "0001_initial"
+HEAD = "0002_alerts"
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
@@ -61,7 +61,7 @@ def schema_differences(engine: Engine) -> list[Any]:
         return list(compare_metadata(context, Base.metadata))
 
 
-def test_head_is_the_initial_revision() -> None:
+def test_head_is_the_newest_revision() -> None:
     assert head() == HEAD
 
 

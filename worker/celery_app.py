@@ -34,11 +34,22 @@ def broker_url_from_env() -> str:
     return os.environ.get("TRIFINGER_BROKER_URL", DEFAULT_BROKER_URL)
 
 
+def transport_options_for(broker_url: str) -> dict[str, Any]:
+    """``visibility_timeout`` for the brokers that redeliver unacked messages after it
+    (Redis, SQS). Not for others: the SQLAlchemy transport passes every option it does not
+    know to ``create_engine()``, which refuses ``visibility_timeout``."""
+    scheme = broker_url.split("://", 1)[0].lower()
+    if scheme in {"redis", "rediss", "redis+socket", "sentinel", "sqs"}:
+        return {"visibility_timeout": VISIBILITY_TIMEOUT_S}
+    return {}
+
+
+_BROKER_URL = broker_url_from_env()
 app = Celery("trifinger_worker")
 app.conf.update(
-    broker_url=broker_url_from_env(),
+    broker_url=_BROKER_URL,
     broker_connection_retry_on_startup=True,
-    broker_transport_options={"visibility_timeout": VISIBILITY_TIMEOUT_S},
+    broker_transport_options=transport_options_for(_BROKER_URL),
     task_serializer="json",
     result_serializer="json",
     accept_content=["json"],

@@ -36,7 +36,7 @@ import queue
 import shutil
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar, cast
@@ -46,10 +46,14 @@ from trifinger_cluster.client.robot_client import ClaimedJob, RobotClient, Robot
 from trifinger_cluster.policy_interface.job_status import JobStatus
 from trifinger_cluster.policy_interface.tasks import get_task
 
+from .backend import RobotBackend
 from .control_loop import ClockMode, StepProgress
+from .faults import Fault, parse_fault
 from .job import INFO_FILE, RESULTS_FILE, JobOutcome, JobSpec
 from .repository_job import RepositoryJobRequest, run_repository_job
+from .self_test import run_self_test
 from .settings import WorkerSettings
+from .sim_backend import SimRobot
 
 log = logging.getLogger(__name__)
 
@@ -149,11 +153,14 @@ class Heartbeat:
         backend: str = "sim",
         interval_s: float = HEARTBEAT_INTERVAL_S,
         on_registered: Callable[[RobotStatus], None] | None = None,
+        on_commands: Callable[[list[dict[str, Any]]], None] | None = None,
     ) -> None:
         self.client = client
         self.backend = backend
         self.interval_s = interval_s
         self.on_registered = on_registered
+        #: gets the operator commands of every answer (repeated until acknowledged)
+        self.on_commands = on_commands
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._last: RobotStatus | None = None
@@ -202,9 +209,24 @@ class Heartbeat:
                     log.info("event=cancel_requested job=%s robot=%s", status.job_id, status.robot)
                 self._cancelled.add(status.job_id)
 
+    def _call(self, path: str, body: dict[str, Any] | None = None) -> RobotStatus:
+        """Register or beat; the answer's ``commands`` go to ``on_commands``."""
+        response = self.client.http.request(
+            "POST", f"/internal/robots/{path}", json=body, safe_to_retry=True
+        )
+        document = response.json()
+        status = RobotStatus.model_validate(document)
+        commands = document.get("commands") if isinstance(document, dict) else None
+        if commands and self.on_commands is not None:
+            try:
+                self.on_commands([c for c in commands if isinstance(c, dict)])
+            except Exception:
+                log.exception("event=commands_failed robot=%s", status.robot)
+        return status
+
     def _register(self) -> None:
         try:
-            status = self.client.register(self.backend)
+            status = self._call("register", {"backend": self.backend})
         except ApiError as error:
             log.warning("event=register_failed url=%s error=%r", self.client.base_url, str(error))
             return
@@ -229,7 +251,7 @@ class Heartbeat:
             self._register()
             return self.last if self._registered else None
         try:
-            status = self.client.heartbeat()
+            status = self._call("heartbeat")
         except ApiError as error:
             log.warning("event=heartbeat_failed robot=%s error=%r", self.robot_name, str(error))
             return None
@@ -451,6 +473,159 @@ class ApiObserver:
         self.reporter.log(line)
 
 
+# -- operator commands (heartbeat answers) ------------------------------------------------
+
+
+class CommandHandler:
+    """Runs the operator commands that heartbeat answers carry, one at a time, in order,
+    in its own thread (so the heartbeat never waits), each id once::
+
+        {"id": 8, "kind": "inject_fault", "fault": "stuck_joint:4"}  kept in this process,
+                                              applied to every new simulated robot
+        {"id": 9, "kind": "clear_faults"}
+        {"id": 7, "kind": "selftest", "robot_id": 3}   the self-test on a fresh robot with
+                                              those faults, when no job runs (it waits for
+                                              ``robot_lock``), reported with the command id
+
+    Each command is acknowledged (a self-test by its report), after which the server no
+    longer sends it; one whose acknowledgement failed runs again from a later answer.
+    """
+
+    def __init__(
+        self,
+        client: RobotClient,
+        settings: WorkerSettings,
+        robot_lock: threading.Lock,
+        robot_factory: Callable[[int, Sequence[Fault]], RobotBackend] | None = None,
+    ) -> None:
+        self.client = client
+        self.settings = settings
+        self.robot_lock = robot_lock
+        self.robot_factory = robot_factory or _sim_robot
+        self._faults: list[Fault] = []
+        self._lock = threading.Lock()
+        self._seen: set[int] = set()
+        self._queue: queue.Queue[dict[str, Any]] = queue.Queue()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def faults(self) -> tuple[Fault, ...]:
+        with self._lock:
+            return tuple(self._faults)
+
+    def submit(self, commands: list[dict[str, Any]]) -> None:
+        """From the heartbeat thread: queue the commands not seen yet."""
+        with self._lock:
+            for command in commands:
+                command_id = command.get("id")
+                if not isinstance(command_id, int) or command_id in self._seen:
+                    continue
+                self._seen.add(command_id)
+                self._queue.put(command)
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(
+                    target=self._run, name="trifinger-commands", daemon=True
+                )
+                self._thread.start()
+
+    def wait_idle(self, timeout_s: float = 60.0) -> bool:
+        """Tests: True once every queued command ran."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self._queue.unfinished_tasks == 0:
+                return True
+            time.sleep(0.05)
+        return False
+
+    def _run(self) -> None:
+        while True:
+            try:
+                command = self._queue.get(timeout=30)
+            except queue.Empty:
+                return
+            try:
+                done = self.handle(command)
+            except Exception as error:
+                log.exception("event=command_crashed command=%s", command.get("id"))
+                done = self._ack(command, {"error": f"{type(error).__name__}: {error}"})
+            finally:
+                self._queue.task_done()
+            if not done:
+                with self._lock:
+                    self._seen.discard(int(command["id"]))
+
+    def handle(self, command: dict[str, Any]) -> bool:
+        """Run one command; True when it was acknowledged (or reported)."""
+        kind = command.get("kind")
+        command_id = int(command["id"])
+        log.info("event=command command=%s kind=%s", command_id, kind)
+        if kind == "inject_fault":
+            try:
+                fault = parse_fault(str(command.get("fault", "")))
+            except ValueError as error:
+                return self._ack(command, {"error": str(error)})
+            with self._lock:
+                self._faults.append(fault)
+            log.warning("event=fault_injected command=%s fault=%r", command_id, fault)
+            return self._ack(command, {"faults": [repr(f) for f in self.faults]})
+        if kind == "clear_faults":
+            with self._lock:
+                self._faults.clear()
+            log.info("event=faults_cleared command=%s", command_id)
+            return self._ack(command, {"faults": []})
+        if kind == "selftest":
+            return self._self_test(command)
+        return self._ack(command, {"error": f"unknown command {kind!r}"})
+
+    def _self_test(self, command: dict[str, Any]) -> bool:
+        command_id = int(command["id"])
+        robot_id = int(command.get("robot_id", 0))
+        with self.robot_lock:  # never during a job
+            if self.settings.robot_backend == "kinematic":
+                passed, summary, checks = True, "kinematic backend: no physics to test", []
+            else:
+                robot = self.robot_factory(robot_id, self.faults)
+                try:
+                    report = run_self_test(robot)
+                finally:
+                    robot.shutdown()
+                document = report.to_dict()
+                passed, summary = report.passed, str(document["summary"])
+                checks = _json_safe(document["checks"])
+        log.info("event=self_test command=%s passed=%s %s", command_id, passed, summary)
+        result = deliver(
+            "self_test",
+            lambda: self.client.http.request(
+                "POST",
+                "/internal/robots/self-test",
+                params={"command_id": command_id},
+                json={"passed": passed, "summary": summary[:20_000], "checks": checks},
+            ),
+            LIVE_REPORT_PATIENCE_S,
+            f"command={command_id}",
+        )
+        return not isinstance(result, ApiError)
+
+    def _ack(self, command: dict[str, Any], result: dict[str, Any]) -> bool:
+        command_id = int(command["id"])
+        answer = deliver(
+            "command_ack",
+            lambda: self.client.http.request(
+                "POST", f"/internal/robots/commands/{command_id}/ack", json={"result": result}
+            ),
+            LIVE_REPORT_PATIENCE_S,
+            f"command={command_id}",
+        )
+        return not isinstance(answer, ApiError)
+
+
+def _sim_robot(robot_id: int, faults: Sequence[Fault]) -> RobotBackend:
+    robot = SimRobot(robot_id)
+    for fault in faults:
+        robot.inject_fault(fault)
+    return robot
+
+
 # -- the worker ---------------------------------------------------------------------------
 
 
@@ -475,8 +650,15 @@ class QueueWorker:
         self.client = client
         self.settings = settings
         self.current_job_id: int | None = None
+        #: held while a job or an operator's self-test uses the robot
+        self.robot_lock = threading.Lock()
+        self.commands = CommandHandler(client, settings, self.robot_lock)
         self.heartbeat = Heartbeat(
-            client, backend, heartbeat_interval_s, on_registered=self._on_registered
+            client,
+            backend,
+            heartbeat_interval_s,
+            on_registered=self._on_registered,
+            on_commands=self.commands.submit,
         )
 
     @classmethod
@@ -534,7 +716,8 @@ class QueueWorker:
             return None
         self.current_job_id = job_id
         try:
-            return self._run(claim)
+            with self.robot_lock:  # an operator's self-test in progress ends first
+                return self._run(claim)
         finally:
             self.current_job_id = None
 
@@ -599,6 +782,8 @@ class QueueWorker:
             clock=ClockMode(claim.clock),
             episode_length=claim.episode_length,
             wall_time_s=claim.wall_time_s,
+            # faults an operator injected (drills, tests): every new simulated robot
+            faults=self.commands.faults,
             info={"job_id": claim.id, "attempt": claim.attempt},
         )
 

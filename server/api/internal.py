@@ -5,8 +5,10 @@ A robot can act only on jobs dispatched to it; it holds no database credentials.
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Header, Request, status
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict, Field
 
 from .. import robots as robot_service
 from ..artifacts import check_artifact_name, record_artifact
@@ -30,6 +32,15 @@ class HeartbeatAnswer(BaseModel):
     state: str
     job_id: int | None
     cancel_requested: bool
+    #: operator commands not yet acknowledged, oldest first, repeated until acknowledged:
+    #: ``{"id": 7, "kind": "selftest", "robot_id": 3}``, ``{"id": 8, "kind":
+    #: "inject_fault", "fault": "stuck_joint:4", ...}``, ``{"id": 9, "kind": "clear_faults"}``
+    commands: list[dict[str, Any]] = Field(default_factory=list)
+
+
+class CommandAck(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    result: dict[str, Any] | None = None
 
 
 class ArtifactStored(BaseModel):
@@ -54,6 +65,7 @@ def register(body: RobotRegister, session: WriteSessionDep, robot: CurrentRobot)
         state=row.state.value,
         job_id=None if job is None else job.id,
         cancel_requested=bool(job and job.cancel_requested),
+        commands=robot_service.pending_commands(session, row),
     )
 
 
@@ -66,7 +78,20 @@ def heartbeat(session: WriteSessionDep, robot: CurrentRobot) -> HeartbeatAnswer:
         state=row.state.value,
         job_id=None if job is None else job.id,
         cancel_requested=bool(job is not None and job.cancel_requested),
+        commands=robot_service.pending_commands(session, row),
     )
+
+
+@router.post(
+    "/robots/commands/{command_id}/ack",
+    status_code=status.HTTP_204_NO_CONTENT,
+    operation_id="ack_robot_command",
+)
+def ack_command(
+    command_id: int, body: CommandAck, session: WriteSessionDep, robot: CurrentRobot
+) -> None:
+    """The worker ran (or refused) a command: it is not handed out again."""
+    robot_service.ack_command(session, _robot_in(session, robot), command_id, body.result)
 
 
 @router.post("/jobs/{job_id}/claim", response_model=JobClaimed, operation_id="claim_job")
@@ -133,12 +158,28 @@ def report_logs(
     "/robots/self-test", status_code=status.HTTP_204_NO_CONTENT, operation_id="report_self_test"
 )
 def report_self_test(
-    body: SelfTestReportIn, session: WriteSessionDep, robot: CurrentRobot, job_id: int | None = None
+    body: SelfTestReportIn,
+    session: WriteSessionDep,
+    robot: CurrentRobot,
+    settings: SettingsDep,
+    job_id: int | None = None,
+    command_id: int | None = None,
 ) -> None:
+    """A self-test after a job (``job_id``) or for an operator's command (``command_id``:
+    a passing one run for a ``resume`` brings a deactivated robot back)."""
     row = _robot_in(session, robot)
     if job_id is not None:
         robot_service.own_job(session, row, job_id)
-    robot_service.record_self_test(session, row, job_id, body.passed, body.summary, body.checks)
+    robot_service.record_self_test(
+        session,
+        row,
+        job_id,
+        body.passed,
+        body.summary,
+        body.checks,
+        settings=settings,
+        command_id=command_id,
+    )
 
 
 @router.put(

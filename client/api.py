@@ -1,0 +1,613 @@
+"""The researcher's Python client of the public API (``/api/v1``): one method per operation,
+typed answers, waiting by the job's event stream, and resumable, verified downloads.
+
+    from trifinger_cluster.client.api import TrifingerClient
+
+    with TrifingerClient("https://cluster.example.org", token="tfr_...") as client:
+        jobs = [
+            client.submit_job("https://github.com/me/policy", ref, "push", n_episodes=1)
+            for ref in seeds
+        ]
+        finished = [client.wait(j.id) for j in jobs]          # streams events, no polling
+        results = [client.results(j.id) for j in finished]     # results.json of each job
+        client.download(jobs[0].id, "episodes.hdf5", "out/")   # resumes, checks sha256
+
+``TrifingerClient.from_config()`` reads the URL and token as the CLI does (environment,
+then ``trifinger-submit login``'s config file).
+
+Retries: reads (GET) are retried on transport errors and 5xx by :class:`HttpClient`; a
+submission or cancel (POST) is sent once, because repeating it after a lost answer could
+submit twice. The event stream reconnects with ``Last-Event-ID`` and so misses nothing;
+a download resumes with ``Range`` from the bytes it already has.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Literal
+
+import httpx
+from pydantic import BaseModel, ConfigDict
+
+from .http import DEFAULT_RETRY, DEFAULT_TIMEOUT, ApiError, HttpClient, RetryPolicy
+from .http import ServerUnreachable as ServerUnreachable
+
+log = logging.getLogger(__name__)
+
+API_PREFIX = "/api/v1"
+_CHUNK = 1 << 16
+
+TaskName = Literal["push", "lift"]
+ClockName = Literal["realtime", "fast"]
+
+#: States a job ends in (``host_error`` is not one: the server retries the job).
+FINAL_STATES = frozenset({"succeeded", "failed", "cancelled", "timed_out"})
+ACTIVE_STATES = frozenset({"preparing", "running", "self_test"})
+
+__all__ = [
+    "FINAL_STATES",
+    "ApiError",
+    "Artifact",
+    "ChecksumMismatch",
+    "DownloadResult",
+    "Evaluation",
+    "Job",
+    "JobEvent",
+    "JobList",
+    "JobSubmitted",
+    "Robot",
+    "ServerUnreachable",
+    "TrifingerClient",
+    "WaitTimeout",
+]
+
+
+class WaitTimeout(TimeoutError):
+    """``wait`` gave up: the job had not ended within ``timeout`` seconds."""
+
+    def __init__(self, job_id: int, timeout: float) -> None:
+        super().__init__(f"job {job_id} has not ended after {timeout:g} s")
+        self.job_id = job_id
+        self.timeout = timeout
+
+
+class ChecksumMismatch(Exception):
+    """A downloaded file's sha256 differs from the server's; the file was deleted."""
+
+    def __init__(self, name: str, expected: str, actual: str) -> None:
+        super().__init__(
+            f"{name}: sha256 {actual} does not match the server's {expected}; "
+            "the partial file was deleted, download again"
+        )
+        self.name = name
+        self.expected = expected
+        self.actual = actual
+
+
+# -- answers ------------------------------------------------------------------------------
+
+
+class _Answer(BaseModel):
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+
+class JobSubmitted(_Answer):
+    id: int
+    state: str
+    queue_position: int
+
+
+class Progress(_Answer):
+    episode: int
+    n_episodes: int
+    step: int
+    episode_length: int
+
+
+class Job(_Answer):
+    id: int
+    user: str
+    state: str
+    task: str
+    repository: str
+    ref: str
+    commit: str | None
+    robot: str | None
+    n_episodes: int
+    episode_length: int | None
+    clock: str
+    attempt: int
+    progress: Progress
+    queue_position: int | None
+    error: str | None
+    #: the aggregate over the job's episodes (see ``results`` for each episode's)
+    results: dict[str, Any] | None
+    evaluation_id: int | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+
+    @property
+    def is_finished(self) -> bool:
+        return self.state in FINAL_STATES
+
+
+class JobList(_Answer):
+    data: list[Job]
+    count: int
+
+
+class JobEvent(_Answer):
+    """One server-sent event: ``kind`` is ``state`` (data: from, to, reason), ``progress``
+    (episode, step, episode_length, episode_return, summary when an episode ended),
+    ``log`` (line) or ``end`` (state; the stream's last event, ``id`` None)."""
+
+    id: int | None
+    kind: str
+    created_at: datetime | None = None
+    data: dict[str, Any]
+
+
+class Artifact(_Answer):
+    name: str
+    size: int
+    sha256: str
+    attempt: int
+    url: str
+
+
+class MetricSummary(_Answer):
+    mean: float | None
+    std: float | None
+
+
+class Evaluation(_Answer):
+    id: int
+    task: str
+    repository: str
+    ref: str
+    n_robots: int
+    jobs: list[Job]
+    state: str
+    n_trials: int
+    #: success, transient_success, mean_momentary_success, return: mean ± std over robots
+    aggregate: dict[str, MetricSummary]
+
+    @property
+    def is_finished(self) -> bool:
+        return self.state == "finished"
+
+
+class Robot(_Answer):
+    name: str
+    backend: str
+    state: str
+    state_reason: str | None
+    current_job_id: int | None
+    last_heartbeat_at: datetime | None
+    last_self_test: dict[str, Any] | None
+
+
+@dataclass(frozen=True)
+class DownloadResult:
+    path: Path
+    size: int
+    sha256: str
+    #: bytes already on disk from an earlier, interrupted try (0: a fresh download)
+    resumed_from: int
+    #: the file was there and verified already: nothing was fetched
+    skipped: bool = False
+
+
+def api_base(url: str) -> str:
+    base = url.rstrip("/")
+    return base if base.endswith(API_PREFIX) else base + API_PREFIX
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def _parse_sse(lines: Iterator[str]) -> Iterator[tuple[str | None, str, str]]:
+    """(id, event, data) of each server-sent event (the W3C format; comments skipped)."""
+    event_id: str | None = None
+    kind = "message"
+    data: list[str] = []
+    for line in lines:
+        if line == "":
+            if data:
+                yield event_id, kind, "\n".join(data)
+            event_id, kind, data = None, "message", []
+            continue
+        if line.startswith(":"):
+            continue
+        field, _, value = line.partition(":")
+        value = value.removeprefix(" ")
+        if field == "id":
+            event_id = value
+        elif field == "event":
+            kind = value
+        elif field == "data":
+            data.append(value)
+
+
+class TrifingerClient:
+    """Typed calls of the public API with a researcher's token.
+
+    ``url`` is the server's root (``https://cluster.example.org``) or ends in ``/api/v1``.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        token: str | None,
+        *,
+        timeout: httpx.Timeout | float = DEFAULT_TIMEOUT,
+        retry: RetryPolicy = DEFAULT_RETRY,
+        transport: httpx.BaseTransport | None = None,
+        reconnect_delay_s: float = 0.5,
+        max_reconnects: int = 20,
+    ) -> None:
+        self.url = url.rstrip("/")
+        self.http = HttpClient(
+            api_base(url), token, timeout=timeout, retry=retry, transport=transport
+        )
+        self.reconnect_delay_s = reconnect_delay_s
+        self.max_reconnects = max_reconnects
+
+    @classmethod
+    def from_config(
+        cls, url: str | None = None, token: str | None = None, **kwargs: Any
+    ) -> TrifingerClient:
+        """URL and token as the CLI finds them: arguments, environment, config file."""
+        from .config import resolve
+
+        found = resolve(url, token)
+        return cls(found.url, found.token, **kwargs)
+
+    @property
+    def base_url(self) -> str:
+        return self.http.base_url
+
+    def close(self) -> None:
+        self.http.close()
+
+    def __enter__(self) -> TrifingerClient:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    # -- jobs ---------------------------------------------------------------------------
+    def submit_job(
+        self,
+        repository: str,
+        ref: str,
+        task: TaskName,
+        *,
+        n_episodes: int | None = None,
+        robot: str | None = None,
+        episode_length: int | None = None,
+        clock: ClockName = "realtime",
+    ) -> JobSubmitted:
+        """Queue a job (sent once: not retried, so it cannot be submitted twice)."""
+        body: dict[str, Any] = {"repository": repository, "ref": ref, "task": task}
+        body["clock"] = clock
+        if n_episodes is not None:
+            body["n_episodes"] = n_episodes
+        if robot is not None:
+            body["robot"] = robot
+        if episode_length is not None:
+            body["episode_length"] = episode_length
+        response = self.http.request("POST", "/jobs", json=body)
+        return JobSubmitted.model_validate(response.json())
+
+    def list_jobs(
+        self,
+        state: str | None = None,
+        user: str | None = None,
+        offset: int = 0,
+        limit: int = 50,
+    ) -> JobList:
+        params: dict[str, str | int] = {"offset": offset, "limit": limit}
+        if state is not None:
+            params["state"] = state
+        if user is not None:
+            params["user"] = user
+        return JobList.model_validate(self.http.request("GET", "/jobs", params=params).json())
+
+    def iter_jobs(self, state: str | None = None, user: str | None = None) -> Iterator[Job]:
+        """Every job (newest first), page by page."""
+        offset = 0
+        while True:
+            page = self.list_jobs(state, user, offset=offset, limit=500)
+            yield from page.data
+            offset += len(page.data)
+            if not page.data or offset >= page.count:
+                return
+
+    def get_job(self, job_id: int) -> Job:
+        return Job.model_validate(self.http.request("GET", f"/jobs/{job_id}").json())
+
+    def cancel_job(self, job_id: int) -> Job:
+        """A queued job is cancelled at once; a running one stops at the worker's next
+        heartbeat (``wait`` for it). 409 if it has ended already."""
+        return Job.model_validate(self.http.request("POST", f"/jobs/{job_id}/cancel").json())
+
+    # -- events -------------------------------------------------------------------------
+    def events(
+        self,
+        job_id: int,
+        *,
+        after: int = 0,
+        follow: bool = True,
+        timeout: float | None = None,
+        idle_s: float = 1.5,
+    ) -> Iterator[JobEvent]:
+        """The job's events from the server-sent event stream, oldest first.
+
+        ``follow``: until the job ends (the ``end`` event, yielded last); otherwise only
+        the events there are now (the stream is read until it is silent for ``idle_s``).
+        A dropped connection is reopened with ``Last-Event-ID``, so nothing is missed or
+        repeated. ``timeout``: :class:`WaitTimeout` after that many seconds.
+        """
+        deadline = None if timeout is None else time.monotonic() + timeout
+        last_id = after
+        failures = 0
+        connected = False
+        while True:
+            read_s = 30.0 if follow else idle_s  # the server sends a keep-alive every 15 s
+            if deadline is not None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise WaitTimeout(job_id, timeout or 0.0)
+                read_s = max(0.05, min(read_s, remaining))
+            headers = {"Accept": "text/event-stream", "Last-Event-ID": str(last_id)}
+            try:
+                with self.http.stream(
+                    "GET",
+                    f"/jobs/{job_id}/events",
+                    params={"after": last_id},
+                    headers=headers,
+                    timeout=httpx.Timeout(10.0, connect=5.0, read=read_s),
+                ) as response:
+                    connected = True
+                    for event_id, kind, data in _parse_sse(response.iter_lines()):
+                        failures = 0
+                        document = json.loads(data) if data else {}
+                        if kind == "end":
+                            yield JobEvent(id=None, kind="end", data=document)
+                            return
+                        event = JobEvent.model_validate(document)
+                        if event_id is not None and event_id.isdigit():
+                            last_id = int(event_id)
+                        elif event.id is not None:
+                            last_id = event.id
+                        yield event
+                        if deadline is not None and time.monotonic() > deadline:
+                            raise WaitTimeout(job_id, timeout or 0.0)
+            except httpx.ReadTimeout:
+                if not follow:
+                    return
+                if deadline is not None and time.monotonic() >= deadline:
+                    raise WaitTimeout(job_id, timeout or 0.0) from None
+                # silent for 30 s although the server sends keep-alives: reconnect
+                failures += 1
+            except ServerUnreachable:
+                failures += 1
+                # never connected: the URL is wrong or the server is down; say so soon
+                if failures > self.max_reconnects or (not connected and failures >= 3):
+                    raise
+            except httpx.TransportError as error:  # the connection dropped mid-stream
+                log.info("event=events_reconnect job=%s after=%s cause=%r", job_id, last_id, error)
+                failures += 1
+            except ApiError as error:
+                if error.status_code in (500, 502, 503, 504) and failures < self.max_reconnects:
+                    failures += 1
+                else:
+                    raise
+            else:
+                if not follow:
+                    return
+                failures += 1  # the stream ended without "end": reconnect
+            if failures > self.max_reconnects:
+                raise ServerUnreachable(
+                    "GET", self.http.url_of(f"/jobs/{job_id}/events"), "the event stream dropped"
+                )
+            time.sleep(min(self.reconnect_delay_s * failures, 5.0))
+
+    def wait(
+        self,
+        job_id: int,
+        on_event: Callable[[JobEvent], None] | None = None,
+        timeout: float | None = None,
+    ) -> Job:
+        """Block until the job ends; returns the finished job. ``on_event`` sees every
+        event on the way. Streams the job's events: no polling. :class:`WaitTimeout`
+        after ``timeout`` seconds (the job keeps running)."""
+        for event in self.events(job_id, timeout=timeout):
+            if on_event is not None:
+                on_event(event)
+        return self.get_job(job_id)
+
+    def logs(self, job_id: int) -> list[str]:
+        """The job's log lines so far."""
+        return [
+            str(e.data.get("line", ""))
+            for e in self.events(job_id, follow=False)
+            if e.kind == "log"
+        ]
+
+    # -- artifacts ----------------------------------------------------------------------
+    def list_artifacts(self, job_id: int, attempt: int | None = None) -> list[Artifact]:
+        params = {} if attempt is None else {"attempt": attempt}
+        document = self.http.request("GET", f"/jobs/{job_id}/artifacts", params=params).json()
+        return [Artifact.model_validate(a) for a in document["data"]]
+
+    def read_artifact(self, job_id: int, name: str, attempt: int | None = None) -> bytes:
+        """A small artifact's content, verified against its sha256."""
+        params = {} if attempt is None else {"attempt": attempt}
+        response = self.http.request("GET", f"/jobs/{job_id}/artifacts/{name}", params=params)
+        expected = response.headers.get("x-checksum-sha256")
+        actual = hashlib.sha256(response.content).hexdigest()
+        if expected and expected != actual:
+            raise ChecksumMismatch(name, expected, actual)
+        return response.content
+
+    def results(self, job_id: int) -> dict[str, Any]:
+        """The job's ``results.json``: task, robot_id, ``episodes`` (one summary each:
+        success, transient_success, mean_momentary_success, return, late_steps, ...) and
+        ``aggregate``."""
+        document: dict[str, Any] = json.loads(self.read_artifact(job_id, "results.json"))
+        return document
+
+    def download(
+        self,
+        job_id: int,
+        name: str,
+        dest: Path | str,
+        on_progress: Callable[[int, int], None] | None = None,
+        attempt: int | None = None,
+        max_resumes: int = 5,
+    ) -> DownloadResult:
+        """Download one artifact to ``dest``: a file path, or a folder to put ``name`` in
+        (an existing folder, or a path ending in ``/``).
+
+        The bytes go to ``<dest>.part`` first; an interrupted download (a dropped
+        connection now, or a killed process earlier) continues from that file's size with
+        an HTTP Range request. The whole file's sha256 is checked against the server's
+        before the file gets its name. ``on_progress(done, total)`` after each chunk.
+        A file already at ``dest`` with the right checksum is not fetched again.
+        """
+        target = Path(dest)
+        if target.is_dir() or str(dest).endswith(("/", os.sep)):
+            target = target / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        listed = {a.name: a for a in self.list_artifacts(job_id, attempt)}
+        if name not in listed:
+            raise ApiError(404, f"job {job_id} has no artifact {name!r}", "GET", "")
+        artifact = listed[name]
+        if (
+            target.exists()
+            and target.stat().st_size == artifact.size
+            and file_sha256(target) == artifact.sha256
+        ):
+            if on_progress is not None:
+                on_progress(artifact.size, artifact.size)
+            return DownloadResult(target, artifact.size, artifact.sha256, 0, skipped=True)
+        part = target.with_name(target.name + ".part")
+        resumed_from = part.stat().st_size if part.exists() else 0
+        if resumed_from > artifact.size:
+            part.unlink()
+            resumed_from = 0
+        expected = artifact.sha256
+        part.touch()  # an empty artifact is a file too
+        tries = 0
+        while True:
+            have = part.stat().st_size if part.exists() else 0
+            if have == artifact.size:
+                break
+            headers = {"Range": f"bytes={have}-"} if have else {}
+            try:
+                with self.http.stream(
+                    "GET",
+                    f"/jobs/{job_id}/artifacts/{name}",
+                    params={"attempt": artifact.attempt},
+                    headers=headers,
+                    timeout=httpx.Timeout(30.0, connect=5.0, read=120.0),
+                ) as response:
+                    expected = response.headers.get("x-checksum-sha256", expected)
+                    mode = "ab" if response.status_code == 206 else "wb"
+                    done = have if mode == "ab" else 0
+                    with part.open(mode) as handle:
+                        for chunk in response.iter_bytes(_CHUNK):
+                            handle.write(chunk)
+                            done += len(chunk)
+                            if on_progress is not None:
+                                on_progress(done, artifact.size)
+                break
+            except (httpx.TransportError, ServerUnreachable) as error:
+                tries += 1
+                if tries > max_resumes:
+                    raise
+                log.info("event=download_resume job=%s name=%s cause=%r", job_id, name, error)
+                time.sleep(min(0.5 * tries, 5.0))
+            except ApiError as error:
+                if error.status_code != 416:
+                    raise
+                part.unlink(missing_ok=True)  # the partial file does not fit: start over
+                tries += 1
+                if tries > max_resumes:
+                    raise
+        actual = file_sha256(part)
+        if actual != expected:
+            part.unlink(missing_ok=True)
+            raise ChecksumMismatch(name, expected, actual)
+        os.replace(part, target)
+        return DownloadResult(target, artifact.size, actual, resumed_from)
+
+    # -- evaluations --------------------------------------------------------------------
+    def submit_evaluation(
+        self,
+        repository: str,
+        ref: str,
+        task: TaskName,
+        *,
+        n_robots: int = 6,
+        episode_length: int | None = None,
+        clock: ClockName = "realtime",
+    ) -> Evaluation:
+        """One submission on ``n_robots`` robots with each robot's fixed goals (sent once)."""
+        body: dict[str, Any] = {
+            "repository": repository,
+            "ref": ref,
+            "task": task,
+            "n_robots": n_robots,
+            "clock": clock,
+        }
+        if episode_length is not None:
+            body["episode_length"] = episode_length
+        response = self.http.request("POST", "/evaluations", json=body)
+        return Evaluation.model_validate(response.json())
+
+    def get_evaluation(self, evaluation_id: int) -> Evaluation:
+        response = self.http.request("GET", f"/evaluations/{evaluation_id}")
+        return Evaluation.model_validate(response.json())
+
+    def wait_evaluation(
+        self,
+        evaluation_id: int,
+        on_event: Callable[[int, JobEvent], None] | None = None,
+        timeout: float | None = None,
+    ) -> Evaluation:
+        """Wait for each of the evaluation's jobs in turn (by their event streams)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for job in self.get_evaluation(evaluation_id).jobs:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            callback = None if on_event is None else _bind(on_event, job.id)
+            try:
+                self.wait(job.id, callback, timeout=remaining)
+            except WaitTimeout:
+                raise WaitTimeout(job.id, timeout or 0.0) from None
+        return self.get_evaluation(evaluation_id)
+
+    # -- the cluster --------------------------------------------------------------------
+    def list_robots(self) -> list[Robot]:
+        document = self.http.request("GET", "/robots").json()
+        return [Robot.model_validate(r) for r in document["data"]]
+
+
+def _bind(callback: Callable[[int, JobEvent], None], job_id: int) -> Callable[[JobEvent], None]:
+    return lambda event: callback(job_id, event)

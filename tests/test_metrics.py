@@ -1,0 +1,139 @@
+"""``GET /metrics``: scraped over real HTTP (uvicorn on a free port) and parsed with
+prometheus_client's own parser."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from typing import Any
+
+import httpx
+import pytest
+import server_fixtures as sf
+import uvicorn
+from alert_receivers import free_port
+from prometheus_client.parser import text_string_to_metric_families
+from server_fixtures import Cluster, ClusterFactory
+
+from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.server.app import create_app
+
+postgres_server = sf.postgres_server
+postgres_url = sf.postgres_url
+database_url = sf.database_url
+make_cluster = sf.make_cluster
+
+
+class _Server(uvicorn.Server):
+    def install_signal_handlers(self) -> None:
+        pass
+
+
+@pytest.fixture
+def served(make_cluster: ClusterFactory) -> Iterator[tuple[Cluster, str]]:
+    cluster = make_cluster(alert_delivery_interval_s=0)
+    port = free_port()
+    server = _Server(
+        uvicorn.Config(
+            create_app(cluster.settings, cluster.db),
+            host="127.0.0.1",
+            port=port,
+            log_level="warning",
+        )
+    )
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    while not server.started:
+        thread.join(0.05)
+    try:
+        yield cluster, f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(10)
+
+
+def scrape(url: str) -> dict[str, list[Any]]:
+    response = httpx.get(f"{url}/metrics", timeout=10)  # no token: unauthenticated
+    assert response.status_code == 200, response.text
+    assert response.headers["content-type"].startswith("text/plain")
+    samples: dict[str, list[Any]] = {}
+    for family in text_string_to_metric_families(response.text):
+        for sample in family.samples:
+            samples.setdefault(sample.name, []).append(sample)
+    return samples
+
+
+def value(samples: dict[str, list[Any]], name: str, **labels: str) -> float:
+    found = [s.value for s in samples.get(name, []) if s.labels == labels]
+    assert len(found) == 1, (name, labels, samples.get(name))
+    result: float = found[0]
+    return result
+
+
+def test_metrics_from_the_database(served: tuple[Cluster, str]) -> None:
+    cluster, url = served
+    empty = scrape(url)
+    assert value(empty, "trifinger_jobs", state="queued") == 0
+
+    alice, bob = cluster.user("alice"), cluster.user("bob")
+    r1, r2 = cluster.robot("r1"), cluster.robot("r2")
+    done = cluster.submit_ok(alice)
+    cluster.dispatch()
+    (assigned,) = [w for w in (r1, r2) if cluster.job_row(done).robot_id == w.id]
+    assert assigned.claim(done).status_code == 200
+    assigned.report(done, "running")
+    summary = {
+        "episode_index": 0,
+        "late_steps": 3,
+        "policy_latency_p50_ms": 0.4,
+        "policy_latency_p99_ms": 3.0,
+    }
+    progress = assigned._post(
+        f"/jobs/{done}/progress",
+        json={"episode": 1, "step": 10, "episode_length": 10, "summary": summary},
+    )
+    assert progress.status_code == 204
+    assigned.report(done, "self_test")
+    assigned.report(done, "succeeded", results={"late_steps": 3, "n_episodes": 1})
+    for _ in range(2):
+        cluster.submit_ok(bob)
+    cluster.submit_ok(alice)
+    fail = assigned._post(
+        "/robots/self-test", json={"passed": False, "summary": "bad", "checks": []}
+    )
+    assert fail.status_code == 204
+    # the other robot is busy with one of the queued jobs
+    cluster.dispatch()
+
+    samples = scrape(url)
+    assert value(samples, "trifinger_jobs", state="succeeded") == 1
+    queued = value(samples, "trifinger_jobs", state="queued")
+    assert queued == 3
+    assert (
+        value(samples, "trifinger_queue_length", user="bob")
+        + value(samples, "trifinger_queue_length", user="alice")
+        == 3
+    )
+    assert value(samples, "trifinger_robots", state="deactivated") == 1
+    assert value(samples, "trifinger_robots", state="busy") == 1
+    name = cluster.robot_row(assigned.id).name
+    assert value(samples, "trifinger_robot_state", robot=name, state="deactivated") == 1
+    assert (
+        value(samples, "trifinger_job_duration_seconds_count", task="push", state="succeeded") == 1
+    )
+    assert value(samples, "trifinger_job_stage_duration_seconds_count", stage="running") == 1
+    assert value(samples, "trifinger_job_stage_duration_seconds_count", stage="queued") == 1
+    # latencies in seconds: 0.4 ms falls in the 0.5 ms bucket, 3 ms in the 5 ms one
+    assert value(samples, "trifinger_policy_latency_seconds_count", percentile="p50") == 1
+    buckets = "trifinger_policy_latency_seconds_bucket"
+    assert value(samples, buckets, percentile="p50", le="0.0005") == 1
+    assert value(samples, buckets, percentile="p99", le="0.002") == 0
+    assert value(samples, buckets, percentile="p99", le="0.005") == 1
+    assert value(samples, "trifinger_policy_latency_seconds_sum", percentile="p99") == 0.003
+    assert value(samples, "trifinger_late_steps_total", robot=name) == 3
+    assert value(samples, "trifinger_self_test_failures_total", robot=name) == 1
+    assert value(samples, "trifinger_self_tests_total", robot=name) == 1
+    other = "r2" if name == "r1" else "r1"
+    assert value(samples, "trifinger_self_test_failures_total", robot=other) == 0
+    assert value(samples, "trifinger_alerts_open", kind="self_test_failed") == 1
+    assert cluster.job_row(done).state is JobStatus.SUCCEEDED
