@@ -28,7 +28,7 @@ git -C "$POLICY" fetch -q origin
 .venv/bin/trifinger-cluster up --robots 2 --port "$PORT" --data-dir "$DATA/cluster" \
     > "$DATA/up.json" 2> "$DATA/up.log" &
 UP_PID=$!
-trap 'kill -INT $UP_PID 2>/dev/null || true; wait $UP_PID 2>/dev/null || true' EXIT
+trap 'kill -TERM $UP_PID 2>/dev/null || true; wait $UP_PID 2>/dev/null || true' EXIT
 for _ in $(seq 1 120); do
     if [ -s "$DATA/up.json" ]; then break; fi
     if ! kill -0 "$UP_PID" 2>/dev/null; then cat "$DATA/up.log" >&2; exit 1; fi

@@ -127,6 +127,10 @@ def dispatcher() -> None:
         Dispatcher(_database(settings), settings, celery_sender(settings)).run_forever(stop)
 
 
+def _interrupt(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def _wait_ready(url: str, timeout_s: float = 30.0) -> None:
     import httpx
 
@@ -208,6 +212,9 @@ def up(
 
     # SIGTERM (systemd, docker, kill) stops the children too, as Ctrl-C does; the default
     # action would end this process at once and leave them running.
+    signal.signal(signal.SIGTERM, _interrupt)
+    # SIGTERM (a service manager, or a shell's background job, which ignores SIGINT)
+    # stops the cluster the way Ctrl-C does.
     signal.signal(signal.SIGTERM, _interrupt)
     start("api", [str(exe / "trifinger-cluster"), "serve", "--port", str(port)])
     try:
