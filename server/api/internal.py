@@ -8,6 +8,7 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, Header, Request, status
+from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
 
 from .. import robots as robot_service
@@ -197,17 +198,28 @@ async def upload_artifact(
     x_checksum_sha256: str | None = Header(default=None),
 ) -> ArtifactStored:
     check_artifact_name(name)
-    with db.read() as session:
-        job = robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
-        if attempt != job.attempt:
-            raise Invalid(f"job {job_id} is at attempt {job.attempt}, not {attempt}")
+
+    # The database work runs in the thread pool, never on the event loop: a write waits
+    # for SQLite's lock (up to its busy timeout), and the transaction holding it may need
+    # the loop to finish (its request commits after the response is sent): a deadlock
+    # that froze the whole API for the busy timeout.
+    def check_attempt() -> None:
+        with db.read() as session:
+            job = robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
+            if attempt != job.attempt:
+                raise Invalid(f"job {job_id} is at attempt {job.attempt}, not {attempt}")
+
+    def record(size: int, sha256: str) -> None:
+        with db.write() as session:
+            job = robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
+            record_artifact(session, job, attempt, name, size, sha256)
+
+    await run_in_threadpool(check_attempt)
     # checked before the file replaces a stored one (a mismatch keeps the old file)
     size, sha256 = await store.save(
         job_id, attempt, name, request.stream(), settings.max_artifact_bytes, x_checksum_sha256
     )
-    with db.write() as session:
-        job = robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
-        record_artifact(session, job, attempt, name, size, sha256)
+    await run_in_threadpool(record, size, sha256)
     return ArtifactStored(name=name, size=size, sha256=sha256)
 
 
