@@ -207,12 +207,6 @@ def up(
             )
         )
 
-    def _interrupt(signum: int, _frame: object) -> None:
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    # SIGTERM (systemd, docker, kill) stops the children too, as Ctrl-C does; the default
-    # action would end this process at once and leave them running.
-    signal.signal(signal.SIGTERM, _interrupt)
     # SIGTERM (a service manager, or a shell's background job, which ignores SIGINT)
     # stops the cluster the way Ctrl-C does.
     signal.signal(signal.SIGTERM, _interrupt)

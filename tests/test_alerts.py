@@ -61,7 +61,8 @@ def alerting(make_cluster: ClusterFactory, receivers: tuple[int, Any, WebhookRec
         alert_email_from="cluster@example.org",
         alert_email_to=("ops@example.org", "oncall@example.org"),
         alert_webhook_url=hook.url,
-        alert_retry_base_s=0.2,
+        # long enough that a loaded CI machine never reaches "due" between two calls
+        alert_retry_base_s=1.5,
         alert_delivery_interval_s=0,  # the test calls deliver_pending itself
     )
 
@@ -136,10 +137,10 @@ def test_self_test_alert_mail_webhook_retry_dedupe_ack(
     assert "503" in webhook["last_error"]
     # not due yet: nothing is sent again at once
     assert deliver_pending(cluster.db, cluster.settings) == {"sent": 0, "failed": 0}
-    # backoff 0.2 s, then 0.4 s: the third try gets through
-    time.sleep(0.25)
+    # backoff 1.5 s, then 3 s: the third try gets through
+    time.sleep(1.6)
     assert deliver_pending(cluster.db, cluster.settings) == {"sent": 0, "failed": 1}
-    time.sleep(0.45)
+    time.sleep(3.1)
     assert deliver_pending(cluster.db, cluster.settings) == {"sent": 1, "failed": 0}
     (received,) = hook.wait(1)
     assert hook.attempts == 3

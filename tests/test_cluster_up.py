@@ -209,3 +209,25 @@ def test_up_runs_the_example_policy_and_stops_cleanly(
     process.wait(60)
     wait_for(lambda: not any(alive(pid) for pid in children), 10, "every child of 'up' to exit")
     print(f"up: {time.monotonic() - started:.1f} s from start to stopped")
+
+
+def test_sigterm_stops_up_and_all_its_children(
+    up_process: tuple[subprocess.Popen[str], Path, int], tmp_path: Path
+) -> None:
+    """``kill PID`` (systemd, docker stop) ends the cluster as Ctrl-C does."""
+    process, data_dir, _port = up_process
+    info = json.loads(_read_line(process, 90))
+    with httpx.Client(
+        base_url=info["url"], headers={"Authorization": f"Bearer {info['admin_token']}"}
+    ) as client:
+        wait_for(
+            lambda: all(r["state"] == "idle" for r in client.get("/api/v1/robots").json()["data"]),
+            60,
+            "both robots to register",
+        )
+    children = descendants(process.pid)
+    assert len(children) >= 4, children
+    process.send_signal(signal.SIGTERM)
+    assert process.wait(60) == 0, (tmp_path / "up.stderr").read_text()
+    wait_for(lambda: not any(alive(pid) for pid in children), 10, "every child of 'up' to exit")
+    assert (data_dir / "cluster.db").exists()

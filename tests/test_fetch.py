@@ -154,9 +154,7 @@ def test_head_means_default_branch(history: History, tmp_path: Path, ref: str) -
     assert version(fetched) == "VERSION = 2"
 
 
-def test_full_sha_of_a_non_tip_commit_is_fetched_shallow(
-    history: History, tmp_path: Path
-) -> None:
+def test_full_sha_of_a_non_tip_commit_is_fetched_shallow(history: History, tmp_path: Path) -> None:
     fetched = fetch_repository(history.repo.url, history.first, tmp_path / "out", LOCAL)
     assert fetched.commit == history.first
     assert version(fetched) == "VERSION = 1"
@@ -183,12 +181,8 @@ def test_uppercase_full_sha(history: History, tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("length", [7, 12, 39])
-def test_short_sha_is_resolved_to_full_sha(
-    history: History, tmp_path: Path, length: int
-) -> None:
-    fetched = fetch_repository(
-        history.repo.url, history.feature[:length], tmp_path / "out", LOCAL
-    )
+def test_short_sha_is_resolved_to_full_sha(history: History, tmp_path: Path, length: int) -> None:
+    fetched = fetch_repository(history.repo.url, history.feature[:length], tmp_path / "out", LOCAL)
     assert fetched.commit == history.feature
     assert len(fetched.commit) == 40
     assert version(fetched) == "VERSION = 3"
@@ -397,9 +391,7 @@ def test_non_empty_dest_is_refused(history: History, tmp_path: Path) -> None:
 # --- hooks, symlinks, submodules ----------------------------------------------------------
 
 
-def test_no_hook_runs(
-    history: History, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_no_hook_runs(history: History, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A template with a post-checkout hook (what a system or user git setup could inject)
     does not reach the fetch: the environment is clean, init uses no template, and
     core.hooksPath=/dev/null."""

@@ -391,7 +391,9 @@ def test_fork_bomb_is_bounded_and_cleaned_up(tmp_path: Path) -> None:
         done.set()
         sampler.join(5)
     # the bomb ran, and RLIMIT_NPROC bounded it
-    assert limit // 2 <= peak[0] - _BASELINE_SANDBOX_PIDS and peak[0] <= limit, peak[0]
+    # RLIMIT_NPROC is checked at fork; setpriv's switch into the uid is not a fork, so
+    # the process that becomes the sandbox can take the count one past the limit.
+    assert limit // 2 <= peak[0] - _BASELINE_SANDBOX_PIDS and peak[0] <= limit + 1, peak[0]
     assert_clear_end(
         outcome,
         job_dir,

@@ -32,8 +32,11 @@ TWO_HOSTS = RepositoryPolicy(allowed_hosts=("github.com", "git.example.org"))
         ("https://git.example.org/a/b", TWO_HOSTS, "https://git.example.org/a/b"),
         ("https://github.com/me/my%20policy", DEFAULT, "https://github.com/me/my%20policy"),
         # allowed_hosts is compared case-insensitively on both sides
-        ("https://github.com/a/b", RepositoryPolicy(allowed_hosts=("GitHub.com",)),
-         "https://github.com/a/b"),
+        (
+            "https://github.com/a/b",
+            RepositoryPolicy(allowed_hosts=("GitHub.com",)),
+            "https://github.com/a/b",
+        ),
         ("file:///srv/repos/policy", LOCAL, "file:///srv/repos/policy"),
         ("file://localhost/srv/repos/policy", LOCAL, "file:///srv/repos/policy"),
         ("file:///srv/repos/../repos/policy", LOCAL, "file:///srv/repos/policy"),
@@ -80,8 +83,12 @@ def test_relative_local_path_becomes_absolute_file_url(
         # transport::address
         ("ext::sh -c touch% /tmp/pwned", DEFAULT, "bad_url", "whitespace"),
         ("ext::sh%20-c%20id", DEFAULT, "scheme_not_allowed", "ext::"),
-        ("ext::sh%20-c%20id", RepositoryPolicy(allow_local=True, allow_ssh=True),
-         "scheme_not_allowed", "ext::"),
+        (
+            "ext::sh%20-c%20id",
+            RepositoryPolicy(allow_local=True, allow_ssh=True),
+            "scheme_not_allowed",
+            "ext::",
+        ),
         ("fd::17", DEFAULT, "scheme_not_allowed", "fd::"),
         ("https::github.com/a/b", DEFAULT, "scheme_not_allowed", "https::"),
         ("testgit::/tmp/x", LOCAL, "scheme_not_allowed", "testgit::"),
@@ -96,8 +103,12 @@ def test_relative_local_path_becomes_absolute_file_url(
         ("ftp://github.com/a/b", DEFAULT, "scheme_not_allowed", "https://"),
         ("rsync://github.com/a/b", DEFAULT, "scheme_not_allowed", "https://"),
         # hosts and ports
-        ("https://gitlab.com/a/b", DEFAULT, "host_not_allowed",
-         "host gitlab.com is not allowed; allowed hosts: github.com"),
+        (
+            "https://gitlab.com/a/b",
+            DEFAULT,
+            "host_not_allowed",
+            "host gitlab.com is not allowed; allowed hosts: github.com",
+        ),
         ("https://github.com.evil.com/a/b", DEFAULT, "host_not_allowed", "github.com.evil.com"),
         ("https://evil.com/github.com/a/b", DEFAULT, "host_not_allowed", "evil.com"),
         ("https://github.com./a/b", DEFAULT, "bad_url", "not a valid host name"),
@@ -107,8 +118,12 @@ def test_relative_local_path_becomes_absolute_file_url(
         ("https://github.com:0/a/b", DEFAULT, "host_not_allowed", "port 0"),
         ("https://github.com:99999/a/b", DEFAULT, "bad_url", "parsed"),
         ("https://github.com:x/a/b", DEFAULT, "bad_url", "parsed"),
-        ("https://gitlab.com/a/b", RepositoryPolicy(allowed_hosts=()), "host_not_allowed",
-         "(none)"),
+        (
+            "https://gitlab.com/a/b",
+            RepositoryPolicy(allowed_hosts=()),
+            "host_not_allowed",
+            "(none)",
+        ),
         ("https:///a/b", DEFAULT, "bad_url", "no host"),
         ("https://github.com", DEFAULT, "bad_url", "OWNER/REPO"),
         ("https://github.com/", DEFAULT, "bad_url", "OWNER/REPO"),

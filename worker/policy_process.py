@@ -214,8 +214,7 @@ class PolicyProcess:
             self.process.wait(timeout=1.0)
         return PolicyFailure(
             stage,
-            f"the policy process {self.describe_exit()} during {stage} "
-            "(see user_stderr.txt)",
+            f"the policy process {self.describe_exit()} during {stage} (see user_stderr.txt)",
             "died",
         )
 
