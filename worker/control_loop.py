@@ -89,6 +89,10 @@ class FastClock:
         return ActionArrival(values, latency_s, t_obs + ticks)
 
 
+#: How often the realtime clock looks for the policy's answer between ticks.
+_ACTION_LOOK_INTERVAL_S = 0.0001
+
+
 class RealtimeClock:
     """The robot keeps ticking on the wall clock while the policy computes."""
 
@@ -106,11 +110,19 @@ class RealtimeClock:
     ) -> ActionArrival:
         while True:
             next_due = self.robot.due_time(self.robot.get_current_timeindex() + 1)
-            if policy.action_ready(max(0.0, next_due - time.perf_counter())):
-                values = policy.receive_action(step)
-                return ActionArrival(
-                    values, time.perf_counter() - sent_s, robot.get_current_timeindex()
-                )
+            # Look at the pipe until the next tick is due. poll() counts in whole
+            # milliseconds, a tick's length: waiting with it would notice an action only
+            # a tick late. Short sleeps between non-blocking looks keep it to ~0.1 ms.
+            while True:
+                if policy.action_ready(0.0):
+                    values = policy.receive_action(step)
+                    return ActionArrival(
+                        values, time.perf_counter() - sent_s, robot.get_current_timeindex()
+                    )
+                remaining = next_due - time.perf_counter()
+                if remaining <= 0:
+                    break
+                time.sleep(min(remaining, _ACTION_LOOK_INTERVAL_S))
             if time.perf_counter() - sent_s > policy.step_timeout_s:
                 # receive_action raises the timeout with the standard message
                 policy.receive_action(step, timeout_s=0.0)

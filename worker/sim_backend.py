@@ -131,10 +131,27 @@ class SimRobot:
             self._last_sim_action = self.platform.Action(
                 torque=action.torque, position=action.position
             )
-        sim_action = self._last_sim_action
-        t = int(self.platform.append_desired_action(sim_action))
+        t = self._step(self._last_sim_action)
         if self._stuck_positions:
             self._hold_stuck_joints()
+        return t
+
+    def _step(self, sim_action: Any) -> int:
+        """``TriFingerPlatform.append_desired_action`` without its action log.
+
+        The platform deep-copies every tick's action and observations into an in-memory
+        log for its own replay tools: about a third of a tick's cost here, and a list
+        that grows by 30,000 entries per Lift episode (memory, and garbage-collector
+        pauses that make the realtime clock late). We never read that log, so one tick
+        is: trigger the 10 Hz camera, step the finger, stamp a triggered frame.
+        """
+        platform = self.platform
+        camera_triggered = platform._camera_update()
+        t = int(platform.simfinger.append_desired_action(sim_action))
+        if camera_triggered:
+            timestamp_s = platform.get_timestamp_ms(t) / 1000
+            for camera in platform._delayed_camera_observation.cameras:
+                camera.timestamp = timestamp_s
         return t
 
     def get_current_timeindex(self) -> int:
