@@ -517,13 +517,13 @@ def start_cluster(
     start_workers: bool = True,
     **settings: Any,
 ) -> Iterator[Cluster]:
-    """A cluster under ``folder``: SQLite database, the API under uvicorn and the
-    dispatcher (threads of this process), one worker process per robot (unless
+    """A cluster under ``folder``: SQLite database (or ``database_url=``), the API under
+    uvicorn and the dispatcher (threads of this process), one worker process per robot (unless
     ``start_workers`` is false). ``users``: names (researchers) or ``(name, role)``; an
     admin user ``ADMIN`` is added unless named there (the first user stays the default).
     ``settings``: :class:`ServerSettings` overrides (e.g. ``heartbeat_timeout_s=4``)."""
     folder.mkdir(parents=True, exist_ok=True)
-    database_url = f"sqlite:///{folder / 'cluster.db'}"
+    database_url = settings.pop("database_url", None) or f"sqlite:///{folder / 'cluster.db'}"
     values: dict[str, Any] = {
         "database_url": database_url,
         "broker_url": broker_url,

@@ -16,6 +16,7 @@ import re
 from collections.abc import Iterator
 from pathlib import Path
 
+import pg
 import pytest
 from live_cluster import (
     ADMIN,
@@ -34,6 +35,18 @@ KINEMATIC = {"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"}
 SLOW = "time.sleep(0.1)\nreturn np.zeros(9)"
 
 
+postgres_server = pg.postgres_server
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def database_url(request: pytest.FixtureRequest) -> str | None:
+    """None: the cluster's own SQLite file; else a fresh PostgreSQL database."""
+    if request.param == "sqlite":
+        return None
+    server = request.getfixturevalue("postgres_server")
+    return pg.fresh_database_url(server)
+
+
 @pytest.fixture
 def redis(tmp_path: Path) -> Iterator[RedisServer]:
     with RedisServer(tmp_path / "redis") as server:
@@ -47,7 +60,9 @@ def _claims(cluster: Cluster, job_id: int) -> int:
 # -- fair share ------------------------------------------------------------------------------
 
 
-def test_two_users_take_turns_on_two_robots(tmp_path: Path, redis: RedisServer) -> None:
+def test_two_users_take_turns_on_two_robots(
+    tmp_path: Path, redis: RedisServer, database_url: str | None
+) -> None:
     """A submits 4 jobs, then B 2: the robots take them A, B, A, B, A, A.
 
     No worker runs while the jobs are submitted (so none is taken before B's are in);
@@ -57,6 +72,7 @@ def test_two_users_take_turns_on_two_robots(tmp_path: Path, redis: RedisServer) 
     with start_cluster(
         tmp_path / "cluster",
         redis.url,
+        database_url=database_url,
         robots=[R1, R2],
         users=["anna", "bert"],
         worker_env=KINEMATIC,
@@ -104,7 +120,7 @@ def test_two_users_take_turns_on_two_robots(tmp_path: Path, redis: RedisServer) 
 
 
 def test_job_of_a_killed_worker_finishes_on_the_other_robot(
-    tmp_path: Path, redis: RedisServer
+    tmp_path: Path, redis: RedisServer, database_url: str | None
 ) -> None:
     """``kill -9`` while running; the worker stays dead. The reaper (heartbeat timeout
     5 s) calls it a host error, the job goes back to the queue as attempt 2 and runs on
@@ -112,6 +128,7 @@ def test_job_of_a_killed_worker_finishes_on_the_other_robot(
     with start_cluster(
         tmp_path / "cluster",
         redis.url,
+        database_url=database_url,
         robots=[R1, R2],
         worker_env=KINEMATIC,
         heartbeat_timeout_s=5.0,
@@ -183,7 +200,9 @@ def _dispatched_to(cluster: Cluster, job_ids: list[int], robot: str) -> int:
     return found
 
 
-def test_redis_restart_loses_no_job_and_runs_none_twice(tmp_path: Path, redis: RedisServer) -> None:
+def test_redis_restart_loses_no_job_and_runs_none_twice(
+    tmp_path: Path, redis: RedisServer, database_url: str | None
+) -> None:
     """Robot 2's worker is down (killed; its last heartbeat is still fresh), so the jobs
     sent to it wait in its Redis queue, unclaimed; robot 1 runs jobs; the rest are queued
     in the database. The first job sent to robot 2 is cancelled there (the next one is
@@ -193,6 +212,7 @@ def test_redis_restart_loses_no_job_and_runs_none_twice(tmp_path: Path, redis: R
     with start_cluster(
         tmp_path / "cluster",
         redis.url,
+        database_url=database_url,
         robots=[R1, R2],
         users=["anna", "bert"],
         worker_env=KINEMATIC,
