@@ -33,18 +33,13 @@ class Assignment:
     robot_name: str
 
 
-def _timestamp(moment: datetime | None) -> float:
-    if moment is None:
-        return 0.0
-    if moment.tzinfo is None:  # SQLite returns naive datetimes (stored as UTC)
-        moment = moment.replace(tzinfo=UTC)
-    return moment.timestamp()
+#: Sorts before any real time: a user never served goes first.
+_NEVER = datetime.min.replace(tzinfo=UTC)
 
 
 def _fresh(robot: Robot, now: datetime, settings: ServerSettings) -> bool:
-    if robot.last_heartbeat_at is None:
-        return False
-    return now.timestamp() - _timestamp(robot.last_heartbeat_at) <= settings.heartbeat_timeout_s
+    seen = robot.last_heartbeat_at
+    return seen is not None and now - seen <= timedelta(seconds=settings.heartbeat_timeout_s)
 
 
 def assign(
@@ -115,7 +110,7 @@ def assign(
             assignments.append(Assignment(job.id, robot.name))
             progress = True
         # users served this round move to the back, in the order they were served
-        waiting_users = sorted(waiting_users, key=lambda u: (_timestamp(u.last_served_at), u.id))
+        waiting_users = sorted(waiting_users, key=lambda u: (u.last_served_at or _NEVER, u.id))
     return assignments
 
 

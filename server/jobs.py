@@ -186,17 +186,17 @@ class QueueSnapshot:
             )
             or 0
         )
-        position = 1
-        for user_id in self.rotation:
-            if user_id == job.user_id:
-                # everyone before this user in the rotation gets one more turn
-                position += sum(
-                    min(self.queued[u], rank + (1 if i < self.rotation.index(user_id) else 0))
-                    for i, u in enumerate(self.rotation)
-                    if u != user_id
-                )
-                return position + int(rank)
-        return position
+        if job.user_id not in self.queued:
+            return 1
+        turn = self.rotation.index(job.user_id)
+        # Before this job: the user's own earlier jobs, and from every other user as many
+        # jobs as turns come first (one more for those ahead in the rotation).
+        ahead = sum(
+            min(self.queued[u], rank + (1 if i < turn else 0))
+            for i, u in enumerate(self.rotation)
+            if u != job.user_id
+        )
+        return 1 + int(rank) + ahead
 
 
 def job_public(job: Job, queue: QueueSnapshot | None = None) -> JobPublic:

@@ -95,12 +95,8 @@ class PolicyLaunch:
     """How to start the policy process: which Python, inside which sandbox."""
 
     python_path: Sequence[Path] = ()
-    #: e.g. the bubblewrap command line, ending in ``--``
-    command_prefix: Sequence[str] = ()
     python: str | None = None
     env: dict[str, str] | None = None
-    #: applied in the child before exec (rlimits)
-    preexec_fn: Callable[[], None] | None = None
     cwd: Path | None = None
     #: turns the policy command into the sandboxed command line (and its preexec_fn)
     wrap_command: Callable[[list[str]], tuple[list[str], Callable[[], None] | None]] | None = None
@@ -281,10 +277,8 @@ class JobRunner:
                     spec.policy_class,
                     spec.episode_length or spec.task.episode_length,
                     python_path=self.launch.python_path,
-                    command_prefix=self.launch.command_prefix,
                     **({"python": self.launch.python} if self.launch.python else {}),
                     env=self.launch.env,
-                    preexec_fn=self.launch.preexec_fn,
                     wrap_command=self.launch.wrap_command,
                     cpu=self.cpu,
                     cwd=self.launch.cwd,
@@ -294,15 +288,14 @@ class JobRunner:
                     step_timeout_s=spec.step_timeout_s,
                 )
             except PolicyFailure as failure:
-                stdout.close_write_end()
-                stderr.close_write_end()
                 return (
                     JobStatus.FAILED,
                     f"policy failed to start ({failure.stage}): {failure.message}",
                 )
-            # Only the policy holds the write ends now: its exit ends the capture.
-            stdout.close_write_end()
-            stderr.close_write_end()
+            finally:
+                # Only the policy holds the write ends now: its exit ends the capture.
+                stdout.close_write_end()
+                stderr.close_write_end()
             try:
                 assert policy.info is not None
                 if policy.info.image_obs and spec.clock is ClockMode.REALTIME:

@@ -27,6 +27,7 @@ from trifinger_cluster.policy_interface.wire import (
     Channel,
     ChannelClosed,
     ChannelTimeout,
+    Frame,
     FrameKind,
     ProtocolError,
 )
@@ -97,7 +98,6 @@ class PolicyProcess:
         self.info: PolicyInfo | None = None
         #: started through a sandbox wrapper, whose exit code encodes a signal as 128 + N
         self.sandboxed = False
-        self._action = np.zeros(N_JOINTS)
 
     @classmethod
     def start(
@@ -109,10 +109,8 @@ class PolicyProcess:
         python_path: Sequence[Path] = (),
         stdout: IO[bytes] | int | None = None,
         stderr: IO[bytes] | int | None = None,
-        command_prefix: Sequence[str] = (),
         python: str = sys.executable,
         env: dict[str, str] | None = None,
-        preexec_fn: Callable[[], None] | None = None,
         cwd: Path | None = None,
         wrap_command: Callable[[list[str]], tuple[list[str], Callable[[], None] | None]]
         | None = None,
@@ -131,16 +129,15 @@ class PolicyProcess:
         # One thread is what the policy gets on a robot PC; it also keeps timing honest.
         child_env.setdefault("OMP_NUM_THREADS", "1")
         command = [
-            *command_prefix,
             *policy_host_command(python),
             "--read-fd",
             str(to_policy_r),
             "--write-fd",
             str(from_policy_w),
         ]
+        preexec_fn: Callable[[], None] | None = None
         if wrap_command is not None:
-            command, wrapped_preexec = wrap_command(command)
-            preexec_fn = wrapped_preexec or preexec_fn
+            command, preexec_fn = wrap_command(command)
         if cpu is not None:
             preexec_fn = pin_in_child(cpu, preexec_fn)
         try:
@@ -218,7 +215,7 @@ class PolicyProcess:
             "died",
         )
 
-    def _recv(self, timeout_s: float, stage: str):  # type: ignore[no-untyped-def]
+    def _recv(self, timeout_s: float, stage: str) -> Frame:
         try:
             return self.channel.recv(timeout_s)
         except ChannelTimeout:
