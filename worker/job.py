@@ -1,9 +1,12 @@
 """A job on one robot: start the policy, run its episodes, reset, self-test, report.
 
-Order (DESIGN.md, "A job on one robot"): for each episode, fingers to the start pose,
-the deterministic goal of (robot, episode), the episode, the cube moved off the barrier;
-then the self-test and the cube re-centred. ``report.json`` is written last: its
-presence means the job's outputs are complete.
+Order (the seed's "Data Collection" appendix; ``docs/design.md``): for each episode,
+fingers to the start pose, the deterministic goal of (robot, episode), the episode, the
+cube moved off the barrier -- after *every* episode, the last one and a broken-off one
+included; then the self-test, then the cube re-centred. So the self-test never starts
+with the cube where the policy left it. ``report.json`` is written last: its presence
+means the job's outputs are complete; its disk space is reserved before the episodes, so
+a full disk still yields one.
 
 The robot is acquired only once the policy process is ready, so a policy that cannot
 even start never moves the robot. Once the robot has moved, whatever happens, it ends
@@ -31,6 +34,7 @@ from trifinger_cluster.policy_interface.tasks import Task
 from .backend import RobotBackend
 from .control_loop import ClockMode, ControlLoop, FastClock, RealtimeClock, StepProgress
 from .cpu_affinity import pinned, shared_cpu
+from .disk_reserve import RESERVE_FILE, DiskReserve
 from .faults import Fault
 from .goals import goal_for
 from .hdf5_log import EpisodeLogWriter
@@ -221,6 +225,10 @@ class JobRunner:
         self.records: list[EpisodeRecord] = []
         self.summaries: list[dict[str, Any]] = []
         self.self_test: SelfTestReport | None = None
+        self._cube_reset_trajectory = load_cube_reset_trajectory()
+        self._reserve = DiskReserve(self.out_dir)
+        #: an episode moved the cube and it has not been moved off the barrier since
+        self._cube_needs_reset = False
         self.started_at = _now()
         self._deadline = None if spec.wall_time_s is None else time.monotonic() + spec.wall_time_s
 
@@ -233,14 +241,17 @@ class JobRunner:
     # -- entry point ---------------------------------------------------------------
     def run(self) -> JobOutcome:
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self._write_info()
+        self._reserve.take()
         status, message = JobStatus.HOST_ERROR, "job runner did not finish"
         try:
+            self._write_info()
             status, message = self._run()
         except Exception as error:
             log.exception("event=job_crashed robot=%s", self.spec.robot_id)
             status, message = JobStatus.HOST_ERROR, f"worker error: {type(error).__name__}: {error}"
         report = self._write_report(status, message)
+        # writing the report may have found the outputs incomplete (a full disk)
+        status, message = JobStatus(report["status"]), str(report["message"])
         self.observer.on_status(status, message)
         return JobOutcome(status, message, report, self.out_dir)
 
@@ -310,23 +321,48 @@ class JobRunner:
         robot = self.robot_factory(spec.robot_id, policy.info.image_obs)
         robot.set_camera_images(False)
         try:
-            status, message = self._run_episodes(robot, policy)
+            try:
+                status, message = self._run_episodes(robot, policy)
+            except Exception as error:
+                # Ours (a full disk, the log writer, ...), never the policy's: the robot
+                # still gets its reset and self-test below.
+                log.exception("event=episodes_crashed robot=%s", spec.robot_id)
+                status = JobStatus.HOST_ERROR
+                message = f"worker error during the episodes: {type(error).__name__}: {error}"
             policy.shutdown()
             if not spec.post_job_checks:
                 # the local validator: a simulated robot thrown away afterwards
                 return status, message
-            self.observer.on_status(JobStatus.SELF_TEST, "self-test")
-            self.self_test = run_self_test(robot)
-            reset_cube(robot)
-            if not self.self_test.passed:
-                summary = self.self_test.summary()
-                log.warning("event=self_test_failed robot=%s %s", spec.robot_id, summary)
-                if status is JobStatus.SUCCEEDED or status is JobStatus.HOST_ERROR:
-                    return JobStatus.HOST_ERROR, summary
-                return status, f"{message}; {summary}"
-            return status, message
+            return self._check_robot(robot, status, message)
         finally:
             robot.shutdown()
+
+    def _check_robot(
+        self, robot: RobotBackend, status: JobStatus, message: str
+    ) -> tuple[JobStatus, str]:
+        """Steps 5 and 6 of the job: self-test, then the cube back near the centre.
+
+        The cube was moved off the barrier after the last episode (step 3); if the
+        episodes broke off before that, it happens here, so the self-test never starts
+        with the cube where the policy left it.
+        """
+        if self._cube_needs_reset:
+            self._reset_cube(robot)
+        self.observer.on_status(JobStatus.SELF_TEST, "self-test")
+        self.self_test = run_self_test(robot)
+        self._reset_cube(robot)
+        if self.self_test.passed:
+            return status, message
+        summary = self.self_test.summary()
+        log.warning("event=self_test_failed robot=%s %s", self.spec.robot_id, summary)
+        if status is JobStatus.SUCCEEDED or status is JobStatus.HOST_ERROR:
+            return JobStatus.HOST_ERROR, summary
+        return status, f"{message}; {summary}"
+
+    def _reset_cube(self, robot: RobotBackend) -> None:
+        """The seed's recorded trajectory: moves the cube off the barrier, towards the centre."""
+        reset_cube(robot, self._cube_reset_trajectory)
+        self._cube_needs_reset = False
 
     def _run_episodes(self, robot: RobotBackend, policy: PolicyProcess) -> tuple[JobStatus, str]:
         spec = self.spec
@@ -346,7 +382,6 @@ class JobRunner:
             should_stop=self._stop_requested,
             on_progress=self.observer.on_step,
         )
-        trajectory = load_cube_reset_trajectory()
         self.observer.on_status(JobStatus.RUNNING, f"{spec.n_episodes} episodes")
         status, message = JobStatus.SUCCEEDED, f"{spec.n_episodes} episodes completed"
         with EpisodeLogWriter(
@@ -359,6 +394,7 @@ class JobRunner:
             for index in range(spec.n_episodes):
                 self.observer.on_episode_start(index, spec.n_episodes)
                 holding = move_fingers_to_initial(robot)
+                self._cube_needs_reset = True
                 goal = goal_for(spec.task, spec.robot_id, index)
                 try:
                     policy.reset(index)
@@ -371,8 +407,12 @@ class JobRunner:
                 with priority, pinned(self.cpu):
                     record = loop.run_episode(index, goal, holding)
                 robot.set_camera_images(False)
-                writer.write_episode(record)
                 self.records.append(record)
+                # Step 3 of the seed's order, after every episode, the last included
+                # (the validator's robot is thrown away after its last episode).
+                if spec.post_job_checks or index < spec.n_episodes - 1:
+                    self._reset_cube(robot)
+                writer.write_episode(record)
                 summary = episode_summary(record)
                 self.summaries.append(summary)
                 self.observer.on_episode_end(summary)
@@ -398,8 +438,6 @@ class JobRunner:
                     status = JobStatus.TIMED_OUT if self._timed_out() else JobStatus.CANCELLED
                     message = f"stopped after episode {index}"
                     break
-                if index < spec.n_episodes - 1:
-                    reset_cube(robot, trajectory)
         return status, message
 
     # -- outputs -----------------------------------------------------------------
@@ -421,17 +459,31 @@ class JobRunner:
 
     def _write_report(self, status: JobStatus, message: str) -> dict[str, Any]:
         spec = self.spec
-        artifacts: dict[str, Any] = {}
-        results = write_results(
-            self.out_dir / RESULTS_FILE, spec.task, spec.robot_id, self.summaries
-        )
+        # the space held back for exactly this moment, in case the disk is full now
+        self._reserve.release()
+        aggregate: Any = None
+        try:
+            results = write_results(
+                self.out_dir / RESULTS_FILE, spec.task, spec.robot_id, self.summaries
+            )
+            aggregate = results["aggregate"]
+        except OSError as error:
+            log.exception("event=results_write_failed robot=%s", spec.robot_id)
+            if status is JobStatus.SUCCEEDED:
+                status = JobStatus.HOST_ERROR
+            message = f"{message}; results.json could not be written: {error}"
         if self.records:
             try:
                 plot_rewards(self.out_dir / REWARD_PLOT_FILE, self.records, spec.task)
             except Exception:
                 log.exception("event=plot_failed robot=%s", spec.robot_id)
+        artifacts: dict[str, Any] = {}
         for path in sorted(self.out_dir.iterdir()):
-            if path.is_file() and path.name != REPORT_FILE and not path.name.endswith(".tmp"):
+            if (
+                path.is_file()
+                and path.name not in (REPORT_FILE, RESERVE_FILE)
+                and not path.name.endswith(".tmp")
+            ):
                 artifacts[path.name] = {"sha256": sha256_of(path), "size": path.stat().st_size}
         report = {
             "status": status.value,
@@ -443,7 +495,7 @@ class JobRunner:
             "self_test": None if self.self_test is None else self.self_test.to_dict(),
             "started_at": self.started_at,
             "finished_at": _now(),
-            "aggregate": results["aggregate"],
+            "aggregate": aggregate,
             "artifacts": artifacts,
         }
         _write_json(self.out_dir / REPORT_FILE, report)

@@ -7,6 +7,7 @@ and how much was cut.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 from pathlib import Path
@@ -25,6 +26,8 @@ class CappedCapture:
         self.cap_bytes = cap_bytes
         self.written = 0
         self.dropped = 0
+        #: set when the file could not be written (disk full); output is dropped from then
+        self.write_error: OSError | None = None
         self._read_fd, self.write_fd = os.pipe()
         self._file = self.path.open("ab")
         self._thread = threading.Thread(
@@ -40,19 +43,25 @@ class CappedCapture:
                 break
             if not chunk:
                 break
-            room = max(0, self.cap_bytes - self.written)
+            room = 0 if self.write_error else max(0, self.cap_bytes - self.written)
             kept = chunk[:room]
-            if kept:
-                self._file.write(kept)
-                self.written += len(kept)
-            if len(kept) < len(chunk):
-                # once, where the first byte is dropped (also when the cap falls exactly
-                # on a chunk boundary)
-                if not self.dropped:
-                    note = f"\n[trifinger-cluster: output cut here at {self.cap_bytes} bytes]\n"
-                    self._file.write(note.encode())
-                self.dropped += len(chunk) - len(kept)
-            self._file.flush()
+            try:
+                if kept:
+                    self._file.write(kept)
+                    self.written += len(kept)
+                if len(kept) < len(chunk):
+                    # once, where the first byte is dropped (also when the cap falls
+                    # exactly on a chunk boundary)
+                    if not self.dropped and not self.write_error:
+                        note = f"\n[trifinger-cluster: output cut here at {self.cap_bytes} bytes]\n"
+                        self._file.write(note.encode())
+                    self.dropped += len(chunk) - len(kept)
+                self._file.flush()
+            except OSError as error:
+                # A full disk must not stop the draining: the child would block on a
+                # full pipe. Keep reading, drop the rest, say so at close if we can.
+                self.write_error = error
+                self.dropped += len(chunk)
         os.close(self._read_fd)
 
     def close_write_end(self) -> None:
@@ -64,10 +73,15 @@ class CappedCapture:
     def close(self, timeout_s: float = 10.0) -> None:
         self.close_write_end()
         self._thread.join(timeout_s)
-        if self.dropped:
-            note = f"[trifinger-cluster: {self.dropped} more bytes of output were discarded]\n"
-            self._file.write(note.encode())
-        self._file.close()
+        with contextlib.suppress(OSError):
+            if self.dropped:
+                reason = f" ({self.write_error})" if self.write_error else ""
+                note = (
+                    f"[trifinger-cluster: {self.dropped} more bytes of output were "
+                    f"discarded{reason}]\n"
+                )
+                self._file.write(note.encode())
+            self._file.close()
 
     def __enter__(self) -> CappedCapture:
         return self

@@ -7,10 +7,16 @@ sensors below 0.2 in free space, and must *not* reach poses behind the end stops
 The object tracker must see the cube (confidence) lying on the ground, with fresh
 camera frames. Every check keeps its value and threshold so operators can watch a
 joint degrade over days.
+
+A healthy robot never fails it, whatever the policy did: the job moves the cube off the
+barrier before it (see ``job.py``), and the free-space poses keep every finger link above
+any cube lying in the arena, so the cube cannot block them (``FINGER_CLEARANCE_M``).
+The end-stop poses need no free space: a cube under a finger only adds contact.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -24,16 +30,28 @@ from .resets import hold_position
 POSITION_TOLERANCE_RAD = 0.2
 PUSH_SENSOR_THRESHOLD = 0.2
 POSE_TICKS = 1000
-#: Test poses of post_submission, with joint 0 kept inside the TriFingerPro limits
-#: [-0.33, 1.0] (the script's 1.3 and -0.8 are beyond them, and the simulator enforces
-#: the limits).
+#: The tallest a cube lying on the floor can stand: on an edge, its face diagonal.
+MAX_RESTING_CUBE_HEIGHT_M = CUBE_WIDTH_M * math.sqrt(2)
+#: Every link of every finger is at least this high in each reachable pose and in the
+#: safe pose (PyBullet bounding boxes, checked by ``tests/test_self_test.py``).
+FINGER_CLEARANCE_M = 0.11
+#: Test poses in the spirit of post_submission (joint 0 out and in, joint 1 low and
+#: high, joint 2 bent), chosen so that *no finger link comes lower than
+#: FINGER_CLEARANCE_M*: a cube lying anywhere in the arena, flat, on an edge or against
+#: the barrier, can never block them or touch a fingertip, whatever the policy left
+#: behind. post_submission's own poses (and our earlier (0, 0.9, -1.7)) bring the tips
+#: down to 6 cm, where a cube the policy pushed under a finger held it off its pose and
+#: drained healthy robots. Stretched poses (joint 2 near 0) with clearance put the tips
+#: against the barrier, so joint 2's far range is left to the end-stop checks. Joint 0
+#: stays inside the TriFingerPro limits [-0.33, 1.0].
 REACHABLE_POSES = (
     (0.75, 1.2, -2.3),
     (0.9, 1.3, -2.5),
-    (0.0, 0.9, -1.7),
+    (0.0, 0.6, -2.4),
     (-0.3, 1.2, -2.0),
 )
-SAFE_POSE = (0.0, 0.9, -1.7)
+#: Where the fingers wait between checks and while the tracker is sampled: high, clear.
+SAFE_POSE = (0.0, 0.9, -2.2)
 #: Behind the end stops: fingers straight down into the floor, or stretched flat.
 UNREACHABLE_POSES = (
     (0.0, 0.0, 0.0),
