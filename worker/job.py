@@ -104,6 +104,9 @@ class PolicyLaunch:
     cwd: Path | None = None
     #: turns the policy command into the sandboxed command line (and its preexec_fn)
     wrap_command: Callable[[list[str]], tuple[list[str], Callable[[], None] | None]] | None = None
+    #: the job's limits (memory, processes, disk, inodes): a message naming the limit the
+    #: job's processes exceeded, or None; once exceeded, the job ends failed with it
+    limits_exceeded: Callable[[], str | None] | None = None
 
 
 class PreparationFailed(Exception):
