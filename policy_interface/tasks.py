@@ -31,6 +31,8 @@ REWARD_KERNEL_OFFSET = 2.0
 #: Cube edge length in metres; its 8 corners are the keypoints.
 CUBE_WIDTH_M = 0.065
 N_KEYPOINTS = 8
+#: Radius of the arena (the bowl inside the barrier), metres.
+ARENA_RADIUS_M = 0.195
 
 
 class TaskName(enum.StrEnum):

@@ -123,3 +123,31 @@ phase = np.sin(0.3 * self.step + np.arange(9))
 action = 0.2 * phase - 0.05 * np.tanh(observation[:9])
 return np.clip(action, -0.397, 0.397)
 """
+
+
+#: module-level code (``extra=``) for policies that write to the wire themselves, past
+#: the policy host: its two fds (from the host's command line) and raw frames
+RAW_WIRE = '''
+import struct
+
+READ_FD = int(sys.argv[sys.argv.index("--read-fd") + 1])
+WRITE_FD = int(sys.argv[sys.argv.index("--write-fd") + 1])
+
+
+def frame(step, kind=6, payload=bytes(72), magic=b"TF"):
+    """A raw frame; by default a valid ACTION (kind 6) of 9 zero torques for ``step``."""
+    return struct.pack("<2sBBII", magic, kind, 0, step, len(payload)) + payload
+'''
+
+
+#: uniformly random torques in the whole allowed range, seeded per episode: the fingers
+#: thrash and knock the cube about
+RANDOM_TORQUE = """
+if self.step == 0:
+    self.rng = np.random.default_rng(1000 + self.episode)
+return self.rng.uniform(-0.397, 0.397, 9).astype(np.float32)
+"""
+
+#: the bundled scripted Push policy: it really pushes the cube to the goal
+SCRIPTED_PUSH_DIR = Path(__file__).resolve().parent.parent / "examples" / "scripted_push"
+SCRIPTED_PUSH_CLASS = "scripted_push_example.policies.ScriptedPushPolicy"

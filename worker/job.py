@@ -45,6 +45,7 @@ from .policy_process import (
     DEFAULT_STEP_TIMEOUT_S,
     PolicyFailure,
     PolicyProcess,
+    PolicyStopped,
 )
 from .realtime_priority import realtime_priority
 from .records import EpisodeEnd, EpisodeRecord
@@ -300,7 +301,15 @@ class JobRunner:
                     stderr=stderr.write_fd,
                     startup_timeout_s=spec.startup_timeout_s,
                     step_timeout_s=spec.step_timeout_s,
+                    should_stop=self._stop_requested,
                 )
+            except PolicyStopped:
+                if self._timed_out():
+                    return JobStatus.TIMED_OUT, (
+                        f"the job exceeded its wall-time limit of {spec.wall_time_s:g} s "
+                        "while the policy was starting"
+                    )
+                return JobStatus.CANCELLED, "cancelled while the policy was starting"
             except PolicyFailure as failure:
                 return (
                     JobStatus.FAILED,
@@ -401,6 +410,13 @@ class JobRunner:
                 goal = goal_for(spec.task, spec.robot_id, index)
                 try:
                     policy.reset(index)
+                except PolicyStopped:
+                    if self._timed_out():
+                        return JobStatus.TIMED_OUT, (
+                            f"the job exceeded its wall-time limit of {spec.wall_time_s:g} s "
+                            f"(at the reset of episode {index})"
+                        )
+                    return JobStatus.CANCELLED, f"cancelled at the reset of episode {index}"
                 except PolicyFailure as failure:
                     return JobStatus.FAILED, f"episode {index}: {failure.message}"
                 if paced is not None:
@@ -411,10 +427,6 @@ class JobRunner:
                     record = loop.run_episode(index, goal, holding)
                 robot.set_camera_images(False)
                 self.records.append(record)
-                # Step 3 of the seed's order, after every episode, the last included
-                # (the validator's robot is thrown away after its last episode).
-                if spec.post_job_checks or index < spec.n_episodes - 1:
-                    self._reset_cube(robot)
                 writer.write_episode(record)
                 summary = episode_summary(record)
                 self.summaries.append(summary)
@@ -427,6 +439,10 @@ class JobRunner:
                     summary["return"],
                     summary["late_steps"],
                 )
+                # Step 3 of the seed's order, after every episode, the last included
+                # (the validator's robot is thrown away after its last episode).
+                if spec.post_job_checks or index < spec.n_episodes - 1:
+                    self._reset_cube(robot)
                 if record.end is not EpisodeEnd.COMPLETED:
                     status = _status_of_episode_end(record.end)
                     message = f"episode {index}: {record.message}"

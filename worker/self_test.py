@@ -57,6 +57,18 @@ UNREACHABLE_POSES = (
     (0.0, 0.0, 0.0),
     (0.0, 1.5, 0.0),
 )
+#: These poses press the tips into the floor, where a cube can lie: a finger that lands
+#: on the cube touches it with a link and its tip feels nothing. Each has a second pose
+#: whose tips land at least 14 cm away from the first one's (measured: (0, 0, 0) lands
+#: finger 0 at (0.084, -0.016), (0.5, 0, 0) at (-0.054, -0.063); (0, 1.5, 0) at
+#: (0.081, 0.165), (0.6, 1.5, 0) at (-0.082, 0.164)), while a cube blocks a tip only
+#: within about 6 cm of its centre (half diagonal 4.6 cm, tip radius 1 cm). So the cube
+#: covers at most one of a finger's two spots: a finger that feels no contact at the
+#: first tries the second, and only a finger that feels nothing at both fails the check.
+ALTERNATIVE_UNREACHABLE_POSES = (
+    (0.5, 0.0, 0.0),
+    (0.6, 1.5, 0.0),
+)
 TRACKING_MIN_CONFIDENCE = 0.5
 #: The cube must lie on the floor: its centre half a width above it, within this.
 CUBE_ON_GROUND_TOLERANCE_M = 0.015
@@ -145,7 +157,9 @@ def run_self_test(robot: RobotBackend) -> SelfTestReport:
                 f"tip force {_fmt(observation.tip_force)}",
             )
         )
-    for i, joints in enumerate(UNREACHABLE_POSES):
+    for i, (joints, alternative) in enumerate(
+        zip(UNREACHABLE_POSES, ALTERNATIVE_UNREACHABLE_POSES, strict=True)
+    ):
         hold_position(robot, np.array(SAFE_POSE * 3), POSE_TICKS)
         goal = np.array(joints * 3)
         hold_position(robot, goal, POSE_TICKS)
@@ -158,17 +172,39 @@ def run_self_test(robot: RobotBackend) -> SelfTestReport:
                 f"position {_fmt(observation.position)} rad",
             )
         )
+        tip_force, detail = _contact_force(robot, observation.tip_force, alternative)
         report.checks.append(
             _min_check(
                 f"tip_force_contact_{i}",
-                float(np.min(observation.tip_force)),
+                float(np.min(tip_force)),
                 PUSH_SENSOR_THRESHOLD,
-                f"tip force {_fmt(observation.tip_force)}",
+                f"tip force {_fmt(tip_force)}{detail}",
             )
         )
     hold_position(robot, np.array(SAFE_POSE * 3), POSE_TICKS)
     _check_object_tracking(robot, report)
     return report
+
+
+def _contact_force(
+    robot: RobotBackend, tip_force: np.ndarray, alternative: tuple[float, float, float]
+) -> tuple[np.ndarray, str]:
+    """Per-finger contact force, retrying at the alternative spot where none was felt."""
+    missing = np.flatnonzero(tip_force < PUSH_SENSOR_THRESHOLD)
+    if missing.size == 0:
+        return tip_force, ""
+    # Only the fingers that felt nothing move; the others wait in the safe pose.
+    safe = np.array(SAFE_POSE * 3)
+    hold_position(robot, safe, POSE_TICKS)
+    goal = safe.copy()
+    for finger in missing:
+        goal[3 * finger : 3 * finger + 3] = alternative
+    hold_position(robot, goal, POSE_TICKS)
+    retried = robot.get_robot_observation(robot.get_current_timeindex()).tip_force
+    best = tip_force.copy()
+    best[missing] = np.maximum(tip_force[missing], retried[missing])
+    fingers = ", ".join(str(int(f)) for f in missing)
+    return best, f" (finger {fingers} retried at the second spot)"
 
 
 def _check_object_tracking(robot: RobotBackend, report: SelfTestReport) -> None:

@@ -1,0 +1,145 @@
+"""The job order of the seed with policies that really move the cube.
+
+After every episode, the last one included, the cube is moved off the barrier; only
+then the self-test runs, then the cube is re-centred. A healthy robot passes its
+self-test whatever the policy did: the bundled scripted Push policy (pushes the cube to
+the goal) and a random-torque policy (knocks it about), on every robot id 1-8.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from policies import (
+    RANDOM_TORQUE,
+    SCRIPTED_PUSH_CLASS,
+    SCRIPTED_PUSH_DIR,
+    write_policy,
+)
+
+from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.spaces import ObservationCodec
+from trifinger_cluster.policy_interface.tasks import PUSH
+from trifinger_cluster.worker.control_loop import ClockMode, StepProgress
+from trifinger_cluster.worker.hdf5_log import read_episodes
+from trifinger_cluster.worker.job import (
+    EPISODES_FILE,
+    JobOutcome,
+    JobSpec,
+    PolicyLaunch,
+    run_job,
+)
+from trifinger_cluster.worker.resets import CUBE_RESET_STRIDE, CUBE_RESET_TRAJECTORY_LENGTH
+from trifinger_cluster.worker.sim_backend import SimRobot
+
+CUBE_RESET_TICKS = CUBE_RESET_TRAJECTORY_LENGTH // CUBE_RESET_STRIDE
+
+
+class Recorder:
+    """Observer and robot factory in one: when did what happen, in robot ticks."""
+
+    def __init__(self) -> None:
+        self.robot: SimRobot | None = None
+        self.events: list[tuple[str, int]] = []
+
+    def factory(self, robot_id: int, render_cameras: bool) -> SimRobot:
+        self.robot = SimRobot(robot_id, render_cameras=render_cameras)
+        return self.robot
+
+    def _tick(self) -> int:
+        try:
+            return -1 if self.robot is None else self.robot.get_current_timeindex()
+        except ValueError:  # no action sent yet
+            return -1
+
+    def on_status(self, status: JobStatus, message: str) -> None:
+        self.events.append((f"status:{status.value}", self._tick()))
+        if status is JobStatus.SELF_TEST:
+            assert self.robot is not None
+            position, _ = self.robot.platform.cube.get_state()
+            self.cube_at_self_test = np.asarray(position)
+
+    def on_episode_start(self, episode_index: int, n_episodes: int) -> None:
+        self.events.append((f"episode_start:{episode_index}", self._tick()))
+
+    def on_step(self, progress: StepProgress) -> None:
+        pass
+
+    def on_episode_end(self, summary: dict[str, Any]) -> None:
+        self.events.append((f"episode_end:{summary['episode_index']}", self._tick()))
+
+
+def run_moving_job(
+    out: Path,
+    robot_id: int = 1,
+    n_episodes: int = 1,
+    episode_length: int = 300,
+    policy: str = "scripted",
+    recorder: Recorder | None = None,
+) -> JobOutcome:
+    if policy == "scripted":
+        class_path, path = SCRIPTED_PUSH_CLASS, SCRIPTED_PUSH_DIR
+    else:
+        written = write_policy(out.parent, RANDOM_TORQUE, name=f"random-{robot_id}")
+        class_path, path = written.class_path, written.path
+    spec = JobSpec(
+        task=PUSH,
+        robot_id=robot_id,
+        policy_class=class_path,
+        n_episodes=n_episodes,
+        clock=ClockMode.FAST,
+        episode_length=episode_length,
+    )
+    kwargs: dict[str, Any] = {}
+    if recorder is not None:
+        kwargs = {"observer": recorder, "robot_factory": recorder.factory}
+    return run_job(spec, out, launch=PolicyLaunch(python_path=[path]), **kwargs)
+
+
+def cube_travel_m(out: Path) -> list[float]:
+    """How far the cube moved in each episode (tracked position, first to last step)."""
+    log = read_episodes(out / EPISODES_FILE)
+    codec = ObservationCodec(PUSH)
+    travel = []
+    for i in range(log.n_episodes):
+        steps = log.observations[log.steps_of(i)].astype(np.float64)
+        first, last = codec.unflatten(steps[0]), codec.unflatten(steps[-1])
+        moved = last["achieved_goal"]["object_position"] - first["achieved_goal"]["object_position"]
+        travel.append(float(np.linalg.norm(moved)))
+    return travel
+
+
+def assert_healthy_success(outcome: JobOutcome) -> None:
+    assert outcome.status is JobStatus.SUCCEEDED, outcome.message
+    assert outcome.report["self_test"]["passed"], outcome.report["self_test"]["summary"]
+
+
+def test_cube_moved_off_the_barrier_after_every_episode_then_self_test(tmp_path: Path) -> None:
+    recorder = Recorder()
+    outcome = run_moving_job(tmp_path / "out", n_episodes=2, recorder=recorder)
+    assert_healthy_success(outcome)
+    names = [name for name, _ in recorder.events]
+    ticks = dict(recorder.events)
+    assert names.index("episode_end:0") < names.index("episode_start:1")
+    assert names.index("episode_end:1") < names.index("status:self_test")
+    # the reset trajectory ran between the episodes *and* after the last one
+    assert ticks["episode_start:1"] - ticks["episode_end:0"] >= CUBE_RESET_TICKS
+    assert ticks["status:self_test"] - ticks["episode_end:1"] >= CUBE_RESET_TICKS
+    # the policy really moved the cube, and the self-test found it off the barrier
+    assert max(cube_travel_m(tmp_path / "out")) > 0.03
+    assert np.linalg.norm(recorder.cube_at_self_test[:2]) < 0.12
+
+
+@pytest.mark.parametrize("robot_id", range(1, 9))
+def test_scripted_push_job_succeeds_on_every_robot(tmp_path: Path, robot_id: int) -> None:
+    outcome = run_moving_job(tmp_path / "out", robot_id=robot_id)
+    assert_healthy_success(outcome)
+    assert cube_travel_m(tmp_path / "out")[0] > 0.02
+
+
+def test_random_torque_job_leaves_a_healthy_robot(tmp_path: Path) -> None:
+    outcome = run_moving_job(tmp_path / "out", n_episodes=2, episode_length=250, policy="random")
+    assert_healthy_success(outcome)
