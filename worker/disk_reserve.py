@@ -42,3 +42,16 @@ class DiskReserve:
     def release(self) -> None:
         with contextlib.suppress(FileNotFoundError):
             self.path.unlink()
+
+
+#: Less free space than this on the output disk counts as full.
+FULL_BELOW_BYTES = 1024 * 1024
+
+
+def disk_is_full(directory: Path) -> bool:
+    try:
+        stat = os.statvfs(directory)
+    except OSError:
+        return False
+    # the reserve is still held while the episodes run; it does not count as free
+    return stat.f_bavail * stat.f_frsize < FULL_BELOW_BYTES

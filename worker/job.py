@@ -34,7 +34,7 @@ from trifinger_cluster.policy_interface.tasks import Task
 from .backend import RobotBackend
 from .control_loop import ClockMode, ControlLoop, FastClock, RealtimeClock, StepProgress
 from .cpu_affinity import pinned, shared_cpu
-from .disk_reserve import RESERVE_FILE, DiskReserve
+from .disk_reserve import RESERVE_FILE, DiskReserve, disk_is_full
 from .faults import Fault
 from .goals import goal_for
 from .hdf5_log import EpisodeLogWriter
@@ -341,6 +341,9 @@ class JobRunner:
                 log.exception("event=episodes_crashed robot=%s", spec.robot_id)
                 status = JobStatus.HOST_ERROR
                 message = f"worker error during the episodes: {type(error).__name__}: {error}"
+                if disk_is_full(self.out_dir):
+                    # HDF5 words it obscurely; say what an operator has to fix
+                    message = f"the robot PC's disk is full ({self.out_dir}); {message}"
             policy.shutdown()
             if not spec.post_job_checks:
                 # the local validator: a simulated robot thrown away afterwards
