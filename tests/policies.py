@@ -151,3 +151,22 @@ return self.rng.uniform(-0.397, 0.397, 9).astype(np.float32)
 #: the bundled scripted Push policy: it really pushes the cube to the goal
 SCRIPTED_PUSH_DIR = Path(__file__).resolve().parent.parent / "examples" / "scripted_push"
 SCRIPTED_PUSH_CLASS = "scripted_push_example.policies.ScriptedPushPolicy"
+
+
+def scripted_push_repo(path: Path) -> Path:
+    """A copy of examples/scripted_push as a researcher's git repository (branch main)."""
+    import shutil
+    import subprocess
+
+    shutil.copytree(
+        SCRIPTED_PUSH_DIR,
+        path,
+        ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__", ".git"),
+    )
+    for command in (
+        ["init", "-q", "-b", "main"],
+        ["add", "-A"],
+        ["-c", "user.name=researcher", "-c", "user.email=r@example.org", "commit", "-qm", "push"],
+    ):
+        subprocess.run(["git", "-C", str(path), *command], check=True)
+    return path

@@ -21,6 +21,7 @@ import pytest
 from celery import Celery
 from hostile_repos import policy_repo
 from live_cluster import Cluster, RedisServer, free_port, start_cluster, states_of, wait_for
+from policies import scripted_push_repo
 
 from trifinger_cluster.client.http import ApiError, HttpClient, RetryPolicy, ServerUnreachable
 from trifinger_cluster.client.robot_client import RobotClient
@@ -95,6 +96,24 @@ def test_job_runs_on_the_worker_and_reports_everything(cluster: Cluster, tmp_pat
     assert f"event=job_done job={job_id} robot={ROBOT} state=succeeded" in text
     # the worker keeps nothing of a job whose reports all arrived
     assert not (cluster.work_dir(ROBOT) / f"job-{job_id}-attempt-1").exists()
+
+
+def test_a_policy_that_pushes_the_cube_succeeds_and_leaves_the_robot_in_service(
+    cluster: Cluster, tmp_path: Path
+) -> None:
+    repo = scripted_push_repo(tmp_path / "scripted-push")
+    job_id = cluster.submit(f"file://{repo}", n_episodes=2, episode_length=300)
+    job = cluster.wait_state(job_id, {"succeeded"}, timeout=300)
+    assert job["robot"] == ROBOT and job["attempt"] == 1
+    report = json.loads(cluster.user.get(f"/api/v1/jobs/{job_id}/artifacts/report.json").content)
+    assert report["self_test"]["passed"] is True, report["self_test"]["summary"]
+    assert report["episodes_completed"] == 2
+
+    def idle() -> bool:
+        robot = cluster.robot()
+        return robot["state"] == "idle" and robot["current_job_id"] is None
+
+    wait_for(idle, 10, "the robot to be idle again, not drained")
 
 
 def test_cancel_while_running_stops_safely(cluster: Cluster, tmp_path: Path) -> None:

@@ -24,6 +24,7 @@ from hostile_repos import (
     read_text,
     run_repo,
 )
+from policies import scripted_push_repo
 
 from trifinger_cluster.policy_interface.job_status import JobStatus
 from trifinger_cluster.worker.hdf5_log import read_episodes
@@ -172,6 +173,40 @@ def history(tmp_path_factory: pytest.TempPathFactory) -> tuple[GitRepo, dict[str
 
 def _info(out_dir: Path) -> dict[str, object]:
     return json.loads((out_dir / "info.json").read_text())
+
+
+@pytest.mark.slow
+def test_scripted_push_runs_8_full_episodes_sandboxed_and_succeeds(tmp_path: Path) -> None:
+    """A policy that really pushes the cube, as the public example policies do: the whole
+    job (8 Push episodes of 15 s, resets, self-test) succeeds and the robot stays healthy."""
+    repo = scripted_push_repo(tmp_path / "scripted-push")
+    out = tmp_path / "out"
+    result = run_cli(
+        "run-job",
+        "--repo",
+        f"file://{repo}",
+        "--ref",
+        "main",
+        "--task",
+        "push",
+        "--robot-id",
+        "3",
+        "--clock",
+        "fast",
+        "--allow-local-repositories",
+        "--out",
+        out,
+        work_dir=tmp_path / "work",
+        timeout=900,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["status"] == "succeeded", report["message"]
+    assert report["episodes_completed"] == 8
+    assert report["self_test"]["passed"], report["self_test"]["summary"]
+    # it moves the cube to the goal, not a policy that never touches it
+    assert report["aggregate"]["transient_success"]["mean"] >= 0.5, report["aggregate"]
+    assert report["aggregate"]["return"]["mean"] > 200, report["aggregate"]
 
 
 def test_ref_by_tag_runs_the_tagged_commit(
