@@ -145,6 +145,11 @@ def _wait_ready(url: str, timeout_s: float = 30.0) -> None:
     raise RuntimeError(f"the API at {url} did not become ready within {timeout_s:g} s")
 
 
+#: how ``trifinger-worker serve`` takes its robot's token (the variable, or a file named by
+#: the second); see ``worker/queue_worker.py``
+_WORKER_TOKEN_VARIABLES = ("TRIFINGER_WORKER_ROBOT_TOKEN", "TRIFINGER_WORKER_ROBOT_TOKEN_FILE")
+
+
 @app.command("up")
 def up(
     robots: Annotated[int, typer.Option(help="Simulated robots to start.")] = 2,
@@ -198,12 +203,19 @@ def up(
     children: list[subprocess.Popen[bytes]] = []
     logs = data_dir / "logs"
     logs.mkdir(exist_ok=True)
+    # No child inherits a robot token from this shell; each worker gets its own below.
+    base_env = {k: v for k, v in env.items() if k not in _WORKER_TOKEN_VARIABLES}
 
-    def start(name: str, command: list[str], extra: dict[str, str] | None = None) -> None:
+    def start(name: str, command: list[str], child_env: dict[str, str] | None = None) -> None:
+        # Secrets go to a child in its environment (readable only by this user and root),
+        # never in its command line (/proc/PID/cmdline is readable by every local user).
         log_file = (logs / f"{name}.log").open("ab")
         children.append(
             subprocess.Popen(
-                command, env={**env, **(extra or {})}, stdout=log_file, stderr=log_file
+                command,
+                env=base_env if child_env is None else child_env,
+                stdout=log_file,
+                stderr=log_file,
             )
         )
 
@@ -222,13 +234,12 @@ def up(
                     "serve",
                     "--server-url",
                     url,
-                    "--robot-token",
-                    token,
                     "--broker-url",
                     settings.broker_url,
                     "--queue",
                     settings.robot_queue(name),
                 ],
+                {**base_env, _WORKER_TOKEN_VARIABLES[0]: token},
             )
         typer.echo(
             json.dumps({"url": url, "admin_token": admin_token, "robots": list(robot_tokens)})

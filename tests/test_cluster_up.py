@@ -5,6 +5,11 @@ The command runs as a subprocess, as a user would start it; the bundled example 
 (``examples/torchscript_mlp``) is submitted over HTTP from a ``file://`` git repository,
 runs on a simulated robot, and its results are downloaded. Then the ``up`` process is
 stopped with a signal and none of its processes may be left behind.
+
+No token it issues may appear on any command line of the host: ``/proc/PID/cmdline`` is
+readable by every local user (``ps``). The workers get their robot's token in their
+environment (``/proc/PID/environ`` is readable only by their user and root), each only its
+own.
 """
 
 from __future__ import annotations
@@ -26,8 +31,12 @@ import pytest
 from hostile_repos import git_repo
 from live_cluster import free_port, wait_for
 
+from trifinger_cluster.worker.queue_worker import ConfigurationError, read_token_file
+
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE = REPO / "examples" / "torchscript_mlp"
+WORKER_CLI = Path(sys.executable).with_name("trifinger-worker")
+ROBOT_TOKEN_ENV = "TRIFINGER_WORKER_ROBOT_TOKEN"
 
 
 def _children_of() -> dict[int, list[int]]:
@@ -62,6 +71,58 @@ def alive(pid: int) -> bool:
     except OSError:
         return False
     return text[text.rindex(")") + 2 :].split()[0] != "Z"
+
+
+def cmdlines() -> dict[int, bytes]:
+    """Every process's command line, as any local user can read it."""
+    found: dict[int, bytes] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                found[int(entry.name)] = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue
+    return found
+
+
+def environ(pid: int) -> dict[str, str]:
+    data = Path(f"/proc/{pid}/environ").read_bytes()
+    pairs = (item.partition(b"=") for item in data.split(b"\0") if item)
+    return {key.decode(errors="replace"): value.decode(errors="replace") for key, _, value in pairs}
+
+
+def tokens_on_command_lines(tokens: list[str]) -> list[tuple[int, str]]:
+    """(pid, command line) of every process of the host whose arguments hold a token."""
+    needles = [token.encode() for token in tokens]
+    return [
+        (pid, line.replace(b"\0", b" ").decode(errors="replace"))
+        for pid, line in cmdlines().items()
+        if any(needle in line for needle in needles)
+    ]
+
+
+def issued_tokens(process: subprocess.Popen[str], admin_token: str) -> dict[int, str]:
+    """The robot tokens 'up' issued, by worker pid (read from each worker's environment);
+    checks on the way that no other child of 'up' has one."""
+    workers: dict[int, str] = {}
+    others: list[int] = []
+    for pid in descendants(process.pid):
+        try:
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            env = environ(pid)
+        except OSError:
+            continue
+        if any(arg.endswith(b"trifinger-worker") for arg in argv[:2]) and b"serve" in argv:
+            workers[pid] = env[ROBOT_TOKEN_ENV]
+        else:
+            others.append(pid)
+            assert ROBOT_TOKEN_ENV not in env, (pid, argv)
+    assert len(workers) == 2, workers
+    assert len(set(workers.values())) == 2, "each worker has a token of its own"
+    assert all(token.startswith("tfr_") for token in workers.values())
+    assert admin_token not in workers.values()
+    assert len(others) >= 2, others  # the API and the dispatcher
+    return workers
 
 
 def _read_line(process: subprocess.Popen[str], timeout: float) -> str:
@@ -157,6 +218,7 @@ def test_up_runs_the_example_policy_and_stops_cleanly(
 
     try:
         wait_for(robots_idle, 60, "both robots to register")
+        tokens = [info["admin_token"], *issued_tokens(process, info["admin_token"]).values()]
         response = client.post(
             "/api/v1/jobs",
             json={
@@ -173,6 +235,8 @@ def test_up_runs_the_example_policy_and_stops_cleanly(
 
         def ended() -> dict[str, object] | None:
             assert process.poll() is None, f"'up' exited\n{_logs(data_dir)}"
+            # nor while the job runs (git, pip, bubblewrap, the policy)
+            assert tokens_on_command_lines(tokens) == []
             job: dict[str, object] = client.get(f"/api/v1/jobs/{job_id}").json()
             return job if job["state"] in {"succeeded", "failed", "cancelled"} else None
 
@@ -231,3 +295,107 @@ def test_sigterm_stops_up_and_all_its_children(
     assert process.wait(60) == 0, (tmp_path / "up.stderr").read_text()
     wait_for(lambda: not any(alive(pid) for pid in children), 10, "every child of 'up' to exit")
     assert (data_dir / "cluster.db").exists()
+
+
+def test_no_token_it_issued_is_on_any_command_line(
+    up_process: tuple[subprocess.Popen[str], Path, int], tmp_path: Path
+) -> None:
+    process, data_dir, _port = up_process
+    info = json.loads(_read_line(process, 90))
+    with httpx.Client(
+        base_url=info["url"], headers={"Authorization": f"Bearer {info['admin_token']}"}
+    ) as client:
+        wait_for(
+            lambda: all(r["state"] == "idle" for r in client.get("/api/v1/robots").json()["data"]),
+            60,
+            "both robots to register",
+        )
+    # their tokens work: both robots registered with them
+    workers = issued_tokens(process, info["admin_token"])
+    tokens = [info["admin_token"], *workers.values()]
+    assert tokens_on_command_lines(tokens) == []
+    # in the workers' environments: each has its own robot's token, and no other
+    for pid, token in workers.items():
+        values = "\0".join(environ(pid).values())
+        assert [t for t in workers.values() if t in values] == [token]
+    # nor in the logs of 'up' and of its children
+    for path in [tmp_path / "up.stderr", *sorted((data_dir / "logs").glob("*.log"))]:
+        text = path.read_text(errors="replace")
+        assert not any(token in text for token in tokens), path
+
+
+# -- how 'trifinger-worker serve' takes its token --------------------------------------------
+
+
+def _serve(env: dict[str, str], *args: str) -> subprocess.CompletedProcess[str]:
+    base = {
+        key: value
+        for key, value in os.environ.items()
+        if not key.startswith(("TRIFINGER_", "CELERY_"))
+    }
+    return subprocess.run(
+        [
+            str(WORKER_CLI),
+            "serve",
+            "--queue",
+            "robot.sim-1",
+            "--server-url",
+            "http://127.0.0.1:9",
+            *args,
+        ],
+        env={**base, "COLUMNS": "300", "NO_COLOR": "1", **env},
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+
+
+def test_serve_refuses_a_token_on_its_command_line() -> None:
+    result = _serve({}, "--robot-token", "tfr_secret")
+    assert result.returncode == 2, result.stderr
+    message = " ".join(result.stderr.split())
+    assert "--robot-token would show the token to every user of this machine" in message
+    assert f"set {ROBOT_TOKEN_ENV} or pass --robot-token-file PATH" in message
+    assert "--robot-token " not in _serve({}, "--help").stdout  # not offered
+
+
+def test_serve_without_a_token_says_where_to_put_it() -> None:
+    result = _serve({})
+    assert result.returncode == 2, result.stderr
+    message = " ".join(result.stderr.split())
+    assert f"no robot token: set {ROBOT_TOKEN_ENV} or pass --robot-token-file PATH" in message
+
+
+def test_serve_refuses_a_token_file_others_may_read(tmp_path: Path) -> None:
+    token_file = tmp_path / "robot.token"
+    token_file.write_text("tfr_secret\n")
+    token_file.chmod(0o644)
+    result = _serve({}, "--robot-token-file", str(token_file))
+    assert result.returncode == 2, result.stderr
+    message = " ".join(result.stderr.split())
+    assert "is accessible to group or others (mode 0644)" in message
+    assert f"chmod 600 {token_file}" in message
+    # the same through the environment
+    result = _serve({"TRIFINGER_WORKER_ROBOT_TOKEN_FILE": str(token_file)})
+    assert result.returncode == 2 and "chmod 600" in result.stderr
+
+
+def test_token_file_rules(tmp_path: Path) -> None:
+    token_file = tmp_path / "robot.token"
+    token_file.write_text("  tfr_secret\n")
+    token_file.chmod(0o600)
+    assert read_token_file(token_file) == "tfr_secret"
+    for mode in (0o640, 0o604, 0o620):
+        token_file.chmod(mode)
+        with pytest.raises(ConfigurationError, match="chmod 600"):
+            read_token_file(token_file)
+    token_file.chmod(0o600)
+    for content in ("", "\n", "tfr_a tfr_b\n", "x" * 5000):
+        token_file.write_text(content)
+        with pytest.raises(ConfigurationError, match="does not hold one token"):
+            read_token_file(token_file)
+    with pytest.raises(ConfigurationError, match="cannot read the robot token file"):
+        read_token_file(tmp_path / "missing")
+    with pytest.raises(ConfigurationError, match="is not a regular file"):
+        read_token_file(tmp_path)

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import random
+
 import pytest
 
 from trifinger_cluster.policy_interface.experiment_config import (
@@ -9,6 +13,7 @@ from trifinger_cluster.policy_interface.experiment_config import (
     ExperimentConfigError,
     load_experiment_config,
     parse_experiment_config,
+    parse_experiment_config_bytes,
 )
 from trifinger_cluster.policy_interface.tasks import LIFT, PUSH, TaskName
 
@@ -129,3 +134,209 @@ def test_requested_unknown_task():
     config = parse_experiment_config(f'{SECTION}\npush_policy = "a.B"\n')
     with pytest.raises(ValueError, match="unknown task 'stack'; use one of: push, lift"):
         config.resolve_task("stack")
+
+
+# -- whatever the user's file holds: an ExperimentConfigError saying what to fix -------------
+
+VALID = f'{SECTION}\npush_policy = "pkg.mod.Cls"\n'
+
+
+def _load_bytes(tmp_path, data: bytes) -> str:
+    (tmp_path / CONFIG_FILE_NAME).write_bytes(data)
+    with pytest.raises(ExperimentConfigError) as error:
+        load_experiment_config(tmp_path)
+    message = str(error.value)
+    assert str(tmp_path / CONFIG_FILE_NAME) in message
+    return message
+
+
+def test_utf16_byte_order_mark_from_the_issue(tmp_path):
+    message = _load_bytes(tmp_path, b"\xff\xfe[trifinger_rl_experiment]\n")
+    assert "is not UTF-8 text" in message and "ff fe" in message
+    assert "UTF-16 byte-order mark" in message and "save it as UTF-8" in message
+
+
+def test_utf16_encoded_file(tmp_path):
+    message = _load_bytes(tmp_path, VALID.encode("utf-16"))
+    assert "UTF-16" in message and "save it as UTF-8" in message
+
+
+def test_latin1_file_names_the_byte_and_line(tmp_path):
+    message = _load_bytes(tmp_path, f"{SECTION}\n# caf\xe9\n".encode("latin-1") + b"x = 1\n")
+    assert "is not UTF-8 text: byte 0xe9 on line 2" in message
+    assert "save it as UTF-8" in message
+
+
+def test_utf8_byte_order_mark(tmp_path):
+    message = _load_bytes(tmp_path, b"\xef\xbb\xbf" + VALID.encode())
+    assert "byte-order mark" in message and "without BOM" in message
+
+
+def test_binary_file(tmp_path):
+    message = _load_bytes(tmp_path, bytes(range(256)) * 4)
+    assert "NUL byte (line 1)" in message and "not a text file" in message
+    assert "UTF-8 text with a [trifinger_rl_experiment] section" in message
+
+
+def test_deep_nesting_from_the_issue(tmp_path):
+    message = _load_bytes(tmp_path, b"a = " + b"[" * 5000 + b"]" * 5000 + b"\n")
+    assert "nests arrays or inline tables too deeply" in message
+    assert 'push_policy = "my_package.module.PolicyClass"' in message
+
+
+def test_deep_inline_tables(tmp_path):
+    message = _load_bytes(tmp_path, b"a = " + b"{b = " * 3000 + b"1" + b"}" * 3000 + b"\n")
+    assert "too deeply" in message
+
+
+def test_an_integer_of_5000_digits(tmp_path):
+    message = _load_bytes(tmp_path, f"{SECTION}\ntask = 1{'0' * 5000}\n".encode())
+    assert "is not valid TOML" in message and "digits" in message
+
+
+@pytest.mark.parametrize("size", [64 * 1024 + 1, 20 * 1024 * 1024])
+def test_huge_file(tmp_path, size):
+    data = VALID.encode() + b"#" * (size - len(VALID) - 1) + b"\n"
+    message = _load_bytes(tmp_path, data)
+    assert f"is {size} bytes, over the limit of 65536 bytes" in message
+    assert "[trifinger_rl_experiment]" in message
+
+
+def test_the_largest_allowed_file_is_read(tmp_path):
+    data = VALID.encode() + b"#" * (64 * 1024 - len(VALID) - 1) + b"\n"
+    assert len(data) == 64 * 1024
+    (tmp_path / CONFIG_FILE_NAME).write_bytes(data)
+    assert load_experiment_config(tmp_path).policy_for(PUSH) == "pkg.mod.Cls"
+
+
+def test_a_directory_in_its_place(tmp_path):
+    (tmp_path / CONFIG_FILE_NAME).mkdir()
+    (tmp_path / CONFIG_FILE_NAME / "x.toml").write_text(VALID)
+    with pytest.raises(
+        ExperimentConfigError, match=r"is a directory; trifinger\.toml must be a file"
+    ):
+        load_experiment_config(tmp_path)
+
+
+def test_a_symlink_in_its_place_is_refused(tmp_path):
+    (tmp_path / "real.toml").write_text(VALID)
+    (tmp_path / CONFIG_FILE_NAME).symlink_to("real.toml")
+    with pytest.raises(ExperimentConfigError) as error:
+        load_experiment_config(tmp_path)
+    assert "is a symbolic link; commit trifinger.toml itself as a regular file" in str(error.value)
+
+
+def test_a_dangling_symlink(tmp_path):
+    (tmp_path / CONFIG_FILE_NAME).symlink_to("/nonexistent/trifinger.toml")
+    with pytest.raises(ExperimentConfigError, match="is a symbolic link"):
+        load_experiment_config(tmp_path)
+
+
+def test_a_fifo_is_refused_without_blocking(tmp_path):
+    os.mkfifo(tmp_path / CONFIG_FILE_NAME)  # nobody writes: a blocking open would hang
+    with pytest.raises(ExperimentConfigError, match="is not a regular file"):
+        load_experiment_config(tmp_path)
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root reads any file")
+def test_an_unreadable_file(tmp_path):
+    (tmp_path / CONFIG_FILE_NAME).write_text(VALID)
+    (tmp_path / CONFIG_FILE_NAME).chmod(0)
+    with pytest.raises(ExperimentConfigError, match=r"cannot be read \(permission denied\)"):
+        load_experiment_config(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("body", "expected"),
+    [
+        ("task = 5\npush_policy = 'a.B'", "task = 5 is an integer, not a string"),
+        ("task = ['push']\npush_policy = 'a.B'", "task = ['push'] is an array, not a string"),
+        ("task = true\npush_policy = 'a.B'", "task = True is a boolean, not a string"),
+        ("task = 1979-05-27\npush_policy = 'a.B'", "is a date or time, not a string"),
+        ("task = {name = 'push'}\npush_policy = 'a.B'", "is a table, not a string"),
+        ("push_policy = ['a.B']", "push_policy = ['a.B'] is not a class path"),
+        ("push_policy = {module = 'a', class = 'B'}", "is not a class path"),
+        ("push_policy = 1.5", "push_policy = 1.5 is not a class path"),
+    ],
+)
+def test_values_of_the_wrong_type(body, expected):
+    with pytest.raises(ExperimentConfigError) as error:
+        parse_experiment_config(f"{SECTION}\n{body}\n")
+    message = str(error.value)
+    assert expected in message, message
+    assert 'task = "push"' in message or '"pkg.module.Class"' in message
+
+
+def test_section_as_an_array_of_tables():
+    with pytest.raises(ExperimentConfigError) as error:
+        parse_experiment_config('[[trifinger_rl_experiment]]\npush_policy = "a.B"\n')
+    message = str(error.value)
+    assert "only an array of tables [[trifinger_rl_experiment]]" in message
+    assert "as [trifinger_rl_experiment]" in message
+
+
+def test_long_values_are_cut_in_messages():
+    long_value = "x" * 10_000
+    for body in (
+        f'task = "{long_value}"\npush_policy = "a.B"',
+        f'push_policy = "{long_value}"',
+        f"push_policy = [{', '.join(['1'] * 5000)}]",
+    ):
+        with pytest.raises(ExperimentConfigError) as error:
+            parse_experiment_config(f"{SECTION}\n{body}\n")
+        assert len(str(error.value)) < 400, str(error.value)
+
+
+def test_a_class_path_that_is_too_long():
+    path = ".".join(["pkg"] * 100) + ".Cls"
+    with pytest.raises(ExperimentConfigError) as error:
+        parse_experiment_config(f'{SECTION}\npush_policy = "{path}"\n')
+    assert "push_policy is 403 characters long, over the limit of 200" in str(error.value)
+
+
+def test_many_unknown_keys_are_summarised():
+    keys = "\n".join(f"key{i} = 1" for i in range(1000))
+    with pytest.raises(ExperimentConfigError) as error:
+        parse_experiment_config(f'{SECTION}\npush_policy = "a.B"\n{keys}\n')
+    message = str(error.value)
+    assert "and 995 more" in message and "allowed: lift_policy, push_policy, task" in message
+    assert len(message) < 300
+
+
+def test_unknown_keys_with_odd_characters_are_quoted():
+    with pytest.raises(ExperimentConfigError) as error:
+        parse_experiment_config(f'{SECTION}\npush_policy = "a.B"\n"line\\nbreak" = 1\n')
+    assert "unknown key(s) 'line\\nbreak'" in str(error.value)
+
+
+def test_the_bytes_of_a_file_are_checked_as_on_disk():
+    assert parse_experiment_config_bytes(VALID.encode()).policy_for(PUSH) == "pkg.mod.Cls"
+    with pytest.raises(ExperimentConfigError, match="is not UTF-8 text"):
+        parse_experiment_config_bytes(b"\xff\xfe", source="x.toml")
+    with pytest.raises(ExperimentConfigError, match="over the limit"):
+        parse_experiment_config_bytes(b"#" * (64 * 1024 + 1))
+
+
+def test_random_damage_only_ever_raises_the_config_error(tmp_path):
+    """Mutations of a valid file: each one loads or raises ExperimentConfigError."""
+    rng = random.Random(20240611)
+    base = (
+        f'{SECTION}\ntask = "push"\npush_policy = "pkg.mod.Cls"\n'
+        'lift_policy = "pkg.mod.Lift"\n[other]\nx = [1, {a = "b"}, 1979-05-27T07:32:00Z]\n'
+    ).encode()
+    alphabet = b"[]{}=\"'\n\\.,#x\x00\xff\xc3\x80 \t1-:"
+    path = tmp_path / CONFIG_FILE_NAME
+    for _ in range(1500):
+        data = bytearray(base)
+        for _ in range(rng.randint(1, 6)):
+            position = rng.randrange(len(data) + 1)
+            action = rng.random()
+            if action < 0.4:
+                data.insert(position, rng.choice(alphabet))
+            elif action < 0.7 and position < len(data):
+                del data[position]
+            elif position < len(data):
+                data[position] = rng.randrange(256)
+        path.write_bytes(bytes(data))
+        with contextlib.suppress(ExperimentConfigError):
+            load_experiment_config(tmp_path)

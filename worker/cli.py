@@ -310,20 +310,26 @@ def serve_command(
             "--queue", envvar="TRIFINGER_WORKER_QUEUE", help="The robot's queue: robot.NAME."
         ),
     ],
-    robot_token: Annotated[
-        str,
-        typer.Option(
-            "--robot-token",
-            envvar="TRIFINGER_WORKER_ROBOT_TOKEN",
-            help="The robot's own API token (better passed in the environment).",
-        ),
-    ],
     server_url: Annotated[
         str,
         typer.Option(
             "--server-url", envvar="TRIFINGER_WORKER_SERVER_URL", help="e.g. http://server:8000"
         ),
     ],
+    robot_token_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--robot-token-file",
+            envvar="TRIFINGER_WORKER_ROBOT_TOKEN_FILE",
+            help="File holding the robot's token, readable by its owner only (chmod 600). "
+            "Or pass the token itself in TRIFINGER_WORKER_ROBOT_TOKEN.",
+        ),
+    ] = None,
+    robot_token: Annotated[
+        str | None,
+        # refused: a command line is readable by every local user (ps, /proc/PID/cmdline)
+        typer.Option("--robot-token", hidden=True),
+    ] = None,
     broker_url: Annotated[
         str, typer.Option("--broker-url", envvar="TRIFINGER_BROKER_URL", help="Celery broker.")
     ] = "redis://127.0.0.1:6379/0",
@@ -331,15 +337,39 @@ def serve_command(
 ) -> None:
     """Run this robot's queue worker: one job at a time, heartbeats, reports to the server.
 
-    One process per robot (Celery solo pool, prefetch 1, late acks). Job settings come
-    from TRIFINGER_WORKER_* variables (work_dir, allow_local_repositories, ...).
+    One process per robot (Celery solo pool, prefetch 1, late acks). The robot's token
+    comes from TRIFINGER_WORKER_ROBOT_TOKEN or --robot-token-file, never the command
+    line. Job settings come from TRIFINGER_WORKER_* variables (work_dir,
+    allow_local_repositories, ...).
     """
     import os
 
+    from .queue_worker import (
+        ROBOT_TOKEN_ENV,
+        ROBOT_TOKEN_FILE_ENV,
+        ConfigurationError,
+        robot_token_from_env,
+    )
+
+    if robot_token is not None:
+        raise _usage_error(
+            "--robot-token would show the token to every user of this machine (ps, "
+            f"/proc/PID/cmdline); set {ROBOT_TOKEN_ENV} or pass --robot-token-file PATH "
+            "(a file only this user can read, chmod 600)"
+        )
     if not queue.startswith("robot.") or len(queue) <= len("robot."):
         raise _usage_error(f"--queue {queue!r}: use the robot's queue, robot.NAME")
-    if not robot_token.strip():
-        raise _usage_error("--robot-token is empty; an operator issues the robot's token")
+    if robot_token_file is not None:
+        os.environ[ROBOT_TOKEN_FILE_ENV] = str(robot_token_file.absolute())
+    try:
+        token = robot_token_from_env()
+    except ConfigurationError as error:
+        raise _usage_error(str(error)) from None
+    if not token:
+        raise _usage_error(
+            f"no robot token: set {ROBOT_TOKEN_ENV} or pass --robot-token-file PATH; an "
+            "operator issues it with 'trifinger-cluster robots add NAME'"
+        )
     if not server_url.startswith(("http://", "https://")):
         raise _usage_error(f"--server-url {server_url!r}: use http(s)://HOST[:PORT]")
     try:
@@ -347,7 +377,6 @@ def serve_command(
     except ValueError as error:
         raise _usage_error(f"TRIFINGER_WORKER_* settings: {error}") from None
     os.environ["TRIFINGER_WORKER_SERVER_URL"] = server_url
-    os.environ["TRIFINGER_WORKER_ROBOT_TOKEN"] = robot_token
     os.environ["TRIFINGER_BROKER_URL"] = broker_url
     from .celery_app import app as celery_app
 

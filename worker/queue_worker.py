@@ -21,8 +21,11 @@ a job that ran is not lost because the server was briefly away.
 A :class:`Heartbeat` thread, started when the Celery worker is ready, registers the robot
 and beats every 2 s while the worker is idle or busy; its answers carry the cancel flag.
 
-Configuration: ``TRIFINGER_WORKER_SERVER_URL``, ``TRIFINGER_WORKER_ROBOT_TOKEN``,
-``TRIFINGER_WORKER_BACKEND`` (``sim``), and :class:`WorkerSettings` (``TRIFINGER_WORKER_*``).
+Configuration: ``TRIFINGER_WORKER_SERVER_URL``, the robot's token in
+``TRIFINGER_WORKER_ROBOT_TOKEN`` or in a file only its owner may read named by
+``TRIFINGER_WORKER_ROBOT_TOKEN_FILE`` (never on a command line: ``/proc/PID/cmdline`` is
+readable by every local user), ``TRIFINGER_WORKER_BACKEND`` (``sim``), and
+:class:`WorkerSettings` (``TRIFINGER_WORKER_*``).
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import math
 import os
 import queue
 import shutil
+import stat
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -59,6 +63,9 @@ log = logging.getLogger(__name__)
 
 SERVER_URL_ENV = "TRIFINGER_WORKER_SERVER_URL"
 ROBOT_TOKEN_ENV = "TRIFINGER_WORKER_ROBOT_TOKEN"
+ROBOT_TOKEN_FILE_ENV = "TRIFINGER_WORKER_ROBOT_TOKEN_FILE"
+#: a token file larger than this is not a token file
+_MAX_TOKEN_FILE_BYTES = 4096
 BACKEND_ENV = "TRIFINGER_WORKER_BACKEND"
 
 HEARTBEAT_INTERVAL_S = 2.0
@@ -78,6 +85,51 @@ T = TypeVar("T")
 
 class ConfigurationError(RuntimeError):
     pass
+
+
+def read_token_file(path: Path) -> str:
+    """The robot token in ``path``: a regular file that only its owner may read or write
+    (``chmod 600``); surrounding whitespace is dropped."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC | os.O_NONBLOCK)
+    except OSError as error:
+        raise ConfigurationError(
+            f"cannot read the robot token file {path}: {error.strerror}"
+        ) from None
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            raise ConfigurationError(f"the robot token file {path} is not a regular file")
+        if mode & 0o077:
+            raise ConfigurationError(
+                f"the robot token file {path} is accessible to group or others (mode "
+                f"{stat.S_IMODE(mode):04o}); make it readable by its owner only: chmod 600 {path}"
+            )
+        data = os.read(fd, _MAX_TOKEN_FILE_BYTES + 1)
+    finally:
+        os.close(fd)
+    try:
+        token = data.decode("utf-8").strip()
+    except UnicodeDecodeError:
+        token = ""
+    if not token or len(data) > _MAX_TOKEN_FILE_BYTES or any(c.isspace() for c in token):
+        raise ConfigurationError(
+            f"the robot token file {path} does not hold one token; write only the token that "
+            "'trifinger-cluster robots add NAME' printed into it"
+        )
+    return token
+
+
+def robot_token_from_env() -> str:
+    """The robot token from ``TRIFINGER_WORKER_ROBOT_TOKEN_FILE`` (a file) or
+    ``TRIFINGER_WORKER_ROBOT_TOKEN``; "" when neither is set."""
+    path = os.environ.get(ROBOT_TOKEN_FILE_ENV, "").strip()
+    token = os.environ.get(ROBOT_TOKEN_ENV, "").strip()
+    if path and token:
+        raise ConfigurationError(
+            f"both {ROBOT_TOKEN_ENV} and {ROBOT_TOKEN_FILE_ENV} are set; set only one"
+        )
+    return read_token_file(Path(path)) if path else token
 
 
 def _json_safe(value: Any) -> Any:
@@ -664,12 +716,13 @@ class QueueWorker:
     @classmethod
     def from_env(cls) -> QueueWorker:
         server_url = os.environ.get(SERVER_URL_ENV, "").strip()
-        token = os.environ.get(ROBOT_TOKEN_ENV, "").strip()
+        token = robot_token_from_env()
         if not server_url or not token:
             raise ConfigurationError(
                 f"set {SERVER_URL_ENV} (e.g. http://server:8000) and {ROBOT_TOKEN_ENV} (the "
-                "robot's token, from an operator); or pass --server-url and --robot-token "
-                "to trifinger-worker serve"
+                f"robot's token, from an operator) or {ROBOT_TOKEN_FILE_ENV} (a file holding "
+                "it, chmod 600); or pass --server-url and --robot-token-file to "
+                "trifinger-worker serve"
             )
         return cls(
             RobotClient(server_url, token),
