@@ -383,3 +383,88 @@ def tree_snapshot(root: Path, exclude: tuple[Path, ...] = ()) -> dict[str, tuple
                 content,
             )
     return snapshot
+
+
+# -- watching a job as it runs --------------------------------------------------------
+
+
+class JobClock:
+    """A JobObserver that notes when things happened (``time.monotonic()``)."""
+
+    def __init__(self) -> None:
+        #: the first time each status was reported
+        self.status_at: dict[Any, float] = {}
+        self.episode_starts: list[float] = []
+        self.episode_ends: list[float] = []
+
+    def on_status(self, status: Any, message: str) -> None:
+        self.status_at.setdefault(status, time.monotonic())
+
+    def on_episode_start(self, episode_index: int, n_episodes: int) -> None:
+        self.episode_starts.append(time.monotonic())
+
+    def on_step(self, progress: Any) -> None:
+        pass
+
+    def on_episode_end(self, summary: dict[str, Any]) -> None:
+        self.episode_ends.append(time.monotonic())
+
+
+class CancelAfter:
+    """A ``should_stop``: true from ``delay_s`` after the first episode started."""
+
+    def __init__(self, clock: JobClock, delay_s: float) -> None:
+        self.clock = clock
+        self.delay_s = delay_s
+
+    @property
+    def at(self) -> float | None:
+        """When the cancel is (or was) due; None before the first episode started."""
+        starts = self.clock.episode_starts
+        return starts[0] + self.delay_s if starts else None
+
+    def __call__(self) -> bool:
+        at = self.at
+        return at is not None and time.monotonic() >= at
+
+
+def run_repo_watched(
+    url: str,
+    job_dir: Path,
+    observer: Any,
+    should_stop: Any,
+    *,
+    episode_length: int = 10,
+    n_episodes: int = 1,
+    **settings_overrides: Any,
+) -> JobOutcome:
+    """:func:`run_repo` with an observer and a ``should_stop`` (a cancel)."""
+    settings = settings_for(job_dir.parent, **settings_overrides)
+    spec = JobSpec(
+        task=PUSH,
+        robot_id=1,
+        policy_class="",
+        n_episodes=n_episodes,
+        clock=ClockMode.FAST,
+        episode_length=episode_length,
+    )
+    request = RepositoryJobRequest(repository=url, ref="main", spec=spec)
+    return run_repository_job(
+        request, job_dir, settings, observer=observer, should_stop=should_stop
+    )
+
+
+def processes_in(folder: Path) -> list[int]:
+    """Host pids whose working directory lies in ``folder`` (a sandboxed job's)."""
+    found = []
+    prefix = str(folder.resolve())
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            cwd = os.readlink(f"/proc/{entry}/cwd")
+        except OSError:
+            continue
+        if cwd == prefix or cwd.startswith(prefix + "/"):
+            found.append(int(entry))
+    return found

@@ -22,6 +22,7 @@ from trifinger_cluster.policy_interface.wire import (
     MAX_PAYLOAD_BYTES,
     Channel,
     ChannelClosed,
+    ChannelStopped,
     ChannelTimeout,
     Frame,
     FrameKind,
@@ -264,3 +265,131 @@ def test_image_frames_to_another_process_and_back():
             child.kill()
             child.wait()
         channel.close()
+
+
+# -- deadlines: a peer that stops reading or writing never holds the other side ----------
+
+
+def _fill_the_pipe(channel: Channel) -> int:
+    """Send small frames until the pipe takes no more; the number of frames sent."""
+    sent = 0
+    while True:
+        try:
+            channel.send(FrameKind.ACK, sent, deadline=time.monotonic())
+        except ChannelTimeout:
+            return sent
+        sent += 1
+
+
+def test_the_write_fd_is_non_blocking(pipe_pair):
+    a, b = pipe_pair
+    assert not os.get_blocking(a.write_fd)
+    assert not os.get_blocking(b.write_fd)
+    # reads stay blocking: they always wait in poll first when they have a deadline
+    assert os.get_blocking(a.read_fd)
+
+
+def test_a_send_to_a_peer_that_stopped_reading_ends_at_its_deadline(pipe_pair):
+    a, b = pipe_pair
+    sent = _fill_the_pipe(a)
+    assert sent > 100  # 12-byte frames in a 64 KiB pipe
+    started = time.monotonic()
+    with pytest.raises(ChannelTimeout):
+        a.send(FrameKind.ACK, deadline=started + 0.2)
+    assert 0.2 <= time.monotonic() - started < 2.0
+    # the frames that went in are whole
+    assert b.recv(1.0).kind is FrameKind.ACK
+
+
+def test_a_frame_larger_than_the_pipe_is_cut_off_by_the_deadline(pipe_pair):
+    a, _ = pipe_pair
+    flat, images = _observation_with_images()
+    started = time.monotonic()
+    with pytest.raises(ChannelTimeout, match="bytes left"):
+        a.send_arrays(
+            FrameKind.OBSERVATION, 0, flat, images, flags=FLAG_IMAGES, deadline=started + 0.2
+        )
+    assert 0.2 <= time.monotonic() - started < 2.0
+
+
+def test_should_stop_interrupts_a_blocked_send(pipe_pair):
+    a, _ = pipe_pair
+    _fill_the_pipe(a)
+    looks = []
+
+    def should_stop() -> bool:
+        looks.append(time.monotonic())
+        return len(looks) >= 3
+
+    started = time.monotonic()
+    with pytest.raises(ChannelStopped):
+        a.send(FrameKind.ACK, deadline=started + 60.0, should_stop=should_stop)
+    # looked at every STOP_CHECK_INTERVAL_S, not only at the deadline
+    assert len(looks) == 3
+    assert looks[-1] - started < 2.0
+
+
+def test_should_stop_interrupts_a_recv_without_deadline(pipe_pair):
+    _, b = pipe_pair
+    looks = []
+
+    def should_stop() -> bool:
+        looks.append(1)
+        return len(looks) >= 2
+
+    with pytest.raises(ChannelStopped):
+        b.recv(should_stop=should_stop)
+    assert len(looks) == 2
+
+
+def test_should_stop_is_not_asked_while_frames_flow(pipe_pair):
+    a, b = pipe_pair
+
+    def should_stop() -> bool:
+        raise AssertionError("looked at the stop predicate with a frame waiting")
+
+    a.send(FrameKind.ACK, 1, should_stop=should_stop)
+    assert b.recv(should_stop=should_stop).step == 1
+
+
+def test_recv_goes_on_with_a_frame_after_a_timeout(pipe_pair):
+    a, b = pipe_pair
+    whole = raw_frame(FrameKind.ACTION, 72, step=5) + b"\1" * 72
+    os.write(a.write_fd, whole[:20])
+    with pytest.raises(ChannelTimeout):
+        b.recv(0.05)
+    os.write(a.write_fd, whole[20:])
+    frame = b.recv(1.0)
+    assert (frame.kind, frame.step, frame.payload) == (FrameKind.ACTION, 5, b"\1" * 72)
+
+
+def test_a_frame_there_by_the_deadline_is_still_read(pipe_pair):
+    a, b = pipe_pair
+    a.send(FrameKind.ACK, 9)
+    assert b.recv(deadline=time.monotonic() - 1.0).step == 9
+
+
+def test_send_arrays_to_a_closed_reader_is_channel_closed(pipe_pair):
+    a, b = pipe_pair
+    os.close(b.read_fd)
+    with pytest.raises(ChannelClosed):
+        a.send_arrays(FrameKind.OBSERVATION, 0, np.zeros(97), deadline=time.monotonic() + 1.0)
+
+
+def test_close_closes_each_fd_once(tmp_path):
+    r1, w1 = os.pipe()
+    channel = Channel(r1, w1)
+    channel.close()
+    # Another file of this process gets one of the freed numbers (here: exactly it).
+    path = tmp_path / "innocent"
+    path.write_text("mine")
+    opened = os.open(path, os.O_RDONLY)
+    if opened != r1:  # the lowest free number may be that one already
+        os.dup2(opened, r1)
+        os.close(opened)
+    try:
+        channel.close()
+        assert os.pread(r1, 4, 0) == b"mine"
+    finally:
+        os.close(r1)
+    assert (channel.read_fd, channel.write_fd) == (-1, -1)

@@ -22,6 +22,11 @@ Each step runs in a fixed order: observe -> hand to the policy -> wait for the a
 (the robot repeats the last one meanwhile) -> check the action -> check the robot ->
 apply -> log. The episode always ends with the robot at zero torque on failure, and
 its end is an :class:`~.records.EpisodeEnd`, never an exception escaping the loop.
+
+The stop predicate (cancel, wall time) is looked at before every step and, while the
+loop waits on the policy (handing over an observation, waiting for its action), at
+least every ``STOP_CHECK_INTERVAL_S``: a stop ends the episode ``CANCELLED`` within a
+fraction of a second whatever the policy does with its pipes.
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ from .backend import Action, RobotBackend, RobotError, zero_torque
 from .metrics import reward
 from .observation import ObservationBuilder
 from .pacing import PacedRobot
-from .policy_process import PolicyFailure, PolicyProcess
+from .policy_process import PolicyFailure, PolicyProcess, PolicyStopped, StopPredicate
 from .records import EpisodeEnd, EpisodeRecord, Goal
 
 #: The reference refuses actions outside its float32 action space; so do we.
@@ -82,8 +87,9 @@ class FastClock:
         t_obs: int,
         previous: Action,
         sent_s: float,
+        should_stop: StopPredicate | None = None,
     ) -> ActionArrival:
-        values = policy.receive_action(step)
+        values = policy.receive_action(step, should_stop)
         latency_s = time.perf_counter() - sent_s
         ticks = math.ceil(latency_s * TICKS_PER_SECOND) if self.charge_policy_time else 0
         return ActionArrival(values, latency_s, t_obs + ticks)
@@ -107,6 +113,7 @@ class RealtimeClock:
         t_obs: int,
         previous: Action,
         sent_s: float,
+        should_stop: StopPredicate | None = None,
     ) -> ActionArrival:
         while True:
             next_due = self.robot.due_time(self.robot.get_current_timeindex() + 1)
@@ -115,7 +122,7 @@ class RealtimeClock:
             # a tick late. Short sleeps between non-blocking looks keep it to ~0.1 ms.
             while True:
                 if policy.action_ready(0.0):
-                    values = policy.receive_action(step)
+                    values = policy.receive_action(step, should_stop)
                     return ActionArrival(
                         values, time.perf_counter() - sent_s, robot.get_current_timeindex()
                     )
@@ -123,9 +130,8 @@ class RealtimeClock:
                 if remaining <= 0:
                     break
                 time.sleep(min(remaining, _ACTION_LOOK_INTERVAL_S))
-            if time.perf_counter() - sent_s > policy.step_timeout_s:
-                # receive_action raises the timeout with the standard message
-                policy.receive_action(step, timeout_s=0.0)
+            # raises past the step's deadline, or when the job must stop
+            policy.check_waiting(step, should_stop)
             self.robot.append_desired_action(previous)
 
 
@@ -206,6 +212,7 @@ class ControlLoop:
         late_log = np.zeros(n, dtype=np.int32)
         started = time.perf_counter()
         end, message, done = EpisodeEnd.COMPLETED, "", 0
+        k = 0
         builder = ObservationBuilder(self.task, self.robot, goal)
         last_image_timestamp: float | None = None
         episode_return = 0.0
@@ -233,9 +240,9 @@ class ControlLoop:
                 # The clock starts before the send: waking the policy may hand it this
                 # CPU right away, and that time is the policy's too.
                 sent_s = time.perf_counter()
-                self.policy.send_observation(k, flat, images)
+                self.policy.send_observation(k, flat, images, self.should_stop)
                 arrival = self.clock.await_action(
-                    self.robot, self.policy, k, t_obs, previous, sent_s
+                    self.robot, self.policy, k, t_obs, previous, sent_s, self.should_stop
                 )
                 problem = check_action(arrival.values, k)
                 if problem is not None:
@@ -268,6 +275,9 @@ class ControlLoop:
                 done = k + 1
                 if self.on_progress is not None and (done % self.progress_every == 0 or done == n):
                     self.on_progress(StepProgress(episode_index, done, n, episode_return))
+        except PolicyStopped:
+            # stopped while the policy had this step's observation: as at a step's start
+            end, message = EpisodeEnd.CANCELLED, f"cancelled at step {k}"
         except PolicyFailure as failure:
             end, message = (
                 _FAILURE_KINDS.get(failure.kind, EpisodeEnd.POLICY_ERROR),

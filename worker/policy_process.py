@@ -3,6 +3,16 @@
 The policy runs in its own process (later inside a sandbox) and is reached only
 through :mod:`trifinger_cluster.policy_interface.wire`. Nothing it sends is trusted:
 frames are size-checked, actions are checked by the control loop.
+
+Nothing it does with its pipes holds the worker either. Every write to it and every
+read from it has a deadline: startup and reset have ``startup_timeout_s``, a step has
+``step_timeout_s`` from the moment its observation is sent, for handing over the
+observation and getting the action back together. A policy that misses one fails
+(``PolicyFailure``, kind "timeout"). Every wait also looks at a stop predicate (cancel,
+the job's wall time) at least every ``STOP_CHECK_INTERVAL_S`` and raises
+:class:`PolicyStopped` once it is true. After either, or after garbage, the stream is
+out of step and the process is killed at once. Only a policy that answered everything
+gets SHUTDOWN and a grace to exit; one that reported its own error, the grace alone.
 """
 
 from __future__ import annotations
@@ -13,10 +23,11 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import IO, Literal
 
 import numpy as np
 
@@ -24,8 +35,10 @@ from trifinger_cluster.policy_interface.policy_host import STAGE_INVALID_ACTION
 from trifinger_cluster.policy_interface.tasks import N_JOINTS, Task
 from trifinger_cluster.policy_interface.wire import (
     FLAG_IMAGES,
+    STOP_CHECK_INTERVAL_S,
     Channel,
     ChannelClosed,
+    ChannelStopped,
     ChannelTimeout,
     Frame,
     FrameKind,
@@ -39,6 +52,15 @@ DEFAULT_STARTUP_TIMEOUT_S = 120.0
 #: How long a single get_action may take before the policy counts as hung.
 DEFAULT_STEP_TIMEOUT_S = 10.0
 _SHUTDOWN_GRACE_S = 2.0
+#: The SHUTDOWN frame goes to a policy that read everything sent so far: it fits at once.
+_SHUTDOWN_SEND_S = 0.5
+#: How long a vanished pipe end waits for the process's exit status (to name a signal).
+_EXIT_STATUS_WAIT_S = 1.0
+
+StopPredicate = Callable[[], bool]
+#: "idle": answered everything sent to it; "busy": a request is unanswered, or the stream
+#: is out of step (timeout, stop, garbage); "exiting": it reported an error and ends
+PeerState = Literal["idle", "busy", "exiting"]
 
 
 class PolicyFailure(RuntimeError):
@@ -51,6 +73,16 @@ class PolicyFailure(RuntimeError):
         #: "error" (raised), "invalid_action" (returned something that is not 9 torques),
         #: "died" (process gone), "timeout"
         self.kind = kind
+
+
+class PolicyStopped(Exception):
+    """The job was told to stop (cancel, wall time) while it waited on the policy.
+
+    Not the policy's fault; the caller ends the episode or job as cancelled."""
+
+    def __init__(self, stage: str) -> None:
+        super().__init__(f"stopped during {stage}")
+        self.stage = stage
 
 
 @dataclass
@@ -90,14 +122,22 @@ class PolicyProcess:
         channel: Channel,
         startup_timeout_s: float,
         step_timeout_s: float,
+        should_stop: StopPredicate | None = None,
     ) -> None:
         self.process = process
         self.channel = channel
         self.startup_timeout_s = startup_timeout_s
         self.step_timeout_s = step_timeout_s
+        #: looked at while waiting on the policy, unless a call brings its own
+        self.should_stop = should_stop
         self.info: PolicyInfo | None = None
         #: started through a sandbox wrapper, whose exit code encodes a signal as 128 + N
         self.sandboxed = False
+        self._peer: PeerState = "idle"
+        #: when the current step's observation and action must have crossed the pipes
+        self._step_deadline = 0.0
+        #: the realtime clock's waits look at the stop predicate no more often than this
+        self._next_stop_look = 0.0
 
     @classmethod
     def start(
@@ -117,8 +157,12 @@ class PolicyProcess:
         cpu: int | None = None,
         startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
         step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S,
+        should_stop: StopPredicate | None = None,
     ) -> PolicyProcess:
-        """Spawn the policy process and wait until the policy is constructed."""
+        """Spawn the policy process and wait until the policy is constructed.
+
+        ``should_stop`` (cancel, wall time) is looked at during every wait on the policy,
+        here and later; once true the wait raises :class:`PolicyStopped`."""
         to_policy_r, to_policy_w = os.pipe()
         from_policy_r, from_policy_w = os.pipe()
         child_env = dict(os.environ if env is None else env)
@@ -156,7 +200,7 @@ class PolicyProcess:
             os.close(to_policy_r)
             os.close(from_policy_w)
         channel = Channel(from_policy_r, to_policy_w)
-        policy = cls(process, channel, startup_timeout_s, step_timeout_s)
+        policy = cls(process, channel, startup_timeout_s, step_timeout_s, should_stop)
         policy.sandboxed = wrap_command is not None
         try:
             policy._handshake(task, class_path, episode_length)
@@ -171,28 +215,44 @@ class PolicyProcess:
             "class_path": class_path,
             "episode_length": episode_length,
         }
-        self._send_json(FrameKind.HELLO, hello)
-        frame = self._recv(self.startup_timeout_s, "startup (import and constructor)")
+        stage = "startup (import and constructor)"
+        deadline = time.monotonic() + self.startup_timeout_s
+        self._send(
+            FrameKind.HELLO,
+            0,
+            json.dumps(hello).encode("utf-8"),
+            deadline,
+            self.startup_timeout_s,
+            stage,
+            "the HELLO frame",
+            None,
+        )
+        frame = self._recv(deadline, self.startup_timeout_s, stage, None)
         if frame.kind is FrameKind.READY:
-            document = self._control_json(frame.payload)
-            self.info = PolicyInfo(bool(document["flatten_obs"]), bool(document["image_obs"]))
+            document = self._control_json(frame.payload, "startup")
+            # .get: a READY without the keys is the policy's problem, not a KeyError of ours
+            flatten, images = document.get("flatten_obs", True), document.get("image_obs", False)
+            self.info = PolicyInfo(bool(flatten), bool(images))
+            self._peer = "idle"
             return
         self._raise_unexpected(frame.kind, frame.payload, "startup")
 
-    def _control_json(self, payload: bytes) -> dict[str, object]:
+    def _control_json(self, payload: bytes, stage: str) -> dict[str, object]:
         try:
             document = json.loads(payload.decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError):
-            raise PolicyFailure(
-                "protocol", "the policy process sent a malformed frame", "error"
-            ) from None
+            document = None
         if not isinstance(document, dict):
-            raise PolicyFailure("protocol", "the policy process sent a malformed frame", "error")
+            raise PolicyFailure(
+                "protocol", f"the policy process sent a malformed frame during {stage}", "error"
+            )
         return document
 
     def _raise_unexpected(self, kind: FrameKind, payload: bytes, stage: str) -> None:
         if kind is FrameKind.ERROR:
-            document = self._control_json(payload)
+            document = self._control_json(payload, stage)
+            # the policy host sends ERROR on its way out: let it flush and exit
+            self._peer = "exiting"
             failed_stage = str(document.get("stage", stage))
             failure_kind = "invalid_action" if failed_stage == STAGE_INVALID_ACTION else "error"
             raise PolicyFailure(failed_stage, str(document.get("message", "")), failure_kind)
@@ -200,83 +260,250 @@ class PolicyProcess:
             "protocol", f"the policy process sent {kind.name} during {stage}", "error"
         )
 
-    def _send_json(self, kind: FrameKind, document: object) -> None:
+    def _stop_predicate(self, should_stop: StopPredicate | None) -> StopPredicate | None:
+        return self.should_stop if should_stop is None else should_stop
+
+    def _send(
+        self,
+        kind: FrameKind,
+        step: int,
+        payload: bytes,
+        deadline: float,
+        timeout_s: float,
+        stage: str,
+        what: str,
+        should_stop: StopPredicate | None,
+    ) -> None:
+        # From here until its answer is accepted, the policy owes us one: if anything
+        # goes wrong before, the stream is out of step.
+        self._peer = "busy"
         try:
-            self.channel.send_json(kind, document)
+            self.channel.send(
+                kind,
+                step,
+                payload,
+                deadline=deadline,
+                should_stop=self._stop_predicate(should_stop),
+            )
+        except ChannelTimeout:
+            raise self._not_reading(what, timeout_s, stage) from None
         except ChannelClosed:
-            raise self._died("startup") from None
+            raise self._gone(stage) from None
+        except ChannelStopped:
+            raise PolicyStopped(stage) from None
+
+    def _not_reading(self, what: str, timeout_s: float, stage: str) -> PolicyFailure:
+        return PolicyFailure(
+            stage,
+            f"the policy process stopped reading its input: {what} could not be written "
+            f"within {timeout_s:g} s during {stage}",
+            "timeout",
+        )
+
+    def _gone(self, stage: str) -> PolicyFailure:
+        """A pipe end of the policy's is closed: it died, or it closed the pipe itself."""
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.process.wait(timeout=_EXIT_STATUS_WAIT_S)
+        if self.process.poll() is None:
+            return PolicyFailure(
+                stage,
+                f"the policy process closed its end of a pipe to the worker during {stage} "
+                f"(the process was still running)",
+                "error",
+            )
+        return self._died(stage)
 
     def _died(self, stage: str) -> PolicyFailure:
         with contextlib.suppress(subprocess.TimeoutExpired):
-            self.process.wait(timeout=1.0)
+            self.process.wait(timeout=_EXIT_STATUS_WAIT_S)
         return PolicyFailure(
             stage,
             f"the policy process {self.describe_exit()} during {stage} (see user_stderr.txt)",
             "died",
         )
 
-    def _recv(self, timeout_s: float, stage: str) -> Frame:
+    def _recv(
+        self, deadline: float, timeout_s: float, stage: str, should_stop: StopPredicate | None
+    ) -> Frame:
         try:
-            return self.channel.recv(timeout_s)
+            return self.channel.recv(
+                deadline=deadline, should_stop=self._stop_predicate(should_stop)
+            )
         except ChannelTimeout:
             raise PolicyFailure(
                 stage, f"the policy did not answer within {timeout_s:g} s during {stage}", "timeout"
             ) from None
+        except ChannelStopped:
+            raise PolicyStopped(stage) from None
         except ChannelClosed:
-            raise self._died(stage) from None
+            raise self._gone(stage) from None
         except ProtocolError as error:
             raise PolicyFailure(
-                stage, f"the policy process broke the protocol: {error}", "error"
+                stage, f"the policy process broke the protocol during {stage}: {error}", "error"
             ) from None
 
     # -- per episode / per step ---------------------------------------------------
-    def reset(self, episode_index: int) -> None:
+    def reset(self, episode_index: int, should_stop: StopPredicate | None = None) -> None:
+        """Have the policy reset for episode ``episode_index`` (within ``startup_timeout_s``)."""
         try:
-            self.channel.send(FrameKind.RESET, episode_index)
-        except ChannelClosed:
-            raise self._died("reset") from None
-        frame = self._recv(self.startup_timeout_s, "reset")
+            self._reset(episode_index, should_stop)
+        except (PolicyFailure, PolicyStopped):
+            self._abandon_if_out_of_step()
+            raise
+
+    def _reset(self, episode_index: int, should_stop: StopPredicate | None) -> None:
+        stage = f"reset of episode {episode_index}"
+        deadline = time.monotonic() + self.startup_timeout_s
+        self._send(
+            FrameKind.RESET,
+            episode_index,
+            b"",
+            deadline,
+            self.startup_timeout_s,
+            stage,
+            "the RESET frame",
+            should_stop,
+        )
+        frame = self._recv(deadline, self.startup_timeout_s, stage, should_stop)
         if frame.kind is not FrameKind.ACK:
             self._raise_unexpected(frame.kind, frame.payload, "reset")
+        if frame.step != episode_index:
+            raise PolicyFailure(
+                "protocol",
+                f"the policy process acknowledged the reset of episode {frame.step} during "
+                f"the {stage}",
+                "error",
+            )
+        self._peer = "idle"
 
-    def send_observation(self, step: int, flat: np.ndarray, images: np.ndarray | None) -> None:
+    def send_observation(
+        self,
+        step: int,
+        flat: np.ndarray,
+        images: np.ndarray | None,
+        should_stop: StopPredicate | None = None,
+    ) -> None:
+        """Hand over the observation of ``step``; this starts the step's deadline."""
+        self._step_deadline = time.monotonic() + self.step_timeout_s
+        self._peer = "busy"
+        arrays = (flat,) if images is None else (flat, images)
         try:
-            if images is None:
-                self.channel.send_arrays(FrameKind.OBSERVATION, step, flat)
-            else:
-                self.channel.send_arrays(
-                    FrameKind.OBSERVATION, step, flat, images, flags=FLAG_IMAGES
-                )
+            self._send_observation(step, arrays, images is not None, should_stop)
+        except (PolicyFailure, PolicyStopped):
+            self._abandon_if_out_of_step()
+            raise
+
+    def _send_observation(
+        self,
+        step: int,
+        arrays: tuple[np.ndarray, ...],
+        with_images: bool,
+        should_stop: StopPredicate | None,
+    ) -> None:
+        try:
+            self.channel.send_arrays(
+                FrameKind.OBSERVATION,
+                step,
+                *arrays,
+                flags=FLAG_IMAGES if with_images else 0,
+                deadline=self._step_deadline,
+                should_stop=self._stop_predicate(should_stop),
+            )
+        except ChannelTimeout:
+            raise PolicyFailure(
+                f"step {step}",
+                f"the policy process stopped reading its observations: the observation of "
+                f"step {step} could not be written within {self.step_timeout_s:g} s",
+                "timeout",
+            ) from None
         except ChannelClosed:
-            raise self._died(f"step {step}") from None
+            raise self._gone(f"step {step}") from None
+        except ChannelStopped:
+            raise PolicyStopped(f"step {step}") from None
 
     def action_ready(self, timeout_s: float) -> bool:
         return bool(self.channel.poll(timeout_s))
 
-    def receive_action(self, step: int, timeout_s: float | None = None) -> np.ndarray:
-        """The action for ``step`` as 9 float64 values (not yet range-checked)."""
-        frame = self._recv(self.step_timeout_s if timeout_s is None else timeout_s, f"step {step}")
+    def check_waiting(self, step: int, should_stop: StopPredicate | None = None) -> None:
+        """For a clock that waits for the action in its own loop (realtime): raise the
+        step timeout once the step is past its deadline, PolicyStopped once the stop
+        predicate (looked at every STOP_CHECK_INTERVAL_S) is true."""
+        now = time.monotonic()
+        if now >= self._step_deadline:
+            self._abandon_if_out_of_step()
+            raise PolicyFailure(
+                f"step {step}",
+                f"the policy did not answer within {self.step_timeout_s:g} s during step {step}",
+                "timeout",
+            )
+        if now >= self._next_stop_look:
+            self._next_stop_look = now + STOP_CHECK_INTERVAL_S
+            predicate = self._stop_predicate(should_stop)
+            if predicate is not None and predicate():
+                self._abandon_if_out_of_step()
+                raise PolicyStopped(f"step {step}")
+
+    def receive_action(self, step: int, should_stop: StopPredicate | None = None) -> np.ndarray:
+        """The action for ``step`` as 9 float64 values (not yet range-checked), by the
+        deadline :meth:`send_observation` set."""
+        try:
+            return self._receive_action(step, should_stop)
+        except (PolicyFailure, PolicyStopped):
+            self._abandon_if_out_of_step()
+            raise
+
+    def _receive_action(self, step: int, should_stop: StopPredicate | None) -> np.ndarray:
+        stage = f"step {step}"
+        frame = self._recv(self._step_deadline, self.step_timeout_s, stage, should_stop)
         if frame.kind is not FrameKind.ACTION:
             self._raise_unexpected(frame.kind, frame.payload, f"get_action at step {step}")
-        if frame.step != step or len(frame.payload) != N_JOINTS * 8:
+        if frame.step != step:
+            if frame.step < step:
+                problem = f"sent a second answer to step {frame.step}"
+            else:
+                problem = f"answered step {frame.step} before it got that step's observation"
             raise PolicyFailure(
                 "protocol",
-                f"the policy process answered step {step} with a malformed action",
+                f"the policy process {problem} (step {step} was awaited)",
                 "error",
             )
+        if len(frame.payload) != N_JOINTS * 8:
+            raise PolicyFailure(
+                "protocol",
+                f"the policy process answered step {step} with a malformed action of "
+                f"{len(frame.payload)} bytes (expected {N_JOINTS} float64)",
+                "error",
+            )
+        self._peer = "idle"
         return np.frombuffer(frame.payload, dtype=np.float64).copy()
+
+    def _abandon_if_out_of_step(self) -> None:
+        """After a failure or stop mid-exchange the stream is out of step and the process
+        of no more use: kill it now, so a hung or spinning policy neither outlives the
+        deadline nor takes the CPU it shares with the loop from the robot's reset and
+        self-test. A policy that reported an error ("exiting") may still exit by itself."""
+        if self._peer == "busy":
+            self.kill()
 
     # -- stopping ----------------------------------------------------------------
     def shutdown(self) -> int | None:
-        """Ask the policy to exit; kill it if it does not."""
+        """Ask the policy to exit; kill it if it does not. A policy out of step (it timed
+        out, broke the protocol, or the job stopped while it computed) was killed then.
+        Safe to call more than once."""
         if self.process.poll() is None:
-            with contextlib.suppress(ChannelClosed, OSError):
-                self.channel.send(FrameKind.SHUTDOWN)
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.process.wait(timeout=_SHUTDOWN_GRACE_S)
+            if self._peer == "idle":
+                with contextlib.suppress(ProtocolError, ChannelTimeout, OSError):
+                    self.channel.send(
+                        FrameKind.SHUTDOWN, deadline=time.monotonic() + _SHUTDOWN_SEND_S
+                    )
+                self._peer = "exiting"
+            if self._peer == "exiting":
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    self.process.wait(timeout=_SHUTDOWN_GRACE_S)
         return self.kill()
 
     def kill(self) -> int | None:
+        """Kill the process (group) and close the channel; safe to call more than once."""
         if self.process.poll() is None:
             try:
                 # The whole session: a policy may have started children of its own.
