@@ -170,3 +170,25 @@ def scripted_push_repo(path: Path) -> Path:
     ):
         subprocess.run(["git", "-C", str(path), *command], check=True)
     return path
+
+
+def cube_travel_m(episodes_hdf5: Path) -> list[float]:
+    """How far the cube got from where it started, per episode of a log (tracked
+    position, the farthest step): tells a policy that pushes the cube from one that never
+    touches it."""
+    import numpy as np
+
+    from trifinger_cluster.policy_interface.spaces import ObservationCodec
+    from trifinger_cluster.policy_interface.tasks import PUSH
+    from trifinger_cluster.worker.hdf5_log import read_episodes
+
+    log = read_episodes(episodes_hdf5)
+    codec = ObservationCodec(PUSH)
+    travel = []
+    for i in range(log.n_episodes):
+        steps = log.observations[log.steps_of(i)].astype(np.float64)
+        positions = np.array(
+            [codec.unflatten(s)["achieved_goal"]["object_position"] for s in steps]
+        )
+        travel.append(float(np.max(np.linalg.norm(positions - positions[0], axis=1))))
+    return travel

@@ -155,11 +155,6 @@ def test_symlink_out_of_the_repository(tmp_path: Path) -> None:
     assert_outcome(outcome, _job(tmp_path), "symlink 'model.pt' points outside the repository")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="worker/fetch.py walks and removes the checkout recursively (os.walk, "
-    "shutil.rmtree): a tree deeper than ~1000 levels raises RecursionError -> host_error",
-)
 def test_directory_tree_too_deep(tmp_path: Path) -> None:
     (tmp_path / "repo").mkdir()
     deep = "/".join(["d"] * 1200)
@@ -169,7 +164,7 @@ def test_directory_tree_too_deep(tmp_path: Path) -> None:
     repo = git_repo(tmp_path / "repo", policy_files())
     try:
         outcome = run_repo(repo.url, _job(tmp_path))
-        assert_outcome(outcome, _job(tmp_path), "deep")
+        assert_outcome(outcome, _job(tmp_path), "nests directories more than 64 deep")
     finally:
         subprocess.run(["rm", "-rf", str(tmp_path / "repo"), str(tmp_path / "work")], check=False)
 

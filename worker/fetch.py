@@ -53,7 +53,6 @@ from __future__ import annotations
 import contextlib
 import os
 import re
-import shutil
 import signal
 import subprocess
 import tempfile
@@ -71,6 +70,12 @@ from trifinger_cluster.policy_interface.repository_url import (
     is_full_sha,
     is_short_sha,
 )
+
+from .tree import MAX_TREE_DEPTH, TreeTooDeep, remove_tree, walk
+
+#: git's own folders (objects/ab/..., refs/heads/a/b) sit a few levels below the deepest
+#: work-tree folder; only the work tree is bounded by MAX_TREE_DEPTH.
+_MAX_WALK_DEPTH = MAX_TREE_DEPTH + 8
 
 __all__ = [
     "MAX_SUBMODULE_DEPTH",
@@ -138,7 +143,7 @@ class FetchError(RuntimeError):
     """A fetch that failed for a reason the user can act on.
 
     ``reason``: "not_found", "ref_not_found", "too_large", "too_many_files", "timeout",
-    "unsafe_symlink", "git_failed" (anything else git reported), or a
+    "unsafe_symlink", "too_deep", "git_failed" (anything else git reported), or a
     :class:`RepositoryUrlError` reason ("bad_url", "bad_ref", "scheme_not_allowed",
     "host_not_allowed", "local_not_allowed", "ssh_not_allowed").
     """
@@ -189,7 +194,7 @@ def _usage(root: Path) -> tuple[int, int]:
     renames or deletes while we walk (temporary packs)."""
     size = 0
     n_files = 0
-    for dirpath, dirnames, filenames in os.walk(root):
+    for dirpath, dirnames, filenames in walk(root, max_depth=_MAX_WALK_DEPTH):
         in_git = ".git" in Path(os.path.relpath(dirpath, root)).parts
         for name in filenames:
             try:
@@ -337,11 +342,11 @@ def _clear_dest(dest: Path, existed: bool) -> None:
     if existed:
         for child in dest.iterdir():
             if child.is_dir() and not child.is_symlink():
-                shutil.rmtree(child)
+                remove_tree(child)
             else:
                 child.unlink()
     else:
-        shutil.rmtree(dest, ignore_errors=True)
+        remove_tree(dest)
 
 
 def _ls_remote(runner: _Runner, url: str) -> dict[str, str]:
@@ -472,8 +477,7 @@ def _check_symlinks(root: Path) -> None:
     """Refuse symlinks that resolve outside the repository or into a .git directory."""
     real_root = os.path.realpath(root)
     real_git = os.path.join(real_root, ".git")
-    for dirpath, dirnames, filenames in os.walk(root):
-        dirnames[:] = [d for d in dirnames if d != ".git"]
+    for dirpath, dirnames, filenames in walk(root, skip=frozenset({".git"})):
         for name in (*filenames, *dirnames):
             path = os.path.join(dirpath, name)
             if not os.path.islink(path):
@@ -528,6 +532,13 @@ def fetch_repository(
     except _GitFailed as err:
         _clear_dest(dest, existed)
         raise FetchError("git_failed", f"fetching {checked_url} failed: {err.last_line}") from err
+    except TreeTooDeep as err:
+        _clear_dest(dest, existed)
+        raise FetchError(
+            "too_deep",
+            f"the repository nests directories more than {MAX_TREE_DEPTH} deep (at "
+            f"'{err.path[:120]}'); flatten its folder structure",
+        ) from err
     except BaseException:
         _clear_dest(dest, existed)
         raise
