@@ -468,3 +468,140 @@ def processes_in(folder: Path) -> list[int]:
         if cwd == prefix or cwd.startswith(prefix + "/"):
             found.append(int(entry))
     return found
+
+
+# -- a job's own processes and the host's health (per-job limits) -------------------------
+
+
+def job_uid(job_dir: Path) -> int | None:
+    """The sandbox uid the job runs as: its workspace ``JOB/sandbox`` is chowned to it
+    before any user code starts (None before that, or once it is gone)."""
+    try:
+        uid = (job_dir / "sandbox").stat().st_uid
+    except OSError:
+        return None
+    return uid or None
+
+
+def mem_available() -> int:
+    """The host's MemAvailable, in bytes."""
+    with open("/proc/meminfo") as handle:
+        for line in handle:
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    raise RuntimeError("no MemAvailable in /proc/meminfo")
+
+
+def free_disk(path: Path) -> int:
+    """Bytes free for unprivileged users on the file system holding ``path``."""
+    st = os.statvfs(path)
+    return st.f_bavail * st.f_frsize
+
+
+def mounts_under(path: Path) -> list[str]:
+    """Mount points at or below ``path`` (a job must leave none behind)."""
+    prefix = str(path.resolve())
+    found = []
+    with open("/proc/self/mountinfo") as handle:
+        for line in handle:
+            point = line.split()[4].replace("\\040", " ")
+            if point == prefix or point.startswith(prefix + "/"):
+                found.append(point)
+    return found
+
+
+class HostSampler:
+    """Samples the host's MemAvailable and free disk every ``interval_s`` while it runs,
+    and counts the processes of a job's uid (found through :func:`job_uid`): the lowest
+    and highest values seen, against the values before."""
+
+    def __init__(self, disk_path: Path, job_dir: Path | None = None, interval_s: float = 0.02):
+        self.disk_path = disk_path
+        self.job_dir = job_dir
+        self.interval_s = interval_s
+        self.mem_before = mem_available()
+        self.disk_before = free_disk(disk_path)
+        self.min_mem = self.mem_before
+        self.min_disk = self.disk_before
+        self.uids: set[int] = set()
+        self.peak_processes = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.min_mem = min(self.min_mem, mem_available())
+            self.min_disk = min(self.min_disk, free_disk(self.disk_path))
+            if self.job_dir is not None:
+                uid = job_uid(self.job_dir)
+                if uid is not None:
+                    self.uids.add(uid)
+                    self.peak_processes = max(self.peak_processes, len(uid_pids(uid)))
+            time.sleep(self.interval_s)
+
+    @property
+    def mem_drop(self) -> int:
+        return self.mem_before - self.min_mem
+
+    @property
+    def disk_drop(self) -> int:
+        return self.disk_before - self.min_disk
+
+    def __enter__(self) -> HostSampler:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+
+# -- kernel keyrings of a sandbox uid (x86_64 syscall numbers) ------------------------------
+
+#: module-level code (``extra=``) for policies that use the kernel's keyrings
+KEYRING_CODE = """
+import ctypes
+
+_libc = ctypes.CDLL(None, use_errno=True)
+
+
+def add_key(description, data, keyring):
+    got = _libc.syscall(248, b"user", description.encode(), data, len(data), keyring)
+    return got if got >= 0 else -ctypes.get_errno()
+
+
+def request_key(description):
+    got = _libc.syscall(249, b"user", description.encode(), None, 0)
+    return got if got >= 0 else -ctypes.get_errno()
+
+
+def search_key(keyring, description):
+    got = _libc.syscall(250, 10, keyring, b"user", description.encode(), 0)  # KEYCTL_SEARCH
+    return got if got >= 0 else -ctypes.get_errno()
+
+
+def persistent_keyring():
+    return _libc.syscall(250, 22, -1, -2)  # KEYCTL_GET_PERSISTENT, linked into @p
+
+
+USER_KEYRING = -4
+"""
+
+
+def sees_user_key(uid: int, description: str) -> bool:
+    """Whether a process of ``uid`` finds a "user" key ``description`` (in its user or
+    user-session keyring, or its persistent keyring). Hold the uid's lease while asking."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+
+    def look() -> None:
+        found = libc.syscall(249, b"user", description.encode(), None, 0) > 0
+        persistent = libc.syscall(250, 22, -1, -2)
+        found = found or libc.syscall(250, 10, persistent, b"user", description.encode(), 0) > 0
+        os._exit(0 if found else 3)
+
+    done = subprocess.run(
+        ["/bin/true"], user=uid, group=uid, extra_groups=[], preexec_fn=look, check=False
+    )
+    return done.returncode == 0

@@ -1,6 +1,8 @@
 """Hostile policies, submitted like any other: each one its own git repository, fetched
 through a ``file://`` URL by ``run_repository_job``, built and run in the real sandbox
-(bubblewrap, uid 65534, rlimits) on a simulated robot with short episodes.
+(bubblewrap, a uid leased for the job, its cgroup and capped workspace, rlimits) on a
+simulated robot with short episodes. Tests count only their own job's processes (those
+of its uid), never the host's: other sandboxed jobs may run beside them.
 
 Each job must end in a clear state with a clear message, leave the worker (this test
 process) unharmed and change nothing outside its job folder. Where a policy probes the
@@ -19,8 +21,6 @@ import json
 import os
 import shutil
 import socket
-import threading
-import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -28,10 +28,11 @@ from typing import Any
 import pytest
 from hostile_repos import (
     CLASS_PATH,
+    HostSampler,
     RecordingServer,
     git_repo,
     host_ip,
-    host_process_count,
+    mounts_under,
     policy_files,
     policy_repo,
     read_text,
@@ -46,15 +47,19 @@ from trifinger_cluster.policy_interface.job_status import JobStatus
 from trifinger_cluster.policy_interface.tasks import LIFT
 from trifinger_cluster.worker.job import JobOutcome, sha256_of
 from trifinger_cluster.worker.output_capture import CappedCapture
-from trifinger_cluster.worker.sandbox import DEFAULT_UID, Sandbox, SandboxUnavailable
+from trifinger_cluster.worker.sandbox import Sandbox, SandboxUnavailable
+from trifinger_cluster.worker.settings import WorkerSettings
 
 try:
     Sandbox().probe()
 except SandboxUnavailable as error:  # pragma: no cover - depends on the host
     pytest.skip(f"bubblewrap sandbox unavailable: {error}", allow_module_level=True)
 
-#: processes of the sandbox uid before this module ran (normally none)
-_BASELINE_SANDBOX_PIDS = len(uid_pids(DEFAULT_UID))
+#: every job runs as a uid leased from this range (one per concurrent job on the host)
+_SANDBOX_UIDS = range(
+    WorkerSettings().sandbox_uid_first,
+    WorkerSettings().sandbox_uid_first + WorkerSettings().sandbox_uid_count,
+)
 
 
 def _processes_in(folder: Path) -> list[int]:
@@ -102,6 +107,8 @@ def assert_clear_end(
     os.kill(os.getpid(), 0)
     assert wait_until(lambda: not _processes_in(job_dir), 10), _processes_in(job_dir)
     assert not (job_dir / "sandbox").exists()
+    # nor did its workspace mounts
+    assert not mounts_under(job_dir), mounts_under(job_dir)
     return report
 
 
@@ -370,44 +377,25 @@ return np.zeros(9)
 
 @pytest.mark.timeout(240)
 def test_fork_bomb_is_bounded_and_cleaned_up(tmp_path: Path) -> None:
-    assert wait_until(lambda: len(uid_pids()) <= _BASELINE_SANDBOX_PIDS, 10)
-    host_before = host_process_count()
     repo = policy_repo(tmp_path / "repo", get_action=FORK_BOMB)
     job_dir = tmp_path / "work" / "job"
     limit = 48
-    peak = [0]
-    done = threading.Event()
-
-    def sample() -> None:
-        while not done.is_set():
-            peak[0] = max(peak[0], len(uid_pids()))
-            time.sleep(0.05)
-
-    sampler = threading.Thread(target=sample, daemon=True)
-    sampler.start()
-    try:
+    # counts only this job's processes: those of its uid, which no other job shares
+    with HostSampler(tmp_path, job_dir) as host:
         outcome = run_repo(repo.url, job_dir, step_timeout_s=3.0, sandbox_max_processes=limit)
-    finally:
-        done.set()
-        sampler.join(5)
-    # the bomb ran, and RLIMIT_NPROC bounded it
-    # RLIMIT_NPROC is checked at fork; setpriv's switch into the uid is not a fork, so
-    # the process that becomes the sandbox can take the count one past the limit.
-    assert limit // 2 <= peak[0] - _BASELINE_SANDBOX_PIDS and peak[0] <= limit + 1, peak[0]
+    (uid,) = host.uids
+    assert uid in _SANDBOX_UIDS
+    # the bomb ran, and the job's pids.max bounded it (bwrap's processes count too)
+    assert limit // 2 <= host.peak_processes <= limit, host.peak_processes
     assert_clear_end(
         outcome,
         job_dir,
         JobStatus.FAILED,
-        "episode 0",
-        "did not answer within 3 s during step 0",
+        f"process limit {limit} exceeded by the job's processes",
         reached_robot=True,
     )
-    # every process of the bomb is gone and the host's process count has recovered
-    assert wait_until(lambda: len(uid_pids()) <= _BASELINE_SANDBOX_PIDS, 15), uid_pids()
-    assert wait_until(lambda: host_process_count() <= host_before + 5, 15), (
-        host_before,
-        host_process_count(),
-    )
+    # every process of the bomb is gone
+    assert wait_until(lambda: not uid_pids(uid), 15), uid_pids(uid)
 
 
 def test_allocating_50_gb_fails_with_memory_error(tmp_path: Path) -> None:
@@ -632,7 +620,7 @@ def test_setup_py_runs_sandboxed_at_install(tmp_path: Path) -> None:
     build_output = read_text(outcome.out_dir, "build_output.txt")
     line = next(x for x in build_output.splitlines() if "HOSTILE SETUP " in x)
     results = json.loads(line.split("HOSTILE SETUP ", 1)[1])
-    assert results["uid"] == DEFAULT_UID
+    assert results["uid"] in _SANDBOX_UIDS
     assert results["marker"].startswith("PermissionError"), results
     # the sandbox's private /tmp took it; the host's /tmp did not (asserted above)
     assert results["host_tmp"] == "written", results
@@ -679,7 +667,6 @@ def test_misconfigured_repository_fails_before_robot_motion(
 
 
 def test_worker_still_runs_a_healthy_job_afterwards(tmp_path: Path) -> None:
-    assert wait_until(lambda: len(uid_pids()) <= _BASELINE_SANDBOX_PIDS, 10), uid_pids()
     repo = policy_repo(tmp_path / "repo")
     job_dir = tmp_path / "work" / "job"
     outcome = run_repo(repo.url, job_dir)

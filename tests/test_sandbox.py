@@ -1,5 +1,8 @@
 """The bubblewrap sandbox, measured with real bwrap: each test runs a small Python program
-inside and asserts one property from the outside (or from what the program prints)."""
+inside and asserts one property from the outside (or from what the program prints).
+
+As root, the module's sandboxes run as a uid it leases from the sandbox uid pool, so that
+process counts are its own even while other sandboxes run on this host."""
 
 from __future__ import annotations
 
@@ -14,12 +17,13 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import pytest
 
+from trifinger_cluster.worker.cgroups import CgroupLimits, JobCgroup
 from trifinger_cluster.worker.sandbox import (
     Sandbox,
     SandboxLimits,
@@ -27,8 +31,21 @@ from trifinger_cluster.worker.sandbox import (
     SandboxUnavailable,
     probe,
 )
+from trifinger_cluster.worker.sandbox_identity import UidLease, UidPool
 
-SANDBOX = Sandbox()
+#: this module's own uid (held until the module's last test), so that no other sandbox
+#: on the host shares its process count
+_LEASE: UidLease | None = UidPool().acquire() if os.geteuid() == 0 else None
+SANDBOX = Sandbox(uid=_LEASE.uid, gid=_LEASE.gid) if _LEASE is not None else Sandbox()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _release_the_uid() -> Iterator[None]:
+    yield
+    if _LEASE is not None:
+        _LEASE.release()
+
+
 #: the test interpreter is the project venv; bind it (and the interpreter it points at,
 #: sys.base_prefix, which Sandbox binds by default)
 VENV = Path(sys.prefix)
@@ -450,3 +467,88 @@ def _is_python(pid: int) -> bool:
 def _kill_quietly(pid: int) -> None:
     with contextlib.suppress(OSError):
         os.kill(pid, signal.SIGKILL)
+
+
+# -- the job's writable places and its cgroup ----------------------------------------------
+
+
+def test_tmp_dir_is_bound_at_tmp(tmp_path: Path) -> None:
+    tmp_dir = tmp_path / "job-tmp"
+    tmp_dir.mkdir()
+    code = (
+        "import json, os\n"
+        "open('/tmp/made-inside', 'w').write('x')\n"
+        "print(json.dumps(sorted(os.listdir('/tmp'))))"
+    )
+    # (with the job folder under /tmp, bwrap adds its parents there too)
+    assert "made-inside" in out_json(run_in_sandbox(tmp_path, code, tmp_dir=tmp_dir))
+    assert (tmp_dir / "made-inside").read_text() == "x"
+    assert tmp_dir.stat().st_uid == SANDBOX.uid or not SANDBOX.drops_uid
+
+
+def test_symlinked_tmp_dir_is_refused(tmp_path: Path) -> None:
+    # bwrap binds as root: a symlink the job planted would expose the host's folder
+    (tmp_path / "tmp-link").symlink_to("/etc")
+    with pytest.raises(FileNotFoundError, match="not a directory"):
+        SANDBOX.wrap(_spec(tmp_path / "job", tmp_dir=tmp_path / "tmp-link"), ["/bin/true"])
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="the chown needs root")
+def test_chown_leaves_what_lies_in_tmp_dir_alone(tmp_path: Path) -> None:
+    job = tmp_path / "job"
+    (job / "tmp" / "made-by-bwrap").mkdir(parents=True)
+    (job / "repo").mkdir()
+    SANDBOX.prepare_job_dir(job, opaque=job / "tmp")
+    assert (job / "repo").stat().st_uid == SANDBOX.uid
+    assert (job / "tmp").stat().st_uid == SANDBOX.uid
+    # e.g. the parents of a job folder that lies under /tmp: they stay root's
+    assert (job / "tmp" / "made-by-bwrap").stat().st_uid == 0
+
+
+@pytest.fixture
+def job_cgroup() -> Iterator[JobCgroup]:
+    if os.geteuid() != 0:
+        pytest.skip("job cgroups need root")
+    group = JobCgroup.create(
+        f"trifinger-test-sandbox-{os.getpid()}", CgroupLimits(256 * 1024**2, 32, 1.0)
+    )
+    try:
+        yield group
+    finally:
+        group.remove()
+
+
+def test_sandboxed_processes_are_in_the_job_cgroup(tmp_path: Path, job_cgroup: JobCgroup) -> None:
+    argv, preexec = SANDBOX.wrap(
+        _spec(tmp_path / "job", cgroup=job_cgroup),
+        [sys.executable, "-c", "import time; time.sleep(30)"],
+    )
+    proc = subprocess.Popen(argv, preexec_fn=preexec)
+    try:
+        # bwrap itself and the sandboxed program: all joined before exec
+        assert wait_until(lambda: len(job_cgroup.pids()) >= 3, 10), job_cgroup.pids()
+        assert proc.pid in job_cgroup.pids()
+    finally:
+        job_cgroup.kill_all()
+        proc.wait(timeout=10)
+    assert job_cgroup.pids() == []
+
+
+def test_cgroup_memory_limit_covers_all_children(tmp_path: Path, job_cgroup: JobCgroup) -> None:
+    # each child stays far below RLIMIT_AS; together they exceed the group's 256 MiB
+    code = (
+        "import json, os, time\n"
+        "pids = []\n"
+        "for _ in range(3):\n"
+        "    pid = os.fork()\n"
+        "    if pid == 0:\n"
+        "        b = bytearray(120 * 1024**2)\n"
+        "        b[::4096] = b'1' * len(range(0, len(b), 4096))\n"
+        "        time.sleep(2)\n"
+        "        os._exit(0)\n"
+        "    pids.append(pid)\n"
+        "print(json.dumps([os.waitstatus_to_exitcode(os.waitpid(p, 0)[1]) for p in pids]))"
+    )
+    codes = out_json(run_in_sandbox(tmp_path, code, cgroup=job_cgroup))
+    assert -signal.SIGKILL in codes, codes
+    assert job_cgroup.events().oom_kills >= 1

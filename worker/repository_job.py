@@ -2,19 +2,27 @@
 
 Folder of one job::
 
-    JOB/sandbox/      what user code may see and write (bound into bubblewrap)
+    JOB/sandbox/      what user code may see and write (bound into bubblewrap): the
+                      job's capped tmpfs workspace (job_limits.py), also its HOME
         repo/         the checkout
         venv/         the job venv, layered on the policy runtime
+        tmp/          the sandbox's /tmp
     JOB/output/       the artifacts; never visible to user code, so it cannot forge them
 
 Which failures are whose: a repository that is missing, too large or badly configured,
-a build that fails, a policy that breaks are the user's (``failed``); a sandbox that
-cannot start, or git failing for reasons of ours, are ``host_error``.
+a build that fails, a policy that breaks, a job-wide limit exceeded are the user's
+(``failed``); a sandbox or job limits that cannot be set up, or git failing for reasons
+of ours, are ``host_error``.
+
+The job's limits (:class:`~.job_limits.JobLimits`: its uid, cgroup and workspace) are
+acquired before anything is fetched and released after the runner wrote the report;
+``PolicyLaunch.limits_exceeded`` hands their check to the runner.
 """
 
 from __future__ import annotations
 
 import shutil
+import subprocess
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +52,7 @@ from .job import (
     PreparationFailed,
     Prepared,
 )
+from .job_limits import JobLimits, JobLimitsUnavailable, startup_check, warn_without_limits
 from .kinematic_backend import KinematicRobot
 from .runtime import PolicyRuntime, create_job_venv
 from .sandbox import Sandbox, SandboxSpec, SandboxUnavailable
@@ -79,14 +88,20 @@ class RepositoryPreparer:
         settings: WorkerSettings,
         sandbox: Sandbox,
         runtime: PolicyRuntime,
+        limits: JobLimits | None = None,
     ) -> None:
         self.request = request
         self.job_dir = job_dir
         self.settings = settings
         self.sandbox = sandbox
         self.runtime = runtime
+        #: None only with the development setting allow_without_job_limits
+        self.limits = limits
         self.sandbox_dir = job_dir / "sandbox"
         self.output_dir = job_dir / "output"
+
+    def _limit_hit(self) -> str | None:
+        return self.limits.exceeded() if self.limits is not None else None
 
     def __call__(self) -> Prepared:
         request, settings = self.request, self.settings
@@ -109,6 +124,11 @@ class RepositoryPreparer:
                 submodules=request.submodules,
             )
         except FetchError as error:
+            hit = self._limit_hit()
+            if hit is not None:  # e.g. a checkout larger than the job's workspace
+                raise PreparationFailed(
+                    JobStatus.FAILED, f"fetching the repository failed: {hit}"
+                ) from None
             status = (
                 JobStatus.HOST_ERROR if error.reason in _HOST_FETCH_REASONS else JobStatus.FAILED
             )
@@ -126,12 +146,18 @@ class RepositoryPreparer:
     def _copy_local(self, source: Path) -> dict[str, Any]:
         repo_dir = self.sandbox_dir / "repo"
         self.sandbox_dir.mkdir(parents=True, exist_ok=True)
-        shutil.copytree(
-            source,
-            repo_dir,
-            symlinks=True,
-            ignore=shutil.ignore_patterns(".git", "build", "*.egg-info", "__pycache__"),
-        )
+        try:
+            shutil.copytree(
+                source,
+                repo_dir,
+                symlinks=True,
+                ignore=shutil.ignore_patterns(".git", "build", "*.egg-info", "__pycache__"),
+            )
+        except (OSError, shutil.Error):
+            hit = self._limit_hit()
+            if hit is None:
+                raise
+            raise PreparationFailed(JobStatus.FAILED, f"copying the policy failed: {hit}") from None
         return {"repository": str(source.resolve()), "ref": None, "commit": None}
 
     def _prepare(self, info: dict[str, Any]) -> Prepared:
@@ -144,7 +170,15 @@ class RepositoryPreparer:
         except ExperimentConfigError as error:
             raise PreparationFailed(JobStatus.FAILED, str(error)) from None
         venv_dir = self.sandbox_dir / "venv"
-        venv_python = create_job_venv(self.runtime, venv_dir)
+        try:
+            venv_python = create_job_venv(self.runtime, venv_dir)
+        except (OSError, subprocess.CalledProcessError):
+            hit = self._limit_hit()  # the checkout filled the workspace
+            if hit is None:
+                raise
+            raise PreparationFailed(
+                JobStatus.FAILED, f"creating the job venv failed: {hit}"
+            ) from None
         spec = self._sandbox_spec(cwd=repo_dir)
         try:
             build = build_repository(
@@ -159,7 +193,14 @@ class RepositoryPreparer:
         except SandboxUnavailable as error:
             raise PreparationFailed(JobStatus.HOST_ERROR, f"sandbox unavailable: {error}") from None
         except BuildError as error:
+            hit = self._limit_hit()
+            if hit is not None:
+                raise PreparationFailed(JobStatus.FAILED, f"build failed: {hit}") from None
             raise PreparationFailed(JobStatus.FAILED, f"build failed: {error}") from None
+        finally:
+            if self.limits is not None:
+                # nothing the build started may live on into the policy's run
+                self.limits.kill_processes()
         env = sandbox_env()
         if build.python_path:
             env["PYTHONPATH"] = ":".join(str(p) for p in build.python_path)
@@ -168,7 +209,11 @@ class RepositoryPreparer:
         def wrap(command: list[str]) -> tuple[list[str], Callable[[], None] | None]:
             return self.sandbox.wrap(run_spec, command)
 
-        launch = PolicyLaunch(python=str(venv_python), wrap_command=wrap)
+        launch = PolicyLaunch(
+            python=str(venv_python),
+            wrap_command=wrap,
+            limits_exceeded=self.limits.exceeded if self.limits is not None else None,
+        )
         info["build_duration_s"] = round(build.duration_s, 3)
         return Prepared(launch=launch, policy_class=policy_class, info=info)
 
@@ -179,7 +224,22 @@ class RepositoryPreparer:
             env=env or sandbox_env(),
             limits=self.settings.sandbox_limits(),
             cwd=cwd,
+            tmp_dir=self.limits.tmp_dir if self.limits is not None else None,
+            cgroup=self.limits.cgroup if self.limits is not None else None,
         )
+
+
+def check_worker_host(settings: WorkerSettings) -> bool:
+    """Run once when a worker starts, before its first job: removes what dead workers
+    left (cgroups, workspace mounts, processes of free sandbox uids) and checks that every
+    per-job limit works here. Raises :class:`JobLimitsUnavailable` (its ``reason`` says
+    what is missing and what to do) unless ``settings.allow_without_job_limits``, in
+    which case it logs loudly and returns False. True: jobs run with their limits."""
+    return startup_check(
+        settings.job_limit_config(),
+        settings.work_dir,
+        allow_without=settings.allow_without_job_limits,
+    )
 
 
 def run_repository_job(
@@ -200,16 +260,29 @@ def run_repository_job(
         spec.wall_time_s = settings.job_wall_time_s
     spec.startup_timeout_s = settings.startup_timeout_s
     spec.step_timeout_s = settings.step_timeout_s
+    limits: JobLimits | None = None
+    refusal: str | None = None
     try:
+        limits = JobLimits.acquire(settings.job_limit_config(), job_dir / "sandbox")
+    except JobLimitsUnavailable as error:
+        if settings.allow_without_job_limits:
+            warn_without_limits(error.reason)
+        else:
+            refusal = f"this worker refuses to run jobs without per-job limits: {error.reason}"
+    try:
+        identity = {} if limits is None else {"uid": limits.uid, "gid": limits.gid}
         sandbox = Sandbox.create(
             allow_unsandboxed=settings.allow_unsandboxed,
             runtime_paths=list(runtime.read_only_paths),
+            **identity,
         )
         preparer: Callable[[], Prepared] = RepositoryPreparer(
-            request, job_dir, settings, sandbox, runtime
+            request, job_dir, settings, sandbox, runtime, limits
         )
     except SandboxUnavailable as error:
-        message = f"this worker refuses to run jobs: {error}"
+        refusal = f"this worker refuses to run jobs: {error}"
+    if refusal is not None:
+        message = refusal
 
         def refuse() -> Prepared:
             raise PreparationFailed(JobStatus.HOST_ERROR, message)
@@ -235,5 +308,13 @@ def run_repository_job(
     try:
         return runner.run()
     finally:
+        sandbox_dir = job_dir / "sandbox"
+        if limits is not None:
+            # the workspace is a tmpfs: keeping it means copying it to the disk first
+            kept = job_dir / "sandbox.kept" if keep_sandbox_dir else None
+            limits.close(keep_copy=kept)
+            if kept is not None and kept.exists():
+                shutil.rmtree(sandbox_dir, ignore_errors=True)
+                kept.rename(sandbox_dir)
         if not keep_sandbox_dir:
-            shutil.rmtree(job_dir / "sandbox", ignore_errors=True)
+            shutil.rmtree(sandbox_dir, ignore_errors=True)

@@ -12,14 +12,68 @@ What the sandboxed process gets (and nothing else):
   ``trifinger_cluster.policy_interface``); with ``network=True`` also the resolver and
   TLS files of ``/etc``. No ``/home``, no other ``/root``, no worker config, no other
   job's folder, no ``/work``, ``/var``, ``/run``, ``/sys``;
-* read-write: the job folder (same path as on the host) and a private, size-capped
-  tmpfs ``/tmp``; a fresh ``/proc`` and a minimal ``/dev``;
+* read-write: the job folder (same path as on the host) and ``/tmp``: for a job, the
+  ``tmp`` folder of its capped workspace (:attr:`SandboxSpec.tmp_dir`), otherwise a
+  private, size-capped tmpfs; a fresh ``/proc`` and a minimal ``/dev``;
 * a cleared environment (only :attr:`SandboxSpec.env` plus PATH, HOME, LANG, ... defaults),
   no capabilities, ``no_new_privs``, a new session (no TTY injection), SIGKILL when the
   worker dies (``--die-with-parent``; when bwrap dies, the PID namespace's init dies and
   the kernel kills every process in it);
-* rlimits set in the child before ``exec`` (inherited by bwrap and the sandboxed code):
+* for a job, membership of the job's cgroup (:attr:`SandboxSpec.cgroup`), joined in the
+  child before ``exec``, then rlimits (inherited by bwrap and the sandboxed code):
   address space, CPU time, processes, file size, open files, no core dumps.
+
+Limits per job, not per process
+-------------------------------
+Rlimits bound one process (``RLIMIT_AS``: three children of 2.5 GiB each pass a 4 GiB
+limit) or one uid, and a size-capped tmpfs does not count the kernel memory of its inodes
+(300,000 empty files: ~300 MB). So a job (its build and its policy, every process they
+start, every file they write) is bounded as a whole by three mechanisms, set up per job
+by :mod:`.job_limits` and handed to :meth:`Sandbox.wrap` through the spec:
+
+* **cgroups** (:mod:`.cgroups`) for memory (page cache, tmpfs pages and the kernel
+  memory of inodes included; no swap), process count (``pids.max``, threads included)
+  and CPU (CFS bandwidth, ``sandbox_cpus``). Chosen because they are the kernel's own
+  per-group accounting: the OOM killer acts inside the group only and its counters say
+  afterwards which limit was hit. cgroup v2 is used for every controller it has; this
+  host (and many container setups) has memory, pids and cpu on v1 only, where the
+  worker may create child groups inside its own group. The group is joined in the child
+  between fork and exec, so nothing of the job starts outside it; the sandbox cannot
+  write cgroupfs, so nothing leaves it.
+* **a capped tmpfs workspace** (:mod:`.workspace`): the job folder is a tmpfs the
+  worker mounts with ``size=`` and ``nr_inodes=`` before fetching, and the sandbox's
+  ``/tmp`` is a folder of that same mount, so all writable places share one byte and
+  one inode budget and never reach the host's disk. Chosen over ``bwrap --size
+  --tmpfs`` (bubblewrap cannot cap inodes, and it would only cover ``/tmp``) and over
+  a loop-mounted image (needs loop devices, which containers rarely get, and mkfs per
+  job, and leaves an image behind after a crash). Cost: the job's files are RAM; pages
+  the job writes are charged to its memory cgroup, so files and processes share the
+  memory budget. The worker's output folder ``JOB/output`` stays outside the
+  workspace and is never bound into the sandbox.
+* **a uid of its own** (:mod:`.sandbox_identity`): see below.
+
+Measured here: creating a job's three groups with limits and removing them costs
+~0.2 ms, mounting and unmounting the workspace ~0.1 ms, clearing a uid's keyrings
+(one short helper process) a few ms.
+
+Where one of these is missing (no root, a read-only cgroupfs, no mount permission) the
+worker refuses jobs (:func:`.job_limits.startup_check`) unless the development setting
+``allow_without_job_limits`` is given, which logs loudly; it never silently runs without.
+
+One identity per sandbox
+------------------------
+``RLIMIT_NPROC`` and the kernel's user keyrings (``@u``, ``@us``, the persistent keyring)
+belong to a host uid, and survive the processes that use them: with one uid for every
+sandbox, one job's fork bomb starved a concurrent job, and a key one job added was
+readable by another job 70 minutes later. So each concurrent sandbox runs as a uid of its
+own, leased from a configured range (``sandbox_uid_first``, ``sandbox_uid_count``) with
+an exclusive ``flock`` on a lock file per uid in a host-wide directory: concurrent
+workers, other clusters and test sessions on one host never share a uid, and the kernel
+drops the lock of a worker that dies. On lease and on release the uid's leftover
+processes are killed and its keyrings cleared. A user namespace per sandbox was the
+alternative (keyrings are per user namespace), but as root bwrap maps the inside uid onto
+host root, which voids ``RLIMIT_NPROC`` and makes the job's files host-root's; a host
+uid per slot keeps both the rlimit and the keyrings per job.
 
 The process limit
 -----------------
@@ -32,25 +86,28 @@ runs as root (so it can bind paths root can reach, e.g. ``/root/.pyenv/...``), k
 ``CAP_SETUID``, ``CAP_SETGID``, ``CAP_SETPCAP`` and ``CAP_DAC_READ_SEARCH`` for the
 command, and the command is
 ``setpriv --reuid=UID --regid=UID --clear-groups --bounding-set=-all --inh-caps=-all
---no-new-privs -- COMMAND``: the user code then runs as host uid ``UID`` (default 65534,
-*nobody*) with empty capability sets, and ``RLIMIT_NPROC`` holds. Tried and rejected:
+--no-new-privs -- COMMAND``: the user code then runs as host uid ``UID`` (a job's leased
+uid; 65534, *nobody*, for a bare :class:`Sandbox`) with empty capability sets, and
+``RLIMIT_NPROC`` holds. For a job the cgroup's ``pids.max`` is the binding limit (it
+counts bwrap's processes too, so it is reached first); ``RLIMIT_NPROC`` stays as a
+backstop. Tried and rejected:
 
 * ``setuid`` to 65534 before exec'ing bwrap (unprivileged user namespaces are allowed
   here): bwrap then resolves bind sources as 65534 and cannot reach the Python
   installation under ``/root`` (mode 0700);
 * ``setresuid(65534, 0, 0)`` (bwrap's setuid mode): same path problem, and with a user
   namespace it fails with "setting up uid map: Invalid argument" and hangs;
-* cgroup ``pids.max``: works only where the pids controller is writable (v1 here, absent
-  from the v2 hierarchy) and needs cleanup of the cgroup afterwards; not used.
+* cgroup ``pids.max`` *instead of* ``RLIMIT_NPROC``: a bare :class:`Sandbox` (no job)
+  has no cgroup; jobs use both (see above).
 
 Consequences: the job folder must be writable by ``UID``; :meth:`Sandbox.wrap` chowns it
 (recursively, never following symlinks, skipping hard-linked files) to ``UID:GID``. Keep
 the worker's ``work_dir`` root-owned and mode 0700 so other host processes running as
 ``UID`` cannot reach job folders from outside. ``RLIMIT_NPROC`` counts *all* host
-processes of ``UID``: run concurrent sandboxes under distinct uids. Because there is no
-user namespace in this mode, the sandboxed code could create one of its own (the kernel
-allows unprivileged user namespaces); set ``user.max_user_namespaces=0`` on robot hosts
-to close that (bwrap as root does not need them).
+processes of ``UID``: concurrent sandboxes run under distinct uids (see above). Because
+there is no user namespace in this mode, the sandboxed code could create one of its own
+(the kernel allows unprivileged user namespaces); set ``user.max_user_namespaces=0`` on
+robot hosts to close that (bwrap as root does not need them).
 
 When the worker does not run as root, bwrap uses an unprivileged user namespace
 (``--unshare-user --disable-userns``), no ``setpriv`` step and no chown; the process limit
@@ -61,9 +118,9 @@ If bubblewrap is missing or cannot create namespaces, :func:`probe` raises
 ``Sandbox(unsandboxed=True)`` or ``Sandbox.create(allow_unsandboxed=True)``, which log a
 loud warning; never by default.
 
-Note: the returned ``preexec_fn`` only calls ``setrlimit`` (async-signal-safe syscalls), but
-Python documents ``preexec_fn`` as unsafe with threads in general; it is what
-``subprocess`` offers for rlimits.
+Note: the returned ``preexec_fn`` only writes the child's pid to ``cgroup.procs`` and calls
+``setrlimit`` (plain syscalls), but Python documents ``preexec_fn`` as unsafe with threads
+in general; it is what ``subprocess`` offers for work between fork and exec.
 """
 
 from __future__ import annotations
@@ -78,6 +135,8 @@ import tempfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from .cgroups import JobCgroup
 
 log = logging.getLogger(__name__)
 
@@ -152,6 +211,11 @@ class SandboxSpec:
     network: bool = False
     #: working directory inside; default ``job_dir``
     cwd: Path | None = None
+    #: bound read-write at ``/tmp`` (the job's capped workspace); None: a private tmpfs
+    #: of ``limits.tmpfs_bytes``
+    tmp_dir: Path | None = None
+    #: the job's cgroup; the child joins it before exec, so bwrap and all below are in it
+    cgroup: JobCgroup | None = None
 
 
 def default_env(spec: SandboxSpec) -> dict[str, str]:
@@ -192,11 +256,15 @@ def _rlimits(limits: SandboxLimits) -> list[tuple[int, int]]:
     return out
 
 
-def rlimit_preexec(limits: SandboxLimits) -> Callable[[], None]:
-    """A ``preexec_fn`` that sets soft = hard = the limit for the child and its descendants."""
+def rlimit_preexec(limits: SandboxLimits, cgroup: JobCgroup | None = None) -> Callable[[], None]:
+    """A ``preexec_fn`` that moves the child into ``cgroup`` (if any), then sets soft =
+    hard = the limit for the child and its descendants."""
     pairs = _rlimits(limits)
+    join = cgroup.preexec() if cgroup is not None else None
 
     def apply() -> None:
+        if join is not None:
+            join()
         for which, value in pairs:
             resource.setrlimit(which, (value, value))
 
@@ -340,7 +408,7 @@ class Sandbox:
         env = default_env(spec)
         job_dir = _abs(spec.job_dir, "job_dir")
         cwd = _abs(spec.cwd, "cwd") if spec.cwd is not None else job_dir
-        preexec = rlimit_preexec(spec.limits)
+        preexec = rlimit_preexec(spec.limits, spec.cgroup)
         if self.unsandboxed:
             log.warning(
                 "event=sandbox_disabled running %r WITHOUT sandbox (allow_unsandboxed)",
@@ -350,7 +418,7 @@ class Sandbox:
         if not job_dir.is_dir():
             raise FileNotFoundError(f"sandbox job_dir does not exist: {job_dir}")
         if self.drops_uid:
-            self.prepare_job_dir(job_dir)
+            self.prepare_job_dir(job_dir, opaque=spec.tmp_dir)
         return self._bwrap_argv(spec, job_dir, cwd, env, command), preexec
 
     def _unsandboxed_argv(
@@ -424,7 +492,16 @@ class Sandbox:
         for path in system_files:
             argv += ["--ro-bind-try", path, path]
         argv += ["--proc", "/proc", "--dev", "/dev"]
-        argv += ["--perms", "1777", "--size", str(spec.limits.tmpfs_bytes), "--tmpfs", "/tmp"]
+        if spec.tmp_dir is not None:
+            # bound by path by bwrap as root: it must lie where the job cannot swap it for
+            # a symlink (the workspace binds it at a root-owned path)
+            tmp_dir = _abs(spec.tmp_dir, "tmp_dir")
+            if tmp_dir.is_symlink() or not tmp_dir.is_dir():
+                raise FileNotFoundError(f"sandbox tmp_dir is not a directory: {tmp_dir}")
+            argv += ["--bind", str(tmp_dir), "/tmp"]
+        else:
+            argv += ["--perms", "1777", "--size", str(spec.limits.tmpfs_bytes)]
+            argv += ["--tmpfs", "/tmp"]
 
         # the runtime, the caller's read-only paths and the job folder
         binds: list[tuple[Path, bool]] = []
@@ -464,17 +541,32 @@ class Sandbox:
 
     # -- the job folder ----------------------------------------------------------------
 
-    def prepare_job_dir(self, job_dir: Path) -> None:
+    def prepare_job_dir(self, job_dir: Path, opaque: Path | None = None) -> None:
         """Make ``job_dir`` writable by the sandbox uid: chown the tree to ``uid:gid``.
 
         Symlinks are not followed (``lchown``), and files with more than one hard link are
-        left alone (a hard link could point at a file outside the job folder).
+        left alone (a hard link could point at a file outside the job folder). ``opaque``
+        (the sandbox's /tmp) is chowned itself but not walked: all the job put there is its
+        own already, and what bwrap created there (parents of a job folder that lies under
+        /tmp) must stay root's, or the job could write into what looks like host paths.
         """
         if not self.drops_uid:
             return
         root = Path(job_dir)
         os.chown(root, self.uid, self.gid, follow_symlinks=False)
+        skip: tuple[int, int] | None = None
+        if opaque is not None:
+            st = os.lstat(opaque)
+            os.chown(opaque, self.uid, self.gid, follow_symlinks=False)
+            skip = (st.st_dev, st.st_ino)  # also when it is reachable inside job_dir
+
+        def walked(parent: str, name: str) -> bool:
+            st = os.lstat(os.path.join(parent, name))
+            return (st.st_dev, st.st_ino) != skip
+
         for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+            if skip is not None:
+                dirnames[:] = [d for d in dirnames if walked(dirpath, d)]
             for name in (*dirnames, *filenames):
                 path = os.path.join(dirpath, name)
                 st = os.lstat(path)

@@ -11,9 +11,11 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from trifinger_cluster.policy_interface.repository_url import RepositoryPolicy
 
 from .fetch import FetchLimits
+from .job_limits import JobLimitConfig
 from .output_capture import DEFAULT_CAP_BYTES
 from .policy_process import DEFAULT_STARTUP_TIMEOUT_S, DEFAULT_STEP_TIMEOUT_S
 from .sandbox import SandboxLimits
+from .sandbox_identity import DEFAULT_LOCK_DIR, DEFAULT_UID_COUNT, DEFAULT_UID_FIRST
 
 
 class WorkerSettings(BaseSettings):
@@ -39,6 +41,26 @@ class WorkerSettings(BaseSettings):
     sandbox_cpu_time_s: int = Field(default=7200, gt=0)
     sandbox_max_processes: int = Field(default=256, gt=0)
     sandbox_file_size_bytes: int = Field(default=2 * 1024**3, gt=0)
+    # -- limits of the job as a whole (all its processes, all its files; job_limits.py)
+    #: memory of all the job's processes together, files it writes included (they live
+    #: in RAM on its workspace tmpfs); no swap
+    sandbox_memory_bytes: int = Field(default=4 * 1024**3, gt=0)
+    #: bytes of the job's workspace (checkout, venv, HOME and /tmp together)
+    sandbox_disk_bytes: int = Field(default=2 * 1024**3, gt=0)
+    #: files, folders and symlinks of the job's workspace
+    sandbox_inodes: int = Field(default=100_000, gt=0)
+    #: CPU bandwidth of all the job's processes together, in CPUs
+    sandbox_cpus: float = Field(default=1.0, gt=0)
+    #: host uids leased to sandboxes, one per concurrent job: first .. first+count-1;
+    #: no account may use them
+    sandbox_uid_first: int = Field(default=DEFAULT_UID_FIRST, gt=0)
+    sandbox_uid_count: int = Field(default=DEFAULT_UID_COUNT, gt=0)
+    #: host-wide lock files of the uid leases; every worker of this host must share it
+    #: (containers: bind-mount one host folder)
+    sandbox_uid_lock_dir: Path = DEFAULT_LOCK_DIR
+    #: Development only: run jobs even where per-job limits (cgroups, capped workspace,
+    #: per-job uids) cannot be had; logs loudly. Never the default.
+    allow_without_job_limits: bool = False
     #: Development only: run user code without bubblewrap. Never the default.
     allow_unsandboxed: bool = False
     #: "sim" (PyBullet TriFingerPro) or "kinematic" (no physics, no self-test: for
@@ -65,4 +87,16 @@ class WorkerSettings(BaseSettings):
             cpu_time_s=self.sandbox_cpu_time_s,
             max_processes=self.sandbox_max_processes,
             file_size_bytes=self.sandbox_file_size_bytes,
+        )
+
+    def job_limit_config(self) -> JobLimitConfig:
+        return JobLimitConfig(
+            memory_bytes=self.sandbox_memory_bytes,
+            max_processes=self.sandbox_max_processes,
+            cpus=self.sandbox_cpus,
+            disk_bytes=self.sandbox_disk_bytes,
+            inodes=self.sandbox_inodes,
+            uid_first=self.sandbox_uid_first,
+            uid_count=self.sandbox_uid_count,
+            lock_dir=self.sandbox_uid_lock_dir,
         )
