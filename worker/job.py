@@ -250,6 +250,7 @@ class JobRunner:
         try:
             self._write_info()
             status, message = self._run()
+            status, message = self._apply_limits(status, message)
         except Exception as error:
             log.exception("event=job_crashed robot=%s", self.spec.robot_id)
             status, message = JobStatus.HOST_ERROR, f"worker error: {type(error).__name__}: {error}"
@@ -258,6 +259,24 @@ class JobRunner:
         status, message = JobStatus(report["status"]), str(report["message"])
         self.observer.on_status(status, message)
         return JobOutcome(status, message, report, self.out_dir)
+
+    def _limit_hit(self) -> str | None:
+        check = self.launch.limits_exceeded
+        return None if check is None else check()
+
+    def _apply_limits(self, status: JobStatus, message: str) -> tuple[JobStatus, str]:
+        """A job whose processes hit a job-wide limit (memory, processes, disk) failed,
+        whatever it looked like: the policy was OOM-killed, or an episode "succeeded"
+        while a child of the policy died. The limit is named first; it is the fix."""
+        hit = self._limit_hit()
+        if hit is None or status is JobStatus.CANCELLED:
+            return status, message
+        if self.self_test is not None and not self.self_test.passed:
+            # the robot failed its own checks: that stays ours
+            return status, f"{message}; also {hit}"
+        if hit in message:
+            return JobStatus.FAILED, message
+        return JobStatus.FAILED, f"{hit} ({message})"
 
     def _run(self) -> tuple[JobStatus, str]:
         spec = self.spec
@@ -446,6 +465,11 @@ class JobRunner:
                 # (the validator's robot is thrown away after its last episode).
                 if spec.post_job_checks or index < spec.n_episodes - 1:
                     self._reset_cube(robot)
+                hit = self._limit_hit()
+                if hit is not None:
+                    # no further episodes for a job past its limits; run() names the limit
+                    status, message = JobStatus.FAILED, f"episode {index}: {hit}"
+                    break
                 if record.end is not EpisodeEnd.COMPLETED:
                     status = _status_of_episode_end(record.end)
                     message = f"episode {index}: {record.message}"
