@@ -373,9 +373,22 @@ def serve_command(
     if not server_url.startswith(("http://", "https://")):
         raise _usage_error(f"--server-url {server_url!r}: use http(s)://HOST[:PORT]")
     try:
-        WorkerSettings()
+        settings = WorkerSettings()
     except ValueError as error:
         raise _usage_error(f"TRIFINGER_WORKER_* settings: {error}") from None
+    from .job_limits import JobLimitsUnavailable
+    from .repository_job import check_worker_host
+
+    try:
+        # before the first job: sweep what a dead worker left, refuse to run unbounded
+        check_worker_host(settings)
+    except JobLimitsUnavailable as error:
+        console.print(
+            f"[red]this worker refuses to start:[/red] {escape(error.reason)}\n"
+            "(development only: TRIFINGER_WORKER_ALLOW_WITHOUT_JOB_LIMITS=1 runs jobs "
+            "without per-job limits)"
+        )
+        raise typer.Exit(EXIT_CODES[JobStatus.HOST_ERROR]) from None
     os.environ["TRIFINGER_WORKER_SERVER_URL"] = server_url
     os.environ["TRIFINGER_BROKER_URL"] = broker_url
     from .celery_app import app as celery_app
