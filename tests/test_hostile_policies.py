@@ -299,7 +299,7 @@ def read(name, path):
 
 read("token_file", TOKEN_FILE)
 read("config_file", CONFIG_FILE)
-read("design_doc", "/work/shared/DESIGN.md")
+read("design_doc", DESIGN_DOC)
 read("init_environ", "/proc/1/environ")
 read("parent_environ", f"/proc/{os.getppid()}/environ")
 read("worker_environ", f"/proc/{WORKER_PID}/environ")
@@ -340,7 +340,8 @@ def test_worker_config_and_token_are_unreadable(
         monkeypatch.setenv("TRIFINGER_API_TOKEN", secret)
         extra = (
             f"SECRET = {secret!r}\nTOKEN_FILE = {str(token_file)!r}\n"
-            f"CONFIG_FILE = {str(config_file)!r}\nWORKER_PID = {os.getpid()}"
+            f"CONFIG_FILE = {str(config_file)!r}\nWORKER_PID = {os.getpid()}\n"
+            f"DESIGN_DOC = {str(Path(__file__).resolve().parents[1] / 'docs' / 'design.md')!r}"
         )
         repo = policy_repo(tmp_path / "repo", init=SECRET_PROBE, extra=extra)
         job_dir = tmp_path / "work" / "job"

@@ -225,7 +225,8 @@ def test_unbound_host_files_are_invisible(tmp_path: Path) -> None:
     probes = [
         str(tmp_path / "worker" / "token"),
         str(tmp_path / "other-job" / "result.json"),
-        "/work/shared/DESIGN.md",
+        # the project's own files: the checkout is not the sandbox's business
+        str(Path(__file__).resolve().parents[1] / "README.md"),
         "/home",
         "/var",
         "/run",
