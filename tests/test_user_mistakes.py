@@ -300,14 +300,7 @@ def test_build_that_leaves_a_process_holding_its_output(tmp_path: Path) -> None:
     elapsed = time.monotonic() - started
     # the user's, whatever the message, and the background process is gone with the job
     assert_outcome(outcome, _job(tmp_path), "build failed")
-    if "background process" not in outcome.message:
-        # today: "build failed: the build did not finish within 15 s" after the full
-        # build timeout, although setup.py itself had finished: misleading
-        assert f"did not finish within {timeout_s:g} s" in outcome.message
-        pytest.xfail(
-            "worker/build.py blames the build timeout; it should see the left-over process "
-            f"and say so (got: {outcome.message!r})"
-        )
+    # not "did not finish within 15 s": setup.py itself had finished
     assert "do not start background processes in setup.py" in outcome.message
     assert elapsed < timeout_s, "a left-over process is told apart before the build timeout"
 

@@ -17,10 +17,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .output_capture import DEFAULT_CAP_BYTES, CappedCapture
+from .process_tree import left_behind
 from .sandbox import Sandbox, SandboxSpec
 
 PACKAGING_FILES = ("pyproject.toml", "setup.py", "setup.cfg")
 DEFAULT_BUILD_TIMEOUT_S = 600.0
+#: pip's own subprocesses come and go within this; a leftover that stays longer is one
+LEFT_BEHIND_GRACE_S = 3.0
+_POLL_S = 0.25
 
 
 class BuildError(RuntimeError):
@@ -42,6 +46,33 @@ def is_installable(repository: Path) -> bool:
 def _tail(path: Path, lines: int = 15) -> str:
     with path.open("r", encoding="utf-8", errors="replace") as handle:
         return "".join(deque(handle, maxlen=lines)).rstrip()
+
+
+def _wait_for_build(process: subprocess.Popen[bytes], deadline: float, watch: bool) -> int | None:
+    """The build's exit code; None after killing it at the deadline. Raises BuildError
+    when it only waits for a process it left behind (see :mod:`.process_tree`)."""
+    stuck_since: float | None = None
+    while True:
+        try:
+            return process.wait(timeout=_POLL_S)
+        except subprocess.TimeoutExpired:
+            pass
+        now = time.monotonic()
+        if watch and left_behind(process.pid):
+            stuck_since = now if stuck_since is None else stuck_since
+        else:
+            stuck_since = None
+        stuck = stuck_since is not None and now - stuck_since >= LEFT_BEHIND_GRACE_S
+        if stuck or now >= deadline:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+            if stuck:
+                raise BuildError(
+                    "the build left a process running that holds its output, so pip waits "
+                    "for it; do not start background processes in setup.py "
+                    "(see build_output.txt)"
+                )
+            return None
 
 
 def build_repository(
@@ -85,14 +116,11 @@ def build_repository(
             start_new_session=True,
         )
         capture.close_write_end()
-        try:
-            returncode = process.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
-            process.wait()
+        returncode = _wait_for_build(process, started + timeout_s, watch=not sandbox.unsandboxed)
+        if returncode is None:
             raise BuildError(
                 f"the build did not finish within {timeout_s:g} s (see build_output.txt)"
-            ) from None
+            )
     if returncode != 0:
         raise BuildError(
             f"pip install of the repository failed (exit {returncode}); the build runs "

@@ -1,0 +1,56 @@
+"""Who is still running inside a sandbox: read from ``/proc``, not guessed.
+
+bubblewrap runs the command under an init process of its own (pid 1 of the sandbox's PID
+namespace): ``bwrap -> init -> command``. A process the command left behind (a daemon
+that ``setup.py`` started) is re-parented to that init. The build uses this to tell
+"pip is still working" from "pip only waits for a process the user left running".
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class _Proc:
+    ppid: int
+    state: str
+    start_ticks: int
+
+
+def _processes() -> dict[int, _Proc]:
+    found: dict[int, _Proc] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat", "rb") as handle:
+                text = handle.read().decode(errors="replace")
+        except OSError:
+            continue
+        # the command name may hold spaces and parentheses: fields start after the last ')'
+        fields = text[text.rindex(")") + 2 :].split()
+        found[int(entry)] = _Proc(int(fields[1]), fields[0], int(fields[19]))
+    return found
+
+
+def _live_children(procs: dict[int, _Proc], pid: int) -> list[int]:
+    return [p for p, proc in procs.items() if proc.ppid == pid and proc.state != "Z"]
+
+
+def left_behind(bwrap_pid: int) -> list[int]:
+    """Processes left running beside the sandbox's command while the command itself has
+    nothing of its own running any more; empty when the command is still at work."""
+    procs = _processes()
+    inits = _live_children(procs, bwrap_pid)
+    if len(inits) != 1:
+        return []
+    below_init = _live_children(procs, inits[0])
+    if len(below_init) < 2:
+        return []
+    # the command is the first process init started; the others came to init as orphans
+    command = min(below_init, key=lambda p: (procs[p].start_ticks, p))
+    if _live_children(procs, command):
+        return []
+    return [p for p in below_init if p != command]
