@@ -28,6 +28,10 @@ x-worker: &worker
     - apparmor=unconfined
   cap_add:
     - SYS_ADMIN
+  # Per-job limits need the worker to create cgroups (memory, pids, cpu) for each job's
+  # sandbox and to mount its capped workspace: the cgroup tree must be writable here.
+  # Untested in this repository's CI (no Docker engine there); see docker/README.md.
+  cgroup: host
   healthcheck:
     test: ["CMD-SHELL", "celery -A trifinger_cluster.worker.celery_app inspect ping -d robot.$$ROBOT_NAME@$$HOSTNAME || exit 1"]
     interval: 30s
@@ -101,8 +105,11 @@ services:
       TRIFINGER_WORKER_SERVER_URL: http://api:8000
       TRIFINGER_WORKER_ROBOT_TOKEN: ${ROBOT_TOKEN_SIM_1:?set ROBOT_TOKEN_SIM_1}
       TRIFINGER_WORKER_QUEUE: robot.sim-1
+      # containers do not share the uid lock folder: give each worker its own uid range
+      TRIFINGER_WORKER_SANDBOX_UID_FIRST: "70000"
     volumes:
       - jobs-sim-1:/var/lib/trifinger-worker/jobs
+      - /sys/fs/cgroup:/sys/fs/cgroup:rw
 
   worker-sim-2:
     <<: *worker
@@ -112,8 +119,10 @@ services:
       TRIFINGER_WORKER_SERVER_URL: http://api:8000
       TRIFINGER_WORKER_ROBOT_TOKEN: ${ROBOT_TOKEN_SIM_2:?set ROBOT_TOKEN_SIM_2}
       TRIFINGER_WORKER_QUEUE: robot.sim-2
+      TRIFINGER_WORKER_SANDBOX_UID_FIRST: "70064"
     volumes:
       - jobs-sim-2:/var/lib/trifinger-worker/jobs
+      - /sys/fs/cgroup:/sys/fs/cgroup:rw
 
   flower:
     image: mher/flower:2.0
