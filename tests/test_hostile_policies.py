@@ -35,6 +35,7 @@ from hostile_repos import (
     mounts_under,
     policy_files,
     policy_repo,
+    processes_in,
     read_text,
     reports,
     run_repo,
@@ -60,22 +61,6 @@ _SANDBOX_UIDS = range(
     WorkerSettings().sandbox_uid_first,
     WorkerSettings().sandbox_uid_first + WorkerSettings().sandbox_uid_count,
 )
-
-
-def _processes_in(folder: Path) -> list[int]:
-    """Host pids whose working directory lies in ``folder`` (a job's own processes)."""
-    found = []
-    prefix = str(folder.resolve())
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            cwd = os.readlink(f"/proc/{entry}/cwd")
-        except OSError:
-            continue
-        if cwd == prefix or cwd.startswith(prefix + "/"):
-            found.append(int(entry))
-    return found
 
 
 def assert_clear_end(
@@ -105,7 +90,7 @@ def assert_clear_end(
         assert not (outcome.out_dir / "episodes.hdf5").exists()
     # worker unharmed: this process is alive and no process of the job outlived it
     os.kill(os.getpid(), 0)
-    assert wait_until(lambda: not _processes_in(job_dir), 10), _processes_in(job_dir)
+    assert wait_until(lambda: not processes_in(job_dir), 10), processes_in(job_dir)
     assert not (job_dir / "sandbox").exists()
     # nor did its workspace mounts
     assert not mounts_under(job_dir), mounts_under(job_dir)

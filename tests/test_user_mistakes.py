@@ -32,6 +32,7 @@ from hostile_repos import (
     git_repo,
     policy_files,
     policy_repo,
+    processes_in,
     read_text,
     run_repo,
     wait_until,
@@ -49,22 +50,6 @@ except SandboxUnavailable as error:  # pragma: no cover - depends on the host
 
 SECTION = "[trifinger_rl_experiment]"
 GOOD_TOML = f'{SECTION}\ntask = "push"\npush_policy = "{CLASS_PATH}"\n'
-
-
-def _processes_in(folder: Path) -> list[int]:
-    """Host pids whose working directory lies in ``folder`` (a job's own processes)."""
-    found = []
-    prefix = str(folder.resolve())
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            cwd = os.readlink(f"/proc/{entry}/cwd")
-        except OSError:
-            continue
-        if cwd == prefix or cwd.startswith(prefix + "/"):
-            found.append(int(entry))
-    return found
 
 
 def assert_outcome(
@@ -85,7 +70,7 @@ def assert_outcome(
     if not reached_robot:
         assert report["self_test"] is None, "the robot moved for a job that never started"
         assert report["episodes_completed"] == 0
-    assert wait_until(lambda: not _processes_in(job_dir), 10), _processes_in(job_dir)
+    assert wait_until(lambda: not processes_in(job_dir), 10), processes_in(job_dir)
     assert not (job_dir / "sandbox").exists()
     return report
 

@@ -37,11 +37,12 @@ import contextlib
 import errno
 import logging
 import os
-import signal
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from .process_tree import ProcessesSurvive, kill_until_gone
 
 log = logging.getLogger(__name__)
 
@@ -297,18 +298,12 @@ class JobCgroup:
             if controller.version == 2 and kill_file.exists():
                 with contextlib.suppress(OSError):
                     _write(kill_file, "1")
-        deadline = time.monotonic() + timeout_s
-        while True:
-            pids = self.pids()
-            if not pids:
-                return killed
-            if time.monotonic() > deadline:
-                raise CgroupsUnavailable(f"processes of cgroup {self.name} survive: {pids[:10]}")
-            for pid in pids:
-                with contextlib.suppress(ProcessLookupError):
-                    os.kill(pid, signal.SIGKILL)
-                    killed += 1
-            time.sleep(0.005)
+        try:
+            return killed + kill_until_gone(self.pids, timeout_s, pause_s=0.005)
+        except ProcessesSurvive as error:
+            raise CgroupsUnavailable(
+                f"processes of cgroup {self.name} survive: {error.pids[:10]}"
+            ) from None
 
     def events(self) -> CgroupEvents:
         """What the kernel counted against the limits since the group was created."""

@@ -8,7 +8,11 @@ that ``setup.py`` started) is re-parented to that init. The build uses this to t
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 
@@ -54,3 +58,28 @@ def left_behind(bwrap_pid: int) -> list[int]:
     if _live_children(procs, command):
         return []
     return [p for p in below_init if p != command]
+
+
+class ProcessesSurvive(RuntimeError):
+    def __init__(self, pids: list[int]) -> None:
+        super().__init__(f"{pids[:10]} survive SIGKILL")
+        self.pids = pids
+
+
+def kill_until_gone(find: Callable[[], list[int]], timeout_s: float, pause_s: float) -> int:
+    """SIGKILL whatever ``find`` lists until it lists nothing; returns how many signals
+    were sent. A process can fork between the listing and the kill, hence the loop.
+    Raises :class:`ProcessesSurvive` past ``timeout_s``."""
+    killed = 0
+    deadline = time.monotonic() + timeout_s
+    while True:
+        pids = find()
+        if not pids:
+            return killed
+        if time.monotonic() > deadline:
+            raise ProcessesSurvive(pids)
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+                killed += 1
+        time.sleep(pause_s)

@@ -18,18 +18,17 @@ a dead worker) and the uid's user, user-session and persistent keyrings are clea
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import errno
 import fcntl
 import logging
 import os
 import pwd
-import signal
 import subprocess
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from .process_tree import ProcessesSurvive, kill_until_gone
 
 log = logging.getLogger(__name__)
 
@@ -128,19 +127,16 @@ def pids_of_uid(uid: int) -> list[int]:
 
 def kill_uid_processes(uid: int, timeout_s: float = 10.0) -> int:
     """SIGKILL every process running as ``uid`` until none is left; returns how many."""
-    killed = 0
-    deadline = time.monotonic() + timeout_s
-    while True:
-        pids = [p for p in pids_of_uid(uid) if not _is_zombie(p)]
-        if not pids:
-            return killed
-        if time.monotonic() > deadline:
-            raise SandboxIdentityError(f"processes of uid {uid} survive SIGKILL: {pids[:10]}")
-        for pid in pids:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
-                killed += 1
-        time.sleep(0.01)
+
+    def live() -> list[int]:
+        return [p for p in pids_of_uid(uid) if not _is_zombie(p)]
+
+    try:
+        return kill_until_gone(live, timeout_s, pause_s=0.01)
+    except ProcessesSurvive as error:
+        raise SandboxIdentityError(
+            f"processes of uid {uid} survive SIGKILL: {error.pids[:10]}"
+        ) from None
 
 
 def _is_zombie(pid: int) -> bool:
