@@ -34,15 +34,23 @@ failed episode's last step has ``timeouts`` False. For an empty episode ``episod
 repeats the previous episode's end (or is -1), so ``first_step`` and ``n_steps`` are the
 unambiguous way to find an episode's rows (:meth:`EpisodesLog.steps_of`).
 
-Crash safety: every :meth:`EpisodeLogWriter.write_episode` ends with a flush, and the
-per-episode datasets are grown last, ``episode_ends`` very last. The reader trusts only
-episodes that ``episode_ends`` lists and cuts every dataset to them, so a writer killed at
-any point after a flush leaves a file that reads as the episodes finished by then.
+Crash safety: the writer builds the file in memory (an HDF5 file image in a
+``BytesIO``) and, after every episode, replaces ``episodes.hdf5`` with the whole image
+(write to a temporary file, fsync, rename). A writer killed at any point, or a disk that
+fills up, leaves the last complete file: every episode finished before. HDF5 itself never
+writes to the disk, because libhdf5 does not survive a failed write: a file whose flush
+hit ENOSPC cannot be closed, and the process segfaults when it exits. The log of one job
+is a few MB (an 8-episode Push job: ~3 MB), so the image is cheap to hold and rewrite.
+Within the file, per-episode datasets are grown last, ``episode_ends`` very last, and the
+reader trusts only episodes that ``episode_ends`` lists.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -159,14 +167,31 @@ class EpisodeLogWriter:
         self.obs_size = int(obs_size)
         self._n_steps = 0
         self._n_episodes = 0
-        # "w-" refuses to overwrite. The default (earliest) libver keeps the file readable
-        # after a crash; libver="latest" would mark it open-for-write until h5clear.
-        self._file: h5py.File | None = h5py.File(self.path, "w-")
+        if self.path.exists():
+            raise FileExistsError(f"episode log {self.path} exists already")
+        self._image = io.BytesIO()
+        self._file: h5py.File | None = h5py.File(self._image, "w")
         try:
             self._write_layout(file_attrs or {})
-            self._file.flush()
+            self._persist()
         except BaseException:
             self.close()
+            raise
+
+    def _persist(self) -> None:
+        """Replace the file on disk with the current image; OSError (a full disk) leaves
+        the previous complete file in place."""
+        self._require_open().flush()
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        try:
+            with tmp.open("wb") as handle:
+                handle.write(self._image.getbuffer())
+                handle.flush()
+                os.fsync(handle.fileno())
+            os.replace(tmp, self.path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
             raise
 
     def _write_layout(self, file_attrs: dict[str, str | int | float]) -> None:
@@ -223,7 +248,7 @@ class EpisodeLogWriter:
         return self._n_episodes
 
     def write_episode(self, record: EpisodeRecord) -> None:
-        """Append one finished episode and flush it to disk."""
+        """Append one finished episode and write the file to disk."""
         f = self._require_open()
         n = record.n_steps
         self._check_shapes(record, n)
@@ -265,7 +290,7 @@ class EpisodeLogWriter:
             _append_row(f[name], value)
         self._n_steps += n
         self._n_episodes += 1
-        f.flush()
+        self._persist()
 
     def _check_shapes(self, record: EpisodeRecord, n: int) -> None:
         expected: dict[str, tuple[int, ...]] = {
