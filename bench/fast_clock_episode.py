@@ -8,12 +8,19 @@ Reset/startup is excluded everywhere: only the 750 steps are timed. Repetitions
 alternate (ours, reference, ...) in one run; medians and the ratio are reported.
 The physical floor is 15,000 raw PyBullet ticks.
 
+--job-limits runs our policy process as a submitted job's policy runs: sandboxed
+(bubblewrap) as the job's leased uid, inside the job's cgroup (memory, pids, CPU
+bandwidth) with its capped tmpfs workspace, from a job venv, and the loop looks at the
+job's stop predicate (``_job_containment.py``, as ``worker/repository_job.py``).
+
     python bench/fast_clock_episode.py [--reps 3] [--profile cprofile|pyinstrument]
+        [--no-floor] [--job-limits]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import cProfile
 import io
 import pstats
@@ -21,6 +28,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -28,9 +36,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import warnings
 
 import _common
+import _proc_tree
 import gymnasium as gym
 import pybullet
 import trifinger_simulation
+from _job_containment import ContainedLaunch, contained_policy
 from trifinger_rl_datasets import SimTriFingerCubeEnv
 
 from trifinger_cluster.policy_interface.tasks import (
@@ -84,10 +94,14 @@ class _PhysicsTimer:
 PHYSICS = _PhysicsTimer()
 
 
-def run_ours(policy: PolicyProcess, profiler=None):  # type: ignore[no-untyped-def]
+def _never() -> bool:
+    return False
+
+
+def run_ours(policy: PolicyProcess, profiler=None, should_stop=_never):  # type: ignore[no-untyped-def]
     robot = SimRobot(1)
     try:
-        loop = ControlLoop(PUSH, robot, policy, FastClock(True))
+        loop = ControlLoop(PUSH, robot, policy, FastClock(True), should_stop=should_stop)
         previous = move_fingers_to_initial(robot)
         policy.reset(0)
         goal = goal_for(PUSH, 1, 0)
@@ -169,6 +183,24 @@ def run_floor():  # type: ignore[no-untyped-def]
     return append_s, step_s
 
 
+def _start_policy(
+    stack: contextlib.ExitStack, root: Path, cpu: int | None, job_limits: bool
+) -> tuple[PolicyProcess, ContainedLaunch | None]:
+    """Our policy process (shut down by ``stack``); with ``job_limits`` contained as a
+    submitted job's policy (see _job_containment.py), whose containment is returned too."""
+    launch: dict[str, Any] = {}
+    job = None
+    if job_limits:
+        job = stack.enter_context(contained_policy(root))
+        print(job.describe())
+        launch.update(python=job.python, wrap_command=job.wrap_command, should_stop=job.should_stop)
+    policy = PolicyProcess.start(
+        PUSH, _common.ZERO_POLICY, STEPS, python_path=[root], cpu=cpu, **launch
+    )
+    stack.callback(policy.shutdown)  # runs before the job's limits are closed
+    return policy, job
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reps", type=int, default=3)
@@ -179,6 +211,12 @@ def main() -> int:
         help="profile one extra episode of ours",
     )
     parser.add_argument("--no-floor", action="store_true")
+    parser.add_argument(
+        "--job-limits",
+        action="store_true",
+        help="run our policy process as a job's: sandboxed as a leased uid, inside the "
+        "job's cgroup and capped workspace (needs root)",
+    )
     args = parser.parse_args()
     warnings.filterwarnings("ignore", module="gymnasium")
 
@@ -187,9 +225,6 @@ def main() -> int:
     policies = _common.import_policies(root)
     # as the worker on the fast clock: loop and policy share one CPU
     cpu = shared_cpu()
-    policy = PolicyProcess.start(PUSH, _common.ZERO_POLICY, STEPS, python_path=[root], cpu=cpu)
-    load = _common.MachineLoad()
-    load.track(policy.process.pid)
     ours, ref_flat, ref_dict = [], [], []
     rest: dict[str, list[float]] = {"ours": [], "flat": [], "dict": []}
 
@@ -200,12 +235,25 @@ def main() -> int:
             flush=True,
         )
 
-    try:
+    with contextlib.ExitStack() as stack:
+        policy, job = _start_policy(stack, root, cpu, args.job_limits)
+        # the runner's stop predicate (cancel, wall time), looked at by the loop
+        should_stop = job.should_stop if job is not None else _never
+        load = _common.MachineLoad()
+        load.track(policy.process.pid)
+        _proc_tree.track_descendants(load, policy.process.pid)  # sandboxed: below bwrap
         for rep in range(args.reps):
-            s, ticks, physics, _ = run_ours(policy)
+            s, ticks, physics, record = run_ours(policy, should_stop=should_stop)
             ours.append(s)
             rest["ours"].append(s - physics)
             show(rep, "ours", s, ticks, physics)
+            latency_us = record.policy_latency_s * 1e6
+            print(
+                f"rep {rep}: ours policy latency (observation sent -> action back) p50 "
+                f"{np.percentile(latency_us, 50):.1f} us, p99 {np.percentile(latency_us, 99):.1f}"
+                f" us, sum {latency_us.sum() / 1e6:.3f} s",
+                flush=True,
+            )
             s, ticks, physics = run_reference(policies.ZeroPolicy, flatten=True)
             ref_flat.append(s)
             rest["flat"].append(s - physics)
@@ -218,11 +266,15 @@ def main() -> int:
             profile_ours(policy, args.profile, policies.ZeroPolicy)
         load_text = load.report(load.sample_tracked())
         child_peak = _common.proc_peak_rss_mib(policy.process.pid)
-    finally:
-        policy.shutdown()
+        job_report = job.report() if job is not None else None
 
     print(load_text)
-    print(f"policy process peak RSS (VmHWM): {child_peak:.1f} MiB")
+    if job_report is not None:
+        print("our policy process: sandboxed, contained as a job (limits, uid, workspace)")
+        print(f"policy process peak RSS (VmHWM): {child_peak:.1f} MiB (bwrap)")
+        print(job_report)
+    else:
+        print(f"policy process peak RSS (VmHWM): {child_peak:.1f} MiB")
     if not ours:
         _common.print_footer()
         return 0

@@ -6,21 +6,31 @@ observation. Overhead = ours - in-process, per percentile. Floor: a bare pipe ro
 trip between two processes (os.pipe, os.write/os.read) of a fixed 139-float64 frame
 answered by a fixed 9-float64 frame.
 
+--sandbox runs the policy process inside bubblewrap; --job-limits runs it as a
+submitted job's policy runs: sandboxed as the job's leased uid, inside the job's
+cgroup (memory, pids, CPU bandwidth) with its capped tmpfs workspace, from a job venv
+(``_job_containment.py``, as ``worker/repository_job.py`` sets it up).
+
     python bench/wire_roundtrip.py [--steps 10000] [--warmup 500] [--pin]
+        [--sandbox | --job-limits]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common
+import _proc_tree
+from _job_containment import ContainedLaunch, contained_policy
 
 from trifinger_cluster.policy_interface.spaces import flat_size
 from trifinger_cluster.policy_interface.tasks import LIFT
@@ -155,6 +165,8 @@ def fmt(name: str, stats: dict[str, float]) -> str:
 
 def _sandbox_wrapper(root: Path):  # type: ignore[no-untyped-def]
     """The policy process inside the same sandbox a job's policy gets."""
+    import atexit
+    import shutil
     import tempfile
 
     from trifinger_cluster.worker.repository_job import sandbox_env
@@ -166,6 +178,7 @@ def _sandbox_wrapper(root: Path):  # type: ignore[no-untyped-def]
     runtime = PolicyRuntime.current()
     sandbox = Sandbox.create(runtime_paths=list(runtime.read_only_paths))
     job_dir = Path(tempfile.mkdtemp(prefix="trifinger-bench-job-"))
+    atexit.register(shutil.rmtree, job_dir, True)
     env = {**sandbox_env(), "PYTHONPATH": str(root)}
     spec = SandboxSpec(job_dir=job_dir, read_only=[*runtime.read_only_paths, root], env=env)
     return lambda command: sandbox.wrap(spec, command)
@@ -181,6 +194,12 @@ def main() -> int:
         help="run the policy process inside bubblewrap, as on a robot",
     )
     parser.add_argument(
+        "--job-limits",
+        action="store_true",
+        help="run the policy process as a job's: sandboxed as a leased uid, inside the "
+        "job's cgroup and capped workspace (needs root)",
+    )
+    parser.add_argument(
         "--pin", action="store_true", help="pin this process to CPU 0 and the peer process to CPU 1"
     )
     parser.add_argument(
@@ -190,6 +209,8 @@ def main() -> int:
         "what the worker does on the fast clock",
     )
     args = parser.parse_args()
+    if args.sandbox and args.job_limits:
+        parser.error("--job-limits already runs the policy inside bubblewrap")
     cpu = None if (args.pin or args.free) else shared_cpu()
 
     if args.pin:
@@ -198,24 +219,33 @@ def main() -> int:
     policies = _common.import_policies(root)
     obs = np.random.default_rng(0).standard_normal(OBS_FLOATS)
 
-    wrap = None
-    if args.sandbox:
-        wrap = _sandbox_wrapper(root)
-    policy = PolicyProcess.start(
-        LIFT, _common.ZERO_POLICY, 1500, python_path=[root], wrap_command=wrap, cpu=cpu
-    )
-    load = _common.MachineLoad()
-    load.track(policy.process.pid)
-    try:
+    with contextlib.ExitStack() as stack:
+        launch: dict[str, Any] = {}
+        job: ContainedLaunch | None = None
+        if args.sandbox:
+            launch["wrap_command"] = _sandbox_wrapper(root)
+        if args.job_limits:
+            job = stack.enter_context(contained_policy(root))
+            print(job.describe())
+            launch.update(
+                python=job.python, wrap_command=job.wrap_command, should_stop=job.should_stop
+            )
+        policy = PolicyProcess.start(
+            LIFT, _common.ZERO_POLICY, 1500, python_path=[root], cpu=cpu, **launch
+        )
+        stack.callback(policy.shutdown)  # before the job's limits are closed
+        load = _common.MachineLoad()
+        load.track(policy.process.pid)
+        _proc_tree.track_descendants(load, policy.process.pid)  # sandboxed: below bwrap
         if args.pin:
             os.sched_setaffinity(policy.process.pid, {1})
         policy.reset(0)
         with pinned(cpu):
             wire = bench_wire(policy, obs, args.steps, args.warmup)
         child_peak = _common.proc_peak_rss_mib(policy.process.pid)
+        job_report = job.report() if job is not None else None
+        child_lines = _proc_tree.peak_lines(policy.process.pid) if args.sandbox else []
         load_text = load.report(load.sample_tracked())
-    finally:
-        policy.shutdown()
     local = bench_in_process(policies.ZeroPolicy(None, None, 1500), obs, args.steps, args.warmup)
     same = bench_same_process(root, obs, args.steps, args.warmup)
     bare = bench_bare_pipe(args.steps, args.warmup, args.pin)
@@ -242,6 +272,7 @@ def main() -> int:
         f"{OBS_FLOATS} float64, zero policy{', pinned apart' if args.pin else ''}"
         f"{placement}"
         f"{', policy inside bubblewrap' if args.sandbox else ''}"
+        f"{', policy contained as a job (limits, uid, workspace)' if args.job_limits else ''}"
     )
     print(fmt("wire round trip (ours)", s_wire))
     print(fmt("in-process get_action", s_local))
@@ -267,7 +298,14 @@ def main() -> int:
         n = int((wire > limit * 1000).sum())
         print(f"round trips over {limit:5d} us: {n} of {args.steps}")
     print(f"during the wire measurement: {load_text}")
-    print(f"policy process peak RSS (VmHWM): {child_peak:.1f} MiB")
+    print(
+        f"policy process peak RSS (VmHWM): {child_peak:.1f} MiB"
+        f"{' (bwrap: the sandbox is its child)' if args.sandbox or args.job_limits else ''}"
+    )
+    for line in child_lines:
+        print(line)
+    if job_report is not None:
+        print(job_report)
     _common.print_footer()
     return 0
 
