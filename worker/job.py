@@ -361,7 +361,7 @@ class JobRunner:
                 status = JobStatus.HOST_ERROR
                 message = f"worker error during the episodes: {type(error).__name__}: {error}"
                 if disk_is_full(self.out_dir):
-                    # HDF5 words it obscurely; say what an operator has to fix
+                    # the error alone names a file, not the cause an operator has to fix
                     message = f"the robot PC's disk is full ({self.out_dir}); {message}"
             policy.shutdown()
             if not spec.post_job_checks:
