@@ -39,6 +39,54 @@ def _database(settings: ServerSettings) -> Database:
     return Database(settings.database_url)
 
 
+#: what every server command (db upgrade, users add, robots add, serve, dispatcher) needs
+#: outside development: the embedded defaults (a SQLite file and a broker in the current
+#: folder, a placeholder pepper) would silently make a second, empty cluster
+REQUIRED_OUTSIDE_DEVELOPMENT = ("database_url", "broker_url", "artifact_dir", "token_pepper")
+ENV_FILE_HINT = (
+    "every trifinger-cluster command reads the same TRIFINGER_* variables: load the host's "
+    "environment file first (set -a; . /etc/trifinger-cluster/server.env; set +a), see "
+    "docs/bare-metal.md"
+)
+
+
+def _settings_error(message: str) -> typer.Exit:
+    console.print(f"error: {message}", markup=False, highlight=False, soft_wrap=True)
+    return typer.Exit(2)
+
+
+def load_settings() -> ServerSettings:
+    """The server's settings from the environment, or exit 2 with what is wrong: a
+    variable the environment requires and does not have, or a value it refuses."""
+    from pydantic import ValidationError
+
+    given = {key.upper() for key in os.environ}
+    environment = next(
+        (v for k, v in os.environ.items() if k.upper() == "TRIFINGER_ENVIRONMENT"), "development"
+    )
+    names = [f"TRIFINGER_{field.upper()}" for field in REQUIRED_OUTSIDE_DEVELOPMENT]
+    missing = [name for name in names if name not in given]
+    if environment != "development" and missing:
+        raise _settings_error(
+            f"TRIFINGER_ENVIRONMENT={environment} and {', '.join(missing)} not set; "
+            + ENV_FILE_HINT
+        )
+    try:
+        settings = ServerSettings()
+    except ValidationError as error:
+        problems = "; ".join(e["msg"].removeprefix("Value error, ") for e in error.errors())
+        raise _settings_error(f"invalid server settings: {problems}; {ENV_FILE_HINT}") from None
+    if "database_url" not in settings.model_fields_set:
+        console.print(
+            "warning: TRIFINGER_DATABASE_URL is not set: using the development database "
+            f"{settings.database_url} in {Path.cwd()}; {ENV_FILE_HINT}",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
+    return settings
+
+
 def upgrade_database(settings: ServerSettings) -> None:
     from .migrate import upgrade
 
@@ -48,7 +96,7 @@ def upgrade_database(settings: ServerSettings) -> None:
 @db_app.command("upgrade")
 def db_upgrade() -> None:
     """Apply the migrations (alembic upgrade head)."""
-    settings = ServerSettings()
+    settings = load_settings()
     upgrade_database(settings)
     console.print("database is up to date")
 
@@ -60,7 +108,7 @@ def users_add(
     email: Annotated[str | None, typer.Option(help="For alerts and notices.")] = None,
 ) -> None:
     """Create a user and print its API token (shown once, stored only as a hash)."""
-    settings = ServerSettings()
+    settings = load_settings()
     db = _database(settings)
     with db.write() as session:
         if session.scalar(select(User).where(User.name == name)) is not None:
@@ -74,7 +122,7 @@ def users_add(
 @users_app.command("token")
 def users_token(name: str) -> None:
     """Issue another token for an existing user."""
-    settings = ServerSettings()
+    settings = load_settings()
     with _database(settings).write() as session:
         user = session.scalar(select(User).where(User.name == name))
         if user is None:
@@ -89,7 +137,7 @@ def robots_add(
     name: str, backend: Annotated[str, typer.Option(help="sim, real or kinematic")] = "sim"
 ) -> None:
     """Register a robot and print the token its worker uses (shown once)."""
-    settings = ServerSettings()
+    settings = load_settings()
     with _database(settings).write() as session:
         robot = session.scalar(select(Robot).where(Robot.name == name))
         if robot is None:
@@ -111,7 +159,22 @@ def serve(
     from .app import create_app
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
-    uvicorn.run(create_app(ServerSettings()), host=host, port=port, log_level="info")
+    settings = load_settings()
+    logging.getLogger(__name__).info("event=serve %s", listen_message(host, port))
+    uvicorn.run(create_app(settings), host=host, port=port, log_level="info")
+
+
+def listen_message(host: str, port: int) -> str:
+    """Where ``serve`` listens, and who can reach it from there."""
+    url = f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
+    if host in ("127.0.0.1", "localhost", "::1"):
+        return (
+            f"the API listens on {url}: reachable from this machine only; pass --host 0.0.0.0 "
+            "(or an address of this host) to serve robot PCs and researchers"
+        )
+    if host in ("0.0.0.0", "::", ""):
+        return f"the API listens on {url}: every address of this host"
+    return f"the API listens on {url}"
 
 
 @app.command("dispatcher")
@@ -120,7 +183,7 @@ def dispatcher() -> None:
     from .dispatcher import Dispatcher, celery_sender
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
-    settings = ServerSettings()
+    settings = load_settings()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with contextlib.suppress(KeyboardInterrupt):
@@ -279,7 +342,7 @@ def notifier(
     from .notify import Notifier
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
-    settings = ServerSettings()
+    settings = load_settings()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     loop = Notifier(_database(settings), settings, interval)

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from trifinger_cluster.policy_interface.repository_url import RepositoryPolicy
@@ -66,6 +67,27 @@ class WorkerSettings(BaseSettings):
     #: "sim" (PyBullet TriFingerPro) or "kinematic" (no physics, no self-test: for
     #: scale tests of the queue only; its results mean nothing about a policy)
     robot_backend: Literal["sim", "kinematic"] = "sim"
+
+    @field_validator("work_dir")
+    @classmethod
+    def _create_work_dir(cls, work_dir: Path) -> Path:
+        """A work_dir that is set (TRIFINGER_WORKER_WORK_DIR) is created here, mode 0700,
+        so that a worker that cannot have it refuses to start instead of failing each job
+        with a host error. (The default is created by the root worker's start-up check.)"""
+        try:
+            work_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
+        except OSError as error:
+            raise ValueError(
+                f"TRIFINGER_WORKER_WORK_DIR={work_dir}: cannot create the job folder "
+                f"({error.strerror}); create it (owned by the worker's user, mode 0700) or "
+                "choose another folder"
+            ) from None
+        if not os.access(work_dir, os.W_OK | os.X_OK):
+            raise ValueError(
+                f"TRIFINGER_WORKER_WORK_DIR={work_dir}: not writable by this user (uid "
+                f"{os.geteuid()}); make it the worker's (mode 0700) or choose another folder"
+            )
+        return work_dir
 
     def repository_policy(self) -> RepositoryPolicy:
         return RepositoryPolicy(
