@@ -56,6 +56,7 @@ __all__ = [
     "FINAL_STATES",
     "ApiError",
     "Artifact",
+    "Attempt",
     "ChecksumMismatch",
     "DownloadResult",
     "Evaluation",
@@ -65,6 +66,7 @@ __all__ = [
     "JobSubmitted",
     "Robot",
     "ServerUnreachable",
+    "Trial",
     "TrifingerClient",
     "WaitTimeout",
 ]
@@ -112,6 +114,17 @@ class Progress(_Answer):
     episode_length: int
 
 
+class Attempt(_Answer):
+    """One run of a job: the first, or a retry after a host error (``state`` host_error)."""
+
+    attempt: int
+    robot: str | None
+    state: str
+    error: str | None
+    started_at: datetime | None
+    ended_at: datetime | None
+
+
 class Job(_Answer):
     id: int
     user: str
@@ -121,13 +134,20 @@ class Job(_Answer):
     ref: str
     commit: str | None
     robot: str | None
+    #: the robot it must run on (an evaluation's, or ``robot=`` at submission)
+    requested_robot: str | None = None
     n_episodes: int
     episode_length: int | None
     clock: str
     attempt: int
     progress: Progress
     queue_position: int | None
+    #: why a queued job does not start, e.g. "waiting for sim-2, out of service since ..."
+    waiting_reason: str | None = None
+    #: the current (or final) attempt's error; earlier attempts' are in ``attempts``
     error: str | None
+    #: every attempt, oldest first
+    attempts: list[Attempt] = []
     #: the aggregate over the job's episodes (see ``results`` for each episode's)
     results: dict[str, Any] | None
     evaluation_id: int | None
@@ -169,6 +189,17 @@ class MetricSummary(_Answer):
     std: float | None
 
 
+class Trial(_Answer):
+    """One robot's part of an evaluation: ``status`` is queued, waiting (for its robot,
+    out of service), running, succeeded (in the aggregate), failed or missing (its robot
+    stayed out of service too long); ``reason`` the job's error or why it waits."""
+
+    robot: str
+    job_id: int
+    status: str
+    reason: str | None
+
+
 class Evaluation(_Answer):
     id: int
     task: str
@@ -176,14 +207,33 @@ class Evaluation(_Answer):
     ref: str
     n_robots: int
     jobs: list[Job]
+    trials: list[Trial] = []
     state: str
+    #: episodes in the aggregate
     n_trials: int
-    #: success, transient_success, mean_momentary_success, return: mean ± std over robots
+    #: robots in the aggregate (their trial succeeded)
+    n_counted: int = 0
+    #: success, transient_success, mean_momentary_success, return: mean ± std over the
+    #: robots whose trial succeeded
     aggregate: dict[str, MetricSummary]
+    waiting_reason: str | None = None
 
     @property
     def is_finished(self) -> bool:
         return self.state == "finished"
+
+    def robots_with(self, status: str) -> list[str]:
+        return [t.robot for t in self.trials if t.status == status]
+
+    @property
+    def aggregate_scope(self) -> str:
+        """What the aggregate is over: "over 5 of 6 robots; 1 failed (sim-3), 0 missing"."""
+        parts = [f"over {self.n_counted} of {self.n_robots} robots"]
+        for status in ("failed", "missing"):
+            robots = self.robots_with(status)
+            named = f" ({', '.join(robots)})" if robots else ""
+            parts.append(f"{len(robots)} {status}{named}")
+        return "; ".join(parts)
 
 
 class Robot(_Answer):

@@ -25,6 +25,7 @@ import shutil
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from datetime import datetime
 from pathlib import Path
@@ -57,6 +58,7 @@ from .api import (
     ACTIVE_STATES,
     FINAL_STATES,
     ApiError,
+    Attempt,
     ChecksumMismatch,
     Evaluation,
     Job,
@@ -111,9 +113,31 @@ JsonOption = Annotated[bool, typer.Option("--json", help="Machine-readable outpu
 TimeoutOption = Annotated[
     float | None,
     typer.Option(
-        "--timeout", help="Give up waiting after this many seconds (exit 4).", show_default=False
+        "--timeout",
+        help="Give up waiting this many seconds after the command started, for all the jobs "
+        "it watches together (exit 4).",
+        show_default=False,
     ),
 ]
+
+
+def _deadline(timeout: float | None) -> float | None:
+    """The monotonic time a command's ``--timeout`` runs out (None: never)."""
+    return None if timeout is None else time.monotonic() + timeout
+
+
+def _remaining(deadline: float | None) -> float | None:
+    return None if deadline is None else max(0.0, deadline - time.monotonic())
+
+
+@contextlib.contextmanager
+def _command_timeout(timeout: float | None) -> Iterator[None]:
+    """A wait that ran out names the command's ``--timeout``, not the rest of it that was
+    left for the job it was watching last."""
+    try:
+        yield
+    except WaitTimeout as error:
+        raise WaitTimeout(error.job_id, timeout or 0.0) from None
 
 
 def _out() -> Console:
@@ -317,7 +341,9 @@ def _jobs_table(jobs: list[Job]) -> Table:
     for column in ("ID", "State", "Task", "Repository @ commit", "Robot", "Progress", "Created"):
         table.add_column(column, no_wrap=column in ("ID", "State"))
     for job in jobs:
-        if job.state == "queued":
+        if job.waiting_reason:
+            progress = f"waiting for {job.requested_robot}"
+        elif job.state == "queued":
             progress = f"position {job.queue_position}" if job.queue_position else "queued"
         else:
             p = job.progress
@@ -327,11 +353,21 @@ def _jobs_table(jobs: list[Job]) -> Table:
             _state(job.state),
             job.task,
             escape(_where(job)),
-            job.robot or "-",
+            job.robot or job.requested_robot or "-",
             progress,
             job.created_at.strftime("%Y-%m-%d %H:%M"),
         )
     return table
+
+
+def _runs_on(job: Job) -> str:
+    return f"- (runs on {job.requested_robot})" if job.requested_robot else "-"
+
+
+def _attempt_text(attempt: Attempt) -> str:
+    """One attempt: where it ran, how it ended and why (the text of a status row)."""
+    text = f"{attempt.robot or '-'}: {_state(attempt.state)}"
+    return text + (f": {escape(attempt.error)}" if attempt.error else "")
 
 
 def _job_detail(job: Job) -> Table:
@@ -345,16 +381,18 @@ def _job_detail(job: Job) -> Table:
         ("task", f"{job.task}, {job.n_episodes} episode(s), clock {job.clock}"),
         ("repository", escape(job.repository)),
         ("ref", escape(job.ref) + (f" (commit {job.commit})" if job.commit else "")),
-        ("robot", job.robot or "-"),
+        ("robot", job.robot or _runs_on(job)),
     ]
     if job.state == "queued":
         rows.append(("queue position", str(job.queue_position or "-")))
+        if job.waiting_reason:
+            rows.append(("waiting", f"[yellow]{escape(job.waiting_reason)}[/yellow]"))
     else:
         rows.append(
             ("progress", f"episode {p.episode}/{p.n_episodes}, step {p.step}/{p.episode_length}")
         )
-    if job.attempt > 1:
-        rows.append(("attempt", str(job.attempt)))
+    if len(job.attempts) > 1:
+        rows.extend((f"attempt {a.attempt}", _attempt_text(a)) for a in job.attempts)
     if job.error:
         rows.append(("error", f"[red]{escape(job.error)}[/red]"))
     if job.results:
@@ -397,24 +435,36 @@ def episodes_table(job: Job, document: dict[str, Any] | None) -> Table:
     return table
 
 
-def evaluation_table(evaluation: Evaluation) -> Table:
+_TRIAL_STYLE = {"succeeded": "green", "failed": "red", "missing": "red", "waiting": "yellow"}
+
+
+def _trial_status(status: str) -> str:
+    style = _TRIAL_STYLE.get(status)
+    return f"[{style}]{status}[/{style}]" if style else status
+
+
+def evaluation_table(evaluation: Evaluation) -> Group:
+    """Each robot's trial (failed and missing ones shown, not counted), the mean ± std
+    across the succeeded ones, what that is over, and why the rest is not there."""
     table = Table(
         title=f"evaluation e{evaluation.id}: {evaluation.task}, {evaluation.n_robots} robot(s), "
-        f"{evaluation.n_trials} trials",
+        f"{evaluation.n_trials} trials in the aggregate",
         header_style="bold",
     )
-    for column in ("Robot", "Job", "State", "Success", "Transient success", "Return", "Late"):
-        table.add_column(column, justify="left" if column in ("Robot", "State") else "right")
-    for job in evaluation.jobs:
-        results = job.results or {}
+    for column in ("Robot", "Job", "Trial", "Success", "Transient success", "Return", "Late"):
+        table.add_column(column, justify="left" if column in ("Robot", "Trial") else "right")
+    jobs = {j.id: j for j in evaluation.jobs}
+    for trial in evaluation.trials:
+        results = jobs[trial.job_id].results or {}
+        counted = trial.status == "succeeded"
         table.add_row(
-            job.robot or "-",
-            str(job.id),
-            _state(job.state),
-            _mean_std(results.get("success"), 2),
-            _mean_std(results.get("transient_success"), 2),
-            _mean_std(results.get("return")),
-            _fmt(results.get("late_steps")),
+            trial.robot,
+            str(trial.job_id),
+            _trial_status(trial.status),
+            _mean_std(results.get("success"), 2) if counted else "-",
+            _mean_std(results.get("transient_success"), 2) if counted else "-",
+            _mean_std(results.get("return")) if counted else "-",
+            _fmt(results.get("late_steps")) if counted else "-",
         )
     table.add_section()
     agg = {k: v.model_dump() for k, v in evaluation.aggregate.items()}
@@ -427,7 +477,14 @@ def evaluation_table(evaluation: Evaluation) -> Table:
         _mean_std(agg.get("return")),
         "",
     )
-    return table
+    notes = [Text(f"mean ± std {evaluation.aggregate_scope}")]
+    for trial in evaluation.trials:
+        if trial.status != "succeeded" and trial.reason:
+            status = _trial_status(trial.status)
+            notes.append(
+                Text.from_markup(f"{escape(trial.robot)} ({status}): {escape(trial.reason)}")
+            )
+    return Group(table, *notes)
 
 
 # -- watching ------------------------------------------------------------------------------
@@ -457,6 +514,7 @@ class JobView:
         self.state = job.state
         self.robot = job.robot
         self.queue_position = job.queue_position
+        self.waiting_reason = job.waiting_reason
         self.episode_return: float | None = None
         self.progress = Progress(
             TextColumn("{task.description}"),
@@ -479,7 +537,9 @@ class JobView:
             f"[bold]job {self.job.id}[/bold] · {self.job.task} · {escape(_where(self.job))}"
         )
         state = Text.from_markup(f"\nstate: {_state(self.state)}")
-        if self.state == "queued":
+        if self.state == "queued" and self.waiting_reason:
+            state.append(f" — {self.waiting_reason}")
+        elif self.state == "queued":
             where = f"position {self.queue_position}" if self.queue_position else "waiting"
             state.append(f" — {where} in the queue")
         elif self.robot:
@@ -496,15 +556,27 @@ class JobView:
     def note(self, message: str) -> None:
         self.console.print(message)
 
+    def on_queue(self, job: Job) -> None:
+        """What the queue poller learned about the queued job."""
+        self.queue_position = job.queue_position
+        if job.waiting_reason != self.waiting_reason and not self.live and job.waiting_reason:
+            self.note(f"[yellow]{escape(job.waiting_reason)}[/yellow]")  # the live view has it
+        self.waiting_reason = job.waiting_reason
+
     def on_event(self, event: JobEvent) -> None:
         data = event.data
         if event.kind == "state":
             self.state = str(data.get("to", self.state))
             self.robot = data.get("robot", self.robot)
+            if self.state != "queued":
+                self.waiting_reason = None
             reason = data.get("reason")
+            attempt = int(data.get("attempt") or 1)
             if not self.live or self.state in FINAL_STATES or reason:
+                # the attempt is worth saying once there is (or is about to be) a second
+                label = f" (attempt {attempt})" if attempt > 1 or self.state == "host_error" else ""
                 tail = f": {escape(str(reason))}" if reason else ""
-                self.note(f"state {_state(self.state)}{tail}")
+                self.note(f"state {_state(self.state)}{label}{tail}")
         elif event.kind == "progress":
             length = int(data.get("episode_length") or 1)
             episode = int(data.get("episode") or 1)
@@ -520,20 +592,27 @@ class JobView:
                 self.progress.update(self.episodes, completed=episode - 1)
 
 
+#: Seconds between the queue poller's looks at a queued job.
+QUEUE_POLL_S = 2.0
+
+
 def _queue_poller(cli: Cli, view: JobView, stop: threading.Event) -> threading.Thread | None:
-    """While the job is queued the stream has nothing to say about its place in the queue:
-    ask for it every 2 s (on a client of its own) until it starts."""
-    if view.state != "queued" or cli.config is None:
+    """While the job is queued the stream has nothing to say about its place in the queue
+    or what it waits for: ask every 2 s (on a client of its own) whenever it is queued,
+    also again after a retry, until the watch ends."""
+    if cli.config is None:
         return None
     config = cli.config
 
     def run() -> None:
         with TrifingerClient(config.url, config.token) as client:
-            while view.state == "queued" and not stop.wait(2.0):
-                with contextlib.suppress(ApiError):
+            while not stop.wait(QUEUE_POLL_S):
+                if view.state != "queued":
+                    continue
+                with contextlib.suppress(ApiError, ServerUnreachable):
                     job = client.get_job(view.job.id)
                     if view.state == "queued":
-                        view.queue_position = job.queue_position
+                        view.on_queue(job)
 
     thread = threading.Thread(target=run, name="queue-position", daemon=True)
     thread.start()
@@ -553,9 +632,9 @@ def watch_job(cli: Cli, job_id: int, timeout: float | None) -> Job:
     view = JobView(job, console, live)
     if not live:
         where = f"position {job.queue_position}" if job.state == "queued" else job.robot or "-"
-        console.print(f"job {job.id}: {_state(job.state)} ({where})")
+        console.print(f"job {job.id}: {_state(job.state)} ({escape(job.waiting_reason or where)})")
     stop = threading.Event()
-    poller = _queue_poller(cli, view, stop) if live else None
+    poller = _queue_poller(cli, view, stop)
     try:
         if live:
             with Live(view, console=console, refresh_per_second=8, transient=False):
@@ -567,6 +646,9 @@ def watch_job(cli: Cli, job_id: int, timeout: float | None) -> Job:
         if poller is not None:
             poller.join(5)
     console.print(f"job {final.id} {_state(final.state)}")
+    if len(final.attempts) > 1:
+        for attempt in final.attempts:
+            console.print(f"  attempt {attempt.attempt}: {_attempt_text(attempt)}")
     if final.error:
         console.print(f"[red]{escape(final.error)}[/red]")
     return final
@@ -644,7 +726,12 @@ def submit(
     episodes: Annotated[
         int | None,
         typer.Option(
-            "--episodes", min=1, max=100, show_default=False, help="Episodes (default: the task's)."
+            "--episodes",
+            min=1,
+            max=100,
+            show_default=False,
+            help="Episodes (default: the task's). Not with --robots: an evaluation runs each "
+            "robot's fixed goals, one episode per goal.",
         ),
     ] = None,
     episode_length: Annotated[
@@ -667,13 +754,22 @@ def submit(
             min=1,
             max=32,
             show_default=False,
-            help="Run as an evaluation on K robots (their fixed goals).",
+            help="Run as an evaluation on K robots, each with its fixed goals (so --episodes "
+            "and --robot are refused); mean ± std across the robots whose trial succeeded.",
         ),
     ] = None,
     robot: Annotated[
         str | None, typer.Option("--robot", help="Run on this robot.", show_default=False)
     ] = None,
     remote: Annotated[str, typer.Option("--remote", help="The checkout's git remote.")] = "origin",
+    allow_dirty: Annotated[
+        bool,
+        typer.Option(
+            "--allow-dirty",
+            help="Submit the checkout's commit although its working tree has uncommitted "
+            "changes (the cluster runs the commit), without the warning.",
+        ),
+    ] = False,
     wait: Annotated[
         bool, typer.Option("--wait", help="Watch it to the end; exit by its state.")
     ] = False,
@@ -682,14 +778,18 @@ def submit(
     token: TokenOption = None,
     as_json: JsonOption = False,
 ) -> None:
-    """Submit a job (or an evaluation, --robots K) from a local checkout or a URL."""
+    """Submit a job (or an evaluation, --robots K) from a local checkout or a URL.
+
+    An evaluation runs each robot's fixed goals, so it refuses --episodes and --robot."""
+    deadline = _deadline(timeout)
     if task is not None and task not in ("push", "lift"):
         raise typer.BadParameter("--task must be push or lift", param_hint="--task")
     if clock not in ("realtime", "fast"):
         raise typer.BadParameter("--clock must be realtime or fast", param_hint="--clock")
     if robots is not None and (episodes is not None or robot is not None):
         raise typer.BadParameter(
-            "an evaluation runs each robot's fixed goals; drop --episodes/--robot or --robots"
+            "an evaluation runs each robot's fixed goals (one episode per goal, on the robots "
+            "the cluster picks); drop --episodes/--robot, or drop --robots"
         )
     with session(url, token, as_json) as cli:
         if repo is not None:
@@ -711,11 +811,13 @@ def submit(
                     f"(the cluster fetches over https; remote {remote} is "
                     f"{escape(checkout.remote_url)})"
                 )
-            if checkout.dirty:
+            if checkout.dirty and not allow_dirty:
                 shown = ", ".join(checkout.dirty[:5]) + (" ..." if len(checkout.dirty) > 5 else "")
                 cli.warn(
                     f"the working tree has uncommitted changes ({shown}); the cluster runs "
-                    f"commit {(commit or submit_ref)[:8]}, not your working tree"
+                    f"commit {(commit or submit_ref)[:8]}, not your working tree. To run the "
+                    "changes, commit and push them and submit again; to run the commit as it "
+                    "is, pass --allow-dirty"
                 )
             if commit is None:
                 cli.warn(f"{ref!r} is not a commit in this checkout; sending it unchecked")
@@ -743,7 +845,7 @@ def submit(
                 episode_length=episode_length,
                 clock=clock,  # type: ignore[arg-type]
             )
-            _after_evaluation(cli, evaluation, wait, timeout)
+            _after_evaluation(cli, evaluation, wait, deadline, timeout)
             return
         submitted = cli.client.submit_job(
             repository,
@@ -773,16 +875,21 @@ def submit(
             else:
                 cli.out.print(f"  follow it: trifinger-submit watch {submitted.id}")
             return
-        if as_json:
-            final = cli.client.wait(submitted.id, timeout=timeout)
-            _print_json({**document, "job": final})
-        else:
-            final = watch_job(cli, submitted.id, timeout)
-            _show_job_results(cli, final)
+        with _command_timeout(timeout):
+            if as_json:
+                final = cli.client.wait(submitted.id, timeout=_remaining(deadline))
+                _print_json({**document, "job": final})
+            else:
+                final = watch_job(cli, submitted.id, _remaining(deadline))
+                _show_job_results(cli, final)
     raise typer.Exit(_exit_for(final))
 
 
-def _after_evaluation(cli: Cli, evaluation: Evaluation, wait: bool, timeout: float | None) -> None:
+def _after_evaluation(
+    cli: Cli, evaluation: Evaluation, wait: bool, deadline: float | None, timeout: float | None
+) -> None:
+    """After submitting an evaluation: its jobs, or (``--wait``) each job watched in turn
+    until the one ``deadline`` of the command, then every robot's trial."""
     if not cli.as_json:
         jobs = ", ".join(str(j.id) for j in evaluation.jobs)
         cli.out.print(
@@ -795,14 +902,20 @@ def _after_evaluation(cli: Cli, evaluation: Evaluation, wait: bool, timeout: flo
         else:
             cli.out.print(f"  results: trifinger-submit results e{evaluation.id}")
         return
-    if cli.as_json:
-        final = cli.client.wait_evaluation(evaluation.id, timeout=timeout)
-        _print_json({"evaluation": final})
-    else:
-        for job in evaluation.jobs:
-            watch_job(cli, job.id, timeout)
-        final = cli.client.get_evaluation(evaluation.id)
-        cli.out.print(evaluation_table(final))
+    with _command_timeout(timeout):
+        if cli.as_json:
+            final = cli.client.wait_evaluation(evaluation.id, timeout=_remaining(deadline))
+            _print_json({"evaluation": final})
+        else:
+            try:
+                for job in evaluation.jobs:
+                    watch_job(cli, job.id, _remaining(deadline))
+            except WaitTimeout:
+                # where each trial stands, before the message that the time ran out
+                cli.out.print(evaluation_table(cli.client.get_evaluation(evaluation.id)))
+                raise
+            final = cli.client.get_evaluation(evaluation.id)
+            cli.out.print(evaluation_table(final))
     codes = [_exit_for(j) for j in final.jobs]
     raise typer.Exit(max(codes) if codes else EXIT_OK)
 

@@ -26,7 +26,7 @@ from trifinger_cluster.policy_interface.experiment_config import (
     CONFIG_FILE_NAME,
     ExperimentConfig,
     ExperimentConfigError,
-    parse_experiment_config,
+    parse_experiment_config_bytes,
 )
 
 #: ``git@host:owner/repo(.git)`` and ``ssh://git@host/owner/repo``: forges serve the same
@@ -57,18 +57,53 @@ class Checkout:
         return self.commit[:8]
 
 
-def git(cwd: Path, *args: str, timeout: float = 60.0) -> str:
+def _shown(data: bytes) -> str:
+    """Bytes from git (file names, messages) as text to show: git passes file names as
+    they are on disk, which need not be UTF-8."""
+    return data.decode("utf-8", errors="backslashreplace")
+
+
+def git_bytes(cwd: Path, *args: str, timeout: float = 60.0) -> bytes:
+    """git's standard output exactly as it wrote it (no decoding, nothing stripped)."""
     try:
         done = subprocess.run(
-            ["git", *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, check=False
+            ["git", *args], cwd=cwd, capture_output=True, timeout=timeout, check=False
         )
     except FileNotFoundError:
         raise CheckoutError("git is not installed; install git, or pass --repo and --ref") from None
     except subprocess.TimeoutExpired:
         raise CheckoutError(f"git {' '.join(args)} took more than {timeout:g} s") from None
     if done.returncode != 0:
-        raise CheckoutError(f"git {' '.join(args)} failed: {done.stderr.strip()}")
-    return done.stdout.strip()
+        raise CheckoutError(f"git {' '.join(args)} failed: {_shown(done.stderr).strip()}")
+    return done.stdout
+
+
+def git(cwd: Path, *args: str, timeout: float = 60.0) -> str:
+    """git's output as text, stripped: for one-line answers (a commit, a URL, a branch)."""
+    return _shown(git_bytes(cwd, *args, timeout=timeout)).strip()
+
+
+def dirty_paths(porcelain_z: bytes) -> list[str]:
+    """The changed paths of ``git status --porcelain -z``: entries ``XY PATH`` ended by
+    NUL, where a rename or copy (``R``/``C`` in XY) is followed by the original path as an
+    entry of its own. Names are not quoted in this format, so any file name reads back
+    as it is (the stripped, newline-split text format cut off the first character of
+    the first name, whose status column is a space)."""
+    entries = porcelain_z.split(b"\0")
+    paths: list[str] = []
+    index = 0
+    while index < len(entries):
+        entry = entries[index]
+        index += 1
+        if len(entry) < 4:
+            continue  # the empty field after the last NUL
+        status, path = entry[:2], _shown(entry[3:])
+        if b"R" in status or b"C" in status:
+            original = _shown(entries[index]) if index < len(entries) else "?"
+            index += 1
+            path = f"{original} -> {path}"
+        paths.append(path)
+    return paths
 
 
 def submit_url(remote_url: str, root: Path) -> str:
@@ -112,8 +147,8 @@ def inspect_checkout(path: Path, remote: str = "origin") -> Checkout:
     except CheckoutError:
         raise CheckoutError(f"the checkout {root} has no commit yet; commit and push") from None
     branch = git(root, "rev-parse", "--abbrev-ref", "HEAD")
-    status = git(root, "status", "--porcelain", "--untracked-files=normal")
-    dirty = [line[3:] for line in status.splitlines() if line.strip()]
+    status = git_bytes(root, "status", "--porcelain=v1", "-z", "--untracked-files=normal")
+    dirty = dirty_paths(status)
     return Checkout(
         root=root,
         remote=remote,
@@ -197,17 +232,14 @@ def push_command(checkout: Checkout) -> str:
 def committed_experiment_config(root: Path, commit: str) -> ExperimentConfig:
     """``trifinger.toml`` as committed at ``commit`` (what the cluster will read, not the
     working tree's copy); raises ``ExperimentConfigError`` with the fix."""
-    done = subprocess.run(
-        ["git", "show", f"{commit}:{CONFIG_FILE_NAME}"],
-        cwd=root,
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    if done.returncode != 0:
+    try:
+        # bytes, not the locale's text: the file must be UTF-8, and the parser says so
+        # (naming the byte) when it is not, as the worker does
+        data = git_bytes(root, "show", f"{commit}:{CONFIG_FILE_NAME}")
+    except CheckoutError:
         raise ExperimentConfigError(
             f"commit {commit[:8]} has no {CONFIG_FILE_NAME} at the repository root; create it "
             '(with a [trifinger_rl_experiment] section: push_policy = "pkg.module.Class"), '
             "commit and push"
-        )
-    return parse_experiment_config(done.stdout, source=f"{CONFIG_FILE_NAME} at {commit[:8]}")
+        ) from None
+    return parse_experiment_config_bytes(data, source=f"{CONFIG_FILE_NAME} at {commit[:8]}")

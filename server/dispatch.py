@@ -1,4 +1,5 @@
-"""The scheduler: which queued job goes to which idle robot.
+"""The scheduler: which queued job goes to which idle robot, and when an evaluation's
+job stops waiting for its robot.
 
 Fair share: users take turns, least recently served first; each user's own jobs go in
 submission order. A user at the running-jobs limit waits for a turn until one ends.
@@ -18,8 +19,10 @@ from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.job_status import JobStatus
 
-from .job_states import ACTIVE_STATES
+from .job_states import ACTIVE_STATES, transition
+from .jobs import robot_wait
 from .models import Job, Robot, RobotState, User, utcnow
+from .robot_states import UNAVAILABLE
 from .robots import set_robot_state
 from .settings import ServerSettings
 
@@ -168,6 +171,35 @@ def unclaimed(session: Session) -> list[Assignment]:
         job.dispatched_at = utcnow()
         resend.append(Assignment(job.id, robot.name))
     return resend
+
+
+def expire_robot_waits(session: Session, settings: ServerSettings) -> list[Job]:
+    """Evaluation jobs that waited for their out-of-service robot longer than
+    ``evaluation_robot_wait_s`` are cancelled, so the evaluation finishes with that
+    robot's trial missing instead of hanging. Takes the caller's session; no commit."""
+    now = utcnow()
+    waiting = session.scalars(
+        select(Job)
+        .join(Robot, Job.requested_robot_id == Robot.id)
+        .where(
+            Job.state == JobStatus.QUEUED,
+            Job.robot_id.is_(None),
+            Job.evaluation_id.is_not(None),
+            Robot.state.in_(list(UNAVAILABLE)),
+        )
+        .with_for_update(of=Job)
+    ).all()
+    expired = []
+    for job in waiting:
+        wait = robot_wait(job)
+        if wait is None or now < wait.deadline(settings):
+            continue
+        # cancelled, not failed: nothing of the user's went wrong (failed is theirs), and
+        # nothing ran (timed_out is a run over its wall time); the message says why
+        transition(session, job, JobStatus.CANCELLED, reason=wait.expired_message(settings))
+        job.robot_wait_expired_at = now
+        expired.append(job)
+    return expired
 
 
 Sender = Callable[[Assignment], None]

@@ -1,4 +1,5 @@
-"""The dispatcher process: reap silent robots, assign queued jobs, send them to Celery.
+"""The dispatcher process: reap silent robots, give up on evaluation jobs whose robot
+stays out of service, assign queued jobs, send them to Celery. It needs no API process.
 
 The server sends ``run_job(job_id)`` by task name to the robot's own queue and imports
 no worker code. Only ids cross the broker, never pickles.
@@ -13,7 +14,7 @@ from collections.abc import Callable
 from celery import Celery
 
 from .db import Database
-from .dispatch import Assignment, assign, unclaimed
+from .dispatch import Assignment, assign, expire_robot_waits, unclaimed
 from .robots import reap
 from .settings import ServerSettings
 
@@ -49,6 +50,10 @@ class Dispatcher:
         with self.db.write() as session:
             for robot in reap(session, self.settings):
                 log.warning("event=robot_offline robot=%s", robot.name)
+            for job in expire_robot_waits(session, self.settings):
+                log.warning(
+                    "event=robot_wait_expired job=%s evaluation=%s", job.id, job.evaluation_id
+                )
             assignments = assign(session, self.settings) + unclaimed(session)
         for assignment in assignments:
             try:

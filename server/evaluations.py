@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import statistics
 
-from sqlalchemy import select
+from sqlalchemy import Select, select
 from sqlalchemy.orm import Session
 
+from trifinger_cluster.policy_interface.job_status import JobStatus
 from trifinger_cluster.policy_interface.repository_url import (
     RepositoryUrlError,
     check_repository_url,
@@ -17,9 +18,17 @@ from trifinger_cluster.policy_interface.tasks import get_task
 from .auth import may_see_all_jobs
 from .errors import Invalid, NotFound
 from .job_states import FINAL_STATES
-from .jobs import QueueSnapshot, enforce_quota, job_public, submit_job
+from .jobs import QueueSnapshot, enforce_quota, jobs_public, robot_wait, submit_job
 from .models import Evaluation, Job, Robot, RobotState, User
-from .schemas import EvaluationCreate, EvaluationPublic, JobCreate, MetricSummary
+from .schemas import (
+    EvaluationCreate,
+    EvaluationPublic,
+    JobCreate,
+    JobPublic,
+    MetricSummary,
+    TrialPublic,
+    TrialStatus,
+)
 from .settings import ServerSettings
 
 METRICS = ("success", "transient_success", "mean_momentary_success", "return")
@@ -79,19 +88,42 @@ def get_evaluation(session: Session, user: User, evaluation_id: int) -> Evaluati
     return evaluation
 
 
-def evaluation_public(session: Session, evaluation: Evaluation) -> EvaluationPublic:
-    jobs = session.scalars(
-        select(Job).where(Job.evaluation_id == evaluation.id).order_by(Job.id)
-    ).all()
-    done = [j for j in jobs if j.state in FINAL_STATES]
-    state = "finished" if len(done) == len(jobs) else "running"
+def trial_status(job: Job) -> TrialStatus:
+    """One robot's trial, from its job: only a succeeded job counts in the aggregate."""
+    if job.robot_wait_expired_at is not None:
+        return TrialStatus.MISSING
+    if job.state is JobStatus.SUCCEEDED:
+        return TrialStatus.SUCCEEDED
+    if job.state in FINAL_STATES:
+        return TrialStatus.FAILED
+    if job.state is JobStatus.QUEUED:
+        return TrialStatus.WAITING if robot_wait(job) is not None else TrialStatus.QUEUED
+    return TrialStatus.RUNNING
+
+
+def missing_trials(evaluation_id: int) -> Select[Job]:
+    """The jobs of an evaluation whose trial is missing, as a query."""
+    return select(Job).where(
+        Job.evaluation_id == evaluation_id, Job.robot_wait_expired_at.is_not(None)
+    )
+
+
+def _trial(job: Job, public: JobPublic) -> TrialPublic:
+    robot = public.robot or public.requested_robot or "-"
+    status = trial_status(job)
+    reason = public.waiting_reason if status is TrialStatus.WAITING else public.error
+    return TrialPublic(robot=robot, job_id=job.id, status=status, reason=reason)
+
+
+def _aggregate(jobs: list[Job]) -> tuple[dict[str, MetricSummary], int]:
+    """Mean ± std across the succeeded trials' robots, and their number of episodes."""
     per_robot: dict[str, list[float]] = {m: [] for m in METRICS}
-    trials = 0
+    episodes = 0
     for job in jobs:
         summary = job.results_summary or {}
-        if not summary:
+        if trial_status(job) is not TrialStatus.SUCCEEDED or not summary:
             continue
-        trials += int(summary.get("n_episodes", 0))
+        episodes += int(summary.get("n_episodes", 0))
         for metric in METRICS:
             value = summary.get(metric)
             if isinstance(value, dict) and value.get("mean") is not None:
@@ -103,15 +135,34 @@ def evaluation_public(session: Session, evaluation: Evaluation) -> EvaluationPub
         )
         for m, v in per_robot.items()
     }
-    queue = QueueSnapshot(session)
+    return aggregate, episodes
+
+
+def evaluation_public(
+    session: Session, evaluation: Evaluation, settings: ServerSettings | None = None
+) -> EvaluationPublic:
+    jobs = list(
+        session.scalars(
+            select(Job).where(Job.evaluation_id == evaluation.id).order_by(Job.id)
+        ).all()
+    )
+    done = [j for j in jobs if j.state in FINAL_STATES]
+    state = "finished" if len(done) == len(jobs) else "running"
+    public = jobs_public(session, jobs, QueueSnapshot(session), settings)
+    trials = [_trial(job, view) for job, view in zip(jobs, public, strict=True)]
+    aggregate, episodes = _aggregate(jobs)
+    waiting = [t.reason for t in trials if t.status is TrialStatus.WAITING and t.reason]
     return EvaluationPublic(
         id=evaluation.id,
         task=evaluation.task,
         repository=evaluation.repository,
         ref=evaluation.ref,
         n_robots=evaluation.n_robots,
-        jobs=[job_public(j, queue) for j in jobs],
+        jobs=public,
+        trials=trials,
         state=state,
-        n_trials=trials,
+        n_trials=episodes,
+        n_counted=sum(1 for t in trials if t.status is TrialStatus.SUCCEEDED),
         aggregate=aggregate,
+        waiting_reason="; ".join(waiting) if waiting else None,
     )

@@ -3,8 +3,13 @@ session and never commit it."""
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Any
+
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session, joinedload
+from sqlalchemy.orm import Session, joinedload, object_session
 
 from trifinger_cluster.policy_interface.job_status import JobStatus
 from trifinger_cluster.policy_interface.repository_url import (
@@ -18,9 +23,18 @@ from .auth import may_see_all_jobs
 from .errors import Conflict, Invalid, NotFound, QuotaExceeded
 from .job_states import ACTIVE_STATES, transition
 from .models import Job, JobEvent, Robot, RobotState, User
+from .robot_states import UNAVAILABLE
 from .robots import set_robot_state
-from .schemas import JobCreate, JobPublic, Progress
+from .schemas import AttemptPublic, JobCreate, JobPublic, Progress
 from .settings import ServerSettings
+
+#: States that end an attempt badly, and whose reason is the job's error while it is in them.
+_ENDS_BADLY = frozenset(
+    {JobStatus.FAILED, JobStatus.HOST_ERROR, JobStatus.CANCELLED, JobStatus.TIMED_OUT}
+)
+#: Characters of a robot's state reason quoted in a waiting reason (a self-test summary
+#: can be long).
+_ROBOT_REASON_CHARS = 200
 
 
 def submit_job(
@@ -199,8 +213,198 @@ class QueueSnapshot:
         return 1 + int(rank) + ahead
 
 
-def job_public(job: Job, queue: QueueSnapshot | None = None) -> JobPublic:
+# -- waiting for a robot out of service -----------------------------------------------------
+
+
+def _stamp(value: datetime) -> str:
+    return value.strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+@dataclass(frozen=True)
+class RobotWait:
+    """A queued job that must run on one robot (an evaluation's: the goals are the
+    robot's) while that robot is out of service."""
+
+    job: Job
+    robot: Robot
+
+    @property
+    def out_since(self) -> datetime:
+        return self.robot.state_changed_at
+
+    @property
+    def since(self) -> datetime:
+        """Since when the job has waited for the robot: the later of the job's (re)queueing
+        and the robot's last change of state (a robot going from deactivated to offline
+        restarts the clock: this never gives up early)."""
+        queued = self.job.queued_at or self.job.created_at
+        return max(queued, self.out_since)
+
+    def deadline(self, settings: ServerSettings) -> datetime:
+        return self.since + timedelta(seconds=settings.evaluation_robot_wait_s)
+
+    def _robot_state(self) -> str:
+        reason = (self.robot.state_reason or "").strip()
+        if len(reason) > _ROBOT_REASON_CHARS:
+            reason = reason[: _ROBOT_REASON_CHARS - 3] + "..."
+        return self.robot.state.value + (f": {reason}" if reason else "")
+
+    def reason(self, settings: ServerSettings | None) -> str:
+        text = (
+            f"waiting for {self.robot.name}, out of service ({self._robot_state()}) since "
+            f"{_stamp(self.out_since)}"
+        )
+        if settings is not None and self.job.evaluation_id is not None:
+            text += (
+                f"; evaluation e{self.job.evaluation_id} counts this trial as missing if it "
+                f"is not back by {_stamp(self.deadline(settings))}"
+            )
+        return text
+
+    def expired_message(self, settings: ServerSettings) -> str:
+        return (
+            f"{self.robot.name} stayed out of service ({self._robot_state()}) since "
+            f"{_stamp(self.out_since)}, longer than the {settings.evaluation_robot_wait_s:g} s "
+            f"an evaluation waits for a robot; not run, evaluation e{self.job.evaluation_id} "
+            "counts this trial as missing"
+        )
+
+
+def robot_wait(job: Job) -> RobotWait | None:
+    """The robot the queued ``job`` waits for, if it may run only there and that robot is
+    out of service; None otherwise (a job on the normal queue, or one already sent)."""
+    if job.state is not JobStatus.QUEUED or job.robot_id is not None:
+        return None
+    robot = None if job.requested_robot_id is None else job.requested_robot
+    if robot is None or robot.state not in UNAVAILABLE:
+        return None
+    return RobotWait(job, robot)
+
+
+# -- attempts -----------------------------------------------------------------------------
+
+
+def starts_attempt(data: dict[str, Any]) -> bool:
+    """Whether a state event begins another attempt: the re-queue after a host error."""
+    retry: bool = data.get("from") == JobStatus.HOST_ERROR.value
+    return retry and data.get("to") == JobStatus.QUEUED.value
+
+
+def current_error(job: Job) -> str | None:
+    """The error of the job's current (or final) attempt: ``Job.error`` keeps the last
+    reason written, which after a retry is an earlier attempt's."""
+    return job.error if job.state in _ENDS_BADLY else None
+
+
+@dataclass
+class _Attempt:
+    number: int
+    state: JobStatus = JobStatus.QUEUED
+    robot: str | None = None
+    error: str | None = None
+    started_at: datetime | None = None
+    ended_at: datetime | None = None
+
+    def public(self) -> AttemptPublic:
+        return AttemptPublic(
+            attempt=self.number,
+            robot=self.robot,
+            state=self.state,
+            error=self.error,
+            started_at=self.started_at,
+            ended_at=self.ended_at,
+        )
+
+
+def attempt_history(events: Iterable[JobEvent]) -> list[AttemptPublic]:
+    """A job's attempts from its state events (in order): the state events are the one
+    record of what happened, so the history is read from them, not stored twice."""
+    attempts = [_Attempt(1)]
+    for event in events:
+        if event.kind != "state":
+            continue
+        data = event.data
+        if starts_attempt(data):
+            attempts.append(_Attempt(attempts[-1].number + 1))
+            continue
+        if data.get("from") == JobStatus.HOST_ERROR.value:
+            continue  # host_error -> failed is the job's end, not the attempt's
+        current = attempts[-1]
+        current.state = JobStatus(data["to"])
+        if current.state is JobStatus.PREPARING:
+            current.robot = data.get("robot", current.robot)
+            current.started_at = event.created_at
+        if current.state in _ENDS_BADLY:
+            current.error = data.get("reason")
+        if current.state in _ENDS_BADLY or current.state is JobStatus.SUCCEEDED:
+            current.ended_at = event.created_at
+    return [a.public() for a in attempts]
+
+
+def _state_events(session: Session, job_ids: Sequence[int]) -> dict[int, list[JobEvent]]:
+    found: dict[int, list[JobEvent]] = {job_id: [] for job_id in job_ids}
+    if not job_ids:
+        return found
+    rows = session.scalars(
+        select(JobEvent)
+        .where(JobEvent.job_id.in_(list(job_ids)), JobEvent.kind == "state")
+        .order_by(JobEvent.id)
+    ).all()
+    for event in rows:
+        found[event.job_id].append(event)
+    return found
+
+
+class AttemptCounter:
+    """Numbers a job's state events by attempt as they are streamed from ``after_id``
+    on (the stream may start in the middle of the job's history)."""
+
+    def __init__(self, session: Session, job_id: int, after_id: int) -> None:
+        earlier = session.scalars(
+            select(JobEvent.data).where(
+                JobEvent.job_id == job_id, JobEvent.kind == "state", JobEvent.id <= after_id
+            )
+        ).all()
+        self.attempt = 1 + sum(1 for data in earlier if starts_attempt(data))
+
+    def label(self, kind: str, data: dict[str, Any]) -> dict[str, Any]:
+        """The event's data, with ``attempt`` added to a state event."""
+        if kind != "state":
+            return data
+        if starts_attempt(data):
+            self.attempt += 1
+        return {**data, "attempt": self.attempt}
+
+
+# -- the public view ----------------------------------------------------------------------
+
+
+def jobs_public(
+    session: Session,
+    jobs: Sequence[Job],
+    queue: QueueSnapshot | None = None,
+    settings: ServerSettings | None = None,
+) -> list[JobPublic]:
+    """``job_public`` of many jobs, with their attempts read in one query."""
+    events = _state_events(session, [j.id for j in jobs])
+    return [job_public(j, queue, settings, attempt_history(events[j.id])) for j in jobs]
+
+
+def job_public(
+    job: Job,
+    queue: QueueSnapshot | None = None,
+    settings: ServerSettings | None = None,
+    attempts: list[AttemptPublic] | None = None,
+) -> JobPublic:
+    """The API's view of a job. ``settings`` add when an evaluation stops waiting for an
+    out-of-service robot to the waiting reason; ``attempts`` are read if not given."""
     position = None if queue is None else queue.position(job)
+    if attempts is None:
+        session = object_session(job)
+        assert session is not None, "job_public needs a job attached to a session"
+        attempts = attempt_history(_state_events(session, [job.id])[job.id])
+    wait = robot_wait(job)
+    requested = None if job.requested_robot_id is None else job.requested_robot
     return JobPublic(
         id=job.id,
         user=job.user.name,
@@ -210,6 +414,7 @@ def job_public(job: Job, queue: QueueSnapshot | None = None) -> JobPublic:
         ref=job.ref,
         commit=job.commit,
         robot=None if job.robot is None else job.robot.name,
+        requested_robot=None if requested is None else requested.name,
         n_episodes=job.n_episodes,
         episode_length=job.episode_length,
         clock=job.clock,
@@ -221,7 +426,9 @@ def job_public(job: Job, queue: QueueSnapshot | None = None) -> JobPublic:
             episode_length=job.progress_episode_length,
         ),
         queue_position=position,
-        error=job.error,
+        waiting_reason=None if wait is None else wait.reason(settings),
+        error=current_error(job),
+        attempts=attempts,
         results=job.results_summary,
         evaluation_id=job.evaluation_id,
         created_at=job.created_at,

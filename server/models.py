@@ -179,6 +179,10 @@ class Job(Base):
     #: when the dispatcher sent it to its robot's queue (re-sent if never claimed)
     dispatched_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     evaluation_id: Mapped[int | None] = mapped_column(ForeignKey("evaluations.id"), index=True)
+    #: an evaluation's job whose robot stayed out of service longer than
+    #: ``evaluation_robot_wait_s``: when the dispatcher gave up waiting (the job is
+    #: cancelled; the evaluation counts the robot's trial as missing)
+    robot_wait_expired_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     #: 1 for the first run, 2 after a host-error retry, ...
     attempt: Mapped[int] = mapped_column(Integer, default=1)
     host_errors: Mapped[int] = mapped_column(Integer, default=0)
@@ -197,6 +201,7 @@ class Job(Base):
 
     user: Mapped[User] = relationship()
     robot: Mapped[Robot | None] = relationship(foreign_keys=[robot_id])
+    requested_robot: Mapped[Robot | None] = relationship(foreign_keys=[requested_robot_id])
 
 
 class JobEvent(Base):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import enum
 from datetime import datetime
 from typing import Any, Literal
 
@@ -33,6 +34,20 @@ class Progress(BaseModel):
     episode_length: int
 
 
+class AttemptPublic(BaseModel):
+    """One run of a job: the first, or a retry after a host error."""
+
+    attempt: int
+    #: the robot that claimed it (None while it has not started)
+    robot: str | None
+    #: where this attempt stands or how it ended (``host_error``: it was retried)
+    state: JobStatus
+    #: why this attempt ended, if it ended badly
+    error: str | None
+    started_at: datetime | None
+    ended_at: datetime | None
+
+
 class JobPublic(BaseModel):
     id: int
     user: str
@@ -42,13 +57,20 @@ class JobPublic(BaseModel):
     ref: str
     commit: str | None
     robot: str | None
+    #: the robot the job must run on (an evaluation's, or ``robot`` at submission)
+    requested_robot: str | None
     n_episodes: int
     episode_length: int | None
     clock: str
     attempt: int
     progress: Progress
     queue_position: int | None
+    #: why a queued job is not starting, e.g. "waiting for sim-2, out of service since ..."
+    waiting_reason: str | None
+    #: the current (or final) attempt's error only; earlier attempts' are in ``attempts``
     error: str | None
+    #: every attempt, oldest first (only a host error starts another one)
+    attempts: list[AttemptPublic]
     results: dict[str, Any] | None
     evaluation_id: int | None
     created_at: datetime
@@ -118,6 +140,29 @@ class MetricSummary(BaseModel):
     std: float | None
 
 
+class TrialStatus(enum.StrEnum):
+    """Where one robot's trial of an evaluation (its job) stands."""
+
+    QUEUED = "queued"
+    #: queued for its robot while that robot is out of service
+    WAITING = "waiting"
+    RUNNING = "running"
+    #: the job succeeded: the trial is in the aggregate
+    SUCCEEDED = "succeeded"
+    #: the job ended failed, timed_out or cancelled: shown, not in the aggregate
+    FAILED = "failed"
+    #: its robot stayed out of service past ``evaluation_robot_wait_s``: no result
+    MISSING = "missing"
+
+
+class TrialPublic(BaseModel):
+    robot: str
+    job_id: int
+    status: TrialStatus
+    #: the job's error, or why it waits
+    reason: str | None
+
+
 class EvaluationPublic(BaseModel):
     id: int
     task: str
@@ -125,10 +170,18 @@ class EvaluationPublic(BaseModel):
     ref: str
     n_robots: int
     jobs: list[JobPublic]
+    #: one per robot, in the order of ``jobs``
+    trials: list[TrialPublic]
     state: str
+    #: episodes in the aggregate (of the succeeded trials)
     n_trials: int
-    #: success, transient_success, mean_momentary_success, return: mean ± std over robots
+    #: robots in the aggregate (their trial succeeded)
+    n_counted: int
+    #: success, transient_success, mean_momentary_success, return: mean ± std over the
+    #: robots whose trial succeeded; failed and missing trials are not in it
     aggregate: dict[str, MetricSummary]
+    #: why the evaluation is not finishing, while a trial waits for its robot
+    waiting_reason: str | None
 
 
 # -- internal (workers) -------------------------------------------------------------

@@ -40,6 +40,10 @@ class ServerSettings(BaseSettings):
     max_artifact_bytes: int = 2 * 1024**3
     #: Seconds the dispatcher sleeps between rounds.
     dispatch_interval_s: float = 0.2
+    #: How long an evaluation's job waits for its robot (its goals are that robot's)
+    #: while the robot is out of service (draining, deactivated, offline); then the job
+    #: is cancelled and the evaluation counts that robot's trial as missing.
+    evaluation_robot_wait_s: float = 3600.0
 
     # -- alerts (server/alerts.py, server/notify.py) --------------------------------------
     #: SMTP server for alert mails; no mail is sent while it is empty

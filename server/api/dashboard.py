@@ -50,7 +50,7 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
 from fastapi.responses import FileResponse, StreamingResponse
 from pydantic import BaseModel
-from sqlalchemy import func, or_, select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session, joinedload
 from starlette.concurrency import run_in_threadpool
 
@@ -61,7 +61,7 @@ from .. import models
 from ..auth import lookup_token
 from ..db import Database
 from ..job_states import ACTIVE_STATES
-from ..jobs import QueueSnapshot
+from ..jobs import QueueSnapshot, current_error
 from ..models import ApiToken, Job, Robot, SelfTestRecord, User
 from ..settings import ServerSettings
 from .deps import Credentials, DatabaseDep, SettingsDep
@@ -91,7 +91,9 @@ ERROR_CHARS = 400
 SPARKLINE_CHECK_PREFIX = "reach_pose_"
 
 Scope = Literal["fleet", "own"]
-_FAILURE_STATES = (JobStatus.FAILED, JobStatus.TIMED_OUT, JobStatus.HOST_ERROR)
+#: "Recent failures" are jobs that ended so: a host error is retried (the job is queued
+#: again and may still succeed), and a cancel is no failure.
+_FAILURE_STATES = (JobStatus.FAILED, JobStatus.TIMED_OUT)
 _CONTENT_TYPES = {
     ".html": "text/html; charset=utf-8",
     ".js": "text/javascript; charset=utf-8",
@@ -331,7 +333,7 @@ def _fraction(job: Job) -> float:
 
 
 def _job(job: Job) -> dict[str, Any]:
-    error = job.error
+    error = current_error(job)
     return {
         "id": job.id,
         "user": job.user.name,
@@ -476,13 +478,7 @@ def _alerts(session: Session) -> list[dict[str, Any]]:
 
 def build_snapshot(session: Session, caller: Caller, scope: Scope) -> dict[str, Any]:
     """Everything the fleet view shows, as plain JSON-ready data."""
-    failures = _jobs(
-        session,
-        caller,
-        scope,
-        # host errors are retried (the job is queued again), so they are found by count
-        or_(Job.state.in_(_FAILURE_STATES), Job.host_errors > 0),
-    )
+    failures = _jobs(session, caller, scope, Job.state.in_(_FAILURE_STATES))
     snapshot: dict[str, Any] = {
         "scope": scope,
         "user": {"name": caller.name, "role": caller.role, "operator": caller.is_operator},

@@ -25,9 +25,12 @@ def create_evaluation(
     assert owner is not None
     evaluation = service.create_evaluation(session, owner, body, settings)
     session.flush()
-    return service.evaluation_public(session, evaluation)
+    return service.evaluation_public(session, evaluation, settings)
 
 
 @router.get("/{evaluation_id}", response_model=EvaluationPublic, operation_id="get_evaluation")
-def get_evaluation(evaluation_id: int, session: SessionDep, user: CurrentUser) -> EvaluationPublic:
-    return service.evaluation_public(session, service.get_evaluation(session, user, evaluation_id))
+def get_evaluation(
+    evaluation_id: int, session: SessionDep, user: CurrentUser, settings: SettingsDep
+) -> EvaluationPublic:
+    evaluation = service.get_evaluation(session, user, evaluation_id)
+    return service.evaluation_public(session, evaluation, settings)

@@ -56,6 +56,7 @@ def submit_job(
 def list_jobs(
     session: SessionDep,
     user: CurrentUser,
+    settings: SettingsDep,
     state: JobStatus | None = None,
     user_name: str | None = Query(default=None, alias="user"),
     offset: int = Query(default=0, ge=0),
@@ -63,13 +64,15 @@ def list_jobs(
 ) -> JobsPublic:
     rows, count = job_service.list_jobs(session, user, state, user_name, offset, limit)
     queue = job_service.QueueSnapshot(session)
-    return JobsPublic(data=[job_service.job_public(j, queue) for j in rows], count=count)
+    return JobsPublic(data=job_service.jobs_public(session, rows, queue, settings), count=count)
 
 
 @router.get("/{job_id}", response_model=JobPublic, operation_id="get_job")
-def get_job(job_id: int, session: SessionDep, user: CurrentUser) -> JobPublic:
+def get_job(
+    job_id: int, session: SessionDep, user: CurrentUser, settings: SettingsDep
+) -> JobPublic:
     job = job_service.get_job(session, user, job_id)
-    return job_service.job_public(job, job_service.QueueSnapshot(session))
+    return job_service.job_public(job, job_service.QueueSnapshot(session), settings)
 
 
 @router.post("/{job_id}/cancel", response_model=JobPublic, operation_id="cancel_job")
@@ -86,10 +89,12 @@ async def job_events(
     user: CurrentUser,
     after: int = Query(default=0, ge=0, description="Only events with a larger id"),
 ) -> StreamingResponse:
-    """Server-sent events: state changes, progress and log lines, until the job ends."""
+    """Server-sent events: state changes (with the attempt they belong to), progress and
+    log lines, until the job ends."""
+    last_id = int(request.headers.get("last-event-id", after) or after)
     with db.read() as session:
         job_service.get_job(session, user, job_id)
-    last_id = int(request.headers.get("last-event-id", after) or after)
+        attempts = job_service.AttemptCounter(session, job_id, last_id)
 
     async def stream() -> AsyncIterator[str]:
         nonlocal last_id
@@ -106,7 +111,12 @@ async def job_events(
                 state = job.state  # read now: the session expires ``job`` when it closes
                 finished = state in FINAL_STATES
                 payloads = [
-                    EventPublic(id=e.id, kind=e.kind, created_at=e.created_at, data=e.data)
+                    EventPublic(
+                        id=e.id,
+                        kind=e.kind,
+                        created_at=e.created_at,
+                        data=attempts.label(e.kind, e.data),
+                    )
                     for e in events
                 ]
             for event in payloads:
