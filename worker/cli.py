@@ -9,7 +9,7 @@ import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import typer
 from rich.console import Console
@@ -23,6 +23,7 @@ from rich.progress import (
     TimeElapsedColumn,
 )
 
+from trifinger_cluster.policy_interface import quiet_imports
 from trifinger_cluster.policy_interface.experiment_config import (
     ExperimentConfigError,
     load_experiment_config,
@@ -32,11 +33,14 @@ from trifinger_cluster.policy_interface.tasks import UnknownTaskError, get_task
 
 from .control_loop import ClockMode, StepProgress
 from .faults import Fault, parse_fault
-from .job import RESULTS_FILE, JobOutcome, JobSpec, PolicyLaunch, run_job
-from .repository_job import RepositoryJobRequest, run_repository_job
-from .results import results_table
 from .settings import WorkerSettings
-from .validate import report_json, validate_policy
+
+if TYPE_CHECKING:
+    from .job import JobOutcome
+
+# The simulator (pybullet, gym) is imported by the commands that run a robot, never for
+# --help or a usage error, and then without its import-time banner and notice.
+quiet_imports.install()
 
 app = typer.Typer(
     help="Robot worker of trifinger-cluster.", no_args_is_help=True, add_completion=False
@@ -152,6 +156,8 @@ def run_local(
     if episode_length is not None and episode_length < 1:
         raise _usage_error("--episode-length must be at least 1")
     n_episodes = episodes or resolved_task.default_episodes_per_job
+    from .job import JobSpec, PolicyLaunch, run_job
+
     spec = JobSpec(
         task=resolved_task,
         robot_id=robot_id,
@@ -176,7 +182,7 @@ def run_local(
     _finish(outcome)
 
 
-Runner = Callable[[ProgressObserver], JobOutcome]
+Runner = Callable[[ProgressObserver], "JobOutcome"]
 
 
 def _run_with_progress(n_episodes: int, run: Runner) -> JobOutcome:
@@ -192,6 +198,9 @@ def _run_with_progress(n_episodes: int, run: Runner) -> JobOutcome:
 
 def _finish(outcome: JobOutcome) -> NoReturn:
     """Print the results table and the verdict; exit with the status's code."""
+    from .job import RESULTS_FILE
+    from .results import results_table
+
     out_console = Console()
     results_path = outcome.out_dir / RESULTS_FILE
     document = json.loads(results_path.read_text()) if results_path.exists() else None
@@ -250,6 +259,9 @@ def run_job_command(
     if job_dir is None:
         settings.work_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
         job_dir = Path(tempfile.mkdtemp(prefix="job-", dir=settings.work_dir))
+    from .job import JobSpec
+    from .repository_job import RepositoryJobRequest, run_repository_job
+
     spec = JobSpec(
         task=resolved_task,
         robot_id=robot_id,
@@ -283,6 +295,8 @@ def validate_command(
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
 ) -> None:
     """Check a policy repository before submitting: toml, sandboxed build, load, a few steps."""
+    from .validate import report_json, validate_policy
+
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s")
     if not path.is_dir():
         raise _usage_error(f"{path} is not a directory; pass the policy repository folder")
