@@ -16,6 +16,7 @@ from .api import dashboard, evaluations, internal, jobs, operators, robots
 from .artifacts import ArtifactStore
 from .db import Database
 from .errors import ServiceError
+from .favicon import favicon_ico
 from .job_states import IllegalTransition
 from .metrics import registry
 from .notify import Notifier
@@ -132,6 +133,15 @@ def create_app(settings: ServerSettings | None = None, db: Database | None = Non
     def metrics() -> Response:
         """Prometheus text format, read from the database now (no authentication)."""
         return Response(generate_latest(metrics_registry), media_type=CONTENT_TYPE_LATEST)
+
+    @app.get("/favicon.ico", include_in_schema=False)
+    def favicon() -> Response:
+        """The icon every browser asks for unprompted (no 404 in the dashboard's console)."""
+        return Response(
+            favicon_ico(),
+            media_type="image/x-icon",
+            headers={"Cache-Control": "public, max-age=86400"},
+        )
 
     app.include_router(jobs.router, prefix=API_PREFIX)
     app.include_router(evaluations.router, prefix=API_PREFIX)
