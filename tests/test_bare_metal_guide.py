@@ -306,17 +306,28 @@ class Processes:
 
     def stop_all(self) -> None:
         for _name, process in reversed(self.started):
-            if process.poll() is None:
+            if process.returncode is not None:
+                continue  # reaped already: its process group id may be someone else's now
+            with contextlib.suppress(ProcessLookupError):
                 process.send_signal(signal.SIGTERM)
-            try:
-                process.wait(60)
-            except subprocess.TimeoutExpired:
+            if not _exited_unreaped(process, 60):
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(process.pid, signal.SIGKILL)
-                process.wait(10)
-            # whatever it started and left (its own session) goes too
+                _exited_unreaped(process, 10)
+            # not reaped yet, so the group id is still this one's: whatever it left goes too
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(process.pid, signal.SIGKILL)
+            process.wait(10)
+
+
+def _exited_unreaped(process: subprocess.Popen[bytes], timeout: float) -> bool:
+    """Wait for ``process`` to exit without reaping it (it stays a zombie)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if os.waitid(os.P_PID, process.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None:
+            return True
+        time.sleep(0.1)
+    return False
 
 
 def wait_for(predicate: Any, timeout: float, what: str, processes: Processes) -> Any:
