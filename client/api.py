@@ -228,12 +228,12 @@ class Evaluation(_Answer):
     @property
     def aggregate_scope(self) -> str:
         """What the aggregate is over: "over 5 of 6 robots; 1 failed (sim-3), 0 missing"."""
-        parts = [f"over {self.n_counted} of {self.n_robots} robots"]
+        apart = []
         for status in ("failed", "missing"):
             robots = self.robots_with(status)
             named = f" ({', '.join(robots)})" if robots else ""
-            parts.append(f"{len(robots)} {status}{named}")
-        return "; ".join(parts)
+            apart.append(f"{len(robots)} {status}{named}")
+        return f"over {self.n_counted} of {self.n_robots} robots; {', '.join(apart)}"
 
 
 class Robot(_Answer):
