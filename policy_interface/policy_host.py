@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from . import quiet_imports
 from .policy_base import ObservationType
 from .spaces import (
     IMAGE_SHAPE,
@@ -132,6 +133,11 @@ class PolicyHost:
         flat = np.frombuffer(payload, dtype=np.float64, count=self.codec.size).copy()
         if flags & FLAG_IMAGES:
             self.images = np.frombuffer(payload, dtype=np.uint8, offset=n_flat).reshape(IMAGE_SHAPE)
+        if self.image_obs and self.images is None:
+            # the loop sends a frame with every episode's first observation
+            raise PolicyStageError(
+                "protocol", "no camera images arrived with the first observation"
+            )
         if self.flatten_obs:
             if self.image_obs:
                 assert self.images is not None
@@ -182,6 +188,8 @@ class PolicyHost:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # before the user's module imports them: the robot's noise stays out of user_stderr.txt
+    quiet_imports.install()
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--read-fd", type=int, required=True)
     parser.add_argument("--write-fd", type=int, required=True)

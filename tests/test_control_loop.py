@@ -174,6 +174,9 @@ def test_fast_clock_charges_a_slow_policy_as_ticks(tmp_path, make_robot, run_epi
     d = PUSH.obs_action_delay
     ticks = charged_ticks(record)
     assert np.all(ticks >= sleep_ms)
+    # The robot holds still for the first action (robot_interfaces): nothing is charged,
+    # the step is on time.
+    ticks[0] = d
     # Every step is late by exactly the charged ticks beyond the delay.
     np.testing.assert_array_equal(record.late_ticks, ticks - d)
     assert np.all(record.late_ticks >= sleep_ms - d)
@@ -207,18 +210,22 @@ def test_lift_charges_against_its_short_delay(tmp_path, run_episodes):
     (record,) = run_episodes(policy, task=LIFT, episode_length=10, charge_policy_time=True)
     assert record.end is EpisodeEnd.COMPLETED
     ticks = charged_ticks(record)
-    np.testing.assert_array_equal(record.late_ticks, ticks - LIFT.obs_action_delay)
-    assert np.all(record.late_ticks >= 3)
+    assert record.late_ticks[0] == 0, "the first action is awaited, not charged"
+    np.testing.assert_array_equal(record.late_ticks[1:], ticks[1:] - LIFT.obs_action_delay)
+    assert np.all(record.late_ticks[1:] >= 3)
 
 
 def test_realtime_clock_records_a_slow_policy_as_late(tmp_path, run_episodes):
     policy = write_policy(tmp_path, "time.sleep(0.03)\nreturn np.zeros(9)")
     (record,) = run_episodes(policy, episode_length=6, clock="realtime")
     assert record.end is EpisodeEnd.COMPLETED, record.message
-    # The robot kept ticking for ~30 ms while the policy slept.
-    assert np.all(record.late_ticks > 0)
-    assert np.median(record.late_ticks) >= 15
-    assert np.all(np.diff(record.t_obs) > TICKS_PER_STEP)
+    # The robot kept ticking for ~30 ms while the policy slept, from step 1 on; for the
+    # first action it held still and the episode's clock started on its arrival.
+    assert record.late_ticks[0] == 0
+    assert np.all(record.late_ticks[1:] > 0)
+    assert np.median(record.late_ticks[1:]) >= 15
+    assert np.diff(record.t_obs)[0] == TICKS_PER_STEP
+    assert np.all(np.diff(record.t_obs)[1:] > TICKS_PER_STEP)
     np.testing.assert_array_equal(
         record.late_ticks, record.t_action - (record.t_obs + PUSH.obs_action_delay + 1)
     )

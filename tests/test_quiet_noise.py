@@ -253,7 +253,6 @@ def test_run_local_output_has_no_robot_noise(
     assert_no_noise(result.stdout, result.stderr)
 
 
-@pytest.mark.xfail(strict=True, reason="needs policy_host wiring")
 def test_user_stderr_holds_only_what_the_policy_wrote(
     run_local_job: tuple[subprocess.CompletedProcess[str], Path],
 ) -> None:

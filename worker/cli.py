@@ -293,6 +293,12 @@ def validate_command(
     ] = None,
     steps: Annotated[int, typer.Option(help="Steps to run on the simulated robot.")] = 20,
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+    keep: Annotated[
+        bool,
+        typer.Option(
+            "--keep", help="Keep the job folder (build log, user_stderr.txt, episodes.hdf5)."
+        ),
+    ] = False,
 ) -> None:
     """Check a policy repository before submitting: toml, sandboxed build, load, a few steps."""
     from .validate import report_json, validate_policy
@@ -303,7 +309,7 @@ def validate_command(
     if steps < 1:
         raise _usage_error("--steps must be at least 1")
     settings = WorkerSettings(work_dir=Path(tempfile.gettempdir()))
-    report = validate_policy(path, task, settings, steps=steps)
+    report = validate_policy(path, task, settings, steps=steps, keep=keep)
     if as_json:
         typer.echo(report_json(report))
     else:
@@ -313,6 +319,8 @@ def validate_command(
             out_console.print(f"{mark} {escape(check.name)}: {escape(check.detail)}")
         verdict = "[green]ready to submit[/green]" if report.passed else "[red]not ready[/red]"
         out_console.print(verdict)
+        if report.kept_dir is not None:
+            out_console.print(f"the job's folder is kept: {escape(str(report.kept_dir))}")
     raise typer.Exit(0 if report.passed else 1)
 
 

@@ -18,6 +18,18 @@ compute time, rounded up to whole ticks, is charged as ticks (``t_a = t_obs +
 ceil(latency)``), so a slow policy is penalised as on hardware. With charging off the
 loop is the reference's and bit-reproducible.
 
+The first action of an episode is awaited as ``robot_interfaces`` does: the robot holds
+its start pose until it arrives, within the first-action timeout (a model may compile
+on its first call), and the episode's clock starts then::
+
+    first      |-- hold ... (no step deadline, not charged) ...-->| a(0) arrives at t_a
+               t_obs(0) := max(t_obs, t_a - d): a(0) from t_a+1 .. t_obs(0)+20, on time
+
+so lateness counts from step 1. Before the first episode the loop can also warm the
+policy up (:meth:`ControlLoop.warm_up`): a few calls on the first observation, whose
+actions are thrown away before ``reset()``, so a JIT's first calls (TorchScript
+profiles its first two) never land in an episode.
+
 Each step runs in a fixed order: observe -> hand to the policy -> wait for the action
 (the robot repeats the last one meanwhile) -> check the action -> check the robot ->
 apply -> log. The episode always ends with the robot at zero torque on failure, and
@@ -88,12 +100,19 @@ class FastClock:
         previous: Action,
         sent_s: float,
         should_stop: StopPredicate | None = None,
+        first_action: bool = False,
     ) -> ActionArrival:
         values = policy.receive_action(step, should_stop)
         latency_s = time.perf_counter() - sent_s
-        ticks = math.ceil(latency_s * TICKS_PER_SECOND) if self.charge_policy_time else 0
+        # the robot holds still for the first action: nothing to charge
+        charged = self.charge_policy_time and not first_action
+        ticks = math.ceil(latency_s * TICKS_PER_SECOND) if charged else 0
         return ActionArrival(values, latency_s, t_obs + ticks)
 
+
+#: Policy calls before the first episode (TorchScript's profiling executor specialises
+#: on its first two calls; the third is the first at full speed).
+DEFAULT_WARM_UP_CALLS = 3
 
 #: How often the realtime clock looks for the policy's answer between ticks.
 _ACTION_LOOK_INTERVAL_S = 0.0001
@@ -114,7 +133,9 @@ class RealtimeClock:
         previous: Action,
         sent_s: float,
         should_stop: StopPredicate | None = None,
+        first_action: bool = False,
     ) -> ActionArrival:
+        # For the first action the robot holds too: the loop re-anchors the episode.
         while True:
             next_due = self.robot.due_time(self.robot.get_current_timeindex() + 1)
             # Look at the pipe until the next tick is due. poll() counts in whole
@@ -162,6 +183,30 @@ _FAILURE_KINDS = {
     "died": EpisodeEnd.POLICY_DIED,
     "timeout": EpisodeEnd.POLICY_TIMEOUT,
 }
+
+
+class _ImageFrames:
+    """Which camera images go over the wire: only a frame the policy has not had yet
+    (the cameras run at 10 Hz, the loop at 50 Hz); the policy host keeps the last."""
+
+    def __init__(self, send_images: bool) -> None:
+        self.send_images = send_images
+        self._last_timestamp_s: float | None = None
+
+    def new_images(self, builder: ObservationBuilder) -> np.ndarray | None:
+        """The (3, 3, 270, 270) channel-first images of a new frame, or None."""
+        if not self.send_images:
+            return None
+        camera = builder.camera
+        if camera is None or camera.images is None:
+            if self._last_timestamp_s is None:
+                # the policy would get no images at all: the robot's fault, not its
+                raise RobotError("the cameras delivered no images for the policy")
+            return None
+        if camera.timestamp_s == self._last_timestamp_s:
+            return None
+        self._last_timestamp_s = camera.timestamp_s
+        return np.ascontiguousarray(np.transpose(camera.images, (0, 3, 1, 2)))
 
 
 @dataclass
@@ -214,7 +259,7 @@ class ControlLoop:
         end, message, done = EpisodeEnd.COMPLETED, "", 0
         k = 0
         builder = ObservationBuilder(self.task, self.robot, goal)
-        last_image_timestamp: float | None = None
+        frames = _ImageFrames(self.send_images)
         episode_return = 0.0
         try:
             t_obs = self.robot.get_current_timeindex()
@@ -224,26 +269,27 @@ class ControlLoop:
                     end, message = EpisodeEnd.CANCELLED, f"cancelled at step {k}"
                     break
                 flat = self.codec.flatten(observation)
-                images = None
-                camera = builder.camera
-                # Images go over the wire only when the 10 Hz camera made a new frame.
-                fresh_frame = (
-                    self.send_images
-                    and camera is not None
-                    and camera.images is not None
-                    and camera.timestamp_s != last_image_timestamp
-                )
-                if fresh_frame:
-                    assert camera is not None and camera.images is not None
-                    images = np.ascontiguousarray(np.transpose(camera.images, (0, 3, 1, 2)))
-                    last_image_timestamp = camera.timestamp_s
+                images = frames.new_images(builder)
+                first_action = k == 0
                 # The clock starts before the send: waking the policy may hand it this
                 # CPU right away, and that time is the policy's too.
                 sent_s = time.perf_counter()
-                self.policy.send_observation(k, flat, images, self.should_stop)
-                arrival = self.clock.await_action(
-                    self.robot, self.policy, k, t_obs, previous, sent_s, self.should_stop
+                self.policy.send_observation(
+                    k, flat, images, self.should_stop, first_action=first_action
                 )
+                arrival = self.clock.await_action(
+                    self.robot,
+                    self.policy,
+                    k,
+                    t_obs,
+                    previous,
+                    sent_s,
+                    self.should_stop,
+                    first_action=first_action,
+                )
+                if first_action:
+                    # the episode's clock starts with its first action (see the diagram)
+                    t_obs = max(t_obs, arrival.arrival_tick - self.delay)
                 problem = check_action(arrival.values, k)
                 if problem is not None:
                     end, message = EpisodeEnd.INVALID_ACTION, problem
@@ -303,6 +349,28 @@ class ControlLoop:
             message=message,
             duration_s=time.perf_counter() - started,
         )
+
+    def warm_up(self, goal: Goal, calls: int) -> list[float]:
+        """Call the policy ``calls`` times on the current observation; the robot does
+        not move and the actions are discarded. Returns each call's seconds.
+
+        Runs before the first episode's ``reset()``: what the policy does here is
+        outside every episode, as its constructor is. Raises what the steps raise
+        (:class:`PolicyFailure`, :class:`PolicyStopped`, :class:`RobotError`)."""
+        builder = ObservationBuilder(self.task, self.robot, goal)
+        observation = builder.build(
+            self.robot.get_current_timeindex(), np.zeros(N_JOINTS, dtype=np.float32)
+        )
+        flat = self.codec.flatten(observation)
+        frames = _ImageFrames(self.send_images)
+        latencies = []
+        for call in range(calls):
+            images = frames.new_images(builder)
+            sent_s = time.perf_counter()
+            self.policy.send_observation(call, flat, images, self.should_stop, first_action=True)
+            self.policy.receive_action(call, self.should_stop)
+            latencies.append(time.perf_counter() - sent_s)
+        return latencies
 
     def _hold_zero_torque(self) -> None:
         # Best effort: a broken robot may refuse even this; the job runner reports it.

@@ -32,7 +32,14 @@ from trifinger_cluster.policy_interface.spaces import flat_size
 from trifinger_cluster.policy_interface.tasks import Task
 
 from .backend import RobotBackend
-from .control_loop import ClockMode, ControlLoop, FastClock, RealtimeClock, StepProgress
+from .control_loop import (
+    DEFAULT_WARM_UP_CALLS,
+    ClockMode,
+    ControlLoop,
+    FastClock,
+    RealtimeClock,
+    StepProgress,
+)
 from .cpu_affinity import pinned, shared_cpu
 from .disk_reserve import RESERVE_FILE, DiskReserve, disk_is_full
 from .faults import Fault
@@ -41,6 +48,7 @@ from .hdf5_log import EpisodeLogWriter
 from .output_capture import DEFAULT_CAP_BYTES, CappedCapture
 from .pacing import PacedRobot
 from .policy_process import (
+    DEFAULT_FIRST_ACTION_TIMEOUT_S,
     DEFAULT_STARTUP_TIMEOUT_S,
     DEFAULT_STEP_TIMEOUT_S,
     PolicyFailure,
@@ -48,7 +56,7 @@ from .policy_process import (
     PolicyStopped,
 )
 from .realtime_priority import realtime_priority
-from .records import EpisodeEnd, EpisodeRecord
+from .records import EpisodeEnd, EpisodeRecord, Goal
 from .resets import load_cube_reset_trajectory, move_fingers_to_initial, reset_cube
 from .results import episode_summary, plot_rewards, write_results
 from .self_test import SelfTestReport, run_self_test
@@ -84,6 +92,10 @@ class JobSpec:
     episode_length: int | None = None
     startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S
     step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S
+    #: how long the robot holds still for each episode's first action
+    first_action_timeout_s: float = DEFAULT_FIRST_ACTION_TIMEOUT_S
+    #: calls on the first observation before the first episode, actions discarded
+    warm_up_calls: int = DEFAULT_WARM_UP_CALLS
     faults: Sequence[Fault] = ()
     #: the whole job's wall time (policy start, episodes); past it the episodes stop,
     #: the robot is reset and self-tested, and the job is timed_out
@@ -229,6 +241,8 @@ class JobRunner:
         self.records: list[EpisodeRecord] = []
         self.summaries: list[dict[str, Any]] = []
         self.self_test: SelfTestReport | None = None
+        #: seconds of each warm-up call before the first episode
+        self.warm_up_latency_s: list[float] = []
         self._cube_reset_trajectory = load_cube_reset_trajectory()
         self._reserve = DiskReserve(self.out_dir)
         #: an episode moved the cube and it has not been moved off the barrier since
@@ -320,6 +334,7 @@ class JobRunner:
                     stderr=stderr.write_fd,
                     startup_timeout_s=spec.startup_timeout_s,
                     step_timeout_s=spec.step_timeout_s,
+                    first_action_timeout_s=spec.first_action_timeout_s,
                     should_stop=self._stop_requested,
                 )
             except PolicyStopped:
@@ -398,6 +413,15 @@ class JobRunner:
         reset_cube(robot, self._cube_reset_trajectory)
         self._cube_needs_reset = False
 
+    def _warm_up(self, loop: ControlLoop, goal: Goal) -> None:
+        seconds = loop.warm_up(goal, self.spec.warm_up_calls)
+        self.warm_up_latency_s = seconds
+        log.info(
+            "event=policy_warm_up robot=%s calls_ms=%s",
+            self.spec.robot_id,
+            ",".join(f"{s * 1000:.1f}" for s in seconds),
+        )
+
     def _run_episodes(self, robot: RobotBackend, policy: PolicyProcess) -> tuple[JobStatus, str]:
         spec = self.spec
         if spec.clock is ClockMode.REALTIME:
@@ -427,18 +451,23 @@ class JobRunner:
         ) as writer:
             for index in range(spec.n_episodes):
                 self.observer.on_episode_start(index, spec.n_episodes)
-                holding = move_fingers_to_initial(robot)
+                holding = move_fingers_to_initial(robot, camera_images=loop.send_images)
                 self._cube_needs_reset = True
                 goal = goal_for(spec.task, spec.robot_id, index)
+                stage = f"the reset of episode {index}"
                 try:
+                    if index == 0 and spec.warm_up_calls:
+                        stage = "the policy's warm-up"
+                        self._warm_up(loop, goal)
+                        stage = f"the reset of episode {index}"
                     policy.reset(index)
                 except PolicyStopped:
                     if self._timed_out():
                         return JobStatus.TIMED_OUT, (
                             f"the job exceeded its wall-time limit of {spec.wall_time_s:g} s "
-                            f"(at the reset of episode {index})"
+                            f"(at {stage})"
                         )
-                    return JobStatus.CANCELLED, f"cancelled at the reset of episode {index}"
+                    return JobStatus.CANCELLED, f"cancelled at {stage}"
                 except PolicyFailure as failure:
                     return JobStatus.FAILED, f"episode {index}: {failure.message}"
                 if paced is not None:
@@ -539,6 +568,7 @@ class JobRunner:
             "episodes_completed": sum(1 for r in self.records if r.end is EpisodeEnd.COMPLETED),
             "episodes_requested": spec.n_episodes,
             "self_test": None if self.self_test is None else self.self_test.to_dict(),
+            "warm_up_ms": [round(s * 1000, 3) for s in self.warm_up_latency_s],
             "started_at": self.started_at,
             "finished_at": _now(),
             "aggregate": aggregate,

@@ -51,6 +51,9 @@ from .cpu_affinity import pin_in_child
 DEFAULT_STARTUP_TIMEOUT_S = 120.0
 #: How long a single get_action may take before the policy counts as hung.
 DEFAULT_STEP_TIMEOUT_S = 10.0
+#: How long the robot holds still for an episode's first action (robot_interfaces'
+#: first-action timeout; the RRC runner allowed 120 s). A model may compile on it.
+DEFAULT_FIRST_ACTION_TIMEOUT_S = 120.0
 _SHUTDOWN_GRACE_S = 2.0
 #: The SHUTDOWN frame goes to a policy that read everything sent so far: it fits at once.
 _SHUTDOWN_SEND_S = 0.5
@@ -123,11 +126,13 @@ class PolicyProcess:
         startup_timeout_s: float,
         step_timeout_s: float,
         should_stop: StopPredicate | None = None,
+        first_action_timeout_s: float = DEFAULT_FIRST_ACTION_TIMEOUT_S,
     ) -> None:
         self.process = process
         self.channel = channel
         self.startup_timeout_s = startup_timeout_s
         self.step_timeout_s = step_timeout_s
+        self.first_action_timeout_s = first_action_timeout_s
         #: looked at while waiting on the policy, unless a call brings its own
         self.should_stop = should_stop
         self.info: PolicyInfo | None = None
@@ -136,6 +141,9 @@ class PolicyProcess:
         self._peer: PeerState = "idle"
         #: when the current step's observation and action must have crossed the pipes
         self._step_deadline = 0.0
+        #: the timeout that set it, and what a timeout message calls the wait
+        self._step_timeout_s = step_timeout_s
+        self._waiting_for = "step 0"
         #: the realtime clock's waits look at the stop predicate no more often than this
         self._next_stop_look = 0.0
 
@@ -157,6 +165,7 @@ class PolicyProcess:
         cpu: int | None = None,
         startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
         step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S,
+        first_action_timeout_s: float = DEFAULT_FIRST_ACTION_TIMEOUT_S,
         should_stop: StopPredicate | None = None,
     ) -> PolicyProcess:
         """Spawn the policy process and wait until the policy is constructed.
@@ -200,7 +209,9 @@ class PolicyProcess:
             os.close(to_policy_r)
             os.close(from_policy_w)
         channel = Channel(from_policy_r, to_policy_w)
-        policy = cls(process, channel, startup_timeout_s, step_timeout_s, should_stop)
+        policy = cls(
+            process, channel, startup_timeout_s, step_timeout_s, should_stop, first_action_timeout_s
+        )
         policy.sandboxed = wrap_command is not None
         try:
             policy._handshake(task, class_path, episode_length)
@@ -382,9 +393,18 @@ class PolicyProcess:
         flat: np.ndarray,
         images: np.ndarray | None,
         should_stop: StopPredicate | None = None,
+        first_action: bool = False,
     ) -> None:
-        """Hand over the observation of ``step``; this starts the step's deadline."""
-        self._step_deadline = time.monotonic() + self.step_timeout_s
+        """Hand over the observation of ``step``; this starts the step's deadline: the
+        step timeout, or for a ``first_action`` (nothing is ticking against the policy
+        yet) the first-action timeout."""
+        if first_action:
+            self._step_timeout_s = self.first_action_timeout_s
+            self._waiting_for = f"step {step}, the episode's first action"
+        else:
+            self._step_timeout_s = self.step_timeout_s
+            self._waiting_for = f"step {step}"
+        self._step_deadline = time.monotonic() + self._step_timeout_s
         self._peer = "busy"
         arrays = (flat,) if images is None else (flat, images)
         try:
@@ -413,7 +433,7 @@ class PolicyProcess:
             raise PolicyFailure(
                 f"step {step}",
                 f"the policy process stopped reading its observations: the observation of "
-                f"step {step} could not be written within {self.step_timeout_s:g} s",
+                f"step {step} could not be written within {self._step_timeout_s:g} s",
                 "timeout",
             ) from None
         except ChannelClosed:
@@ -433,7 +453,8 @@ class PolicyProcess:
             self._abandon_if_out_of_step()
             raise PolicyFailure(
                 f"step {step}",
-                f"the policy did not answer within {self.step_timeout_s:g} s during step {step}",
+                f"the policy did not answer within {self._step_timeout_s:g} s during "
+                f"{self._waiting_for}",
                 "timeout",
             )
         if now >= self._next_stop_look:
@@ -453,8 +474,9 @@ class PolicyProcess:
             raise
 
     def _receive_action(self, step: int, should_stop: StopPredicate | None) -> np.ndarray:
-        stage = f"step {step}"
-        frame = self._recv(self._step_deadline, self.step_timeout_s, stage, should_stop)
+        frame = self._recv(
+            self._step_deadline, self._step_timeout_s, self._waiting_for, should_stop
+        )
         if frame.kind is not FrameKind.ACTION:
             self._raise_unexpected(frame.kind, frame.payload, f"get_action at step {step}")
         if frame.step != step:

@@ -32,9 +32,25 @@ def hold_position(robot: RobotBackend, position: np.ndarray, ticks: int) -> Acti
     return action
 
 
-def move_fingers_to_initial(robot: RobotBackend, ticks: int = FINGER_RESET_TICKS) -> Action:
-    """Position control to [0, 0.9, -2.0] x 3; returns the action the robot now holds."""
-    return hold_position(robot, np.array(INITIAL_FINGER_POSITION), ticks)
+#: Ticks the cameras need to deliver a frame rendered after they were switched on: one
+#: 10 Hz trigger period (100 ticks) plus the 90 ms delay until a frame is ready.
+CAMERA_IMAGE_FILL_TICKS = 200
+
+
+def move_fingers_to_initial(
+    robot: RobotBackend, ticks: int = FINGER_RESET_TICKS, camera_images: bool = False
+) -> Action:
+    """Position control to [0, 0.9, -2.0] x 3; returns the action the robot now holds.
+
+    With ``camera_images`` the images are switched on for the last
+    ``CAMERA_IMAGE_FILL_TICKS``, so the frame the episode's first observation shows was
+    rendered when it was captured, as on a robot whose cameras always run."""
+    position = np.array(INITIAL_FINGER_POSITION)
+    if not camera_images:
+        return hold_position(robot, position, ticks)
+    hold_position(robot, position, max(ticks - CAMERA_IMAGE_FILL_TICKS, 0))
+    robot.set_camera_images(True)
+    return hold_position(robot, position, CAMERA_IMAGE_FILL_TICKS)
 
 
 def load_cube_reset_trajectory() -> np.ndarray:

@@ -25,11 +25,20 @@ from trifinger_cluster.policy_interface.tasks import TICKS_PER_SECOND, Task
 
 from .control_loop import ClockMode
 from .hdf5_log import read_episodes
-from .job import EPISODES_FILE, JobSpec
+from .job import EPISODES_FILE, USER_STDERR_FILE, JobSpec
 from .repository_job import RepositoryJobRequest, run_repository_job
 from .settings import WorkerSettings
 
 DEFAULT_VALIDATION_STEPS = 20
+#: How much of the policy's stderr a failed check quotes
+STDERR_TAIL_LINES = 25
+#: Slow steps named one by one in the timing check; the rest are counted
+SLOW_STEPS_LISTED = 5
+TIMING_HINT = (
+    "make get_action faster than the budget: warm your model up in __init__ (a few calls "
+    "on a dummy observation), keep torch.set_num_threads(1), and move slow set-up out of "
+    "get_action"
+)
 
 
 @dataclass
@@ -43,6 +52,8 @@ class Check:
 class ValidationReport:
     task: str | None
     checks: list[Check] = field(default_factory=list)
+    #: the job folder (build log, user_stdout/stderr.txt, episodes.hdf5), if kept
+    kept_dir: Path | None = None
 
     @property
     def passed(self) -> bool:
@@ -53,6 +64,7 @@ class ValidationReport:
             "passed": self.passed,
             "task": self.task,
             "checks": [c.__dict__ for c in self.checks],
+            "kept_dir": None if self.kept_dir is None else str(self.kept_dir),
         }
 
 
@@ -61,7 +73,9 @@ def validate_policy(
     task_name: str | None,
     settings: WorkerSettings,
     steps: int = DEFAULT_VALIDATION_STEPS,
+    keep: bool = False,
 ) -> ValidationReport:
+    """Validate the policy at ``path``; with ``keep`` the job folder stays for reading."""
     report = ValidationReport(task=task_name)
     try:
         config = load_experiment_config(path)
@@ -84,42 +98,85 @@ def validate_policy(
         post_job_checks=False,
     )
     request = RepositoryJobRequest(repository=str(path), ref="", spec=spec, local_source=path)
+    if keep:
+        job_dir = Path(tempfile.mkdtemp(prefix="trifinger-validate-"))
+        report.kept_dir = job_dir
+        _run_checks(report, request, job_dir / "job", settings, task)
+        return report
     with tempfile.TemporaryDirectory(prefix="trifinger-validate-") as tmp:
-        outcome = run_repository_job(request, Path(tmp) / "job", settings)
-        out = outcome.out_dir
-        build_log = (out / "build_output.txt").read_text(errors="replace")
-        message = outcome.message
-        if outcome.status is JobStatus.SUCCEEDED:
-            built = (
-                "no packaging metadata: the repository root goes on the import path"
-                if build_log.startswith("no pyproject.toml")
-                else "installed in the sandbox"
-            )
-            report.checks.append(Check("build", True, built))
-            report.checks.append(Check("policy loads", True, "constructed in the sandbox"))
-            report.checks.append(_timing_check(out / EPISODES_FILE, task))
-            return report
-        stage = "build" if message.startswith("build failed") else "run"
-        if stage == "build":
-            report.checks.append(Check("build", False, message))
-        else:
-            report.checks.append(Check("build", True, "installed in the sandbox"))
-            report.checks.append(Check("policy runs", False, message))
-        if stage == "build" and build_log.strip():
-            report.checks[-1].detail += "\n" + build_log[-2000:]
+        _run_checks(report, request, Path(tmp) / "job", settings, task)
     return report
 
 
-def _timing_check(episodes_file: Path, task: Task) -> Check:
+def _run_checks(
+    report: ValidationReport,
+    request: RepositoryJobRequest,
+    job_dir: Path,
+    settings: WorkerSettings,
+    task: Task,
+) -> None:
+    outcome = run_repository_job(request, job_dir, settings)
+    out = outcome.out_dir
+    build_log = (out / "build_output.txt").read_text(errors="replace")
+    message = outcome.message
+    if outcome.status is JobStatus.SUCCEEDED:
+        built = (
+            "no packaging metadata: the repository root goes on the import path"
+            if build_log.startswith("no pyproject.toml")
+            else "installed in the sandbox"
+        )
+        report.checks.append(Check("build", True, built))
+        report.checks.append(Check("policy loads", True, "constructed in the sandbox"))
+        report.checks.append(
+            timing_check(out / EPISODES_FILE, task, outcome.report.get("warm_up_ms", []))
+        )
+        return
+    if message.startswith("build failed"):
+        detail = message + ("\n" + build_log[-2000:] if build_log.strip() else "")
+        report.checks.append(Check("build", False, detail))
+        return
+    report.checks.append(Check("build", True, "installed in the sandbox"))
+    stderr_tail = _tail(out / USER_STDERR_FILE, STDERR_TAIL_LINES)
+    if stderr_tail:
+        message += f"\nthe policy's stderr (last {STDERR_TAIL_LINES} lines):\n{stderr_tail}"
+    report.checks.append(Check("policy runs", False, message))
+
+
+def _tail(path: Path, lines: int) -> str:
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return ""
+    return "\n".join(text.rstrip("\n").splitlines()[-lines:])
+
+
+def timing_check(episodes_file: Path, task: Task, warm_up_ms: list[float]) -> Check:
+    """On time from step 1: step 0 is awaited (the first action), and the job has
+    warmed the policy up before it, as a robot's job does."""
     log = read_episodes(episodes_file)
     latency_ms = np.asarray(log.policy_latency_s) * 1000.0
+    late_ticks = np.asarray(log.late_ticks)
     budget_ms = task.obs_action_delay * 1000.0 / TICKS_PER_SECOND
-    late = int(np.count_nonzero(np.asarray(log.late_ticks) > 0))
+    slow = np.flatnonzero(late_ticks > 0)
+    warm_up = (
+        f"; warm-up before the episode (not timed): "
+        f"{', '.join(f'{ms:.1f}' for ms in warm_up_ms)} ms"
+        if warm_up_ms
+        else ""
+    )
     detail = (
         f"{len(latency_ms)} steps, policy time p50 {np.percentile(latency_ms, 50):.2f} ms, "
-        f"max {latency_ms.max():.2f} ms, budget {budget_ms:g} ms; {late} late steps"
+        f"max {latency_ms.max():.2f} ms, budget {budget_ms:g} ms; {len(slow)} late steps"
+        f"{warm_up}"
     )
-    return Check("timing", late == 0, detail)
+    if slow.size:
+        listed = ", ".join(
+            f"step {k}: {latency_ms[k]:.1f} ms ({late_ticks[k]} ms late)"
+            for k in slow[:SLOW_STEPS_LISTED]
+        )
+        more = f" and {slow.size - SLOW_STEPS_LISTED} more" if slow.size > SLOW_STEPS_LISTED else ""
+        detail += f"\nslow: {listed}{more}\nhint: {TIMING_HINT}"
+    return Check("timing", slow.size == 0, detail)
 
 
 def report_json(report: ValidationReport) -> str:
