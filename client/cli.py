@@ -1202,6 +1202,13 @@ def validate(
         str | None, typer.Option("--task", help="push or lift.", show_default=False)
     ] = None,
     steps: Annotated[int, typer.Option("--steps", min=1, help="Simulated steps to run.")] = 20,
+    keep: Annotated[
+        bool,
+        typer.Option(
+            "--keep",
+            help="Keep the validation's job folder (build log, user_stderr.txt, episodes.hdf5).",
+        ),
+    ] = False,
     as_json: JsonOption = False,
 ) -> None:
     """Run the job runner's own checks locally (`trifinger-worker validate`): trifinger.toml,
@@ -1222,6 +1229,8 @@ def validate(
         args = [*command, "validate", "--json", "--steps", str(steps), str(path)]
         if task:
             args[2:2] = ["--task", task]
+        if keep:
+            args[2:2] = ["--keep"]
         cli.info(f"[dim]running {escape(' '.join(args))}[/dim]")
         done = subprocess.run(args, capture_output=True, text=True, check=False)
         try:
@@ -1246,6 +1255,8 @@ def validate(
                 else ("[red]not ready[/red]")
             )
             cli.out.print(verdict)
+            if report.get("kept_dir"):
+                cli.out.print(f"the job's folder is kept: {escape(str(report['kept_dir']))}")
     raise typer.Exit(EXIT_OK if report.get("passed") else EXIT_JOB_FAILED)
 
 

@@ -179,14 +179,14 @@ def test_fast_clock_charges_a_slow_policy_as_ticks(tmp_path, make_robot, run_epi
     ticks[0] = d
     # Every step is late by exactly the charged ticks beyond the delay.
     np.testing.assert_array_equal(record.late_ticks, ticks - d)
-    assert np.all(record.late_ticks >= sleep_ms - d)
+    assert np.all(record.late_ticks[1:] >= sleep_ms - d)
     np.testing.assert_array_equal(record.t_action, record.t_obs + ticks + 1)
     # The next observation is at t_obs + 20, or right after a later arrival.
     np.testing.assert_array_equal(np.diff(record.t_obs), np.maximum(20, ticks[:-1] + 1))
     if sleep_ms == 15:
         assert np.median(np.diff(record.t_obs)) == 20
     else:
-        assert np.all(np.diff(record.t_obs) > 20)
+        assert np.all(np.diff(record.t_obs)[1:] > 20)
     # The robot held the previous action until the arrival tick, then applied the new one.
     for k, t_obs in enumerate(record.t_obs):
         previous = None if k == 0 else np.full(9, 0.01 * k)
