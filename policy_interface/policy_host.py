@@ -27,7 +27,7 @@ from .spaces import (
     policy_observation_space,
 )
 from .tasks import N_JOINTS, get_task
-from .wire import FLAG_IMAGES, Channel, ChannelClosed, FrameKind
+from .wire import FLAG_IMAGES, FLAG_WARM_UP, Channel, ChannelClosed, FrameKind
 
 # Stages named in ERROR frames, so the worker can tell the user where it broke.
 STAGE_IMPORT = "import"
@@ -166,22 +166,25 @@ class PolicyHost:
                 self.channel.send(FrameKind.ACK, frame.step)
             elif frame.kind is FrameKind.OBSERVATION:
                 observation = self.observation_from(frame.flags, frame.payload)
+                where = (
+                    f"warm-up call {frame.step + 1} (before the first episode)"
+                    if frame.flags & FLAG_WARM_UP
+                    else f"step {frame.step}"
+                )
                 try:
                     action = self.policy.get_action(observation)
                 except Exception as error:
                     traceback.print_exc()
                     raise PolicyStageError(
                         STAGE_GET_ACTION,
-                        f"get_action raised {type(error).__name__}: {error} at step {frame.step} "
+                        f"get_action raised {type(error).__name__}: {error} at {where} "
                         f"(see user_stderr.txt for the traceback)",
                     ) from None
                 try:
                     wire_action = action_to_wire(action)
                 except PolicyStageError as error:
                     # Name the step, as the loop's own action checks do.
-                    raise PolicyStageError(
-                        error.stage, f"step {frame.step}: {error.message}"
-                    ) from None
+                    raise PolicyStageError(error.stage, f"{where}: {error.message}") from None
                 self.channel.send_arrays(FrameKind.ACTION, frame.step, wire_action)
             else:
                 raise PolicyStageError("protocol", f"unexpected {frame.kind.name} frame")

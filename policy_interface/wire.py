@@ -55,6 +55,9 @@ MAGIC = b"TF"
 PROTOCOL_VERSION = 1
 #: Images are only sent when the camera produced a new frame (10 Hz, not 50 Hz).
 FLAG_IMAGES = 0x01
+#: an OBSERVATION before the first episode whose action is thrown away; its step is
+#: the warm-up call's index
+FLAG_WARM_UP = 0x02
 #: Upper bound of any payload; a flat observation plus three images is ~0.66 MB.
 MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
 #: One read takes up to this much; enough for any frame but an image observation.

@@ -367,7 +367,7 @@ class ControlLoop:
         for call in range(calls):
             images = frames.new_images(builder)
             sent_s = time.perf_counter()
-            self.policy.send_observation(call, flat, images, self.should_stop, first_action=True)
+            self.policy.send_observation(call, flat, images, self.should_stop, warm_up=True)
             self.policy.receive_action(call, self.should_stop)
             latencies.append(time.perf_counter() - sent_s)
         return latencies

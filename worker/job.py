@@ -73,6 +73,7 @@ EPISODES_FILE = "episodes.hdf5"
 REWARD_PLOT_FILE = "reward.png"
 REPORT_FILE = "report.json"
 
+WARM_UP_STAGE = "the policy's warm-up"
 IMAGE_OBS_REALTIME_MESSAGE = (
     "the policy asks for camera images (PolicyConfig.image_obs = True), but rendering "
     "three cameras on the CPU takes about 0.3 s a frame, far too slow for the realtime "
@@ -457,7 +458,7 @@ class JobRunner:
                 stage = f"the reset of episode {index}"
                 try:
                     if index == 0 and spec.warm_up_calls:
-                        stage = "the policy's warm-up"
+                        stage = WARM_UP_STAGE
                         self._warm_up(loop, goal)
                         stage = f"the reset of episode {index}"
                     policy.reset(index)
@@ -469,6 +470,8 @@ class JobRunner:
                         )
                     return JobStatus.CANCELLED, f"cancelled at {stage}"
                 except PolicyFailure as failure:
+                    if stage == WARM_UP_STAGE:
+                        return JobStatus.FAILED, failure.message
                     return JobStatus.FAILED, f"episode {index}: {failure.message}"
                 if paced is not None:
                     paced.restart_clock()

@@ -35,6 +35,7 @@ from trifinger_cluster.policy_interface.policy_host import STAGE_INVALID_ACTION
 from trifinger_cluster.policy_interface.tasks import N_JOINTS, Task
 from trifinger_cluster.policy_interface.wire import (
     FLAG_IMAGES,
+    FLAG_WARM_UP,
     STOP_CHECK_INTERVAL_S,
     Channel,
     ChannelClosed,
@@ -394,11 +395,16 @@ class PolicyProcess:
         images: np.ndarray | None,
         should_stop: StopPredicate | None = None,
         first_action: bool = False,
+        warm_up: bool = False,
     ) -> None:
         """Hand over the observation of ``step``; this starts the step's deadline: the
-        step timeout, or for a ``first_action`` (nothing is ticking against the policy
-        yet) the first-action timeout."""
-        if first_action:
+        step timeout, or for a ``first_action`` or a ``warm_up`` call (nothing is
+        ticking against the policy) the first-action timeout. A warm-up's ``step`` is
+        the call's index."""
+        if warm_up:
+            self._step_timeout_s = self.first_action_timeout_s
+            self._waiting_for = f"warm-up call {step + 1} (before the first episode)"
+        elif first_action:
             self._step_timeout_s = self.first_action_timeout_s
             self._waiting_for = f"step {step}, the episode's first action"
         else:
@@ -407,8 +413,9 @@ class PolicyProcess:
         self._step_deadline = time.monotonic() + self._step_timeout_s
         self._peer = "busy"
         arrays = (flat,) if images is None else (flat, images)
+        flags = (FLAG_IMAGES if images is not None else 0) | (FLAG_WARM_UP if warm_up else 0)
         try:
-            self._send_observation(step, arrays, images is not None, should_stop)
+            self._send_observation(step, arrays, flags, should_stop)
         except (PolicyFailure, PolicyStopped):
             self._abandon_if_out_of_step()
             raise
@@ -417,7 +424,7 @@ class PolicyProcess:
         self,
         step: int,
         arrays: tuple[np.ndarray, ...],
-        with_images: bool,
+        flags: int,
         should_stop: StopPredicate | None,
     ) -> None:
         try:
@@ -425,7 +432,7 @@ class PolicyProcess:
                 FrameKind.OBSERVATION,
                 step,
                 *arrays,
-                flags=FLAG_IMAGES if with_images else 0,
+                flags=flags,
                 deadline=self._step_deadline,
                 should_stop=self._stop_predicate(should_stop),
             )
