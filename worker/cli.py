@@ -31,8 +31,9 @@ from trifinger_cluster.policy_interface.experiment_config import (
 from trifinger_cluster.policy_interface.job_status import JobStatus
 from trifinger_cluster.policy_interface.tasks import UnknownTaskError, get_task
 
-from .control_loop import ClockMode, StepProgress
+from .control_loop import DEFAULT_WARM_UP_CALLS, ClockMode, StepProgress
 from .faults import Fault, parse_fault
+from .policy_process import DEFAULT_FIRST_ACTION_TIMEOUT_S
 from .settings import WorkerSettings
 
 if TYPE_CHECKING:
@@ -138,6 +139,16 @@ def run_local(
     startup_timeout: Annotated[
         float, typer.Option(help="Seconds for the policy's import and constructor.")
     ] = 120.0,
+    first_action_timeout: Annotated[
+        float,
+        typer.Option(help="Seconds the robot holds still for each episode's first action."),
+    ] = DEFAULT_FIRST_ACTION_TIMEOUT_S,
+    warm_up_calls: Annotated[
+        int,
+        typer.Option(
+            min=0, help="get_action calls before the first episode (actions thrown away)."
+        ),
+    ] = DEFAULT_WARM_UP_CALLS,
 ) -> None:
     """Run one job of a local policy directory on a simulated robot, without a server."""
     logging.basicConfig(
@@ -168,6 +179,8 @@ def run_local(
         episode_length=episode_length,
         startup_timeout_s=startup_timeout,
         step_timeout_s=step_timeout,
+        first_action_timeout_s=first_action_timeout,
+        warm_up_calls=warm_up_calls,
         faults=faults,
         info={"repository": str(path.resolve()), "commit": None},
     )

@@ -260,6 +260,7 @@ def run_repository_job(
         spec.wall_time_s = settings.job_wall_time_s
     spec.startup_timeout_s = settings.startup_timeout_s
     spec.step_timeout_s = settings.step_timeout_s
+    spec.first_action_timeout_s = settings.first_action_timeout_s
     limits: JobLimits | None = None
     refusal: str | None = None
     try:

@@ -14,7 +14,11 @@ from trifinger_cluster.policy_interface.repository_url import RepositoryPolicy
 from .fetch import FetchLimits
 from .job_limits import JobLimitConfig
 from .output_capture import DEFAULT_CAP_BYTES
-from .policy_process import DEFAULT_STARTUP_TIMEOUT_S, DEFAULT_STEP_TIMEOUT_S
+from .policy_process import (
+    DEFAULT_FIRST_ACTION_TIMEOUT_S,
+    DEFAULT_STARTUP_TIMEOUT_S,
+    DEFAULT_STEP_TIMEOUT_S,
+)
 from .sandbox import SandboxLimits
 from .sandbox_identity import DEFAULT_LOCK_DIR, DEFAULT_UID_COUNT, DEFAULT_UID_FIRST
 
@@ -35,6 +39,8 @@ class WorkerSettings(BaseSettings):
     build_timeout_s: float = 600.0
     startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S
     step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S
+    #: The robot holds still this long for each episode's first action.
+    first_action_timeout_s: float = DEFAULT_FIRST_ACTION_TIMEOUT_S
     #: Whole job (build, episodes, resets, self-test); then the job is timed_out.
     job_wall_time_s: float = 3600.0
     output_cap_bytes: int = DEFAULT_CAP_BYTES
