@@ -166,7 +166,8 @@ class JobList(_Answer):
 
 
 class JobEvent(_Answer):
-    """One server-sent event: ``kind`` is ``state`` (data: from, to, reason), ``progress``
+    """One server-sent event: ``kind`` is ``state`` (data: from, to, reason, attempt: the
+    attempt it belongs to, 2 from the re-queue after a host error on), ``progress``
     (episode, step, episode_length, episode_return, summary when an episode ended),
     ``log`` (line) or ``end`` (state; the stream's last event, ``id`` None)."""
 
