@@ -93,6 +93,7 @@ class Policy(PolicyBase):
         self.observation_space = observation_space
         self.episode_length = episode_length
         self.step = 0
+        self.in_episode = False
 {init}
 
     @staticmethod
@@ -101,8 +102,13 @@ class Policy(PolicyBase):
 
     def reset(self):
         self.step = 0
+        self.in_episode = True
 
     def get_action(self, observation):
+        if not self.in_episode:
+            # the job's warm-up calls before the first episode: the behaviour under
+            # test belongs to the episode's steps, unless a test gives one for them
+{warm_up}
         try:
 {get_action}
         finally:
@@ -165,14 +171,21 @@ def _block(code: str, indent: int) -> str:
     return textwrap.indent(code or "pass", " " * indent)
 
 
-def policy_source(get_action: str = "return np.zeros(9)", init: str = "", extra: str = "") -> str:
+def policy_source(
+    get_action: str = "return np.zeros(9)",
+    init: str = "",
+    extra: str = "",
+    warm_up: str = "return np.zeros(9)",
+) -> str:
     """``hostile_policy/policies.py``: ``init`` runs at the end of ``__init__``,
-    ``get_action`` is the body of ``get_action(self, observation)`` (``self.step`` counts
-    the steps), ``extra`` is module-level code."""
+    ``get_action`` is the body of ``get_action(self, observation)`` in an episode
+    (``self.step`` counts its steps), ``warm_up`` the body for the job's calls before
+    the first ``reset()``, ``extra`` is module-level code."""
     return _POLICY_TEMPLATE.format(
         extra=textwrap.dedent(extra).strip("\n"),
         init=_block(init, 8),
         get_action=_block(get_action, 12),
+        warm_up=_block(warm_up, 12),
     )
 
 
@@ -181,6 +194,7 @@ def policy_files(
     init: str = "",
     extra: str = "",
     *,
+    warm_up: str = "return np.zeros(9)",
     toml: str | None = None,
     packaging: str | None = "pyproject",
     setup_py: str | None = None,
@@ -189,7 +203,7 @@ def policy_files(
     package folder, put on the import path instead of installed)."""
     files = {
         f"{PACKAGE}/__init__.py": "",
-        f"{PACKAGE}/policies.py": policy_source(get_action, init, extra),
+        f"{PACKAGE}/policies.py": policy_source(get_action, init, extra, warm_up),
         "trifinger.toml": toml
         if toml is not None
         else f'[trifinger_rl_experiment]\ntask = "push"\npush_policy = "{CLASS_PATH}"\n',

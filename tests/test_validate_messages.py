@@ -38,13 +38,18 @@ def run_validate(path: Path, *args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
-def write_repo(path: Path, get_action: str, init: str = "") -> Path:
-    GitRepo(path).write(policy_files(get_action=get_action, init=init))
+def write_repo(path: Path, get_action: str, **kwargs: str) -> Path:
+    GitRepo(path).write(policy_files(get_action=get_action, **kwargs))
     return path
 
 
 def test_a_policy_that_compiles_on_its_first_calls_is_ready(tmp_path: Path) -> None:
-    repo = write_repo(tmp_path / "jit", COMPILES_ON_FIRST_CALLS, init="self.calls = 0")
+    repo = write_repo(
+        tmp_path / "jit",
+        COMPILES_ON_FIRST_CALLS,
+        init="self.calls = 0",
+        warm_up=COMPILES_ON_FIRST_CALLS,
+    )
     result = run_validate(repo, "--json")
     report = json.loads(result.stdout)
     timing = next(c for c in report["checks"] if c["name"] == "timing")
@@ -97,3 +102,19 @@ def test_without_keep_nothing_is_left_behind(tmp_path: Path) -> None:
     report = json.loads(result.stdout)
     assert report["passed"], report
     assert report["kept_dir"] is None
+
+
+def test_a_crash_in_the_warm_up_names_the_warm_up_call(tmp_path: Path) -> None:
+    repo = write_repo(
+        tmp_path / "warm",
+        "return np.zeros(9)",
+        warm_up="raise ValueError('the model file is missing')",
+    )
+    result = run_validate(repo, "--json")
+    assert result.returncode == 1
+    report = json.loads(result.stdout)
+    failed = next(c for c in report["checks"] if not c["passed"])
+    detail = failed["detail"]
+    assert "the model file is missing" in detail, detail
+    assert "warm-up call 1 (before the first episode)" in detail, detail
+    assert "episode 0" not in detail.splitlines()[0], detail
