@@ -55,6 +55,10 @@ class {class_name}(PolicyBase):
         self.step = 0
 
     def get_action(self, observation):
+        if self.episode < 0:
+            # the job's warm-up calls before the first reset(): the behaviour under test
+            # belongs to the episodes, unless the test gives a body for them
+{warm_up}
         try:
 {body}
         finally:
@@ -82,6 +86,7 @@ def write_policy(
     name: str = "policy",
     extra: str = "",
     toml: str | None = None,
+    warm_up: str = "return np.zeros(9)",
 ) -> PolicyDir:
     """Write a policy package into ``tmp_path / name``.
 
@@ -90,7 +95,8 @@ def write_policy(
     ``reset``) or, when it contains ``class Policy``, the full source of the class.
     ``config`` is a Python expression for ``get_policy_config()``, e.g.
     ``"PolicyConfig(flatten_obs=False)"``. ``extra`` is module-level code placed
-    before the class. ``toml`` replaces the generated ``trifinger.toml``.
+    before the class. ``toml`` replaces the generated ``trifinger.toml``. ``warm_up`` is
+    the body for the job's warm-up calls, made before the first ``reset()``.
     """
     root = tmp_path / name
     package_dir = root / PACKAGE
@@ -104,6 +110,7 @@ def write_policy(
             class_name=CLASS_NAME,
             config=config or "PolicyConfig()",
             body=textwrap.indent(body, " " * 12),
+            warm_up=textwrap.indent(textwrap.dedent(warm_up).strip("\n"), " " * 12),
         )
     source = _HEADER + "\n" + textwrap.dedent(extra) + "\n" + class_source
     (package_dir / "policies.py").write_text(source, encoding="utf-8")

@@ -143,6 +143,7 @@ def test_a_policy_that_never_gives_its_first_action_times_out(
     else:
         paced = PacedRobot(robot)
         loop = ControlLoop(PUSH, paced, process, RealtimeClock(paced), 10)
+    process.reset(0)
     record = loop.run_episode(0, goal_for(PUSH, 1, 0), holding)
     assert record.end is EpisodeEnd.POLICY_TIMEOUT
     assert "1.5 s" in record.message and "first action" in record.message, record.message

@@ -71,6 +71,7 @@ def test_a_job_with_image_observations_completes_and_logs(tmp_path: Path, flatte
         tmp_path,
         SAVE_IMAGES,
         config=f"PolicyConfig(flatten_obs={flatten_obs}, image_obs=True)",
+        warm_up=SAVE_IMAGES,
     )
     robots: list[RecordingRobot] = []
 
@@ -156,8 +157,9 @@ for index, value in zip(finger.pybullet_joint_indices, joints):
         finger.finger_id, index, value, 0.0, physicsClientId=finger._pybullet_client_id
     )
 env.platform.cube.set_state(position, orientation)
-env.platform._camera_observation_t = env.platform._get_current_camera_observation(0)
-observation, _ = env._create_observation(0, np.zeros(9, dtype=np.float32))
+t = env.platform.get_current_timeindex()
+env.platform._camera_observation_t = env.platform._get_current_camera_observation(t)
+observation, _ = env._create_observation(t, np.zeros(9, dtype=np.float32))
 np.save(out, observation["camera_observation"]["images"])
 """
 

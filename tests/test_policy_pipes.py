@@ -36,12 +36,7 @@ from trifinger_cluster.policy_interface.job_status import JobStatus
 from trifinger_cluster.policy_interface.spaces import flat_size
 from trifinger_cluster.policy_interface.tasks import PUSH
 from trifinger_cluster.policy_interface.wire import HEADER
-from trifinger_cluster.worker.control_loop import (
-    DEFAULT_WARM_UP_CALLS,
-    ClockMode,
-    ControlLoop,
-    RealtimeClock,
-)
+from trifinger_cluster.worker.control_loop import ClockMode, ControlLoop, RealtimeClock
 from trifinger_cluster.worker.goals import goal_for
 from trifinger_cluster.worker.job import JobOutcome, JobRunner, JobSpec, PolicyLaunch
 from trifinger_cluster.worker.pacing import PacedRobot
@@ -93,13 +88,8 @@ def flood_then_never_read(n_steps):
             report(queued=n, at=now)
         time.sleep(0.002)
 """
-#: floods at episode 0's first step, after the job's warm-up calls
-FLOOD_GET_ACTION = f"""
-self.calls = getattr(self, "calls", 0) + 1
-if self.calls == {DEFAULT_WARM_UP_CALLS + 1}:
-    flood_then_never_read(self.episode_length)
-return np.zeros(9)
-"""
+FLOOD_GET_ACTION = "if self.step == 0:\n    flood_then_never_read(self.episode_length)\n"
+FLOOD_GET_ACTION += "return np.zeros(9)"
 
 
 def policy_children() -> list[int]:
