@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
-from policies import write_policy
+from policies import PolicyDir, write_policy
 
 from trifinger_cluster.policy_interface.job_status import JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH, TICKS_PER_STEP
@@ -27,7 +28,7 @@ from trifinger_cluster.worker.control_loop import (
 )
 from trifinger_cluster.worker.goals import goal_for
 from trifinger_cluster.worker.hdf5_log import read_episodes
-from trifinger_cluster.worker.job import JobSpec, PolicyLaunch, run_job
+from trifinger_cluster.worker.job import JobOutcome, JobSpec, PolicyLaunch, run_job
 from trifinger_cluster.worker.pacing import PacedRobot
 from trifinger_cluster.worker.records import EpisodeEnd
 
@@ -73,6 +74,24 @@ class Policy(PolicyBase):
 """
 
 
+def run_charged_job(policy: PolicyDir, tmp_path: Path, **spec: Any) -> JobOutcome:
+    """A fast-clock job that charges the policy's compute time; it must succeed."""
+    spec.setdefault("robot_id", 1)
+    outcome = run_job(
+        JobSpec(
+            task=PUSH,
+            policy_class=policy.class_path,
+            clock=ClockMode.FAST,
+            charge_policy_time=True,
+            **spec,
+        ),
+        tmp_path / "out",
+        launch=PolicyLaunch(python_path=[policy.path]),
+    )
+    assert outcome.status is JobStatus.SUCCEEDED, outcome.message
+    return outcome
+
+
 def _late_when_charged(latency_s: np.ndarray) -> np.ndarray:
     """The fast clock's lateness for these compute times (ticks past the Push delay)."""
     charged = np.ceil(np.asarray(latency_s) * 1000).astype(int)
@@ -109,17 +128,7 @@ def test_a_slow_first_action_is_not_late(tmp_path, make_robot, run_episodes, clo
 
 def test_every_episode_of_a_job_waits_for_its_first_action(tmp_path: Path):
     policy = write_policy(tmp_path, SLOW_FIRST_CALL)
-    spec = JobSpec(
-        task=PUSH,
-        robot_id=2,
-        policy_class=policy.class_path,
-        n_episodes=2,
-        clock=ClockMode.FAST,
-        charge_policy_time=True,
-        episode_length=20,
-    )
-    outcome = run_job(spec, tmp_path / "out", launch=PolicyLaunch(python_path=[policy.path]))
-    assert outcome.status is JobStatus.SUCCEEDED, outcome.message
+    run_charged_job(policy, tmp_path, robot_id=2, n_episodes=2, episode_length=20)
     log = read_episodes(tmp_path / "out" / "episodes.hdf5")
     latency = np.asarray(log.policy_latency_s)
     late = np.asarray(log.late_ticks)
@@ -153,17 +162,7 @@ def test_a_policy_that_never_gives_its_first_action_times_out(
 
 def test_the_job_warms_a_jit_policy_up_before_its_first_episode(tmp_path: Path):
     policy = write_policy(tmp_path, JIT_LIKE)
-    spec = JobSpec(
-        task=PUSH,
-        robot_id=1,
-        policy_class=policy.class_path,
-        n_episodes=1,
-        clock=ClockMode.FAST,
-        charge_policy_time=True,
-        episode_length=20,
-    )
-    outcome = run_job(spec, tmp_path / "out", launch=PolicyLaunch(python_path=[policy.path]))
-    assert outcome.status is JobStatus.SUCCEEDED, outcome.message
+    outcome = run_charged_job(policy, tmp_path, n_episodes=1, episode_length=20)
     log = read_episodes(tmp_path / "out" / "episodes.hdf5")
     latency = np.asarray(log.policy_latency_s)
     late = np.asarray(log.late_ticks)
@@ -181,18 +180,9 @@ def test_the_job_warms_a_jit_policy_up_before_its_first_episode(tmp_path: Path):
 def test_without_the_warm_up_the_jit_policys_second_call_is_late(tmp_path: Path):
     """The reason for the warm-up: step 0 is awaited, but step 1 is timed."""
     policy = write_policy(tmp_path, JIT_LIKE)
-    spec = JobSpec(
-        task=PUSH,
-        robot_id=1,
-        policy_class=policy.class_path,
-        n_episodes=1,
-        clock=ClockMode.FAST,
-        charge_policy_time=True,
-        episode_length=10,
-        warm_up_calls=0,
+    outcome = run_charged_job(
+        policy, tmp_path, robot_id=1, n_episodes=1, episode_length=10, warm_up_calls=0
     )
-    outcome = run_job(spec, tmp_path / "out", launch=PolicyLaunch(python_path=[policy.path]))
-    assert outcome.status is JobStatus.SUCCEEDED, outcome.message
     late = np.asarray(read_episodes(tmp_path / "out" / "episodes.hdf5").late_ticks)
     assert late[0] == 0 and late[1] >= 80 and late[2] >= 15
     assert outcome.report["warm_up_ms"] == []
