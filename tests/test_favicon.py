@@ -139,12 +139,14 @@ def test_dashboard_pages_load_without_a_404(
     for path in ("/dashboard", "/dashboard/jobs/1"):
         page.goto(f"{base}{path}", wait_until="load")
         page.wait_for_load_state("networkidle")
+    # the pages link the SVG; a browser that ignores the link asks for /favicon.ico
+    icons = ("/dashboard/static/favicon.svg", "/favicon.ico")
     deadline = time.monotonic() + TIMEOUT_MS / 1000
-    while not any(p == "/favicon.ico" for p, _ in log.responses):
-        assert time.monotonic() < deadline, f"no request for /favicon.ico: {log.responses}"
+    while not any(p in icons for p, _ in log.responses):
+        assert time.monotonic() < deadline, f"no request for an icon: {log.responses}"
         time.sleep(0.1)
     page.close()
-    assert ("/favicon.ico", 200) in log.responses
+    assert all(s == 200 for p, s in log.responses if p in icons), log.responses
     failed = [(p, s) for p, s in log.responses if s >= 400]
     assert not failed, failed
     assert not console_errors, console_errors
