@@ -90,6 +90,8 @@ def run_moving_job(
         policy_class=class_path,
         n_episodes=n_episodes,
         clock=ClockMode.FAST,
+        # uncharged: what the cube does must not depend on how busy this machine is
+        charge_policy_time=False,
         episode_length=episode_length,
     )
     kwargs: dict[str, Any] = {}
