@@ -8,11 +8,13 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .api import dashboard, evaluations, internal, jobs, operators, robots
+from .api.inputs import validation_error_response
 from .artifacts import ArtifactStore
 from .db import Database
 from .errors import ServiceError
@@ -117,6 +119,12 @@ def create_app(settings: ServerSettings | None = None, db: Database | None = Non
     @app.exception_handler(ServiceError)
     async def _service_error(_request: Request, error: ServiceError) -> JSONResponse:
         return JSONResponse(status_code=error.status_code, content={"detail": error.message})
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid_request(_request: Request, error: RequestValidationError) -> JSONResponse:
+        # FastAPI's own handler fails on the input it echoes when that is inf, NaN or a
+        # lone surrogate (a 500); this one makes the echo JSON-safe.
+        return validation_error_response(error)
 
     @app.exception_handler(IllegalTransition)
     async def _illegal_transition(_request: Request, error: IllegalTransition) -> JSONResponse:

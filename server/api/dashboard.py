@@ -65,9 +65,10 @@ from ..jobs import QueueSnapshot, current_error
 from ..models import ApiToken, Job, Robot, SelfTestRecord, User
 from ..settings import ServerSettings
 from .deps import Credentials, DatabaseDep, SettingsDep
+from .inputs import MAX_ID, StrictJSONRoute
 from .operators import alert_public
 
-router = APIRouter(tags=["dashboard"])
+router = APIRouter(tags=["dashboard"], route_class=StrictJSONRoute)
 
 API = "/api/v1/dashboard"
 STATIC_DIR = Path(__file__).resolve().parent.parent / "dashboard"
@@ -543,7 +544,7 @@ async def events(
     settings: SettingsDep,
     ticket: str | None = Query(default=None, description="from POST /dashboard/ticket"),
     scope: str | None = Query(default=None, description="with a bearer token: fleet or own"),
-    limit: int | None = Query(default=None, ge=1, description="close after this many"),
+    limit: int | None = Query(default=None, ge=1, le=MAX_ID, description="close after this many"),
 ) -> StreamingResponse:
     """Server-sent events: a ``snapshot`` event about every second while connected.
 

@@ -8,8 +8,9 @@ from .. import evaluations as service
 from ..models import User
 from ..schemas import EvaluationCreate, EvaluationPublic
 from .deps import CurrentUser, SessionDep, SettingsDep, WriteSessionDep
+from .inputs import Id, StrictJSONRoute
 
-router = APIRouter(prefix="/evaluations", tags=["evaluations"])
+router = APIRouter(prefix="/evaluations", tags=["evaluations"], route_class=StrictJSONRoute)
 
 
 @router.post(
@@ -30,7 +31,7 @@ def create_evaluation(
 
 @router.get("/{evaluation_id}", response_model=EvaluationPublic, operation_id="get_evaluation")
 def get_evaluation(
-    evaluation_id: int, session: SessionDep, user: CurrentUser, settings: SettingsDep
+    evaluation_id: Id, session: SessionDep, user: CurrentUser, settings: SettingsDep
 ) -> EvaluationPublic:
     evaluation = service.get_evaluation(session, user, evaluation_id)
     return service.evaluation_public(session, evaluation, settings)

@@ -24,8 +24,9 @@ from ..schemas import (
     StateReport,
 )
 from .deps import CurrentRobot, DatabaseDep, SettingsDep, StoreDep, WriteSessionDep
+from .inputs import Id, IdQuery, OptionalIdQuery, StrictJSONRoute
 
-router = APIRouter(prefix="/internal", tags=["internal"])
+router = APIRouter(prefix="/internal", tags=["internal"], route_class=StrictJSONRoute)
 
 
 class HeartbeatAnswer(BaseModel):
@@ -89,14 +90,14 @@ def heartbeat(session: WriteSessionDep, robot: CurrentRobot) -> HeartbeatAnswer:
     operation_id="ack_robot_command",
 )
 def ack_command(
-    command_id: int, body: CommandAck, session: WriteSessionDep, robot: CurrentRobot
+    command_id: Id, body: CommandAck, session: WriteSessionDep, robot: CurrentRobot
 ) -> None:
     """The worker ran (or refused) a command: it is not handed out again."""
     robot_service.ack_command(session, _robot_in(session, robot), command_id, body.result)
 
 
 @router.post("/jobs/{job_id}/claim", response_model=JobClaimed, operation_id="claim_job")
-def claim(job_id: int, session: WriteSessionDep, robot: CurrentRobot) -> JobClaimed:
+def claim(job_id: Id, session: WriteSessionDep, robot: CurrentRobot) -> JobClaimed:
     row = _robot_in(session, robot)
     job = robot_service.claim(session, row, job_id)
     return JobClaimed(
@@ -117,7 +118,7 @@ def claim(job_id: int, session: WriteSessionDep, robot: CurrentRobot) -> JobClai
     "/jobs/{job_id}/state", status_code=status.HTTP_204_NO_CONTENT, operation_id="report_state"
 )
 def report_state(
-    job_id: int,
+    job_id: Id,
     body: StateReport,
     session: WriteSessionDep,
     robot: CurrentRobot,
@@ -141,7 +142,7 @@ def report_state(
     operation_id="report_progress",
 )
 def report_progress(
-    job_id: int, body: ProgressReport, session: WriteSessionDep, robot: CurrentRobot
+    job_id: Id, body: ProgressReport, session: WriteSessionDep, robot: CurrentRobot
 ) -> None:
     robot_service.report_progress(session, _robot_in(session, robot), job_id, body.model_dump())
 
@@ -149,9 +150,7 @@ def report_progress(
 @router.post(
     "/jobs/{job_id}/logs", status_code=status.HTTP_204_NO_CONTENT, operation_id="report_logs"
 )
-def report_logs(
-    job_id: int, body: LogReport, session: WriteSessionDep, robot: CurrentRobot
-) -> None:
+def report_logs(job_id: Id, body: LogReport, session: WriteSessionDep, robot: CurrentRobot) -> None:
     robot_service.report_logs(session, _robot_in(session, robot), job_id, body.lines)
 
 
@@ -163,8 +162,8 @@ def report_self_test(
     session: WriteSessionDep,
     robot: CurrentRobot,
     settings: SettingsDep,
-    job_id: int | None = None,
-    command_id: int | None = None,
+    job_id: OptionalIdQuery = None,
+    command_id: OptionalIdQuery = None,
 ) -> None:
     """A self-test after a job (``job_id``) or for an operator's command (``command_id``:
     a passing one run for a ``resume`` brings a deactivated robot back)."""
@@ -187,9 +186,9 @@ def report_self_test(
     "/jobs/{job_id}/artifacts/{name}", response_model=ArtifactStored, operation_id="upload_artifact"
 )
 async def upload_artifact(
-    job_id: int,
+    job_id: Id,
     name: str,
-    attempt: int,
+    attempt: IdQuery,
     request: Request,
     db: DatabaseDep,
     robot: CurrentRobot,

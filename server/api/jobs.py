@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 from collections.abc import AsyncIterator
+from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, status
 from fastapi.responses import FileResponse, StreamingResponse
@@ -26,8 +27,9 @@ from ..schemas import (
     JobSubmitted,
 )
 from .deps import CurrentUser, DatabaseDep, SessionDep, SettingsDep, StoreDep, WriteSessionDep
+from .inputs import Id, LastEventId, Offset, OptionalIdQuery, StrictJSONRoute
 
-router = APIRouter(prefix="/jobs", tags=["jobs"])
+router = APIRouter(prefix="/jobs", tags=["jobs"], route_class=StrictJSONRoute)
 
 #: How often the event stream looks for new events, and how long it stays open.
 _EVENT_POLL_S = 0.25
@@ -59,7 +61,7 @@ def list_jobs(
     settings: SettingsDep,
     state: JobStatus | None = None,
     user_name: str | None = Query(default=None, alias="user"),
-    offset: int = Query(default=0, ge=0),
+    offset: Offset = 0,
     limit: int = Query(default=50, ge=1, le=500),
 ) -> JobsPublic:
     rows, count = job_service.list_jobs(session, user, state, user_name, offset, limit)
@@ -68,30 +70,29 @@ def list_jobs(
 
 
 @router.get("/{job_id}", response_model=JobPublic, operation_id="get_job")
-def get_job(
-    job_id: int, session: SessionDep, user: CurrentUser, settings: SettingsDep
-) -> JobPublic:
+def get_job(job_id: Id, session: SessionDep, user: CurrentUser, settings: SettingsDep) -> JobPublic:
     job = job_service.get_job(session, user, job_id)
     return job_service.job_public(job, job_service.QueueSnapshot(session), settings)
 
 
 @router.post("/{job_id}/cancel", response_model=JobPublic, operation_id="cancel_job")
-def cancel_job(job_id: int, session: WriteSessionDep, user: CurrentUser) -> JobPublic:
+def cancel_job(job_id: Id, session: WriteSessionDep, user: CurrentUser) -> JobPublic:
     job = job_service.cancel_job(session, _user_in(session, user), job_id)
     return job_service.job_public(job)
 
 
 @router.get("/{job_id}/events", operation_id="job_events")
 async def job_events(
-    job_id: int,
+    job_id: Id,
     request: Request,
     db: DatabaseDep,
     user: CurrentUser,
-    after: int = Query(default=0, ge=0, description="Only events with a larger id"),
+    after: Annotated[Offset, Query(description="Only events with a larger id")] = 0,
+    last_event_id: LastEventId = None,
 ) -> StreamingResponse:
     """Server-sent events: state changes (with the attempt they belong to), progress and
     log lines, until the job ends."""
-    last_id = int(request.headers.get("last-event-id", after) or after)
+    last_id = after if last_event_id is None else last_event_id
     with db.read() as session:
         job_service.get_job(session, user, job_id)
         attempts = job_service.AttemptCounter(session, job_id, last_id)
@@ -142,7 +143,7 @@ async def job_events(
 
 @router.get("/{job_id}/artifacts", response_model=ArtifactsPublic, operation_id="list_artifacts")
 def list_artifacts(
-    job_id: int, session: SessionDep, user: CurrentUser, attempt: int | None = None
+    job_id: Id, session: SessionDep, user: CurrentUser, attempt: OptionalIdQuery = None
 ) -> ArtifactsPublic:
     job = job_service.get_job(session, user, job_id)
     rows = artifact_service.list_artifacts(session, job, attempt)
@@ -161,12 +162,12 @@ def list_artifacts(
 
 @router.get("/{job_id}/artifacts/{name}", operation_id="download_artifact")
 def download_artifact(
-    job_id: int,
+    job_id: Id,
     name: str,
     session: SessionDep,
     user: CurrentUser,
     store: StoreDep,
-    attempt: int | None = None,
+    attempt: OptionalIdQuery = None,
 ) -> FileResponse:
     """The file; supports Range requests; its sha256 in the X-Checksum-Sha256 header."""
     job = job_service.get_job(session, user, job_id)

@@ -30,8 +30,9 @@ from .. import alerts as alert_service
 from .. import robots as robot_service
 from ..models import Alert, Job, Robot, RobotCommand, RobotEvent, SelfTestRecord, User
 from .deps import OperatorUser, SessionDep, WriteSessionDep
+from .inputs import Id, StrictJSONRoute
 
-router = APIRouter(tags=["operators"])
+router = APIRouter(tags=["operators"], route_class=StrictJSONRoute)
 
 
 def _by(user: User) -> str:
@@ -426,7 +427,7 @@ def list_alerts(
 
 
 @router.post("/alerts/{alert_id}/ack", response_model=AlertPublic, operation_id="ack_alert")
-def ack_alert(alert_id: int, session: WriteSessionDep, user: OperatorUser) -> AlertPublic:
+def ack_alert(alert_id: Id, session: WriteSessionDep, user: OperatorUser) -> AlertPublic:
     alert = alert_service.acknowledge(session, alert_id, _by(user))
     session.flush()
     return alert_public(alert)

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException
-from sqlalchemy import select, text
+from sqlalchemy import select
 
 from ..models import Robot, SelfTestRecord
 from ..schemas import RobotPublic, RobotsPublic
 from .deps import CurrentUser, DatabaseDep, SessionDep
+from .inputs import StrictJSONRoute
 
-router = APIRouter(tags=["robots"])
+router = APIRouter(tags=["robots"], route_class=StrictJSONRoute)
 
 
 @router.get("/robots", response_model=RobotsPublic, operation_id="list_robots")
@@ -44,7 +45,7 @@ def list_robots(session: SessionDep, user: CurrentUser) -> RobotsPublic:
     return RobotsPublic(data=data, count=len(data))
 
 
-health = APIRouter(tags=["health"])
+health = APIRouter(tags=["health"], route_class=StrictJSONRoute)
 
 
 @health.get("/healthz", operation_id="healthz")
@@ -52,12 +53,16 @@ def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
-@health.get("/readyz", operation_id="readyz")
+@health.get(
+    "/readyz",
+    operation_id="readyz",
+    responses={503: {"description": "Not ready: the reason is in `detail`."}},
+)
 def readyz(db: DatabaseDep) -> dict[str, str]:
-    try:
-        with db.read() as session:
-            session.execute(text("SELECT 1"))
-            session.execute(select(Robot.id).limit(1))
-    except Exception as error:
-        raise HTTPException(503, detail=f"database not ready: {type(error).__name__}") from None
+    """200 when the database serves what the hot path needs: reads of jobs, events,
+    robots and tokens, a write transaction on robots and jobs, and (SQLite) a sound file
+    by ``PRAGMA quick_check``, rerun at most every ``Database.integrity_max_age_s``."""
+    problem = db.not_ready()
+    if problem is not None:
+        raise HTTPException(503, detail=f"database not ready: {problem}")
     return {"status": "ready"}

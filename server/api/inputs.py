@@ -1,0 +1,178 @@
+"""What every route accepts, checked before a route runs: no input reaches the database
+or a response that either cannot hold.
+
+- Ids, offsets and attempts in paths and queries are whole numbers the database's id
+  columns can hold (``Id``, ``IdQuery``, ``Offset``, ...): above that, SQLite raises
+  ``OverflowError`` and PostgreSQL "integer out of range", which were 500s.
+- JSON bodies are strict JSON (``StrictJSONRoute``): no ``NaN``/``Infinity``, no number
+  too large for a float (``1e999``), no lone UTF-16 surrogate (``"\\ud800"``), none of
+  which a database or a JSON response can hold.
+- A validation error echoes the input that failed, made JSON-safe first
+  (:func:`validation_error_response`): echoing ``inf`` or a lone surrogate made the
+  error itself a 500.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Callable, Coroutine, Mapping
+from typing import Annotated, Any
+
+from fastapi import Header, Path, Query, Request, Response
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
+
+#: The largest id: ids are INTEGER columns, 32 bits on PostgreSQL (SQLite's are 64).
+MAX_ID = 2**31 - 1
+_ID_TEXT = f"a whole number from 1 to {MAX_ID}"
+
+#: A row's id in a path: ``job_id: Id``.
+Id = Annotated[int, Path(ge=1, le=MAX_ID, description=f"The id, {_ID_TEXT}")]
+#: An id in a query string (``attempt=2``).
+IdQuery = Annotated[int, Query(ge=1, le=MAX_ID, description=_ID_TEXT)]
+#: An optional id in a query string (``?job_id=7``).
+OptionalIdQuery = Annotated[int | None, Query(ge=1, le=MAX_ID, description=_ID_TEXT)]
+#: A count of rows to skip, or an id to start after: 0 or more, at most ``MAX_ID``.
+Offset = Annotated[int, Query(ge=0, le=MAX_ID)]
+#: An event id in the ``Last-Event-ID`` header an EventSource sends when it reconnects.
+LastEventId = Annotated[
+    int | None,
+    Header(
+        ge=0,
+        le=MAX_ID,
+        description="The last event seen (EventSource reconnects): only later ones are sent",
+    ),
+]
+
+
+# -- strict JSON bodies -------------------------------------------------------------------
+
+
+class _NotStrictJSON(ValueError):
+    pass
+
+
+def _reject_constant(name: str) -> Any:
+    raise _NotStrictJSON(f"{name} is not a JSON number: send a finite number (or null)")
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if math.isinf(value):
+        raise _NotStrictJSON(f"the number {text[:40]} is too large: send a finite number")
+    return value
+
+
+_SURROGATE = re.compile("[\ud800-\udfff]")
+
+
+def _find_surrogate(value: Any) -> str | None:
+    """The first string (or key) in ``value`` that holds a lone surrogate, if any."""
+    if isinstance(value, str):
+        return value if _SURROGATE.search(value) else None
+    if isinstance(value, list):
+        for item in value:
+            if (found := _find_surrogate(item)) is not None:
+                return found
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            if (found := _find_surrogate(key) or _find_surrogate(item)) is not None:
+                return found
+    return None
+
+
+def parse_strict_json(body: bytes) -> Any:
+    """``json.loads`` that refuses what RFC 8259 refuses and a database cannot store.
+
+    Raises :class:`json.JSONDecodeError` (FastAPI answers 422 ``json_invalid``), whose
+    message says what to change."""
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise json.JSONDecodeError(
+            f"the body is not UTF-8 (byte {error.start}): send JSON encoded as UTF-8",
+            body.decode("utf-8", "replace"),
+            error.start,
+        ) from None
+    try:
+        value = json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float)
+    except _NotStrictJSON as error:
+        raise json.JSONDecodeError(str(error), text, 0) from None
+    found = _find_surrogate(value)
+    if found is not None:
+        shown = found.encode("utf-8", "backslashreplace").decode()[:60]
+        raise json.JSONDecodeError(
+            f"the string '{shown}' holds a lone UTF-16 surrogate (an unpaired \\ud800-\\udfff "
+            "escape): send valid Unicode",
+            text,
+            0,
+        )
+    return value
+
+
+class _StrictJSONRequest(Request):
+    async def json(self) -> Any:
+        if not hasattr(self, "_json"):
+            self._json = parse_strict_json(await self.body())
+        return self._json
+
+
+class StrictJSONRoute(APIRoute):
+    """Routes whose JSON bodies are parsed by :func:`parse_strict_json`: pass as
+    ``APIRouter(route_class=StrictJSONRoute)``."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def strict_handler(request: Request) -> Response:
+            return await handler(_StrictJSONRequest(request.scope, request.receive))
+
+        return strict_handler
+
+
+# -- validation errors --------------------------------------------------------------------
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` with everything a JSON response cannot hold made printable: non-finite
+    floats as text, lone surrogates and undecodable bytes as escapes, other objects as
+    their ``str``."""
+    if value is None or isinstance(value, bool | int):
+        return value
+    if isinstance(value, float):
+        return value if math.isfinite(value) else str(value)
+    if isinstance(value, str):
+        if _SURROGATE.search(value):
+            return value.encode("utf-8", "backslashreplace").decode()
+        return value
+    if isinstance(value, bytes | bytearray):
+        return bytes(value).decode("utf-8", "backslashreplace")
+    if isinstance(value, Mapping):
+        return {str(json_safe(k)): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | set | frozenset):
+        return [json_safe(v) for v in value]
+    try:
+        return json_safe(jsonable_encoder(value))
+    except Exception:
+        return str(value)
+
+
+def _error_entry(error: Mapping[str, Any]) -> dict[str, Any]:
+    entry = dict(error)
+    if entry.get("type") == "json_invalid":
+        # FastAPI's message is only "JSON decode error"; the reason says what to fix.
+        reason = (entry.get("ctx") or {}).get("error")
+        if reason:
+            entry["msg"] = f"JSON decode error: {reason}"
+    return {str(k): json_safe(v) for k, v in entry.items()}
+
+
+def validation_error_response(error: RequestValidationError) -> JSONResponse:
+    """422 with FastAPI's list of errors (``loc``, ``msg``, ``input``), always JSON."""
+    return JSONResponse(
+        status_code=422, content={"detail": [_error_entry(e) for e in error.errors()]}
+    )
