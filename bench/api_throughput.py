@@ -23,6 +23,7 @@ import importlib.util
 import os
 import random
 import re
+import secrets
 import subprocess
 import sys
 import tempfile
@@ -48,7 +49,8 @@ from trifinger_cluster.server.dispatch import assign, unclaimed
 from trifinger_cluster.server.models import Base, Job, Robot, RobotState, Role, utcnow
 from trifinger_cluster.server.settings import ServerSettings
 
-PEPPER = "bench-pepper-not-a-secret-0123456789"
+#: random per run (the server refuses a known pepper; tokens live as long as the run)
+PEPPER = secrets.token_urlsafe(32)
 N_USERS = 50
 #: Tables this big get a warning when a plan scans them; the others have a few rows.
 BIG_TABLES = ("jobs", "job_events", "artifacts")

@@ -40,6 +40,7 @@ from sqlalchemy import func, select
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common
 from api_throughput import (
+    PEPPER,
     Backend,
     analyze,
     bulk_insert_jobs,
@@ -155,7 +156,7 @@ def run(backend: Backend, args: argparse.Namespace) -> dict[str, float]:
         url, args.users, args.robots, args.jobs, args.zipf, args.seed
     )
     t_setup = time.perf_counter() - t_setup
-    settings_kwargs = {"database_url": url, "token_pepper": "bench"}
+    settings_kwargs = {"database_url": url, "token_pepper": PEPPER}
     if args.max_running is not None:
         settings_kwargs["max_running_jobs_per_user"] = args.max_running
     settings = ServerSettings(**settings_kwargs)

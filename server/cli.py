@@ -226,13 +226,41 @@ def up(
 ) -> None:
     """A local cluster on embedded defaults: API, dispatcher and simulated robots.
 
-    SQLite, a broker that needs no daemon (SQLite too) and a local artifact folder.
-    Prints the URL and an admin token; Ctrl-C stops everything.
+    SQLite, a broker that needs no daemon (SQLite too) and a local artifact folder, all in
+    the data folder, with random secrets of its own (DATA_DIR/secrets.env, made once and
+    reused). Prints the URL and an admin token; Ctrl-C stops everything.
     """
+    from .local_secrets import SECRET_SETTINGS, SecretsFileError, load_or_create, secrets_path
+
     data_dir = data_dir.resolve()
-    data_dir.mkdir(parents=True, exist_ok=True)
+    data_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
+    had_database = (data_dir / "cluster.db").exists()
+    try:
+        # random per folder, made once and reused: a fixed default is a secret everyone
+        # knows (anyone could sign a dashboard ticket with it)
+        folder_secrets, made = load_or_create(data_dir)
+    except SecretsFileError as error:
+        raise _settings_error(str(error)) from None
+    if made and had_database:
+        console.print(
+            f"note: made new secrets in {secrets_path(data_dir)}; tokens issued for this "
+            "folder before (hashed with the old built-in pepper) are no longer valid",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
+    overridden = [k for k, v in folder_secrets.items() if os.environ.get(k, v) != v]
+    if overridden:
+        console.print(
+            f"note: {', '.join(overridden)} of this shell ignored: 'up' uses the data folder's "
+            f"({secrets_path(data_dir)})",
+            markup=False,
+            highlight=False,
+            soft_wrap=True,
+        )
     env = {
         **os.environ,
+        **folder_secrets,
         "TRIFINGER_DATABASE_URL": f"sqlite:///{data_dir / 'cluster.db'}",
         "TRIFINGER_BROKER_URL": f"sqla+sqlite:///{data_dir / 'broker.db'}",
         "TRIFINGER_ARTIFACT_DIR": str(data_dir / "artifacts"),
@@ -243,7 +271,7 @@ def up(
         else "false",
     }
     os.environ.update(env)
-    settings = ServerSettings()
+    settings = load_settings()
     upgrade_database(settings)
     db = _database(settings)
     with db.write() as session:
@@ -268,6 +296,9 @@ def up(
     logs.mkdir(exist_ok=True)
     # No child inherits a robot token from this shell; each worker gets its own below.
     base_env = {k: v for k, v in env.items() if k not in _WORKER_TOKEN_VARIABLES}
+    # The server's secrets are the API's and the dispatcher's; a worker (which runs
+    # researchers' code) never has them.
+    worker_env = {k: v for k, v in base_env.items() if k not in SECRET_SETTINGS}
 
     def start(name: str, command: list[str], child_env: dict[str, str] | None = None) -> None:
         # Secrets go to a child in its environment (readable only by this user and root),
@@ -302,7 +333,7 @@ def up(
                     "--queue",
                     settings.robot_queue(name),
                 ],
-                {**base_env, _WORKER_TOKEN_VARIABLES[0]: token},
+                {**worker_env, _WORKER_TOKEN_VARIABLES[0]: token},
             )
         typer.echo(
             json.dumps({"url": url, "admin_token": admin_token, "robots": list(robot_tokens)})

@@ -2,29 +2,128 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
+from urllib.parse import unquote, urlsplit
 
 from pydantic import model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from trifinger_cluster.policy_interface.repository_url import RepositoryPolicy
 
-#: Names that must never reach production as secrets.
-_PLACEHOLDERS = {"", "changeme", "change-me", "secret", "development"}
+#: Values known to be weak: this repository's former defaults, its examples'
+#: placeholders, and the usual guesses. Refused as a secret in every mode, development too
+#: (compared without case, and without '-', '_' and spaces: "Change_Me" is "changeme").
+KNOWN_WEAK_SECRETS = frozenset(
+    {
+        "",
+        "changeme",
+        "changethis",
+        "replaceme",
+        "secret",
+        "mysecret",
+        "supersecret",
+        "development",
+        "dev",
+        "devel",
+        "test",
+        "testing",
+        "testpepper",
+        "pepper",
+        "tokenpepper",
+        "bench",
+        "benchpepper",
+        "benchpeppernotasecret0123456789",
+        "password",
+        "passw0rd",
+        "p4ssw0rd",
+        "admin",
+        "root",
+        "default",
+        "example",
+        "trifinger",
+        "trifingercluster",
+        "postgres",
+        "redis",
+        "guest",
+        "letmein",
+        "insecure",
+        "notasecret",
+        "xxx",
+        "todo",
+        "none",
+        "null",
+        "123456",
+        "12345678",
+        "1234567890",
+        "qwerty",
+    }
+)
+#: A token pepper shorter than this is refused (``secrets.token_urlsafe(32)`` has 43).
+MIN_PEPPER_LENGTH = 32
+#: ... and so is one with fewer distinct characters ("aaaa...", "0101...").
+MIN_PEPPER_DISTINCT = 10
+#: How to make a good secret; every refusal says it.
+GENERATE_HINT = 'python -c "import secrets; print(secrets.token_urlsafe(32))"'
+
+
+def _normalised(value: str) -> str:
+    return re.sub(r"[-_\s]", "", value).lower()
+
+
+def is_known_weak(value: str) -> bool:
+    """Whether ``value`` is one of :data:`KNOWN_WEAK_SECRETS` (or one repeated character)."""
+    folded = _normalised(value)
+    return folded in KNOWN_WEAK_SECRETS or len(set(folded)) <= 1
+
+
+def pepper_problem(pepper: str) -> str | None:
+    """Why ``pepper`` is not a usable token pepper, or None."""
+    if not pepper:
+        return (
+            "TRIFINGER_TOKEN_PEPPER is not set: set it to a long random secret, made with "
+            f"{GENERATE_HINT} (`trifinger-cluster up` makes one per data folder)"
+        )
+    if is_known_weak(pepper):
+        return (
+            "TRIFINGER_TOKEN_PEPPER is a placeholder or a known weak value; set it to a long "
+            f"random secret, made with {GENERATE_HINT}"
+        )
+    if len(pepper) < MIN_PEPPER_LENGTH or len(set(pepper)) < MIN_PEPPER_DISTINCT:
+        return (
+            f"TRIFINGER_TOKEN_PEPPER is too weak (at least {MIN_PEPPER_LENGTH} characters, "
+            f"{MIN_PEPPER_DISTINCT} of them different); set it to a long random secret, made "
+            f"with {GENERATE_HINT}"
+        )
+    return None
+
+
+def url_password(url: str) -> str | None:
+    """The password in a database or broker URL, if it has one."""
+    try:
+        password = urlsplit(url).password
+    except ValueError:
+        return None
+    return None if password is None else unquote(password)
 
 
 class ServerSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="TRIFINGER_", extra="ignore")
 
-    #: "development" allows embedded defaults; "production" refuses placeholders.
+    #: "development" allows embedded defaults (a SQLite file, a broker on SQLite in the
+    #: current folder); "production" requires every location to be set. Weak secrets are
+    #: refused in both.
     environment: str = "development"
     #: SQLite file by default (embedded); postgresql+psycopg://... in production.
     database_url: str = "sqlite:///./trifinger-cluster.db"
     #: Celery broker: a SQLite-backed kombu transport needs no daemon; redis:// in production.
     broker_url: str = "sqla+sqlite:///./trifinger-cluster-broker.db"
     artifact_dir: Path = Path("./trifinger-artifacts")
-    #: Secret mixed into token hashes; must be set outside development.
-    token_pepper: str = "development"
+    #: Secret mixed into token hashes and the key of the dashboard's tickets; no default
+    #: (a default is a secret everybody knows): set it, in every mode, to a long random
+    #: value (``secrets.token_urlsafe(32)``). ``trifinger-cluster up`` makes one per data
+    #: folder. Changing it voids every token.
+    token_pepper: str = ""
     allowed_hosts: tuple[str, ...] = ("github.com",)
     allow_local_repositories: bool = False
     max_queued_jobs_per_user: int = 20
@@ -78,12 +177,25 @@ class ServerSettings(BaseSettings):
     metrics_window_s: float = 7 * 24 * 3600.0
 
     @model_validator(mode="after")
-    def _refuse_placeholders(self) -> ServerSettings:
-        if self.environment != "development" and self.token_pepper.lower() in _PLACEHOLDERS:
-            raise ValueError(
-                "TRIFINGER_TOKEN_PEPPER is a placeholder; set a long random secret outside "
-                "development"
+    def _refuse_weak_secrets(self) -> ServerSettings:
+        # In every mode: a development cluster listens on a port too, and a known pepper
+        # lets anyone sign a dashboard ticket (server/api/dashboard.py).
+        problems = [pepper_problem(self.token_pepper)]
+        for field in ("database_url", "broker_url"):
+            password = url_password(getattr(self, field))
+            if password is not None and is_known_weak(password):
+                problems.append(
+                    f"TRIFINGER_{field.upper()} has a placeholder or known weak password; "
+                    f"set a random one (e.g. {GENERATE_HINT}, or openssl rand -hex 16)"
+                )
+        if self.smtp_password and is_known_weak(self.smtp_password):
+            problems.append(
+                "TRIFINGER_SMTP_PASSWORD is a placeholder or a known weak value; set the mail "
+                "account's real password (or leave it empty for no login)"
             )
+        found = [problem for problem in problems if problem is not None]
+        if found:
+            raise ValueError("; ".join(found))
         return self
 
     def repository_policy(self) -> RepositoryPolicy:

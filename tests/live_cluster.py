@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -532,6 +533,8 @@ def start_cluster(
         "heartbeat_timeout_s": 20.0,
         "job_wall_time_s": 300.0,
         "dispatch_interval_s": 0.2,
+        # random per cluster, as `trifinger-cluster up` makes one per data folder
+        "token_pepper": secrets.token_urlsafe(32),
         **settings,
     }
     server_settings = ServerSettings(**values)

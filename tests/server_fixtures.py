@@ -20,6 +20,7 @@ Use from a test module (pytest finds fixtures by the names in the module)::
 from __future__ import annotations
 
 import hashlib
+import secrets
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import timedelta
@@ -44,7 +45,8 @@ from trifinger_cluster.server.settings import ServerSettings
 
 API = "/api/v1"
 REPOSITORY = "https://github.com/someone/policy"
-PEPPER = "test-pepper"
+#: random per test process: no pepper is a known value, not even a test's
+PEPPER = secrets.token_urlsafe(32)
 
 postgres_server = pg.postgres_server
 postgres_url = pg.postgres_url
