@@ -16,6 +16,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from .api import dashboard, evaluations, internal, jobs, operators, robots
 from .api.inputs import validation_error_response
 from .artifacts import ArtifactStore
+from .backup import check_on_start
 from .db import Database
 from .errors import ServiceError
 from .favicon import favicon_ico
@@ -91,6 +92,8 @@ async def _too_large(send: Send, limit: int) -> None:
 def create_app(settings: ServerSettings | None = None, db: Database | None = None) -> FastAPI:
     settings = settings or ServerSettings()
     database = db or Database(settings.database_url)
+    # refuse to serve a corrupt SQLite file (quick_check), with what to do (backup.py)
+    check_on_start(database.url)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:

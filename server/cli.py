@@ -101,6 +101,40 @@ def db_upgrade() -> None:
     console.print("database is up to date")
 
 
+@db_app.command("backup")
+def db_backup(
+    path: Annotated[Path, typer.Argument(help="The backup file to write (a new file, 0600).")],
+) -> None:
+    """Copy the database to PATH while the cluster runs (SQLite: its online backup API;
+    PostgreSQL: pg_dump, custom format). See docs/database.md."""
+    from .backup import BackupError, backup
+
+    settings = load_settings()
+    try:
+        summary = backup(settings.database_url, path)
+    except BackupError as error:
+        console.print(f"error: {error}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(1) from None
+    console.print(summary, markup=False, highlight=False, soft_wrap=True)
+
+
+@db_app.command("restore")
+def db_restore(
+    path: Annotated[Path, typer.Argument(help="A file written by `db backup`.")],
+) -> None:
+    """Replace the database by the backup PATH. Stop the API and the dispatcher first
+    (refused while they have the database open). See docs/database.md."""
+    from .backup import BackupError, restore
+
+    settings = load_settings()
+    try:
+        summary = restore(settings.database_url, path)
+    except BackupError as error:
+        console.print(f"error: {error}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(1) from None
+    console.print(summary, markup=False, highlight=False, soft_wrap=True)
+
+
 @users_app.command("add")
 def users_add(
     name: str,
@@ -157,11 +191,17 @@ def serve(
     import uvicorn
 
     from .app import create_app
+    from .backup import CorruptDatabase
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
     settings = load_settings()
     logging.getLogger(__name__).info("event=serve %s", listen_message(host, port))
-    uvicorn.run(create_app(settings), host=host, port=port, log_level="info")
+    try:
+        application = create_app(settings)
+    except CorruptDatabase as error:
+        console.print(f"error: {error}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(2) from None
+    uvicorn.run(application, host=host, port=port, log_level="info")
 
 
 def listen_message(host: str, port: int) -> str:
