@@ -1,7 +1,18 @@
-"""The artifact store: files of each job attempt in a folder, checksummed on arrival."""
+"""The artifact store: files of each job attempt in a folder, checksummed on arrival.
+
+Nothing half-written is ever listed or served. An upload streams to a temporary file
+(``.NAME.*.part``, a name no artifact can have) in the attempt's folder; only a complete
+one is fsynced, read back and checked against the checksum, renamed over the artifact's
+name, and the folder fsynced; the database row that lists it (and lets it be downloaded)
+is written after that, by the caller. A full file system (``ENOSPC``, ``EDQUOT``), or
+any other error of the store's disk, is :class:`InsufficientStorage` (HTTP 507): the
+temporary file is removed, a file stored before under that name stays as it was, and the
+sender keeps its copy and tries again later (the worker does, with backoff).
+"""
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import re
@@ -11,9 +22,54 @@ from pathlib import Path
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
-from .errors import Invalid, NotFound
+from .errors import Invalid, NotFound, ServiceError
 from .models import Artifact, Job
+
+#: errors that say the file system has no room (blocks, inodes, or the user's quota)
+_NO_ROOM = frozenset({errno.ENOSPC, errno.EDQUOT})
+#: read back in pieces this big to verify a stored file
+_VERIFY_CHUNK = 1 << 20
+
+
+class InsufficientStorage(ServiceError):
+    """The store cannot keep the upload now (full disk, or a disk error): 507, retry later."""
+
+    status_code = 507
+
+
+def _storage_error(name: str, error: OSError) -> InsufficientStorage:
+    if error.errno in _NO_ROOM:
+        why = f"the server's artifact store is full ({error.strerror})"
+    else:
+        why = f"the server's artifact store cannot write ({error.strerror})"
+    return InsufficientStorage(
+        f"artifact {name} not stored: {why}; nothing of it was kept, send it again later"
+    )
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view) :]
+
+
+def _fsync_directory(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _sha256_of(path: str) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while chunk := handle.read(_VERIFY_CHUNK):
+            digest.update(chunk)
+    return digest.hexdigest()
+
 
 #: Plain file names only: no separators, no leading dot, so no path can escape the store.
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
@@ -44,33 +100,82 @@ class ArtifactStore:
         chunks: AsyncIterator[bytes],
         max_bytes: int,
         expected_sha256: str | None = None,
+        expected_size: int | None = None,
     ) -> tuple[int, str]:
-        """Stream an upload to disk; returns (size, sha256). Atomic: a broken upload, or
-        one whose sha256 is not ``expected_sha256``, leaves the previous file (if any) in
-        place."""
+        """Stream an upload to disk; returns (size, sha256). Atomic: a broken upload, one
+        whose sha256 is not ``expected_sha256``, or one the disk has no room for
+        (:class:`InsufficientStorage`) leaves the previous file (if any) in place and no
+        other file behind. ``expected_size`` (the request's Content-Length) lets an upload
+        the file system cannot hold fail before a byte is written."""
         target = self.path(job_id, attempt, name)
-        target.parent.mkdir(parents=True, exist_ok=True)
         digest = hashlib.sha256()
         size = 0
-        handle, tmp_name = tempfile.mkstemp(dir=target.parent, prefix=f".{name}.")
+        fd = -1
+        tmp_name: str | None = None
+        # After a storage error the rest of the body is still read (and dropped): a client
+        # gets its 507 only if the server reads what it sends (an HTTP/1.1 client writes
+        # the whole body before it reads the answer).
+        failure: OSError | None = None
         try:
-            with os.fdopen(handle, "wb") as tmp:
-                async for chunk in chunks:
-                    size += len(chunk)
-                    if size > max_bytes:
-                        raise Invalid(f"artifact {name} exceeds {max_bytes} bytes")
+            try:
+                await run_in_threadpool(target.parent.mkdir, parents=True, exist_ok=True)
+                if expected_size is not None:
+                    room = os.statvfs(target.parent)
+                    if room.f_bavail * room.f_frsize < expected_size:
+                        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+                fd, tmp_name = tempfile.mkstemp(
+                    dir=target.parent, prefix=f".{name}.", suffix=".part"
+                )
+            except OSError as error:
+                failure = error
+            async for chunk in chunks:
+                size += len(chunk)
+                if size > max_bytes:
+                    raise Invalid(f"artifact {name} exceeds {max_bytes} bytes")
+                if failure is None:
                     digest.update(chunk)
-                    tmp.write(chunk)
+                    try:
+                        _write_all(fd, chunk)
+                    except OSError as error:
+                        failure = error
+            if failure is not None:
+                raise _storage_error(name, failure)
             sha256 = digest.hexdigest()
             if expected_sha256 is not None and expected_sha256.lower() != sha256:
                 raise Invalid(
                     f"artifact {name}: checksum mismatch (sent {expected_sha256}, got {sha256})"
                 )
-            os.replace(tmp_name, target)
+            assert tmp_name is not None
+            handed, fd = fd, -1
+            await run_in_threadpool(self._commit, handed, tmp_name, target, sha256)
         except BaseException:
-            Path(tmp_name).unlink(missing_ok=True)
+            if fd >= 0:
+                os.close(fd)
+            if tmp_name is not None:
+                Path(tmp_name).unlink(missing_ok=True)
             raise
         return size, sha256
+
+    @staticmethod
+    def _commit(fd: int, tmp_name: str, target: Path, sha256: str) -> None:
+        """fsync the complete temporary file, check what the disk holds, rename it to the
+        artifact's name, fsync the folder (closes ``fd``)."""
+        name = target.name
+        try:
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            stored = _sha256_of(tmp_name)
+            if stored != sha256:
+                raise InsufficientStorage(
+                    f"artifact {name} not stored: the server's disk gave back other bytes "
+                    f"(sha256 {stored}, received {sha256}); send it again later"
+                )
+            os.replace(tmp_name, target)
+            _fsync_directory(target.parent)
+        except OSError as error:
+            raise _storage_error(name, error) from None
 
 
 def record_artifact(

@@ -183,7 +183,15 @@ def report_self_test(
 
 
 @router.put(
-    "/jobs/{job_id}/artifacts/{name}", response_model=ArtifactStored, operation_id="upload_artifact"
+    "/jobs/{job_id}/artifacts/{name}",
+    response_model=ArtifactStored,
+    operation_id="upload_artifact",
+    responses={
+        507: {
+            "description": "The artifact store is full (or its disk failed): "
+            "nothing was kept; send the file again later."
+        }
+    },
 )
 async def upload_artifact(
     job_id: Id,
@@ -214,9 +222,17 @@ async def upload_artifact(
             record_artifact(session, job, attempt, name, size, sha256)
 
     await run_in_threadpool(check_attempt)
-    # checked before the file replaces a stored one (a mismatch keeps the old file)
+    declared = request.headers.get("content-length", "")
+    # checked before the file replaces a stored one (a mismatch keeps the old file); a full
+    # disk is a 507 (retry later) and leaves nothing behind; listed only once complete
     size, sha256 = await store.save(
-        job_id, attempt, name, request.stream(), settings.max_artifact_bytes, x_checksum_sha256
+        job_id,
+        attempt,
+        name,
+        request.stream(),
+        settings.max_artifact_bytes,
+        x_checksum_sha256,
+        expected_size=int(declared) if declared.isdigit() and len(declared) < 19 else None,
     )
     await run_in_threadpool(record, size, sha256)
     return ArtifactStored(name=name, size=size, sha256=sha256)

@@ -1,0 +1,223 @@
+"""The artifact store survives a full disk (issue 10, part 5), on a real server.
+
+The API runs under uvicorn with its artifact folder on a small tmpfs of the test's own
+(mounted as in tests/test_full_disk.py; the tests run as root). A worker's upload that
+fills the file system while it streams gets 507 with a message, and nothing half-written
+is ever listed or served, nor left on the disk; a file stored before under the same name
+stays as it was. Once space is freed, the same upload succeeds and the listing shows the
+whole file with its sha256.
+"""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import os
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import server_fixtures as sf
+import uvicorn
+from live_cluster import free_port
+
+from trifinger_cluster.server import auth
+from trifinger_cluster.server.app import create_app
+from trifinger_cluster.server.db import Database
+from trifinger_cluster.server.dispatcher import Dispatcher
+from trifinger_cluster.server.migrate import upgrade
+from trifinger_cluster.server.models import Robot, RobotState, Role
+
+API = "/api/v1"
+DISK_BYTES = 8 * 1024 * 1024
+UPLOAD_BYTES = 4 * 1024 * 1024
+CHUNK = 256 * 1024
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path) -> Iterator[Path]:
+    mount_point = tmp_path / "disk"
+    mount_point.mkdir()
+    subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={DISK_BYTES}", "tmpfs", str(mount_point)],
+        check=True,
+    )
+    try:
+        yield mount_point
+    finally:
+        subprocess.run(["umount", "-l", str(mount_point)], check=False)
+
+
+def fill(path: Path, leave: int = 0) -> None:
+    """Write ``path`` until the file system refuses (or only ``leave`` bytes are free)."""
+    with path.open("ab", buffering=0) as handle:
+        chunk = b"\0" * (1 << 20)
+        while chunk:
+            room = os.statvfs(path.parent)
+            free = room.f_bavail * room.f_frsize
+            if leave and free - len(chunk) < leave:
+                if len(chunk) == 1:
+                    return
+                chunk = chunk[: len(chunk) // 2]
+                continue
+            try:
+                handle.write(chunk)
+            except OSError as error:
+                assert error.errno == errno.ENOSPC
+                if len(chunk) == 1:
+                    return
+                chunk = chunk[: len(chunk) // 2]
+
+
+def free_bytes(path: Path) -> int:
+    room = os.statvfs(path)
+    return room.f_bavail * room.f_frsize
+
+
+@dataclass
+class Live:
+    http: httpx.Client
+    user_headers: dict[str, str]
+    robot_headers: dict[str, str]
+    job_id: int
+    artifact_dir: Path
+
+    def upload(self, name: str, content: bytes | Iterator[bytes], sha256: str) -> httpx.Response:
+        return self.http.put(
+            f"{API}/internal/jobs/{self.job_id}/artifacts/{name}",
+            params={"attempt": 1},
+            content=content,
+            headers={**self.robot_headers, "X-Checksum-Sha256": sha256},
+        )
+
+    def listing(self) -> dict[str, dict[str, Any]]:
+        response = self.http.get(f"{API}/jobs/{self.job_id}/artifacts", headers=self.user_headers)
+        assert response.status_code == 200, response.text
+        return {a["name"]: a for a in response.json()["data"]}
+
+    def download(self, name: str) -> httpx.Response:
+        return self.http.get(
+            f"{API}/jobs/{self.job_id}/artifacts/{name}", headers=self.user_headers
+        )
+
+    def files_on_disk(self) -> list[str]:
+        return sorted(str(p.relative_to(self.artifact_dir)) for p in self.artifact_dir.rglob("*"))
+
+
+@pytest.fixture
+def live(tmp_path: Path, small_disk: Path) -> Iterator[Live]:
+    """A real server (uvicorn, SQLite off the tmpfs) whose artifact folder is on the tmpfs,
+    and a job claimed by its robot (attempt 1)."""
+    url = f"sqlite:///{tmp_path / 'server.db'}"
+    artifact_dir = small_disk / "artifacts"
+    settings = sf.test_settings(url, artifact_dir, max_queued_jobs_per_user=5)
+    upgrade(url)
+    db = Database(url)
+    with db.write() as session:
+        user = auth.create_user(session, "alice", Role.RESEARCHER)
+        user_token = auth.issue_user_token(session, user, settings.token_pepper)
+        robot = Robot(name="r1", backend="sim", state=RobotState.OFFLINE)
+        session.add(robot)
+        session.flush()
+        robot_token = auth.issue_robot_token(session, robot, settings.token_pepper)
+    port = free_port()
+    server = uvicorn.Server(
+        uvicorn.Config(create_app(settings, db), host="127.0.0.1", port=port, log_level="warning")
+    )
+    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        assert thread.is_alive() and time.monotonic() < deadline, "the API did not start"
+        time.sleep(0.05)
+    user_headers = {"Authorization": f"Bearer {user_token}"}
+    robot_headers = {"Authorization": f"Bearer {robot_token}"}
+    with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as http:
+        beat = http.post(f"{API}/internal/robots/heartbeat", headers=robot_headers)
+        assert beat.status_code == 200, beat.text
+        submitted = http.post(
+            f"{API}/jobs",
+            json={"repository": sf.REPOSITORY, "ref": "main", "task": "push"},
+            headers=user_headers,
+        )
+        assert submitted.status_code == 202, submitted.text
+        job_id = submitted.json()["id"]
+        sent: list[Any] = []
+        Dispatcher(db, settings, sent.append).run_once()
+        assert [a.job_id for a in sent] == [job_id], sent
+        claimed = http.post(f"{API}/internal/jobs/{job_id}/claim", headers=robot_headers)
+        assert claimed.status_code == 200, claimed.text
+        yield Live(http, user_headers, robot_headers, job_id, artifact_dir)
+    server.should_exit = True
+    thread.join(timeout=10)
+    db.dispose()
+
+
+def filling_while_streaming(content: bytes, filler: Path) -> Iterator[bytes]:
+    """The upload's body (chunked, no Content-Length); after its first half MiB has gone,
+    another process takes every byte left on the disk."""
+    for offset in range(0, len(content), CHUNK):
+        if offset == 2 * CHUNK:
+            fill(filler)
+        yield content[offset : offset + CHUNK]
+
+
+def chunks(content: bytes) -> Iterator[bytes]:
+    """The body in pieces: sent chunked, without a Content-Length, as a stream is."""
+    for offset in range(0, len(content), CHUNK):
+        yield content[offset : offset + CHUNK]
+
+
+def test_full_disk_upload_is_507_leaves_nothing_and_succeeds_once_freed(
+    live: Live, small_disk: Path
+) -> None:
+    content = os.urandom(UPLOAD_BYTES)
+    sha256 = hashlib.sha256(content).hexdigest()
+    earlier = b'{"status": "succeeded"}\n'
+    stored = live.upload("report.json", earlier, hashlib.sha256(earlier).hexdigest())
+    assert stored.status_code == 200, stored.text
+    filler = small_disk / "filler"
+
+    # 1. the disk fills while the file streams in
+    failed = live.upload("episode-1.hdf5", filling_while_streaming(content, filler), sha256)
+    assert failed.status_code == 507, failed.text
+    detail = failed.json()["detail"]
+    assert "episode-1.hdf5" in detail and "full" in detail and "again later" in detail, detail
+    assert "episode-1.hdf5" not in live.listing()
+    assert live.download("episode-1.hdf5").status_code == 404
+    # no temporary file left (its space is back), only what was there before
+    assert live.files_on_disk() == ["1", "1/1", "1/1/report.json"]
+
+    # 2. the disk is full when the upload starts: refused before a byte is written
+    #    (its Content-Length is more than the room left), and also when it is not known
+    for body in (content, chunks(content)):
+        again = live.upload("episode-1.hdf5", body, sha256)
+        assert again.status_code == 507, again.text
+    assert live.files_on_disk() == ["1", "1/1", "1/1/report.json"]
+
+    # 3. replacing a stored file on a full disk keeps the stored one, listed and served
+    replaced = live.upload("report.json", content, sha256)
+    assert replaced.status_code == 507, replaced.text
+    listed = live.listing()["report.json"]
+    assert (listed["size"], listed["sha256"]) == (len(earlier), hashlib.sha256(earlier).hexdigest())
+    assert live.download("report.json").content == earlier
+
+    # 4. space comes back: the same upload succeeds, whole, with its checksum
+    filler.unlink()
+    assert free_bytes(small_disk) > UPLOAD_BYTES
+    done = live.upload("episode-1.hdf5", chunks(content), sha256)
+    assert done.status_code == 200, done.text
+    assert done.json() == {"name": "episode-1.hdf5", "size": UPLOAD_BYTES, "sha256": sha256}
+    listed = live.listing()["episode-1.hdf5"]
+    assert (listed["size"], listed["sha256"]) == (UPLOAD_BYTES, sha256)
+    served = live.download("episode-1.hdf5")
+    assert served.status_code == 200
+    assert served.headers["X-Checksum-Sha256"] == sha256
+    assert hashlib.sha256(served.content).hexdigest() == sha256
+    assert not [name for name in live.files_on_disk() if name.endswith(".part")]
