@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import json
 import os
 import subprocess
 import threading
@@ -25,7 +26,7 @@ import httpx
 import pytest
 import server_fixtures as sf
 import uvicorn
-from live_cluster import free_port
+from live_cluster import RedisServer, free_port, make_policy_repo, start_cluster, wait_for
 
 from trifinger_cluster.server import auth
 from trifinger_cluster.server.app import create_app
@@ -221,3 +222,59 @@ def test_full_disk_upload_is_507_leaves_nothing_and_succeeds_once_freed(
     assert served.headers["X-Checksum-Sha256"] == sha256
     assert hashlib.sha256(served.content).hexdigest() == sha256
     assert not [name for name in live.files_on_disk() if name.endswith(".part")]
+
+
+# -- end to end: a job whose uploads meet a full disk ------------------------------------------
+
+
+def test_job_uploads_wait_out_a_full_disk_and_complete(tmp_path: Path, small_disk: Path) -> None:
+    """A live cluster (real redis, API, dispatcher, a kinematic robot's worker process)
+    whose artifact folder is on the small tmpfs, filled to the last byte by a ballast file
+    before the job starts. The job's uploads get 507 and the worker keeps its files and
+    retries with backoff; the test removes the ballast and the job completes with all
+    its artifacts, each served whole with its sha256."""
+    ballast = small_disk / "ballast"
+    with (
+        RedisServer(tmp_path / "redis") as redis,
+        start_cluster(
+            tmp_path / "cluster",
+            redis.url,
+            robots=["kin-1"],
+            worker_env={"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"},
+            artifact_dir=small_disk / "artifacts",
+        ) as cluster,
+    ):
+        fill(ballast)
+        job_id = cluster.submit(make_policy_repo(tmp_path / "repo"), episode_length=50)
+        retried = wait_for(
+            lambda: [
+                line
+                for line in cluster.worker_log_text().splitlines()
+                if "HTTP 507" in line and f"job={job_id}" in line
+            ],
+            120,
+            "an upload refused with 507",
+            0.2,
+        )
+        assert "artifact store is full" in retried[0], retried[0]
+        assert "event=report_retry" in retried[0], retried[0]
+        job = cluster.job(job_id)
+        assert job["state"] not in ("succeeded", "failed", "host_error"), job
+        assert cluster.artifacts(job_id) == []
+        assert not [p for p in (small_disk / "artifacts").rglob("*") if p.is_file()]
+
+        ballast.unlink()
+        job = cluster.wait_state(job_id, {"succeeded"}, timeout=120)
+        assert job["attempt"] == 1, job
+        listed = cluster.artifacts(job_id)
+        names = {a["name"] for a in listed}
+        assert {"info.json", "results.json", "episodes.hdf5", "report.json"} <= names, names
+        for artifact in listed:
+            served = cluster.user.get(f"/api/v1/jobs/{job_id}/artifacts/{artifact['name']}")
+            assert served.status_code == 200, artifact
+            assert len(served.content) == artifact["size"], artifact
+            assert hashlib.sha256(served.content).hexdigest() == artifact["sha256"], artifact
+        report = cluster.user.get(f"/api/v1/jobs/{job_id}/artifacts/report.json")
+        assert json.loads(report.content)["status"] == "succeeded"
+        assert not [p for p in (small_disk / "artifacts").rglob("*.part")]
+        assert "event=artifact_lost" not in cluster.worker_log_text()
