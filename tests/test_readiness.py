@@ -56,12 +56,16 @@ def fill(db: Database, user_id: int, jobs: int = 40, events_per_job: int = 12) -
                 )
 
 
-def corrupt_pages(path: Path, first: int = 2, last: int = 41) -> None:
-    """Garbage over pages ``first``..``last`` (1-based) of the file, as the issue did;
-    the -wal is checkpointed into the file first, so no newer copy of a page hides it."""
+def checkpoint(path: Path) -> None:
+    """Move every page of the -wal into the file (and empty the -wal)."""
     connection = sqlite3.connect(path)
     connection.execute("PRAGMA wal_checkpoint(TRUNCATE)")
     connection.close()
+
+
+def corrupt_pages(path: Path, first: int = 2, last: int = 41) -> None:
+    """Garbage over pages ``first``..``last`` (1-based) of the file, as the issue did.
+    Pages with a newer copy in the -wal are still read from there."""
     assert path.stat().st_size > last * PAGE, "the database is too small to corrupt"
     garbage = random.Random(10).randbytes((last - first + 1) * PAGE)
     with path.open("r+b") as handle:
@@ -91,13 +95,20 @@ def test_readyz_is_503_when_pages_of_the_sqlite_file_are_garbage(sqlite_cluster:
         alice = cluster.user("alice")
         worker = cluster.robot("r1")
         fill(cluster.db, alice.id)
+        checkpoint(sqlite_path(cluster))  # the jobs' pages are in the file, not the -wal
         cluster.db.integrity_max_age_s = 1.0  # the default (15 s) would only slow the test
         assert cluster.client.get("/readyz").status_code == 200
         assert cluster.client.get(f"{API}/jobs", headers=alice.headers).status_code == 200
-        worker.heartbeat()  # the pooled connections now hold the hot path's pages
+        worker.heartbeat()  # the robot's page is in the -wal now, as on a live cluster
 
         corrupt_pages(sqlite_path(cluster))
 
+        # the reproduction: the file is broken for every new connection (the pooled ones
+        # may still serve some pages from their caches, until those are invalidated)
+        fresh = sqlite3.connect(sqlite_path(cluster))
+        with pytest.raises(sqlite3.DatabaseError, match="malformed"):
+            fresh.execute("SELECT COUNT(*), MAX(LENGTH(data)) FROM job_events").fetchall()
+        fresh.close()
         deadline = time.monotonic() + 30
         response = cluster.client.get("/readyz")
         while response.status_code == 200 and time.monotonic() < deadline:
@@ -119,6 +130,7 @@ def test_the_app_refuses_a_corrupt_sqlite_file_on_start(sqlite_cluster: Cluster)
     fill(cluster.db, alice.id)
     cluster.db.dispose()
     path = sqlite_path(cluster)
+    checkpoint(path)
     corrupt_pages(path)
 
     with pytest.raises(CorruptDatabase) as refused:
@@ -137,6 +149,7 @@ def test_serve_refuses_a_corrupt_sqlite_file_with_what_to_do(
     fill(cluster.db, alice.id)
     cluster.db.dispose()
     path = sqlite_path(cluster)
+    checkpoint(path)
     corrupt_pages(path)
     env = {
         **os.environ,
