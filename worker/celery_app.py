@@ -9,7 +9,13 @@ One worker process per robot, consuming only its robot's queue (``robot.NAME``):
   redelivered message is harmless, as the claim refuses a job that already started;
 - a broker visibility timeout above the longest job, so Redis does not hand a running
   job's message to another consumer;
-- JSON only: nothing but the job id crosses the broker; no pickle.
+- JSON only: nothing but the job id crosses the broker; no pickle;
+- the broker may be down for any length of time (docs/job-outcomes.md, "When the broker
+  is down"): the worker retries connecting forever (Celery's default gives up after 100
+  retries, some 45 minutes, and the worker would exit, so the robot would go offline for
+  an outage of the broker); its heartbeats and reports go to the API, not the broker, so
+  a running job runs on and reports its end; only the acknowledgement of its message
+  fails, the message is restored to the queue on reconnection, and the claim refuses it.
 
 The server sends the task by name and imports none of this.
 """
@@ -49,6 +55,9 @@ app = Celery("trifinger_worker")
 app.conf.update(
     broker_url=_BROKER_URL,
     broker_connection_retry_on_startup=True,
+    broker_connection_retry=True,
+    #: None: retry forever (the default, 100, makes the worker exit after ~45 minutes)
+    broker_connection_max_retries=None,
     broker_transport_options=transport_options_for(_BROKER_URL),
     task_serializer="json",
     result_serializer="json",
