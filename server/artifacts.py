@@ -17,6 +17,7 @@ import hashlib
 import os
 import re
 import tempfile
+import time
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -31,6 +32,8 @@ from .models import Artifact, Job
 _NO_ROOM = frozenset({errno.ENOSPC, errno.EDQUOT})
 #: read back in pieces this big to verify a stored file
 _VERIFY_CHUNK = 1 << 20
+#: a temporary file of another name this old is an upload that died with its server
+STALE_PART_S = 3600.0
 
 
 class InsufficientStorage(ServiceError):
@@ -47,6 +50,43 @@ def _storage_error(name: str, error: OSError) -> InsufficientStorage:
     return InsufficientStorage(
         f"artifact {name} not stored: {why}; nothing of it was kept, send it again later"
     )
+
+
+def storage_full(error: BaseException) -> bool:
+    """Whether a database error says its disk is full (SQLite's SQLITE_FULL, PostgreSQL's
+    disk_full): the artifact store's disk may be the database's too (``up``'s data folder)."""
+    orig = getattr(error, "orig", error)
+    return (
+        getattr(orig, "sqlite_errorname", None) == "SQLITE_FULL"
+        or getattr(orig, "sqlstate", None) == "53100"
+    )
+
+
+def database_full_error(name: str) -> InsufficientStorage:
+    return InsufficientStorage(
+        f"artifact {name} not stored: the server's database has no room (its disk is full); "
+        "send it again later"
+    )
+
+
+def _remove_stale_parts(folder: Path, name: str) -> None:
+    """Temporary files a killed server left behind (never listed, but they take room): every
+    one of ``name`` (one robot uploads a name, one request at a time: an older request
+    still running for it lost its client, and only fails), and of any name after
+    :data:`STALE_PART_S`."""
+    now = time.time()
+    try:
+        entries = list(os.scandir(folder))
+    except FileNotFoundError:
+        return
+    for entry in entries:
+        if not (entry.name.startswith(".") and entry.name.endswith(".part")):
+            continue
+        try:
+            if entry.name.startswith(f".{name}.") or now - entry.stat().st_mtime > STALE_PART_S:
+                os.unlink(entry.path)
+        except FileNotFoundError:
+            pass
 
 
 def _write_all(fd: int, data: bytes) -> None:
@@ -119,6 +159,7 @@ class ArtifactStore:
         try:
             try:
                 await run_in_threadpool(target.parent.mkdir, parents=True, exist_ok=True)
+                await run_in_threadpool(_remove_stale_parts, target.parent, name)
                 if expected_size is not None:
                     room = os.statvfs(target.parent)
                     if room.f_bavail * room.f_frsize < expected_size:

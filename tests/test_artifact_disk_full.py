@@ -10,11 +10,13 @@ whole file with its sha256.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import hashlib
 import json
 import os
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -36,6 +38,7 @@ from trifinger_cluster.server.migrate import upgrade
 from trifinger_cluster.server.models import Robot, RobotState, Role
 
 API = "/api/v1"
+CLI = str(Path(sys.executable).parent / "trifinger-cluster")
 DISK_BYTES = 8 * 1024 * 1024
 UPLOAD_BYTES = 4 * 1024 * 1024
 CHUNK = 256 * 1024
@@ -111,12 +114,18 @@ class Live:
         return sorted(str(p.relative_to(self.artifact_dir)) for p in self.artifact_dir.rglob("*"))
 
 
-@pytest.fixture
-def live(tmp_path: Path, small_disk: Path) -> Iterator[Live]:
-    """A real server (uvicorn, SQLite off the tmpfs) whose artifact folder is on the tmpfs,
-    and a job claimed by its robot (attempt 1)."""
-    url = f"sqlite:///{tmp_path / 'server.db'}"
-    artifact_dir = small_disk / "artifacts"
+@dataclass
+class World:
+    """A migrated database with a researcher, a robot and their tokens."""
+
+    settings: Any
+    db: Database
+    user_headers: dict[str, str]
+    robot_headers: dict[str, str]
+
+
+def make_world(database: Path, artifact_dir: Path) -> World:
+    url = f"sqlite:///{database}"
     settings = sf.test_settings(url, artifact_dir, max_queued_jobs_per_user=5)
     upgrade(url)
     db = Database(url)
@@ -127,9 +136,22 @@ def live(tmp_path: Path, small_disk: Path) -> Iterator[Live]:
         session.add(robot)
         session.flush()
         robot_token = auth.issue_robot_token(session, robot, settings.token_pepper)
+    return World(
+        settings,
+        db,
+        {"Authorization": f"Bearer {user_token}"},
+        {"Authorization": f"Bearer {robot_token}"},
+    )
+
+
+@contextlib.contextmanager
+def uvicorn_thread(world: World) -> Iterator[str]:
+    """The real app under uvicorn, in a thread of the test; yields its URL."""
     port = free_port()
     server = uvicorn.Server(
-        uvicorn.Config(create_app(settings, db), host="127.0.0.1", port=port, log_level="warning")
+        uvicorn.Config(
+            create_app(world.settings, world.db), host="127.0.0.1", port=port, log_level="warning"
+        )
     )
     thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
     thread.start()
@@ -137,27 +159,49 @@ def live(tmp_path: Path, small_disk: Path) -> Iterator[Live]:
     while not server.started:
         assert thread.is_alive() and time.monotonic() < deadline, "the API did not start"
         time.sleep(0.05)
-    user_headers = {"Authorization": f"Bearer {user_token}"}
-    robot_headers = {"Authorization": f"Bearer {robot_token}"}
-    with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60) as http:
-        beat = http.post(f"{API}/internal/robots/heartbeat", headers=robot_headers)
-        assert beat.status_code == 200, beat.text
-        submitted = http.post(
-            f"{API}/jobs",
-            json={"repository": sf.REPOSITORY, "ref": "main", "task": "push"},
-            headers=user_headers,
-        )
-        assert submitted.status_code == 202, submitted.text
-        job_id = submitted.json()["id"]
-        sent: list[Any] = []
-        Dispatcher(db, settings, sent.append).run_once()
-        assert [a.job_id for a in sent] == [job_id], sent
-        claimed = http.post(f"{API}/internal/jobs/{job_id}/claim", headers=robot_headers)
-        assert claimed.status_code == 200, claimed.text
-        yield Live(http, user_headers, robot_headers, job_id, artifact_dir)
-    server.should_exit = True
-    thread.join(timeout=10)
-    db.dispose()
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+
+
+def claim_a_job(world: World, http: httpx.Client) -> int:
+    """The robot beats, alice submits, one dispatcher round, the robot claims: attempt 1."""
+    beat = http.post(f"{API}/internal/robots/heartbeat", headers=world.robot_headers)
+    assert beat.status_code == 200, beat.text
+    submitted = http.post(
+        f"{API}/jobs",
+        json={"repository": sf.REPOSITORY, "ref": "main", "task": "push"},
+        headers=world.user_headers,
+    )
+    assert submitted.status_code == 202, submitted.text
+    job_id: int = submitted.json()["id"]
+    sent: list[Any] = []
+    Dispatcher(world.db, world.settings, sent.append).run_once()
+    assert [a.job_id for a in sent] == [job_id], sent
+    claimed = http.post(f"{API}/internal/jobs/{job_id}/claim", headers=world.robot_headers)
+    assert claimed.status_code == 200, claimed.text
+    return job_id
+
+
+@contextlib.contextmanager
+def live_server(database: Path, artifact_dir: Path) -> Iterator[Live]:
+    world = make_world(database, artifact_dir)
+    try:
+        with uvicorn_thread(world) as url, httpx.Client(base_url=url, timeout=60) as http:
+            job_id = claim_a_job(world, http)
+            yield Live(http, world.user_headers, world.robot_headers, job_id, artifact_dir)
+    finally:
+        world.db.dispose()
+
+
+@pytest.fixture
+def live(tmp_path: Path, small_disk: Path) -> Iterator[Live]:
+    """A real server (uvicorn, SQLite off the tmpfs) whose artifact folder is on the tmpfs,
+    and a job claimed by its robot (attempt 1)."""
+    with live_server(tmp_path / "server.db", small_disk / "artifacts") as live:
+        yield live
 
 
 def filling_while_streaming(content: bytes, filler: Path) -> Iterator[bytes]:
@@ -278,3 +322,125 @@ def test_job_uploads_wait_out_a_full_disk_and_complete(tmp_path: Path, small_dis
         assert json.loads(report.content)["status"] == "succeeded"
         assert not [p for p in (small_disk / "artifacts").rglob("*.part")]
         assert "event=artifact_lost" not in cluster.worker_log_text()
+
+
+def test_a_database_on_the_same_full_disk_is_507_too(tmp_path: Path, small_disk: Path) -> None:
+    """``up`` keeps the database and the artifacts in one data folder: an upload that takes
+    the last bytes leaves the database no room for its row. That is a 507 too, and the
+    file is not listed; once there is room the same upload is."""
+    with live_server(small_disk / "server.db", small_disk / "artifacts") as live:
+        small = b"{}\n"
+        assert live.upload("info.json", small, hashlib.sha256(small).hexdigest()).is_success
+        content = os.urandom(2 * 1024 * 1024)
+        sha256 = hashlib.sha256(content).hexdigest()
+        filler = small_disk / "filler"
+        fill(filler, leave=len(content))
+        failed = live.upload("episodes.hdf5", content, sha256)
+        assert failed.status_code == 507, failed.text
+        assert "database has no room" in failed.json()["detail"], failed.text
+        assert "episodes.hdf5" not in live.listing()
+        assert live.download("episodes.hdf5").status_code == 404
+        filler.unlink()
+        done = live.upload("episodes.hdf5", content, sha256)
+        assert done.status_code == 200, done.text
+        listed = live.listing()["episodes.hdf5"]
+        assert (listed["size"], listed["sha256"]) == (len(content), sha256)
+        assert hashlib.sha256(live.download("episodes.hdf5").content).hexdigest() == sha256
+
+
+class ApiProcess:
+    """``trifinger-cluster serve`` as its own process, so that the test can ``kill -9`` it."""
+
+    def __init__(self, world: World, tmp_path: Path) -> None:
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        settings = world.settings
+        self.env = {
+            **{k: v for k, v in os.environ.items() if not k.startswith("TRIFINGER_")},
+            "TRIFINGER_DATABASE_URL": settings.database_url,
+            "TRIFINGER_BROKER_URL": f"sqla+sqlite:///{tmp_path / 'broker.db'}",
+            "TRIFINGER_ARTIFACT_DIR": str(settings.artifact_dir),
+            "TRIFINGER_TOKEN_PEPPER": settings.token_pepper,
+        }
+        self.log = tmp_path / "api.log"
+        self.process: subprocess.Popen[bytes] | None = None
+
+    def answers(self) -> bool:
+        try:
+            return httpx.get(f"{self.url}/healthz", timeout=1).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def start(self) -> None:
+        with self.log.open("ab") as log:
+            self.process = subprocess.Popen(
+                [CLI, "serve", "--port", str(self.port)],
+                env=self.env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )
+        wait_for(self.answers, 60, "the API process to answer", 0.1)
+
+    def kill(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+
+
+def test_an_upload_cut_by_a_killed_server_takes_no_room_for_good(
+    tmp_path: Path, small_disk: Path
+) -> None:
+    """``kill -9`` of the API mid-upload leaves its temporary file (never listed). The
+    robot's next upload of that file removes it: else the leftover would keep the disk
+    full and the retry would get 507 for as long as the worker tries."""
+    world = make_world(tmp_path / "server.db", small_disk / "artifacts")
+    api = ApiProcess(world, tmp_path)
+    content = os.urandom(5 * 1024 * 1024)  # twice does not fit on the 8 MiB disk
+    sha256 = hashlib.sha256(content).hexdigest()
+    try:
+        api.start()
+        with httpx.Client(base_url=api.url, timeout=60) as http:
+            job_id = claim_a_job(world, http)
+        release = threading.Event()
+
+        def stalling() -> Iterator[bytes]:
+            yield from chunks(content[: 4 * 1024 * 1024])
+            release.wait(60)
+            yield content[4 * 1024 * 1024 :]
+
+        def cut_upload() -> None:
+            with contextlib.suppress(httpx.HTTPError):
+                httpx.put(
+                    f"{api.url}{API}/internal/jobs/{job_id}/artifacts/episodes.hdf5",
+                    params={"attempt": 1},
+                    content=stalling(),
+                    headers={**world.robot_headers, "X-Checksum-Sha256": sha256},
+                    timeout=60,
+                )
+
+        uploader = threading.Thread(target=cut_upload)
+        uploader.start()
+        folder = small_disk / "artifacts" / str(job_id) / "1"
+        part = wait_for(
+            lambda: [p for p in folder.glob(".*.part") if p.stat().st_size >= 4 * 1024 * 1024],
+            60,
+            "4 MiB of the upload on the disk",
+            0.05,
+        )
+        api.kill()
+        release.set()
+        uploader.join(60)
+        assert part[0].exists() and free_bytes(small_disk) < len(content)
+
+        api.start()
+        with httpx.Client(base_url=api.url, timeout=60) as http:
+            live = Live(http, world.user_headers, world.robot_headers, job_id, small_disk)
+            assert "episodes.hdf5" not in live.listing()
+            done = live.upload("episodes.hdf5", content, sha256)
+            assert done.status_code == 200, done.text
+            listed = live.listing()["episodes.hdf5"]
+            assert (listed["size"], listed["sha256"]) == (len(content), sha256)
+        assert [p.name for p in folder.iterdir()] == ["episodes.hdf5"]
+    finally:
+        api.kill()
+        world.db.dispose()

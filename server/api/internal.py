@@ -10,9 +10,10 @@ from typing import Any
 from fastapi import APIRouter, Header, Request, status
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
+from sqlalchemy.exc import DBAPIError
 
 from .. import robots as robot_service
-from ..artifacts import check_artifact_name, record_artifact
+from ..artifacts import check_artifact_name, database_full_error, record_artifact, storage_full
 from ..errors import Invalid
 from ..models import Robot, RobotState
 from ..schemas import (
@@ -217,9 +218,14 @@ async def upload_artifact(
                 raise Invalid(f"job {job_id} is at attempt {job.attempt}, not {attempt}")
 
     def record(size: int, sha256: str) -> None:
-        with db.write() as session:
-            job = robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
-            record_artifact(session, job, attempt, name, size, sha256)
+        try:
+            with db.write() as session:
+                job = robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
+                record_artifact(session, job, attempt, name, size, sha256)
+        except DBAPIError as error:
+            if storage_full(error):
+                raise database_full_error(name) from None
+            raise
 
     await run_in_threadpool(check_attempt)
     declared = request.headers.get("content-length", "")
