@@ -7,7 +7,12 @@ name, and the folder fsynced; the database row that lists it (and lets it be dow
 is written after that, by the caller. A full file system (``ENOSPC``, ``EDQUOT``), or
 any other error of the store's disk, is :class:`InsufficientStorage` (HTTP 507): the
 temporary file is removed, a file stored before under that name stays as it was, and the
-sender keeps its copy and tries again later (the worker does, with backoff).
+sender keeps its copy and tries again later (the worker does, with backoff). So is a
+database with no room left for the row (``up`` keeps both in one folder). A temporary
+file a killed server left behind is removed by the next upload of its name.
+
+One robot uploads a name of an attempt, one request at a time, and a retry sends the same
+bytes: so a listed row and the file it names always agree.
 """
 
 from __future__ import annotations
