@@ -184,7 +184,6 @@ def _sqlite_backup(path: Path, destination: Path) -> str:
                 source.backup(target, pages=-1)
                 # a single file, readable without the -wal and -shm files
                 target.execute("PRAGMA journal_mode=DELETE")
-                summary = _summary(target) if "alembic_version" in _tables(target) else ""
             finally:
                 target.close()
         finally:
@@ -195,6 +194,11 @@ def _sqlite_backup(path: Path, destination: Path) -> str:
                 f"{corrupt_message(path, problems)} (no backup written: a copy of a corrupt "
                 "file is no backup)"
             )
+        copy = _connect(temporary, "ro")
+        try:
+            summary = _summary(copy) if "alembic_version" in _tables(copy) else "not migrated"
+        finally:
+            copy.close()
         _replace(temporary, destination)
     except sqlite3.Error as error:
         raise BackupError(f"backup of {path} failed: {error}") from None
@@ -224,6 +228,8 @@ def _in_use(path: Path) -> sqlite3.Connection | None:
 
 
 def _sqlite_restore(path: Path, source: Path) -> str:
+    if path.exists() and source.resolve() == path.resolve():
+        raise BackupError(f"{source} is the database itself; give a backup file")
     with source.open("rb") as handle:
         if handle.read(len(SQLITE_HEADER)) != SQLITE_HEADER:
             raise BackupError(f"{source} is not a SQLite database (not a backup of this cluster)")
