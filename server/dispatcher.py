@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
+from typing import Any
 
 from celery import Celery
 
 from .db import Database
-from .dispatch import Assignment, assign, expire_robot_waits, unclaimed
+from .dispatch import RESEND_AFTER_S, Assignment, assign, expire_robot_waits, unclaimed
 from .robots import reap
 from .settings import ServerSettings
 
@@ -23,17 +25,99 @@ log = logging.getLogger(__name__)
 RUN_JOB_TASK = "trifinger.run_job"
 
 
-def celery_sender(settings: ServerSettings) -> Callable[[Assignment], None]:
+#: After a failed send (the broker is down), the sender tries the job again this often,
+#: so it goes out within about a second of the broker's return, not at the next
+#: ``unclaimed`` resend (every ``RESEND_AFTER_S``). That resend stays the durable path:
+#: it needs no memory of the failure, so it also covers a restarted dispatcher.
+RETRY_UNSENT_S = 1.0
+#: A broker that does not answer (a network partition, no "connection refused") must not
+#: hang a dispatch round, whose reaper and assignments need no broker.
+BROKER_SOCKET_TIMEOUT_S = 5.0
+
+
+def _transport_options(broker_url: str) -> dict[str, Any]:
+    # Only Redis knows these; the SQLAlchemy transport passes unknown options to
+    # create_engine(), which refuses them.
+    scheme = broker_url.split("://", 1)[0].lower()
+    if scheme in {"redis", "rediss", "redis+socket", "sentinel"}:
+        return {
+            "socket_connect_timeout": BROKER_SOCKET_TIMEOUT_S,
+            "socket_timeout": BROKER_SOCKET_TIMEOUT_S,
+        }
+    return {}
+
+
+def celery_sender(
+    settings: ServerSettings, retry_unsent_s: float = RETRY_UNSENT_S
+) -> Callable[[Assignment], None]:
+    """``send(assignment)``: ``run_job(job_id)`` to the robot's queue. Raises when the
+    broker does not take it; the job stays assigned but unsent (``queued`` with its robot
+    in the database) and this sender tries it again every ``retry_unsent_s`` for up to
+    ``RESEND_AFTER_S``, after which the dispatcher's ``unclaimed`` sends it again (and a
+    failure there starts the retries anew). A message sent twice is harmless: the claim
+    refuses a job that is no longer queued for that robot."""
     app = Celery("trifinger_dispatcher", broker=settings.broker_url)
     app.conf.task_serializer = "json"
     app.conf.accept_content = ["json"]
+    app.conf.broker_transport_options = _transport_options(settings.broker_url)
+    publishing = threading.Lock()  # one publisher at a time: the dispatcher or the retries
+    state = threading.Lock()
+    #: job id -> (its latest assignment, until when to retry it)
+    unsent: dict[int, tuple[Assignment, float]] = {}
+    retrier: list[threading.Thread] = []
+
+    def publish(assignment: Assignment) -> None:
+        with publishing:
+            app.send_task(
+                RUN_JOB_TASK,
+                args=[assignment.job_id],
+                queue=settings.robot_queue(assignment.robot_name),
+            )
+
+    def sent(assignment: Assignment) -> None:
+        with state:
+            if unsent.get(assignment.job_id, (None, 0.0))[0] == assignment:
+                del unsent[assignment.job_id]
+
+    def retry_unsent() -> None:
+        while True:
+            time.sleep(retry_unsent_s)
+            with state:
+                now = time.monotonic()
+                for job_id in [j for j, (_, until) in unsent.items() if until < now]:
+                    del unsent[job_id]  # the dispatcher's resend takes over
+                pending = [assignment for assignment, _ in unsent.values()]
+                if not pending:
+                    retrier.clear()
+                    return
+            for assignment in pending:
+                try:
+                    publish(assignment)
+                except Exception as error:
+                    log.debug("event=send_retry_failed job=%s error=%r", assignment.job_id, error)
+                    break  # the broker is still down: the others would fail too
+                sent(assignment)
+                log.info(
+                    "event=dispatched job=%s robot=%s after=send_failed",
+                    assignment.job_id,
+                    assignment.robot_name,
+                )
 
     def send(assignment: Assignment) -> None:
-        app.send_task(
-            RUN_JOB_TASK,
-            args=[assignment.job_id],
-            queue=settings.robot_queue(assignment.robot_name),
-        )
+        try:
+            publish(assignment)
+        except Exception:
+            with state:
+                unsent[assignment.job_id] = (assignment, time.monotonic() + RESEND_AFTER_S)
+                if not retrier:
+                    thread = threading.Thread(
+                        target=retry_unsent, name="dispatcher-send-retry", daemon=True
+                    )
+                    retrier.append(thread)
+                    thread.start()
+            raise
+        with state:
+            unsent.pop(assignment.job_id, None)
 
     return send
 

@@ -15,12 +15,14 @@ from __future__ import annotations
 import json
 import logging
 import re
+import secrets
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import pg
 import pytest
+import redis as redis_client
 from live_cluster import (
     ADMIN,
     Cluster,
@@ -32,7 +34,11 @@ from live_cluster import (
 )
 from sqlalchemy import select
 
+from trifinger_cluster.server.dispatch import RESEND_AFTER_S, Assignment
+from trifinger_cluster.server.dispatcher import celery_sender
 from trifinger_cluster.server.models import RobotEvent
+from trifinger_cluster.server.settings import ServerSettings
+from trifinger_cluster.worker.celery_app import app as worker_app
 
 R1, R2 = "kin-1", "kin-2"
 KINEMATIC = {"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"}
@@ -68,9 +74,12 @@ class _Records(logging.Handler):
     def __init__(self) -> None:
         super().__init__(logging.DEBUG)
         self.messages: list[str] = []
+        #: (wall-clock time, message)
+        self.records: list[tuple[float, str]] = []
 
     def emit(self, record: logging.LogRecord) -> None:
         self.messages.append(record.getMessage())
+        self.records.append((record.created, record.getMessage()))
 
 
 @pytest.fixture
@@ -94,7 +103,7 @@ def _claims(cluster: Cluster, job_id: int) -> int:
 def _running(cluster: Cluster, job_id: int) -> bool:
     job = cluster.job(job_id, ADMIN)
     assert job["state"] in {"queued", "preparing", "running"}, job
-    return job["state"] == "running" and job["progress"]["step"] > 0
+    return bool(job["state"] == "running" and job["progress"]["step"] > 0)
 
 
 def test_redis_down_two_minutes_while_jobs_queue_and_one_runs(
@@ -164,6 +173,22 @@ def test_redis_down_two_minutes_while_jobs_queue_and_one_runs(
             assert cluster.robot(name)["state"] != "offline", cluster.robot(name)
         redis.start()
         up_at = time.monotonic()
+        up_wall = time.time()
+        # the unsent job goes out within seconds of the broker's return (the sender's
+        # retry), not at the dispatcher's next resend of unclaimed jobs (30 s)
+        sent_at = wait_for(
+            lambda: next(
+                (
+                    t
+                    for t, m in dispatcher_log.records
+                    if t >= up_wall and m.startswith(f"event=dispatched job={next_job} ")
+                ),
+                None,
+            ),
+            RESEND_AFTER_S + 10,
+            f"job {next_job} to be sent",
+        )
+        assert sent_at - up_wall < RESEND_AFTER_S / 3, (sent_at - up_wall, next_job)
 
         # -- after it ------------------------------------------------------------------
         owners = {
@@ -221,6 +246,7 @@ def test_redis_down_two_minutes_while_jobs_queue_and_one_runs(
             f"\nbroker outage ({database_url or 'sqlite'}): down {up_at - down_at:.0f} s, "
             f"started {down_at - started:.0f} s after the cluster; after Redis came back: "
             + ", ".join(f"job {j} succeeded at +{t:.1f} s" for j, t in done_at.items())
+            + f"; job {next_job} sent at +{sent_at - up_wall:.1f} s"
             + f"; total {time.monotonic() - started:.0f} s"
         )
 
@@ -228,8 +254,38 @@ def test_redis_down_two_minutes_while_jobs_queue_and_one_runs(
 def test_worker_retries_the_broker_forever() -> None:
     """Celery's default (100 retries, some 45 minutes) would make a worker exit in a long
     broker outage, and its robot go offline for it: the worker retries forever."""
-    from trifinger_cluster.worker.celery_app import app
+    assert worker_app.conf.broker_connection_retry is True
+    assert worker_app.conf.broker_connection_retry_on_startup is True
+    assert worker_app.conf.broker_connection_max_retries is None
 
-    assert app.conf.broker_connection_retry is True
-    assert app.conf.broker_connection_retry_on_startup is True
-    assert app.conf.broker_connection_max_retries is None
+
+def test_a_send_the_broker_refused_goes_out_once_it_is_back(tmp_path: Path) -> None:
+    """The dispatcher's sender, with redis-server down: the send raises (the job stays
+    assigned but unsent); once redis-server is back on its port, the sender's own retry
+    puts the message in the robot's queue within seconds, not at the dispatcher's next
+    resend of unclaimed jobs (``RESEND_AFTER_S``, 30 s)."""
+    server = RedisServer(tmp_path / "redis")  # not started: its port is closed
+    settings = ServerSettings(
+        broker_url=server.url,
+        database_url=f"sqlite:///{tmp_path / 'unused.db'}",
+        token_pepper=secrets.token_urlsafe(32),
+    )
+    send = celery_sender(settings, retry_unsent_s=0.5)
+    with pytest.raises(Exception, match=r"(?i)connect"):
+        send(Assignment(job_id=7, robot_name="kin-1"))
+    time.sleep(2.0)  # retries fail meanwhile
+    server.start()
+    try:
+        client = redis_client.Redis.from_url(server.url)
+        back = time.monotonic()
+        wait_for(lambda: client.llen("robot.kin-1") > 0, 10, "the message in robot.kin-1")
+        assert time.monotonic() - back < RESEND_AFTER_S / 3
+        (raw,) = client.lrange("robot.kin-1", 0, -1)
+        message = json.loads(raw)
+        assert message["headers"]["task"] == "trifinger.run_job", message
+        assert message["headers"]["argsrepr"] == "[7]", message
+        time.sleep(2.0)  # sent once: the retries stop
+        assert client.llen("robot.kin-1") == 1
+        client.close()
+    finally:
+        server.stop()
