@@ -65,8 +65,8 @@ class CorruptDatabase(BackupError):
 
 def corrupt_message(path: Path, problems: list[str]) -> str:
     return (
-        f"the SQLite database {path.resolve()} is corrupt: PRAGMA quick_check found "
-        f"{'; '.join(problems)[:500]}. Refusing to serve it; {RESTORE_HINT}"
+        f"the SQLite database {path.resolve()} is corrupt (PRAGMA quick_check: "
+        f"{'; '.join(problems)[:500]}). Refusing to serve it; {RESTORE_HINT}"
     )
 
 
@@ -236,8 +236,8 @@ def _sqlite_restore(path: Path, source: Path) -> str:
     problems = quick_check(source)
     if problems:
         raise CorruptDatabase(
-            f"the backup {source} is corrupt: PRAGMA quick_check found "
-            f"{'; '.join(problems)[:500]}; nothing was restored, try an older backup"
+            f"the backup {source} is corrupt (PRAGMA quick_check: "
+            f"{'; '.join(problems)[:500]}); nothing was restored, try an older backup"
         )
     temporary = _temporary(path, "restore")
     hold: sqlite3.Connection | None = None

@@ -79,6 +79,9 @@ _READY_PROBES = (
     ("reading robots", "SELECT MAX(id) FROM robots"),
     ("reading api_tokens", "SELECT MAX(id) FROM api_tokens"),
 )
+#: SQLite's words for a damaged file
+_CORRUPT = ("malformed", "not a database", "disk I/O error")
+_RESTORE = "restore it from a backup (trifinger-cluster db restore, docs/database.md)"
 _WRITE_PROBES = (
     (
         "a write transaction on robots (heartbeats)",
@@ -146,7 +149,10 @@ class Database:
                 step = what
                 session.execute(text(sql))
         except Exception as error:
-            return f"{step} failed: {error_text(error)}"
+            reason = f"{step} failed: {error_text(error)}"
+            if is_sqlite(self.url) and any(sign in reason for sign in _CORRUPT):
+                reason += f"; the SQLite file is corrupt: {_RESTORE}"
+            return reason
         finally:
             session.rollback()
             session.close()
@@ -154,8 +160,7 @@ class Database:
         if problems:
             return (
                 f"the SQLite file failed its integrity check (PRAGMA quick_check): "
-                f"{'; '.join(problems)[:300]}; restore it from a backup "
-                "(trifinger-cluster db restore)"
+                f"{'; '.join(problems)[:300]}; {_RESTORE}"
             )
         return None
 

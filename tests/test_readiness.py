@@ -118,7 +118,7 @@ def test_readyz_is_503_when_pages_of_the_sqlite_file_are_garbage(sqlite_cluster:
         detail = response.json()["detail"]
         assert detail.startswith("database not ready: "), detail
         assert "malformed" in detail or "quick_check" in detail, detail
-        assert "trifinger-cluster db restore" in detail or "malformed" in detail, detail
+        assert "restore it from a backup (trifinger-cluster db restore" in detail, detail
         # it stays 503 (a cached bad result is not forgotten)
         assert cluster.client.get("/readyz").status_code == 503
         cluster.db.dispose()
