@@ -105,8 +105,10 @@ def db_upgrade() -> None:
 def db_backup(
     path: Annotated[Path, typer.Argument(help="The backup file to write (a new file, 0600).")],
 ) -> None:
-    """Copy the database to PATH while the cluster runs (SQLite: its online backup API;
-    PostgreSQL: pg_dump, custom format). See docs/database.md."""
+    """Copy the database to PATH, safe while the cluster runs.
+
+    SQLite: its online backup API; PostgreSQL: pg_dump (custom format). See
+    docs/database.md."""
     from .backup import BackupError, backup
 
     settings = load_settings()
@@ -122,8 +124,10 @@ def db_backup(
 def db_restore(
     path: Annotated[Path, typer.Argument(help="A file written by `db backup`.")],
 ) -> None:
-    """Replace the database by the backup PATH. Stop the API and the dispatcher first
-    (refused while they have the database open). See docs/database.md."""
+    """Replace the database by the backup PATH (stop the API and the dispatcher first).
+
+    Refused while they have the database open, or if the backup is not sound. See
+    docs/database.md."""
     from .backup import BackupError, restore
 
     settings = load_settings()
