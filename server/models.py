@@ -332,3 +332,19 @@ class AlertDelivery(Base):
     sent_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
     alert: Mapped[Alert] = relationship(back_populates="deliveries")
+
+
+class ApiInstance(Base):
+    """An API process saying it serves (``server/api_liveness.py``): the reaper blames a
+    silent robot only for silence while some API process was there to hear it."""
+
+    __tablename__ = "api_instances"
+
+    #: random per process start
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    host: Mapped[str] = mapped_column(String(255))
+    pid: Mapped[int] = mapped_column(Integer)
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    #: the start of its current unbroken stretch of serving (reset after a gap)
+    available_since: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    last_seen_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow, index=True)

@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.job_status import JobStatus
 
-from . import alerts
+from . import alerts, api_liveness
 from .errors import Conflict, Invalid, NotFound
 from .job_states import ACTIVE_STATES, FINAL_STATES, transition
 from .models import (
@@ -365,8 +365,16 @@ def ack_command(
 
 
 def reap(session: Session, settings: ServerSettings) -> list[Robot]:
-    """Robots silent past the heartbeat timeout go offline; their jobs are host errors."""
+    """Robots silent past the heartbeat timeout go offline; their jobs are host errors.
+
+    Silence counts only while an API process was serving: a robot cannot be heard
+    while no API is up, so an API outage blames no robot and loses no job
+    (``api_liveness``). After an outage, every robot gets a full timeout to be heard.
+    """
     deadline = utcnow() - timedelta(seconds=settings.heartbeat_timeout_s)
+    serving = api_liveness.serving_since(session, settings)
+    if serving is None or serving > deadline:
+        return []
     silent = session.scalars(
         select(Robot).where(
             Robot.state.notin_([RobotState.OFFLINE]),

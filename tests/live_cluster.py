@@ -197,6 +197,72 @@ class _Uvicorn(uvicorn.Server):
         pass
 
 
+def settings_env(settings: ServerSettings) -> dict[str, str]:
+    """``settings`` as the ``TRIFINGER_*`` environment a server process reads."""
+    env = {}
+    for name, value in settings.model_dump(mode="json").items():
+        text = json.dumps(value) if isinstance(value, list | dict | bool) else str(value)
+        env[f"TRIFINGER_{name.upper()}"] = text
+    return env
+
+
+class ApiProcess:
+    """The API as its own ``trifinger-cluster serve`` process, so that a test can
+    ``kill -9`` it and start it again on the same port (same database, same store)."""
+
+    def __init__(self, settings: ServerSettings, port: int, log_path: Path) -> None:
+        self.settings = settings
+        self.port = port
+        self.log_path = log_path
+        self.process: subprocess.Popen[bytes] | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def answers(self) -> bool:
+        try:
+            return httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def start(self) -> None:
+        assert self.process is None or self.process.poll() is not None, "already running"
+        env = {
+            **{k: v for k, v in os.environ.items() if not k.startswith("TRIFINGER_")},
+            **settings_env(self.settings),
+        }
+        command = [str(Path(sys.executable).parent / "trifinger-cluster"), "serve"]
+        with self.log_path.open("ab") as log_file:
+            self.process = subprocess.Popen(
+                [*command, "--port", str(self.port)],
+                env=env,
+                stdout=log_file,
+                stderr=subprocess.STDOUT,
+            )
+        wait_for(self.answers, 60, "the API process to answer", 0.1)
+
+    def kill(self) -> None:
+        """``kill -9``: no shutdown, no last words."""
+        process = self.process
+        if process is None or process.poll() is not None:
+            return
+        process.kill()
+        process.wait()
+        wait_for(lambda: not self.answers(), 5, "the API process to be gone", 0.05)
+
+    def stop(self) -> None:
+        process = self.process
+        if process is None or process.poll() is not None:
+            return
+        process.terminate()
+        try:
+            process.wait(15)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
 # -- the cluster --------------------------------------------------------------------------------
 
 
@@ -220,6 +286,8 @@ class Cluster:
     workers: dict[str, subprocess.Popen[bytes]] = field(default_factory=dict)
     #: every worker process ever started, to clean up
     processes: list[subprocess.Popen[bytes]] = field(default_factory=list)
+    #: the API's own process (``start_cluster(api_process=True)``); else a thread here
+    api: ApiProcess | None = None
 
     # -- names ---------------------------------------------------------------------------
 
@@ -516,13 +584,15 @@ def start_cluster(
     users: Iterable[str | tuple[str, Role]] = ("alice",),
     worker_env: Mapping[str, str] | None = None,
     start_workers: bool = True,
+    api_process: bool = False,
     **settings: Any,
 ) -> Iterator[Cluster]:
     """A cluster under ``folder``: SQLite database (or ``database_url=``), the API under
     uvicorn and the dispatcher (threads of this process), one worker process per robot (unless
     ``start_workers`` is false). ``users``: names (researchers) or ``(name, role)``; an
     admin user ``ADMIN`` is added unless named there (the first user stays the default).
-    ``settings``: :class:`ServerSettings` overrides (e.g. ``heartbeat_timeout_s=4``)."""
+    ``settings``: :class:`ServerSettings` overrides (e.g. ``heartbeat_timeout_s=4``).
+    ``api_process``: the API in its own process (``cluster.api``: kill it, start it)."""
     folder.mkdir(parents=True, exist_ok=True)
     database_url = settings.pop("database_url", None) or f"sqlite:///{folder / 'cluster.db'}"
     values: dict[str, Any] = {
@@ -560,14 +630,21 @@ def start_cluster(
 
     port = free_port()
     base_url = f"http://127.0.0.1:{port}"
-    server = _Uvicorn(
-        uvicorn.Config(
-            create_app(server_settings, db), host="127.0.0.1", port=port, log_level="warning"
+    api: ApiProcess | None = None
+    server: _Uvicorn | None = None
+    server_thread: threading.Thread | None = None
+    if api_process:
+        api = ApiProcess(server_settings, port, folder / "api.log")
+        api.start()
+    else:
+        server = _Uvicorn(
+            uvicorn.Config(
+                create_app(server_settings, db), host="127.0.0.1", port=port, log_level="warning"
+            )
         )
-    )
-    server_thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
-    server_thread.start()
-    wait_for(lambda: server.started, 20, "the server to start", 0.05)
+        server_thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
+        server_thread.start()
+        wait_for(lambda: server is not None and server.started, 20, "the server to start", 0.05)
 
     stop_dispatcher = threading.Event()
     dispatcher = Dispatcher(db, server_settings, celery_sender(server_settings))
@@ -592,6 +669,7 @@ def start_cluster(
         clients=clients,
         robot_tokens=robot_tokens,
         worker_env=dict(worker_env or {}),
+        api=api,
     )
     try:
         if start_workers:
@@ -601,8 +679,11 @@ def start_cluster(
         cluster.stop_workers()
         stop_dispatcher.set()
         dispatcher_thread.join(10)
-        server.should_exit = True
-        server_thread.join(10)
+        if api is not None:
+            api.stop()
+        if server is not None and server_thread is not None:
+            server.should_exit = True
+            server_thread.join(10)
         for client in clients.values():
             client.close()
         db.dispose()

@@ -40,7 +40,15 @@ from trifinger_cluster.server.db import Database
 from trifinger_cluster.server.dispatch import Assignment
 from trifinger_cluster.server.dispatcher import Dispatcher
 from trifinger_cluster.server.migrate import upgrade
-from trifinger_cluster.server.models import Job, JobEvent, Robot, RobotState, Role, utcnow
+from trifinger_cluster.server.models import (
+    ApiInstance,
+    Job,
+    JobEvent,
+    Robot,
+    RobotState,
+    Role,
+    utcnow,
+)
 from trifinger_cluster.server.settings import ServerSettings
 
 API = "/api/v1"
@@ -272,7 +280,16 @@ class Cluster:
                 setattr(robot, key, value)
 
     def age_heartbeat(self, robot_id: int, seconds: float) -> None:
+        """The robot has been silent ``seconds``, while the API kept serving."""
         self.update_robot(robot_id, last_heartbeat_at=utcnow() - timedelta(seconds=seconds))
+        self.age_api(seconds + 1)
+
+    def age_api(self, seconds: float) -> None:
+        """The API has been serving without a break for (at least) ``seconds``."""
+        since = utcnow() - timedelta(seconds=seconds)
+        with self.db.write() as session:
+            for instance in session.scalars(select(ApiInstance)).all():
+                instance.available_since = min(instance.available_since, since)
 
     def age_dispatch(self, job_id: int, seconds: float) -> None:
         with self.db.write() as session:

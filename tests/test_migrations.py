@@ -27,7 +27,7 @@ from trifinger_cluster.server.models import Base, Job, Robot, Role, User
 postgres_server = pg.postgres_server
 postgres_url = pg.postgres_url
 
-HEAD = "0003_evaluation_trials"
+HEAD = "0004_api_instances"
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])

@@ -15,8 +15,10 @@ state, progress, log lines, the self-test and the artifacts back through the API
       -> POST /internal/jobs/42/state            the final state, commit and results
 
 Reports sent while the job runs go through a background thread, so the control loop
-never waits for the network. The final reports are retried with backoff for a while:
-a job that ran is not lost because the server was briefly away.
+never waits for the network. A job that ran is not lost because the server was away: its
+end is kept on this PC (``final_report.py``) and retried with backoff until the server
+has acknowledged it, by a restarted worker too (docs/job-outcomes.md, "When the API is
+down").
 
 A :class:`Heartbeat` thread, started when the Celery worker is ready, registers the robot
 and beats every 2 s while the worker is idle or busy; its answers carry the cancel flag.
@@ -53,6 +55,7 @@ from trifinger_cluster.policy_interface.tasks import get_task
 from .backend import RobotBackend
 from .control_loop import ClockMode, StepProgress
 from .faults import Fault, parse_fault
+from .final_report import FinalReport, find_pending
 from .job import INFO_FILE, RESULTS_FILE, JobOutcome, JobSpec
 from .repository_job import RepositoryJobRequest, run_repository_job
 from .self_test import run_self_test
@@ -71,12 +74,13 @@ BACKEND_ENV = "TRIFINGER_WORKER_BACKEND"
 HEARTBEAT_INTERVAL_S = 2.0
 #: Progress reports at most this often (the last step of an episode is always sent).
 PROGRESS_INTERVAL_S = 0.5
-#: How long a report during the job is retried before it is given up.
+#: How long a report outside a job (a stale job, a command's answer) is retried.
 LIVE_REPORT_PATIENCE_S = 60.0
 #: How long the claim is retried while the server is unreachable.
 CLAIM_PATIENCE_S = 60.0
-#: How long the final reports (artifacts, self-test, state) are retried.
-FINAL_REPORT_PATIENCE_S = 900.0
+#: The longest wait between two tries of a report: short, so that the job goes on soon
+#: after the server is back.
+REPORT_RETRY_MAX_WAIT_S = 10.0
 #: The server takes at most this many log lines a request.
 MAX_LOG_LINES = 1000
 
@@ -186,7 +190,7 @@ def deliver(
                     return error
             else:
                 time.sleep(wait)
-            wait = min(wait * 2, 30.0)
+            wait = min(wait * 2, REPORT_RETRY_MAX_WAIT_S)
 
 
 # -- the heartbeat -----------------------------------------------------------------------
@@ -351,12 +355,27 @@ class JobReporter:
 
     ``lost`` turns True when the server says the job is no longer this robot's (404/409
     to a report): the job should stop.
+
+    States and episode summaries are retried for ``patience_s`` (the server must not miss
+    a state: it accepts only the moves of the state machine); step progress and log
+    lines for ``live_patience_s``, then dropped.
     """
 
-    def __init__(self, client: RobotClient, job_id: int, robot: str) -> None:
+    def __init__(
+        self,
+        client: RobotClient,
+        job_id: int,
+        robot: str,
+        patience_s: float,
+        live_patience_s: float,
+    ) -> None:
         self.client = client
         self.job_id = job_id
         self.robot = robot
+        self.patience_s = patience_s
+        self.live_patience_s = live_patience_s
+        #: the live states the job went through that the server has not acknowledged
+        self.unsent_states: list[str] = []
         self.lost = False
         self._queue: queue.Queue[_Item] = queue.Queue()
         self._lock = threading.Lock()
@@ -375,6 +394,8 @@ class JobReporter:
         self._thread.start()
 
     def state(self, state: StateName, message: str) -> None:
+        with self._lock:
+            self.unsent_states.append(state)
         self._queue.put(_State(state, message))
 
     def step(self, progress: _Progress) -> None:
@@ -389,10 +410,10 @@ class JobReporter:
     def log(self, line: str) -> None:
         self._queue.put(_Log(line))
 
-    def close(self, timeout_s: float = 120.0) -> None:
-        """Send what is queued, then stop the thread."""
+    def close(self) -> None:
+        """Send what is queued (waiting out an outage of the server), then stop."""
         self._queue.put(None)
-        self._thread.join(timeout=timeout_s)
+        self._thread.join(timeout=self.patience_s + 60.0)
         if self._thread.is_alive():
             log.warning("event=reporter_stuck %s", self.context)
             self._stop.set()
@@ -431,7 +452,11 @@ class JobReporter:
     def _send_logs(self, lines: list[str]) -> None:
         for start in range(0, len(lines), MAX_LOG_LINES):
             chunk = lines[start : start + MAX_LOG_LINES]
-            self._call("logs", functools.partial(self.client.report_logs, self.job_id, chunk))
+            self._call(
+                "logs",
+                functools.partial(self.client.report_logs, self.job_id, chunk),
+                self.live_patience_s,
+            )
 
     def _send_step(self, force: bool) -> None:
         with self._lock:
@@ -444,10 +469,14 @@ class JobReporter:
 
     def _send(self, entry: _State | _Progress) -> None:
         if isinstance(entry, _State):
-            self._call(
+            sent = self._call(
                 f"state_{entry.state}",
                 lambda: self.client.report_state(self.job_id, entry.state, entry.message),
+                self.patience_s,
             )
+            if sent:
+                with self._lock:
+                    self.unsent_states.remove(entry.state)
             log.info("event=state job=%s robot=%s state=%s", self.job_id, self.robot, entry.state)
             return
         self._last_progress_sent = time.monotonic()
@@ -461,15 +490,18 @@ class JobReporter:
                 entry.episode_return,
                 entry.summary,
             ),
+            self.live_patience_s if entry.summary is None else self.patience_s,
         )
 
-    def _call(self, what: str, call: Callable[[], None]) -> None:
+    def _call(self, what: str, call: Callable[[], None], patience_s: float) -> bool:
+        """Deliver one report; True when the server acknowledged it."""
         if self.lost:
-            return
-        result = deliver(what, call, LIVE_REPORT_PATIENCE_S, self.context, self._stop)
+            return False
+        result = deliver(what, call, patience_s, self.context, self._stop)
         if isinstance(result, ApiError) and _is_lost_job(result):
             log.warning("event=job_lost %s detail=%r", self.context, result.detail)
             self.lost = True
+        return not isinstance(result, ApiError)
 
 
 class ApiObserver:
@@ -747,6 +779,18 @@ class QueueWorker:
         stale = status.job_id
         if stale is None or stale == self.current_job_id:
             return
+        pending = find_pending(self.settings.work_dir, stale)
+        if pending is not None:
+            # it ran to its end here; only the server had not heard it all yet
+            job_dir, report = pending
+            log.warning("event=final_report_resumed job=%s robot=%s", stale, status.robot)
+            threading.Thread(
+                target=self._deliver_final,
+                args=(report, job_dir),
+                name=f"trifinger-final-report-{stale}",
+                daemon=True,
+            ).start()
+            return
         log.warning("event=stale_job job=%s robot=%s", stale, status.robot)
         result = deliver(
             "state_host_error",
@@ -819,7 +863,7 @@ class QueueWorker:
         deliver(
             f"state_{state}",
             lambda: self.client.report_state(job_id, state, message),
-            FINAL_REPORT_PATIENCE_S,
+            self.settings.report_patience_s,
             f"job={job_id} robot={self.robot}",
         )
 
@@ -843,7 +887,13 @@ class QueueWorker:
     def _run(self, claim: ClaimedJob) -> JobStatus:
         context = f"job={claim.id} robot={self.robot}"
         job_dir = self.job_dir(claim)
-        reporter = JobReporter(self.client, claim.id, self.robot)
+        reporter = JobReporter(
+            self.client,
+            claim.id,
+            self.robot,
+            self.settings.report_patience_s,
+            self.settings.live_report_patience_s,
+        )
         reporter.start()
         started = time.monotonic()
         outcome: JobOutcome | None = None
@@ -866,7 +916,6 @@ class QueueWorker:
             status = JobStatus.HOST_ERROR
             message = f"worker error: {type(error).__name__}: {error}"
             reporter.log(f"{status.value}: {message}")
-        reporter.close()
         log.info(
             "event=job_ran %s status=%s duration_s=%.1f message=%r",
             context,
@@ -874,62 +923,126 @@ class QueueWorker:
             time.monotonic() - started,
             message,
         )
+        # Kept on this PC before anything of the job's end is sent (the reports still
+        # queued may wait for the server): a worker restarted from here on sends it again.
+        report = self._final_report(claim, status, message, outcome, reporter.unsent_states)
+        self._keep(report, job_dir)
+        reporter.close()
+        if report.states != reporter.unsent_states:
+            report.states = list(reporter.unsent_states)
+            self._keep(report, job_dir)
         if reporter.lost:
             log.warning("event=job_not_reported %s reason=lost_to_server", context)
+            shutil.rmtree(job_dir, ignore_errors=True)
             return status
-        self._finish(claim, status, message, outcome)
+        self._deliver_final(report, job_dir)
         return status
 
-    def _finish(
-        self, claim: ClaimedJob, status: JobStatus, message: str, outcome: JobOutcome | None
-    ) -> None:
-        """Artifacts, then the self-test, then the final state: a host error hands the
-        job back to the queue, after which the job is no longer this robot's."""
-        context = f"job={claim.id} robot={self.robot}"
-        commit: str | None = None
-        results: dict[str, Any] | None = None
+    def _keep(self, report: FinalReport, job_dir: Path) -> None:
+        context = f"job={report.job_id} robot={self.robot}"
+        try:
+            report.save(job_dir)
+            log.info("event=final_report_kept %s", context)
+        except OSError as error:  # a full disk: send it from memory all the same
+            log.error("event=final_report_not_kept %s error=%r", context, str(error))
+
+    def _final_report(
+        self,
+        claim: ClaimedJob,
+        status: JobStatus,
+        message: str,
+        outcome: JobOutcome | None,
+        states: list[str],
+    ) -> FinalReport:
+        report = FinalReport(
+            job_id=claim.id,
+            attempt=claim.attempt,
+            states=list(states),
+            state=status.value,
+            message=message[:20_000] or None,
+            commit=None,
+            results=None,
+            self_test=None,
+            out_dir=None,
+        )
+        if outcome is None:
+            return report
+        out_dir = outcome.out_dir
+        report.out_dir = str(out_dir)
+        info = _read_json(out_dir / INFO_FILE) or {}
+        report.commit = info.get("commit") if isinstance(info.get("commit"), str) else None
+        document = _read_json(out_dir / RESULTS_FILE) or {}
+        aggregate = document.get("aggregate", outcome.report.get("aggregate"))
+        report.results = _json_safe(aggregate) if isinstance(aggregate, dict) else None
+        self_test = outcome.report.get("self_test")
+        if isinstance(self_test, dict):
+            report.self_test = {
+                "passed": bool(self_test.get("passed")),
+                "summary": str(self_test.get("summary", ""))[:20_000],
+                "checks": _json_safe(list(self_test.get("checks", []))),
+            }
+        return report
+
+    def _deliver_final(self, report: FinalReport, job_dir: Path) -> None:
+        """Send ``report`` until the server has acknowledged all of it; then the job's
+        folder goes. Safe to repeat: uploads replace, the state report is idempotent."""
+        context = f"job={report.job_id} robot={self.robot}"
+        for state in report.states:
+            # The states the job went through, again: the server takes only the moves
+            # of its state machine, and one it already has is a no-op. A refusal (it is
+            # further on already) is no reason to stop.
+            deliver(
+                f"state_{state}",
+                functools.partial(
+                    self.client.report_state, report.job_id, cast(StateName, state), None
+                ),
+                self.settings.report_patience_s,
+                context,
+            )
         uploaded_all = True
-        if outcome is not None:
-            out_dir = outcome.out_dir
-            uploaded_all = self._upload_artifacts(claim, out_dir)
-            info = _read_json(out_dir / INFO_FILE) or {}
-            commit = info.get("commit") if isinstance(info.get("commit"), str) else None
-            document = _read_json(out_dir / RESULTS_FILE) or {}
-            aggregate = document.get("aggregate", outcome.report.get("aggregate"))
-            results = _json_safe(aggregate) if isinstance(aggregate, dict) else None
-            self_test = outcome.report.get("self_test")
-            if isinstance(self_test, dict):
-                passed = bool(self_test.get("passed"))
-                deliver(
-                    "self_test",
-                    lambda: self.client.report_self_test(
-                        claim.id,
-                        passed,
-                        str(self_test.get("summary", ""))[:20_000],
-                        _json_safe(list(self_test.get("checks", []))),
-                    ),
-                    FINAL_REPORT_PATIENCE_S,
-                    context,
-                )
-                log.info("event=self_test %s passed=%s", context, passed)
-        final: StateName = cast(StateName, status.value)
+        if report.out_dir is not None:
+            uploaded_all = self._upload_artifacts(report.job_id, report.attempt, report.out_dir)
+        self_test = report.self_test
+        if self_test is not None and not report.self_test_delivered:
+            sent = deliver(
+                "self_test",
+                lambda: self.client.report_self_test(
+                    report.job_id,
+                    bool(self_test["passed"]),
+                    str(self_test["summary"]),
+                    list(self_test["checks"]),
+                ),
+                self.settings.report_patience_s,
+                context,
+            )
+            if not isinstance(sent, ApiError):
+                report.self_test_delivered = True
+                self._keep(report, job_dir)
+            log.info("event=self_test %s passed=%s", context, self_test["passed"])
+        final = cast(StateName, report.state)
         result = deliver(
             f"state_{final}",
             lambda: self.client.report_state(
-                claim.id, final, message[:20_000] or None, commit, results
+                report.job_id, final, report.message, report.commit, report.results
             ),
-            FINAL_REPORT_PATIENCE_S,
+            self.settings.report_patience_s,
             context,
         )
         if isinstance(result, ApiError):
             log.error("event=final_state_lost %s state=%s error=%r", context, final, str(result))
         else:
-            log.info("event=job_done %s state=%s commit=%s", context, final, commit)
+            log.info("event=job_done %s state=%s commit=%s", context, final, report.commit)
         if uploaded_all and not isinstance(result, ApiError):
-            shutil.rmtree(self.job_dir(claim), ignore_errors=True)
+            shutil.rmtree(job_dir, ignore_errors=True)
+        elif isinstance(result, ApiError) and _is_lost_job(result):
+            # the server has moved on (the job was retried elsewhere): nothing to resend
+            shutil.rmtree(job_dir, ignore_errors=True)
+        else:
+            log.warning("event=final_report_kept %s folder=%s", context, job_dir)
 
-    def _upload_artifacts(self, claim: ClaimedJob, out_dir: Path) -> bool:
-        context = f"job={claim.id} robot={self.robot}"
+    def _upload_artifacts(self, job_id: int, attempt: int, out_dir_name: str) -> bool:
+        context = f"job={job_id} robot={self.robot}"
+        out_dir = Path(out_dir_name)
         if not out_dir.is_dir():
             return True
         ok = True
@@ -938,8 +1051,8 @@ class QueueWorker:
                 continue
             result = deliver(
                 f"artifact_{path.name}",
-                functools.partial(self.client.upload_artifact, claim.id, claim.attempt, path),
-                FINAL_REPORT_PATIENCE_S,
+                functools.partial(self.client.upload_artifact, job_id, attempt, path),
+                self.settings.report_patience_s,
                 context,
             )
             if isinstance(result, ApiError):

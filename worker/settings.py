@@ -43,6 +43,12 @@ class WorkerSettings(BaseSettings):
     first_action_timeout_s: float = DEFAULT_FIRST_ACTION_TIMEOUT_S
     #: Whole job (build, episodes, resets, self-test); then the job is timed_out.
     job_wall_time_s: float = 3600.0
+    #: How long a job's lasting reports (its states, episode summaries, files, self-test
+    #: and final state) are retried while the server is unreachable: an API outage up to
+    #: this long loses nothing. Past it the job's folder stays on this PC.
+    report_patience_s: float = Field(default=900.0, gt=0)
+    #: How long a passing report (step progress, log lines) is retried; then dropped.
+    live_report_patience_s: float = Field(default=60.0, gt=0)
     output_cap_bytes: int = DEFAULT_CAP_BYTES
     sandbox_address_space_bytes: int = Field(default=4 * 1024**3, gt=0)
     sandbox_cpu_time_s: int = Field(default=7200, gt=0)

@@ -1,0 +1,187 @@
+"""An outage of the API never changes a job's outcome, with real parts only (see
+``live_cluster``): the API in its own process, killed with SIGKILL and started again on
+the same port; the dispatcher (which needs no API) and a real ``trifinger-worker serve``
+process on the simulated robot; a policy that really pushes the cube.
+
+The rule (docs/job-outcomes.md): a job that ran ends with the results of its one
+attempt. The reaper counts a robot's silence only while an API process was serving, so
+no robot is blamed, no job is retried and none is run twice for an outage of the API; the
+worker keeps its reports and files until the API is back.
+
+The short outages stand for long ones: the heartbeat timeout is shortened in proportion
+(an outage of three heartbeat timeouts here is, for the reaper, what 5 minutes are with
+the default 30 s). One test keeps the default timeout and stays down 35 s.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pg
+import pytest
+from live_cluster import Cluster, RedisServer, start_cluster, wait_for
+from policies import scripted_push_repo
+from sqlalchemy import select
+
+from trifinger_cluster.server.models import Robot, RobotEvent
+
+ROBOT = "sim-outage-1"
+#: a short heartbeat timeout, and an outage three times as long
+SHORT_HEARTBEAT_TIMEOUT_S = 4.0
+SHORT_OUTAGE_S = 3 * SHORT_HEARTBEAT_TIMEOUT_S
+#: the issue's reproduction: the default heartbeat timeout (30 s), down 35 s
+LONG_OUTAGE_S = 35.0
+
+#: the worker's log line that shows the job has reached each phase
+PHASE_LOG_LINES = {
+    "preparing": r"event=claimed job={job} ",
+    "running": r"event=state job={job} robot=\S+ state=running",
+    "self_test": r"event=state job={job} robot=\S+ state=self_test",
+    "uploading": r"event=artifact_uploaded job={job} ",
+    # every artifact is up, the self-test reported; the final state is next
+    "final_report": r"event=self_test job={job} ",
+}
+
+postgres_server = pg.postgres_server
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def database_url(request: pytest.FixtureRequest) -> str | None:
+    """None: the cluster's own SQLite file; else a fresh PostgreSQL database."""
+    if request.param == "sqlite":
+        return None
+    server = request.getfixturevalue("postgres_server")
+    return pg.fresh_database_url(server)
+
+
+@pytest.fixture
+def redis(tmp_path: Path) -> Iterator[RedisServer]:
+    with RedisServer(tmp_path / "redis") as server:
+        yield server
+
+
+def _kill_api_at(cluster: Cluster, job_id: int, phase: str, down_s: float) -> None:
+    """SIGKILL the API once the job reaches ``phase``; start it again ``down_s`` later."""
+    assert cluster.api is not None
+    pattern = re.compile(PHASE_LOG_LINES[phase].format(job=job_id))
+    wait_for(
+        lambda: pattern.search(cluster.worker_log_text(ROBOT)),
+        240,
+        f"job {job_id} to reach {phase}",
+        0.05,
+    )
+    cluster.api.kill()
+    time.sleep(down_s)
+    cluster.api.start()
+
+
+def _assert_one_attempt_succeeded(cluster: Cluster, job_id: int) -> None:
+    job = cluster.wait_state(job_id, {"succeeded"}, timeout=300)
+    log = cluster.worker_log_text(ROBOT)
+    assert len(re.findall(rf"event=claimed job={job_id} ", log)) == 1, "the job ran twice"
+    assert job["attempt"] == 1, job
+    assert job["results"] is not None, "the results of the attempt that ran were lost"
+    assert "final_state_lost" not in log
+    transitions = [e for e in cluster.events(job_id) if e.get("kind") == "state"]
+    states = [e["data"]["to"] for e in transitions]
+    assert "host_error" not in states, states
+    names = {a["name"] for a in cluster.artifacts(job_id)}
+    assert {"report.json", "results.json"} <= names, names
+    robot = cluster.robot(ROBOT)
+    assert robot["state"] == "idle", robot
+
+
+def _times_offline(cluster: Cluster) -> int:
+    with cluster.db.read() as session:
+        robot = session.scalars(select(Robot).where(Robot.name == ROBOT)).one()
+        events = session.scalars(
+            select(RobotEvent).where(RobotEvent.robot_id == robot.id, RobotEvent.kind == "state")
+        ).all()
+        return sum(1 for event in events if event.data.get("to") == "offline")
+
+
+@pytest.mark.timeout(900)
+def test_api_killed_in_every_phase_of_a_job_changes_no_outcome(
+    tmp_path: Path, redis: RedisServer, database_url: str | None
+) -> None:
+    repo = scripted_push_repo(tmp_path / "repo")
+    with start_cluster(
+        tmp_path / "cluster",
+        redis.url,
+        robots=[ROBOT],
+        api_process=True,
+        heartbeat_timeout_s=SHORT_HEARTBEAT_TIMEOUT_S,
+        database_url=database_url,
+    ) as cluster:
+        for phase in PHASE_LOG_LINES:
+            job_id = cluster.submit(f"file://{repo}", episode_length=30)
+            _kill_api_at(cluster, job_id, phase, SHORT_OUTAGE_S)
+            _assert_one_attempt_succeeded(cluster, job_id)
+        assert _times_offline(cluster) == 0, "the robot was blamed for the API's outage"
+
+
+@pytest.mark.timeout(600)
+def test_api_down_35_s_after_the_uploads_keeps_the_results(
+    tmp_path: Path, redis: RedisServer, database_url: str | None
+) -> None:
+    """The issue's reproduction: kill -9 of the API after the last upload, 35 s down,
+    with the default heartbeat timeout of 30 s."""
+    repo = scripted_push_repo(tmp_path / "repo")
+    with start_cluster(
+        tmp_path / "cluster",
+        redis.url,
+        robots=[ROBOT],
+        api_process=True,
+        heartbeat_timeout_s=30.0,
+        database_url=database_url,
+    ) as cluster:
+        job_id = cluster.submit(f"file://{repo}", episode_length=300)
+        _kill_api_at(cluster, job_id, "final_report", LONG_OUTAGE_S)
+        _assert_one_attempt_succeeded(cluster, job_id)
+        assert _times_offline(cluster) == 0, "the robot was blamed for the API's outage"
+
+
+@pytest.mark.timeout(600)
+def test_worker_restarted_during_the_outage_sends_the_report_it_kept(
+    tmp_path: Path, redis: RedisServer, database_url: str | None
+) -> None:
+    """The job ends while the API is down; the worker is killed with its files and
+    report unsent. Restarted, it finds the report it kept on the robot PC and sends it:
+    the job succeeds on its one attempt instead of being handed back as a host error."""
+    repo = scripted_push_repo(tmp_path / "repo")
+    with start_cluster(
+        tmp_path / "cluster",
+        redis.url,
+        robots=[ROBOT],
+        api_process=True,
+        heartbeat_timeout_s=SHORT_HEARTBEAT_TIMEOUT_S,
+        database_url=database_url,
+    ) as cluster:
+        assert cluster.api is not None
+        job_id = cluster.submit(f"file://{repo}", episode_length=30)
+        wait_for(
+            lambda: re.search(
+                PHASE_LOG_LINES["running"].format(job=job_id), cluster.worker_log_text(ROBOT)
+            ),
+            240,
+            f"job {job_id} to run",
+            0.05,
+        )
+        cluster.api.kill()
+        kept = re.compile(rf"event=final_report_kept job={job_id} ")
+        wait_for(
+            lambda: kept.search(cluster.worker_log_text(ROBOT)),
+            240,
+            "the worker to keep the job's end on the robot PC",
+            0.2,
+        )
+        cluster.kill_worker(ROBOT)
+        cluster.start_worker(ROBOT, wait=False)
+        time.sleep(SHORT_OUTAGE_S)
+        cluster.api.start()
+        _assert_one_attempt_succeeded(cluster, job_id)
+        assert "event=final_report_resumed" in cluster.worker_log_text(ROBOT)
+        assert not list(cluster.work_dir(ROBOT).glob(f"job-{job_id}-*")), "folder left behind"
