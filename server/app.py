@@ -15,6 +15,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .api import dashboard, evaluations, internal, jobs, operators, robots
 from .api.inputs import validation_error_response
+from .api_liveness import ApiLiveness
 from .artifacts import ArtifactStore
 from .backup import check_on_start
 from .db import Database
@@ -102,9 +103,13 @@ def create_app(settings: ServerSettings | None = None, db: Database | None = Non
         if settings.alert_delivery_interval_s > 0:
             notifier = Notifier(database, settings, settings.alert_delivery_interval_s)
             notifier.start()
+        # tells the dispatcher's reaper that robots can be heard (api_liveness.py)
+        liveness = ApiLiveness(database, settings)
+        liveness.start()
         try:
             yield
         finally:
+            liveness.stop()
             if notifier is not None:
                 notifier.stop()
 
