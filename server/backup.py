@@ -72,11 +72,15 @@ def corrupt_message(path: Path, problems: list[str]) -> str:
 
 def check_on_start(url: str) -> None:
     """Raise :class:`CorruptDatabase` if ``url`` is a SQLite file that fails quick_check
-    (a file that does not exist yet, an in-memory or a PostgreSQL database pass)."""
+    (a file that does not exist yet, an in-memory or a PostgreSQL database pass), and
+    :class:`BackupError` if it cannot be checked at all (locked, no permission)."""
     path = sqlite_file(url)
     if path is None or not path.exists():
         return
-    problems = quick_check(path)
+    try:
+        problems = quick_check(path)
+    except sqlite3.Error as error:
+        raise BackupError(f"cannot check the SQLite database {path.resolve()}: {error}") from None
     if problems:
         raise CorruptDatabase(corrupt_message(path, problems))
 
@@ -233,7 +237,10 @@ def _sqlite_restore(path: Path, source: Path) -> str:
     with source.open("rb") as handle:
         if handle.read(len(SQLITE_HEADER)) != SQLITE_HEADER:
             raise BackupError(f"{source} is not a SQLite database (not a backup of this cluster)")
-    problems = quick_check(source)
+    try:
+        problems = quick_check(source)
+    except sqlite3.Error as error:
+        raise BackupError(f"cannot read the backup {source}: {error}") from None
     if problems:
         raise CorruptDatabase(
             f"the backup {source} is corrupt (PRAGMA quick_check: "

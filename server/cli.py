@@ -195,14 +195,14 @@ def serve(
     import uvicorn
 
     from .app import create_app
-    from .backup import CorruptDatabase
+    from .backup import BackupError
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s %(message)s")
     settings = load_settings()
     logging.getLogger(__name__).info("event=serve %s", listen_message(host, port))
     try:
         application = create_app(settings)
-    except CorruptDatabase as error:
+    except BackupError as error:  # the database file is corrupt, or cannot be checked
         console.print(f"error: {error}", markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(2) from None
     uvicorn.run(application, host=host, port=port, log_level="info")

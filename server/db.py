@@ -45,16 +45,16 @@ def quick_check(path: Path, max_errors: int = 5) -> list[str]:
     """SQLite's ``PRAGMA quick_check`` of the file: [] if it is sound, else up to
     ``max_errors`` problems. A fresh connection of its own: the server's pooled ones keep
     pages in their caches, and a page overwritten on disk would go unnoticed through them.
-    O(size of the file): about a second per few hundred MB."""
-    try:
-        connection = sqlite3.connect(
-            f"{path.resolve().as_uri()}?mode=rw", uri=True, timeout=SQLITE_BUSY_TIMEOUT_MS / 1000
-        )
-    except sqlite3.Error as error:
-        return [f"cannot open it: {error}"]
+    O(size of the file): about a second per few hundred MB. A file that cannot be read
+    at all (locked, no permission) is no verdict: ``sqlite3.OperationalError``."""
+    connection = sqlite3.connect(
+        f"{path.resolve().as_uri()}?mode=rw", uri=True, timeout=SQLITE_BUSY_TIMEOUT_MS / 1000
+    )
     try:
         rows = connection.execute(f"PRAGMA quick_check({int(max_errors)})").fetchall()
-    except sqlite3.Error as error:
+    except sqlite3.OperationalError:
+        raise
+    except sqlite3.DatabaseError as error:  # SQLITE_CORRUPT, SQLITE_NOTADB
         return [str(error)]
     finally:
         connection.close()
@@ -156,7 +156,10 @@ class Database:
         finally:
             session.rollback()
             session.close()
-        problems = self.integrity_problems()
+        try:
+            problems = self.integrity_problems()
+        except sqlite3.Error as error:
+            return f"the SQLite integrity check could not run: {error_text(error)}"
         if problems:
             return (
                 f"the SQLite file failed its integrity check (PRAGMA quick_check): "
