@@ -4,11 +4,28 @@ from __future__ import annotations
 
 import enum
 from datetime import datetime
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from trifinger_cluster.policy_interface.job_status import JobStatus
+
+#: The largest value of an INTEGER column: 32 bits on PostgreSQL (SQLite's are 64).
+MAX_INT = 2**31 - 1
+
+
+def _no_nul(value: str) -> str:
+    if "\x00" in value:
+        raise ValueError("must not contain NUL characters (\\u0000)")
+    return value
+
+
+#: A string stored in a text column: PostgreSQL refuses NUL characters in text.
+StoredText = Annotated[str, AfterValidator(_no_nul)]
+#: A worker's diagnostic text (an error message, a self-test summary): its NULs are
+#: shown as U+FFFD rather than refused, so that a job's final report is never lost for
+#: a NUL in a policy's exception message.
+ReportText = Annotated[str, AfterValidator(lambda value: value.replace("\x00", "\ufffd"))]
 
 TaskLiteral = Literal["push", "lift"]
 ClockLiteral = Literal["realtime", "fast"]
@@ -17,11 +34,11 @@ ClockLiteral = Literal["realtime", "fast"]
 class JobCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    repository: str = Field(min_length=1, max_length=2048, description="Git URL (https)")
-    ref: str = Field(min_length=1, max_length=255, description="Branch, tag or commit")
+    repository: StoredText = Field(min_length=1, max_length=2048, description="Git URL (https)")
+    ref: StoredText = Field(min_length=1, max_length=255, description="Branch, tag or commit")
     task: TaskLiteral
     n_episodes: int | None = Field(default=None, ge=1, le=100)
-    robot: str | None = Field(default=None, max_length=64, description="Run on this robot")
+    robot: StoredText | None = Field(default=None, max_length=64, description="Run on this robot")
     #: steps per episode (short drills); None is the task's
     episode_length: int | None = Field(default=None, ge=1, le=1500)
     clock: ClockLiteral = "realtime"
@@ -127,8 +144,8 @@ class RobotsPublic(BaseModel):
 class EvaluationCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    repository: str = Field(min_length=1, max_length=2048)
-    ref: str = Field(min_length=1, max_length=255)
+    repository: StoredText = Field(min_length=1, max_length=2048)
+    ref: StoredText = Field(min_length=1, max_length=255)
     task: TaskLiteral
     n_robots: int = Field(default=6, ge=1, le=32)
     episode_length: int | None = Field(default=None, ge=1, le=1500)
@@ -189,7 +206,7 @@ class EvaluationPublic(BaseModel):
 
 class RobotRegister(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    backend: str = "sim"
+    backend: StoredText = Field(default="sim", min_length=1, max_length=16)
 
 
 class JobClaimed(BaseModel):
@@ -208,17 +225,17 @@ class JobClaimed(BaseModel):
 class StateReport(BaseModel):
     model_config = ConfigDict(extra="forbid")
     state: JobStatus
-    message: str | None = Field(default=None, max_length=20_000)
-    commit: str | None = Field(default=None, max_length=64)
+    message: ReportText | None = Field(default=None, max_length=20_000)
+    commit: StoredText | None = Field(default=None, max_length=64)
     results: dict[str, Any] | None = None
 
 
 class ProgressReport(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    episode: int = Field(ge=0)
-    step: int = Field(ge=0)
-    episode_length: int = Field(ge=0)
-    episode_return: float | None = None
+    episode: int = Field(ge=0, le=MAX_INT)
+    step: int = Field(ge=0, le=MAX_INT)
+    episode_length: int = Field(ge=0, le=MAX_INT)
+    episode_return: float | None = Field(default=None, allow_inf_nan=False)
     summary: dict[str, Any] | None = None
 
 
@@ -230,7 +247,7 @@ class LogReport(BaseModel):
 class SelfTestReportIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     passed: bool
-    summary: str = Field(max_length=20_000)
+    summary: ReportText = Field(max_length=20_000)
     checks: list[dict[str, Any]]
 
 
@@ -245,3 +262,30 @@ class UserCreated(BaseModel):
     name: str
     role: str
     token: str
+
+
+# -- refusals (4xx) -----------------------------------------------------------------
+
+
+class ErrorMessage(BaseModel):
+    """A refused request: ``detail`` says what was wrong and what to do."""
+
+    detail: str
+
+
+class FieldError(BaseModel):
+    """One invalid input: where (``loc``), what to fix (``msg``), and the value sent."""
+
+    type: str
+    #: e.g. ``["body", "n_episodes"]``, ``["path", "job_id"]``, ``["header", "last-event-id"]``
+    loc: list[str | int]
+    msg: str
+    input: Any = None
+    ctx: dict[str, Any] | None = None
+
+
+class InvalidRequest(BaseModel):
+    """422: the field errors of a request that does not match the schema, or one message
+    from a check beyond it (an unknown robot, a disallowed host, a wrong attempt, ...)."""
+
+    detail: str | list[FieldError]

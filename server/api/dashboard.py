@@ -60,6 +60,7 @@ from .. import alerts as alert_service
 from .. import models
 from ..auth import lookup_token
 from ..db import Database
+from ..errors import refusals
 from ..job_states import ACTIVE_STATES
 from ..jobs import QueueSnapshot, current_error
 from ..models import ApiToken, Job, Robot, SelfTestRecord, User
@@ -228,7 +229,7 @@ def _resolve_scope(caller: Caller, requested: str | None) -> Scope:
                 "(scope=own)",
             )
         return "fleet"
-    raise HTTPException(status.HTTP_422_UNPROCESSABLE_ENTITY, detail="scope: fleet, own or auto")
+    raise HTTPException(422, detail="scope: fleet, own or auto")
 
 
 class Me(BaseModel):
@@ -237,7 +238,7 @@ class Me(BaseModel):
     operator: bool
 
 
-@router.get(f"{API}/me", response_model=Me, operation_id="dashboard_me")
+@router.get(f"{API}/me", response_model=Me, operation_id="dashboard_me", responses=refusals(401))
 def me(caller: BearerCaller) -> Me:
     """Who the token belongs to: the page checks a typed-in token with this."""
     return Me(name=caller.name, role=caller.role, operator=caller.is_operator)
@@ -298,7 +299,12 @@ def read_ticket(settings: ServerSettings, ticket: str) -> dict[str, Any] | None:
     return claims
 
 
-@router.post(f"{API}/ticket", response_model=Ticket, operation_id="dashboard_ticket")
+@router.post(
+    f"{API}/ticket",
+    response_model=Ticket,
+    operation_id="dashboard_ticket",
+    responses=refusals(401, 403, 422),
+)
 def ticket(
     caller: BearerCaller,
     settings: SettingsDep,
@@ -526,7 +532,7 @@ def _cache(request: Request) -> _SnapshotCache:
     return cache
 
 
-@router.get(f"{API}/snapshot", operation_id="dashboard_snapshot")
+@router.get(f"{API}/snapshot", operation_id="dashboard_snapshot", responses=refusals(401, 403, 422))
 def snapshot(
     caller: BearerCaller, db: DatabaseDep, scope: str | None = Query(default=None)
 ) -> dict[str, Any]:
@@ -536,7 +542,7 @@ def snapshot(
         return {"at": _iso(models.utcnow()), **build_snapshot(session, caller, resolved)}
 
 
-@router.get(f"{API}/events", operation_id="dashboard_events")
+@router.get(f"{API}/events", operation_id="dashboard_events", responses=refusals(401, 403, 422))
 async def events(
     request: Request,
     credentials: Credentials,

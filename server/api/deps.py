@@ -52,7 +52,9 @@ def write_session(db: DatabaseDep) -> Iterator[Session]:
 
 
 SessionDep = Annotated[Session, Depends(read_session)]
-WriteSessionDep = Annotated[Session, Depends(write_session)]
+#: Commits when the route returns, before the response is sent (``scope="function"``): a
+#: commit that fails is the request's error, never a 2xx for a write that was lost.
+WriteSessionDep = Annotated[Session, Depends(write_session, scope="function")]
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 

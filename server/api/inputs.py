@@ -6,7 +6,9 @@ or a response that either cannot hold.
   ``OverflowError`` and PostgreSQL "integer out of range", which were 500s.
 - JSON bodies are strict JSON (``StrictJSONRoute``): no ``NaN``/``Infinity``, no number
   too large for a float (``1e999``), no lone UTF-16 surrogate (``"\\ud800"``), none of
-  which a database or a JSON response can hold.
+  which a database or a JSON response can hold; path and query values hold no NUL
+  (``%00``), which PostgreSQL refuses in text (body fields stored as text are
+  ``schemas.StoredText``).
 - A validation error echoes the input that failed, made JSON-safe first
   (:func:`validation_error_response`): echoing ``inf`` or a lone surrogate made the
   error itself a 500.
@@ -26,8 +28,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 
+from ..schemas import MAX_INT
+
 #: The largest id: ids are INTEGER columns, 32 bits on PostgreSQL (SQLite's are 64).
-MAX_ID = 2**31 - 1
+MAX_ID = MAX_INT
 _ID_TEXT = f"a whole number from 1 to {MAX_ID}"
 
 #: A row's id in a path: ``job_id: Id``.
@@ -100,8 +104,12 @@ def parse_strict_json(body: bytes) -> Any:
         ) from None
     try:
         value = json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float)
+    except json.JSONDecodeError:
+        raise
     except _NotStrictJSON as error:
         raise json.JSONDecodeError(str(error), text, 0) from None
+    except ValueError as error:  # an integer of more than 4300 digits
+        raise json.JSONDecodeError(f"{error}: send a smaller number", text, 0) from None
     found = _find_surrogate(value)
     if found is not None:
         shown = found.encode("utf-8", "backslashreplace").decode()[:60]
@@ -121,14 +129,49 @@ class _StrictJSONRequest(Request):
         return self._json
 
 
+def _nul_errors(request: Request, query_names: frozenset[str]) -> list[dict[str, Any]]:
+    """Path values and the route's query values holding NUL (``%00``): PostgreSQL refuses
+    it in text (a query parameter the route does not take is ignored anyway)."""
+    found = [("path", k, v) for k, v in request.path_params.items() if "\x00" in str(v)]
+    found += [
+        ("query", k, v)
+        for k, v in request.query_params.multi_items()
+        if k in query_names and "\x00" in v
+    ]
+    return [
+        {
+            "type": "string_nul",
+            "loc": (where, name),
+            "msg": "must not contain NUL characters (%00)",
+            "input": value,
+        }
+        for where, name, value in found
+    ]
+
+
+def _query_names(dependant: Any) -> frozenset[str]:
+    """The query parameters of a route and of its dependencies."""
+    names: set[str] = set()
+    pending = [dependant]
+    while pending:
+        current = pending.pop()
+        names.update(param.alias for param in current.query_params)
+        pending.extend(current.dependencies)
+    return frozenset(names)
+
+
 class StrictJSONRoute(APIRoute):
-    """Routes whose JSON bodies are parsed by :func:`parse_strict_json`: pass as
-    ``APIRouter(route_class=StrictJSONRoute)``."""
+    """Routes whose JSON bodies are parsed by :func:`parse_strict_json`, and whose path
+    and query values hold no NUL: pass as ``APIRouter(route_class=StrictJSONRoute)``."""
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         handler = super().get_route_handler()
+        query_names = _query_names(self.dependant)
 
         async def strict_handler(request: Request) -> Response:
+            errors = _nul_errors(request, query_names)
+            if errors:
+                raise RequestValidationError(errors)
             return await handler(_StrictJSONRequest(request.scope, request.receive))
 
         return strict_handler

@@ -14,7 +14,7 @@ from sqlalchemy.exc import DBAPIError
 
 from .. import robots as robot_service
 from ..artifacts import check_artifact_name, database_full_error, record_artifact, storage_full
-from ..errors import Invalid
+from ..errors import Invalid, refusals
 from ..models import Robot, RobotState
 from ..schemas import (
     JobClaimed,
@@ -27,7 +27,9 @@ from ..schemas import (
 from .deps import CurrentRobot, DatabaseDep, SettingsDep, StoreDep, WriteSessionDep
 from .inputs import Id, IdQuery, OptionalIdQuery, StrictJSONRoute
 
-router = APIRouter(prefix="/internal", tags=["internal"], route_class=StrictJSONRoute)
+router = APIRouter(
+    prefix="/internal", tags=["internal"], route_class=StrictJSONRoute, responses=refusals(401)
+)
 
 
 class HeartbeatAnswer(BaseModel):
@@ -58,7 +60,12 @@ def _robot_in(session: WriteSessionDep, robot: Robot) -> Robot:
     return merged
 
 
-@router.post("/robots/register", response_model=HeartbeatAnswer, operation_id="register_robot")
+@router.post(
+    "/robots/register",
+    response_model=HeartbeatAnswer,
+    operation_id="register_robot",
+    responses=refusals(413, 422),
+)
 def register(body: RobotRegister, session: WriteSessionDep, robot: CurrentRobot) -> HeartbeatAnswer:
     row = _robot_in(session, robot)
     row.backend = body.backend
@@ -89,6 +96,7 @@ def heartbeat(session: WriteSessionDep, robot: CurrentRobot) -> HeartbeatAnswer:
     "/robots/commands/{command_id}/ack",
     status_code=status.HTTP_204_NO_CONTENT,
     operation_id="ack_robot_command",
+    responses=refusals(404, 413, 422),
 )
 def ack_command(
     command_id: Id, body: CommandAck, session: WriteSessionDep, robot: CurrentRobot
@@ -97,7 +105,12 @@ def ack_command(
     robot_service.ack_command(session, _robot_in(session, robot), command_id, body.result)
 
 
-@router.post("/jobs/{job_id}/claim", response_model=JobClaimed, operation_id="claim_job")
+@router.post(
+    "/jobs/{job_id}/claim",
+    response_model=JobClaimed,
+    operation_id="claim_job",
+    responses=refusals(409, 422),
+)
 def claim(job_id: Id, session: WriteSessionDep, robot: CurrentRobot) -> JobClaimed:
     row = _robot_in(session, robot)
     job = robot_service.claim(session, row, job_id)
@@ -116,7 +129,10 @@ def claim(job_id: Id, session: WriteSessionDep, robot: CurrentRobot) -> JobClaim
 
 
 @router.post(
-    "/jobs/{job_id}/state", status_code=status.HTTP_204_NO_CONTENT, operation_id="report_state"
+    "/jobs/{job_id}/state",
+    status_code=status.HTTP_204_NO_CONTENT,
+    operation_id="report_state",
+    responses=refusals(404, 409, 413, 422),
 )
 def report_state(
     job_id: Id,
@@ -141,6 +157,7 @@ def report_state(
     "/jobs/{job_id}/progress",
     status_code=status.HTTP_204_NO_CONTENT,
     operation_id="report_progress",
+    responses=refusals(404, 413, 422),
 )
 def report_progress(
     job_id: Id, body: ProgressReport, session: WriteSessionDep, robot: CurrentRobot
@@ -149,14 +166,20 @@ def report_progress(
 
 
 @router.post(
-    "/jobs/{job_id}/logs", status_code=status.HTTP_204_NO_CONTENT, operation_id="report_logs"
+    "/jobs/{job_id}/logs",
+    status_code=status.HTTP_204_NO_CONTENT,
+    operation_id="report_logs",
+    responses=refusals(404, 413, 422),
 )
 def report_logs(job_id: Id, body: LogReport, session: WriteSessionDep, robot: CurrentRobot) -> None:
     robot_service.report_logs(session, _robot_in(session, robot), job_id, body.lines)
 
 
 @router.post(
-    "/robots/self-test", status_code=status.HTTP_204_NO_CONTENT, operation_id="report_self_test"
+    "/robots/self-test",
+    status_code=status.HTTP_204_NO_CONTENT,
+    operation_id="report_self_test",
+    responses=refusals(404, 409, 413, 422),
 )
 def report_self_test(
     body: SelfTestReportIn,
@@ -188,10 +211,11 @@ def report_self_test(
     response_model=ArtifactStored,
     operation_id="upload_artifact",
     responses={
+        **refusals(404, 422),
         507: {
             "description": "The artifact store is full (or its disk failed): "
             "nothing was kept; send the file again later."
-        }
+        },
     },
 )
 async def upload_artifact(

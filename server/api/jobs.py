@@ -15,6 +15,7 @@ from trifinger_cluster.policy_interface.job_status import JobStatus
 
 from .. import artifacts as artifact_service
 from .. import jobs as job_service
+from ..errors import refusals
 from ..job_states import FINAL_STATES
 from ..models import JobEvent, User
 from ..schemas import (
@@ -29,7 +30,9 @@ from ..schemas import (
 from .deps import CurrentUser, DatabaseDep, SessionDep, SettingsDep, StoreDep, WriteSessionDep
 from .inputs import Id, LastEventId, Offset, OptionalIdQuery, StrictJSONRoute
 
-router = APIRouter(prefix="/jobs", tags=["jobs"], route_class=StrictJSONRoute)
+router = APIRouter(
+    prefix="/jobs", tags=["jobs"], route_class=StrictJSONRoute, responses=refusals(401)
+)
 
 #: How often the event stream looks for new events, and how long it stays open.
 _EVENT_POLL_S = 0.25
@@ -43,7 +46,11 @@ def _user_in(session: SessionDep | WriteSessionDep, user: User) -> User:
 
 
 @router.post(
-    "", status_code=status.HTTP_202_ACCEPTED, response_model=JobSubmitted, operation_id="submit_job"
+    "",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobSubmitted,
+    operation_id="submit_job",
+    responses=refusals(413, 422, 429),
 )
 def submit_job(
     body: JobCreate, session: WriteSessionDep, user: CurrentUser, settings: SettingsDep
@@ -54,7 +61,7 @@ def submit_job(
     return JobSubmitted(id=job.id, state=job.state, queue_position=position or 0)
 
 
-@router.get("", response_model=JobsPublic, operation_id="list_jobs")
+@router.get("", response_model=JobsPublic, operation_id="list_jobs", responses=refusals(422))
 def list_jobs(
     session: SessionDep,
     user: CurrentUser,
@@ -69,19 +76,26 @@ def list_jobs(
     return JobsPublic(data=job_service.jobs_public(session, rows, queue, settings), count=count)
 
 
-@router.get("/{job_id}", response_model=JobPublic, operation_id="get_job")
+@router.get(
+    "/{job_id}", response_model=JobPublic, operation_id="get_job", responses=refusals(404, 422)
+)
 def get_job(job_id: Id, session: SessionDep, user: CurrentUser, settings: SettingsDep) -> JobPublic:
     job = job_service.get_job(session, user, job_id)
     return job_service.job_public(job, job_service.QueueSnapshot(session), settings)
 
 
-@router.post("/{job_id}/cancel", response_model=JobPublic, operation_id="cancel_job")
+@router.post(
+    "/{job_id}/cancel",
+    response_model=JobPublic,
+    operation_id="cancel_job",
+    responses=refusals(404, 409, 422),
+)
 def cancel_job(job_id: Id, session: WriteSessionDep, user: CurrentUser) -> JobPublic:
     job = job_service.cancel_job(session, _user_in(session, user), job_id)
     return job_service.job_public(job)
 
 
-@router.get("/{job_id}/events", operation_id="job_events")
+@router.get("/{job_id}/events", operation_id="job_events", responses=refusals(404, 422))
 async def job_events(
     job_id: Id,
     request: Request,
@@ -141,7 +155,12 @@ async def job_events(
     )
 
 
-@router.get("/{job_id}/artifacts", response_model=ArtifactsPublic, operation_id="list_artifacts")
+@router.get(
+    "/{job_id}/artifacts",
+    response_model=ArtifactsPublic,
+    operation_id="list_artifacts",
+    responses=refusals(404, 422),
+)
 def list_artifacts(
     job_id: Id, session: SessionDep, user: CurrentUser, attempt: OptionalIdQuery = None
 ) -> ArtifactsPublic:
@@ -160,7 +179,9 @@ def list_artifacts(
     return ArtifactsPublic(data=data, count=len(data))
 
 
-@router.get("/{job_id}/artifacts/{name}", operation_id="download_artifact")
+@router.get(
+    "/{job_id}/artifacts/{name}", operation_id="download_artifact", responses=refusals(404, 422)
+)
 def download_artifact(
     job_id: Id,
     name: str,

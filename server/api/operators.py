@@ -28,11 +28,13 @@ from sqlalchemy import func, select
 
 from .. import alerts as alert_service
 from .. import robots as robot_service
+from ..errors import refusals
 from ..models import Alert, Job, Robot, RobotCommand, RobotEvent, SelfTestRecord, User
+from ..schemas import StoredText
 from .deps import OperatorUser, SessionDep, WriteSessionDep
 from .inputs import Id, StrictJSONRoute
 
-router = APIRouter(tags=["operators"], route_class=StrictJSONRoute)
+router = APIRouter(tags=["operators"], route_class=StrictJSONRoute, responses=refusals(401, 403))
 
 
 def _by(user: User) -> str:
@@ -119,12 +121,12 @@ class FleetPublic(BaseModel):
 
 class RobotAction(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    reason: str | None = Field(default=None, max_length=2000)
+    reason: StoredText | None = Field(default=None, max_length=2000)
 
 
 class FaultRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    fault: str | None = Field(default=None, max_length=64, examples=["stuck_joint:4"])
+    fault: StoredText | None = Field(default=None, max_length=64, examples=["stuck_joint:4"])
     clear: bool = False
 
 
@@ -291,7 +293,12 @@ def list_fleet(session: SessionDep, _user: OperatorUser) -> FleetPublic:
 # -- actions -------------------------------------------------------------------------------
 
 
-@router.post("/robots/{name}/drain", response_model=RobotActionDone, operation_id="drain_robot")
+@router.post(
+    "/robots/{name}/drain",
+    response_model=RobotActionDone,
+    operation_id="drain_robot",
+    responses=refusals(404, 409, 413, 422),
+)
 def drain(
     name: str, session: WriteSessionDep, user: OperatorUser, body: RobotAction | None = None
 ) -> RobotActionDone:
@@ -300,7 +307,12 @@ def drain(
     return _done(robot, None, "finishes its current job, takes no new one")
 
 
-@router.post("/robots/{name}/resume", response_model=RobotActionDone, operation_id="resume_robot")
+@router.post(
+    "/robots/{name}/resume",
+    response_model=RobotActionDone,
+    operation_id="resume_robot",
+    responses=refusals(404, 409, 422),
+)
 def resume(name: str, session: WriteSessionDep, user: OperatorUser) -> RobotActionDone:
     robot = robot_service.by_name(session, name)
     command = robot_service.resume(session, robot, _by(user))
@@ -315,7 +327,10 @@ def resume(name: str, session: WriteSessionDep, user: OperatorUser) -> RobotActi
 
 
 @router.post(
-    "/robots/{name}/deactivate", response_model=RobotActionDone, operation_id="deactivate_robot"
+    "/robots/{name}/deactivate",
+    response_model=RobotActionDone,
+    operation_id="deactivate_robot",
+    responses=refusals(404, 409, 413, 422),
 )
 def deactivate(
     name: str, session: WriteSessionDep, user: OperatorUser, body: RobotAction | None = None
@@ -326,7 +341,10 @@ def deactivate(
 
 
 @router.post(
-    "/robots/{name}/selftest", response_model=RobotActionDone, operation_id="self_test_robot"
+    "/robots/{name}/selftest",
+    response_model=RobotActionDone,
+    operation_id="self_test_robot",
+    responses=refusals(404, 409, 422),
 )
 def self_test(name: str, session: WriteSessionDep, user: OperatorUser) -> RobotActionDone:
     robot = robot_service.by_name(session, name)
@@ -335,7 +353,10 @@ def self_test(name: str, session: WriteSessionDep, user: OperatorUser) -> RobotA
 
 
 @router.post(
-    "/robots/{name}/inject-fault", response_model=RobotActionDone, operation_id="inject_fault"
+    "/robots/{name}/inject-fault",
+    response_model=RobotActionDone,
+    operation_id="inject_fault",
+    responses=refusals(404, 409, 413, 422),
 )
 def inject_fault(
     name: str, body: FaultRequest, session: WriteSessionDep, user: OperatorUser
@@ -350,7 +371,10 @@ def inject_fault(
 
 
 @router.get(
-    "/robots/{name}/self-tests", response_model=SelfTestsPublic, operation_id="robot_self_tests"
+    "/robots/{name}/self-tests",
+    response_model=SelfTestsPublic,
+    operation_id="robot_self_tests",
+    responses=refusals(404, 422),
 )
 def self_tests(
     name: str,
@@ -370,7 +394,12 @@ def self_tests(
     return SelfTestsPublic(robot=robot.name, data=data, count=len(data))
 
 
-@router.get("/robots/{name}/events", response_model=RobotEventsPublic, operation_id="robot_events")
+@router.get(
+    "/robots/{name}/events",
+    response_model=RobotEventsPublic,
+    operation_id="robot_events",
+    responses=refusals(404, 422),
+)
 def robot_events(
     name: str,
     session: SessionDep,
@@ -393,7 +422,12 @@ def robot_events(
     return RobotEventsPublic(data=data, count=len(data))
 
 
-@router.get("/robots/{name}/commands", response_model=CommandsPublic, operation_id="robot_commands")
+@router.get(
+    "/robots/{name}/commands",
+    response_model=CommandsPublic,
+    operation_id="robot_commands",
+    responses=refusals(404, 422),
+)
 def robot_commands(
     name: str,
     session: SessionDep,
@@ -414,7 +448,9 @@ def robot_commands(
 # -- alerts --------------------------------------------------------------------------------
 
 
-@router.get("/alerts", response_model=AlertsPublic, operation_id="list_alerts")
+@router.get(
+    "/alerts", response_model=AlertsPublic, operation_id="list_alerts", responses=refusals(422)
+)
 def list_alerts(
     session: SessionDep,
     _user: OperatorUser,
@@ -426,7 +462,12 @@ def list_alerts(
     return AlertsPublic(data=data, count=len(data))
 
 
-@router.post("/alerts/{alert_id}/ack", response_model=AlertPublic, operation_id="ack_alert")
+@router.post(
+    "/alerts/{alert_id}/ack",
+    response_model=AlertPublic,
+    operation_id="ack_alert",
+    responses=refusals(404, 409, 422),
+)
 def ack_alert(alert_id: Id, session: WriteSessionDep, user: OperatorUser) -> AlertPublic:
     alert = alert_service.acknowledge(session, alert_id, _by(user))
     session.flush()

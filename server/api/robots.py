@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, HTTPException
 from sqlalchemy import select
 
+from ..errors import refusals
 from ..models import Robot, SelfTestRecord
 from ..schemas import RobotPublic, RobotsPublic
 from .deps import CurrentUser, DatabaseDep, SessionDep
@@ -13,7 +14,9 @@ from .inputs import StrictJSONRoute
 router = APIRouter(tags=["robots"], route_class=StrictJSONRoute)
 
 
-@router.get("/robots", response_model=RobotsPublic, operation_id="list_robots")
+@router.get(
+    "/robots", response_model=RobotsPublic, operation_id="list_robots", responses=refusals(401)
+)
 def list_robots(session: SessionDep, user: CurrentUser) -> RobotsPublic:
     robots = session.scalars(select(Robot).order_by(Robot.name)).all()
     data = []
