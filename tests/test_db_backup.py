@@ -149,10 +149,13 @@ def test_backup_while_jobs_run_and_restore_loses_nothing(
         assert "in use" in refused.stderr and "nothing was restored" in refused.stderr
         assert "stop them first" in one_line(refused.stderr), refused.stderr
 
-        # committed after the backup: the slow job ends, the waiting one runs
-        assert cluster.client("anna").post(f"/api/v1/jobs/{running}/cancel").status_code == 200
-        cluster.wait_state(running, {"cancelled"}, timeout=60, user="anna")
-        cluster.wait_state(waiting, {"succeeded"}, timeout=120, user="anna")
+        # committed after the backup: both jobs are cancelled, a user is added
+        for job_id in (waiting, running):
+            response = cluster.client("anna").post(f"/api/v1/jobs/{job_id}/cancel")
+            assert response.status_code == 200, response.text
+            cluster.wait_state(job_id, {"cancelled"}, timeout=60, user="anna")
+        added = cli(settings, "users", "add", "bert")
+        assert added.returncode == 0, added.stderr
         tokens = dict(cluster.user_tokens)
     after = committed(database_url)
 
@@ -165,6 +168,7 @@ def test_backup_while_jobs_run_and_restore_loses_nothing(
         # and it is the backup's state, not the database's of the end
         assert restored[table] <= after[table], table
     assert len(restored["job_events"]) < len(after["job_events"])
+    assert "'bert'" in str(after["users"]) and "'bert'" not in str(restored["users"])
 
     # the restored database serves: the old tokens, the finished job and its files
     upgrade(database_url)  # already at head: a no-op
@@ -205,13 +209,14 @@ def test_restore_refuses_a_backup_that_is_not_sound(tmp_path: Path, database_url
     foreign.write_text("not a backup\n")
     before = committed(database_url)
 
+    messages = {}
     for path in (bad, foreign, tmp_path / "missing.backup"):
         result = cli(settings, "db", "restore", str(path))
         assert result.returncode == 1, (path, result.stderr)
-        message = one_line(result.stderr)
+        message = messages[path] = one_line(result.stderr)
         assert message.startswith("error: "), message
         assert str(path) in message, message
-    corrupt = one_line(cli(settings, "db", "restore", str(bad)).stderr)
+    corrupt = messages[bad]
     if database_url.startswith("sqlite"):
         assert "is corrupt" in corrupt and "quick_check" in corrupt, corrupt
     else:
