@@ -92,11 +92,16 @@ class ApiLiveness:
         self._thread: threading.Thread | None = None
 
     def start(self) -> None:
-        self._beat()
-        with self.db.write() as session:
-            session.execute(
-                delete(ApiInstance).where(ApiInstance.last_seen_at < utcnow() - FORGET_AFTER)
-            )
+        """Beat once now, then from the thread. A database that cannot take the beat
+        does not stop the API from starting (``/readyz`` says what is wrong with it)."""
+        try:
+            self._beat()
+            with self.db.write() as session:
+                session.execute(
+                    delete(ApiInstance).where(ApiInstance.last_seen_at < utcnow() - FORGET_AFTER)
+                )
+        except Exception:
+            log.exception("event=api_liveness_beat_failed instance=%s", self.instance)
         self._thread = threading.Thread(
             target=self._run, name="trifinger-api-liveness", daemon=True
         )
