@@ -12,6 +12,7 @@ that is not sound is refused before anything is touched.
 from __future__ import annotations
 
 import os
+import sqlite3
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -260,3 +261,43 @@ def test_backup_without_pg_dump_says_what_to_install(tmp_path: Path) -> None:
     assert f"TRIFINGER_POSTGRES_BIN={empty} holds no executable pg_dump" in message, message
     assert "postgresql-client" in message, message
     assert not (tmp_path / "x").exists()
+
+
+def test_restore_replaces_a_corrupt_file_and_the_wal_of_a_crashed_server(tmp_path: Path) -> None:
+    """The case a restore is for: the server died (``kill -9``: its -wal still holds
+    frames) and the file is corrupt. The stale -wal must not be replayed onto the
+    restored file: afterwards the database is exactly the backup, and sound."""
+    url = f"sqlite:///{tmp_path / 'cluster.db'}"
+    path = tmp_path / "cluster.db"
+    upgrade(url)
+    settings = ServerSettings(
+        database_url=url, artifact_dir=tmp_path / "artifacts", token_pepper=os.urandom(24).hex()
+    )
+    assert cli(settings, "users", "add", "anna").returncode == 0
+    backup_file = tmp_path / "good.backup"
+    assert cli(settings, "db", "backup", str(backup_file)).returncode == 0
+    in_backup = committed(url)
+    # a server that writes and dies without closing: the -wal keeps its frames
+    crash = (
+        "import os, sqlite3\n"
+        f"c = sqlite3.connect({str(path)!r}, isolation_level=None)\n"
+        "c.execute('PRAGMA journal_mode=WAL'); c.execute('PRAGMA wal_autocheckpoint=0')\n"
+        "for i in range(200):\n"
+        "    c.execute(\"INSERT INTO users (name, role, created_at) VALUES (?, 'RESEARCHER', "
+        "'2026-01-01 00:00:00')\", (f'late{i}',))\n"
+        "os._exit(9)\n"
+    )
+    assert subprocess.run([sys.executable, "-c", crash], check=False).returncode == 9
+    wal = Path(f"{path}-wal")
+    assert wal.stat().st_size > 4096, "the crashed writer left no -wal"
+    content = bytearray(path.read_bytes())
+    content[4096 * 2 : 4096 * 6] = os.urandom(4096 * 4)
+    path.write_bytes(bytes(content))
+
+    result = cli(settings, "db", "restore", str(backup_file))
+    assert result.returncode == 0, result.stderr
+    assert not wal.exists() or wal.stat().st_size == 0
+    connection = sqlite3.connect(path)
+    assert connection.execute("PRAGMA quick_check").fetchall() == [("ok",)]
+    connection.close()
+    assert committed(url) == in_backup
