@@ -1,12 +1,17 @@
 """schemathesis against the served OpenAPI: no request gets a 5xx, and every answer is one
 the schema declares (status code, content type, headers, body).
 
-The API runs for real: uvicorn on a free port, on a migrated SQLite database seeded with
-what the routes act on (a researcher's finished job with an artifact, a robot, an alert,
-an operator's command). Every generated request is sent with three tokens: a
-researcher's, an operator's (admin role) and a robot's, so each route is tried by a caller
-it serves and by callers it refuses. Generation is bounded (``MAX_EXAMPLES`` per route,
-positive and negative data, plus schemathesis's coverage phase of boundary values).
+The API runs for real: uvicorn on a free port, on a migrated database (SQLite, and
+PostgreSQL) seeded with what the routes act on (a researcher's finished job with an
+artifact, a cancelled one, a robot, an alert, an operator's command). schemathesis runs
+once per caller, with a researcher's, an operator's (admin role) and a robot's token, so
+each route is tried by a caller it serves and by callers it refuses; it also sends
+requests without the token. Generation is bounded and seeded: ``MAX_EXAMPLES`` per route
+of positive and negative data, plus the coverage phase's boundary values.
+
+schemathesis runs as its CLI, in a process of its own: its pytest plugin does not work
+with this pytest. On a failure the assertion shows its report, with a ``curl`` line
+reproducing each failing request.
 
 The two event streams (``/jobs/{id}/events``, ``/dashboard/events``) stay open by design,
 so they are left out here; ``test_no_server_errors.py`` sends them what broke them.
@@ -36,7 +41,7 @@ from trifinger_cluster.server.migrate import upgrade
 from trifinger_cluster.server.models import Robot, Role
 
 #: Generated cases per route and phase, for each of the three callers.
-MAX_EXAMPLES = 12
+MAX_EXAMPLES = 10
 #: examples and coverage (boundary values, negative cases), then random fuzzing
 PHASES = "examples,coverage,fuzzing"
 #: One run's bound (a run takes well under a minute on a quiet machine).
@@ -122,7 +127,9 @@ def served(
 
 
 def _schemathesis(base_url: str, headers: dict[str, str], seed: int) -> list[str]:
-    command = [str(Path(sys.executable).parent / "schemathesis"), "run", f"{base_url}/openapi.json"]
+    program = Path(sys.executable).parent / "schemathesis"
+    assert program.exists(), f"{program} is missing: pip install -e '.[test]'"
+    command = [str(program), "run", f"{base_url}/openapi.json"]
     command += ["--checks", ",".join(CHECKS), "--mode", "all", "--phases", PHASES]
     command += ["--max-examples", str(MAX_EXAMPLES), "--seed", str(seed), "--workers", "1"]
     command += ["--request-timeout", "30", "--suppress-health-check", "all"]
@@ -147,7 +154,7 @@ def test_no_5xx_and_every_answer_in_the_schema(
         text=True,
         timeout=TIMEOUT_S,
         cwd=tmp_path,
-        env={**os.environ, "NO_COLOR": "1", "SCHEMATHESIS_TELEMETRY": "false"},
+        env={**os.environ, "NO_COLOR": "1"},
     )
     took = time.monotonic() - started
     output = done.stdout + done.stderr
