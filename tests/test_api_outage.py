@@ -8,9 +8,14 @@ attempt. The reaper counts a robot's silence only while an API process was servi
 no robot is blamed, no job is retried and none is run twice for an outage of the API; the
 worker keeps its reports and files until the API is back.
 
-The short outages stand for long ones: the heartbeat timeout is shortened in proportion
-(an outage of three heartbeat timeouts here is, for the reaper, what 5 minutes are with
-the default 30 s). One test keeps the default timeout and stays down 35 s.
+The short outages stand for long ones, with shortened timeouts: the heartbeat timeout is
+4 s (the API stays down three of them), and the worker gives up passing reports (step
+progress, log lines) after 2 s, as it does 60 s into an outage of minutes; its lasting
+reports (states, files, self-test, final state) wait for the API. One test keeps the
+default heartbeat timeout (30 s) and stays down 35 s.
+
+The phases run on SQLite and PostgreSQL. The 35 s outage and the restarted worker run
+on SQLite only, to spare the suite's time: the reaper and the worker do the same on both.
 """
 
 from __future__ import annotations
@@ -32,7 +37,9 @@ ROBOT = "sim-outage-1"
 #: a short heartbeat timeout, and an outage three times as long
 SHORT_HEARTBEAT_TIMEOUT_S = 4.0
 SHORT_OUTAGE_S = 3 * SHORT_HEARTBEAT_TIMEOUT_S
-#: the issue's reproduction: the default heartbeat timeout (30 s), down 35 s
+#: passing reports given up long before the API is back (60 s by default)
+SHORT_LIVE_REPORT_PATIENCE = {"TRIFINGER_WORKER_LIVE_REPORT_PATIENCE_S": "2"}
+#: the report's reproduction: the default heartbeat timeout (30 s), down 35 s
 LONG_OUTAGE_S = 35.0
 
 #: the worker's log line that shows the job has reached each phase
@@ -40,9 +47,10 @@ PHASE_LOG_LINES = {
     "preparing": r"event=claimed job={job} ",
     "running": r"event=state job={job} robot=\S+ state=running",
     "self_test": r"event=state job={job} robot=\S+ state=self_test",
+    # the first file is up; the others, the self-test and the final state are not
     "uploading": r"event=artifact_uploaded job={job} ",
-    # every artifact is up, the self-test reported; the final state is next
-    "final_report": r"event=self_test job={job} ",
+    # all reported: the robot is idle when the API dies, and must not be blamed
+    "ended": r"event=job_done job={job} ",
 }
 
 postgres_server = pg.postgres_server
@@ -113,6 +121,7 @@ def test_api_killed_in_every_phase_of_a_job_changes_no_outcome(
         redis.url,
         robots=[ROBOT],
         api_process=True,
+        worker_env=SHORT_LIVE_REPORT_PATIENCE,
         heartbeat_timeout_s=SHORT_HEARTBEAT_TIMEOUT_S,
         database_url=database_url,
     ) as cluster:
@@ -124,11 +133,12 @@ def test_api_killed_in_every_phase_of_a_job_changes_no_outcome(
 
 
 @pytest.mark.timeout(600)
-def test_api_down_35_s_after_the_uploads_keeps_the_results(
-    tmp_path: Path, redis: RedisServer, database_url: str | None
+def test_api_down_35_s_during_the_uploads_keeps_the_results(
+    tmp_path: Path, redis: RedisServer
 ) -> None:
-    """The issue's reproduction: kill -9 of the API after the last upload, 35 s down,
-    with the default heartbeat timeout of 30 s."""
+    """The report's reproduction: kill -9 of the API while the job's files go up, 35 s
+    down, with the default heartbeat timeout of 30 s. Before, the reaper took the robot
+    as lost: a host error, and the job ran a second time."""
     repo = scripted_push_repo(tmp_path / "repo")
     with start_cluster(
         tmp_path / "cluster",
@@ -136,17 +146,16 @@ def test_api_down_35_s_after_the_uploads_keeps_the_results(
         robots=[ROBOT],
         api_process=True,
         heartbeat_timeout_s=30.0,
-        database_url=database_url,
     ) as cluster:
         job_id = cluster.submit(f"file://{repo}", episode_length=300)
-        _kill_api_at(cluster, job_id, "final_report", LONG_OUTAGE_S)
+        _kill_api_at(cluster, job_id, "uploading", LONG_OUTAGE_S)
         _assert_one_attempt_succeeded(cluster, job_id)
         assert _times_offline(cluster) == 0, "the robot was blamed for the API's outage"
 
 
 @pytest.mark.timeout(600)
 def test_worker_restarted_during_the_outage_sends_the_report_it_kept(
-    tmp_path: Path, redis: RedisServer, database_url: str | None
+    tmp_path: Path, redis: RedisServer
 ) -> None:
     """The job ends while the API is down; the worker is killed with its files and
     report unsent. Restarted, it finds the report it kept on the robot PC and sends it:
@@ -158,7 +167,6 @@ def test_worker_restarted_during_the_outage_sends_the_report_it_kept(
         robots=[ROBOT],
         api_process=True,
         heartbeat_timeout_s=SHORT_HEARTBEAT_TIMEOUT_S,
-        database_url=database_url,
     ) as cluster:
         assert cluster.api is not None
         job_id = cluster.submit(f"file://{repo}", episode_length=30)
