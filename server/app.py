@@ -106,6 +106,7 @@ def create_app(settings: ServerSettings | None = None, db: Database | None = Non
         # tells the dispatcher's reaper that robots can be heard (api_liveness.py)
         liveness = ApiLiveness(database, settings)
         liveness.start()
+        _app.state.api_liveness = liveness
         try:
             yield
         finally:
