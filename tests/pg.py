@@ -360,3 +360,13 @@ def postgres_url(postgres_server: PostgresServer) -> Iterator[str]:
     url = fresh_database_url(postgres_server)
     yield url
     postgres_server.drop_database(database_name(url))
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def cluster_database_url(request: pytest.FixtureRequest) -> str | None:
+    """For ``start_cluster(database_url=...)``, once per database: None (the cluster's
+    own SQLite file) or a fresh PostgreSQL database."""
+    if request.param == "sqlite":
+        return None
+    server: PostgresServer = request.getfixturevalue("postgres_server")
+    return fresh_database_url(server)

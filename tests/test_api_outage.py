@@ -20,10 +20,12 @@ on SQLite only, to spare the suite's time: the reaper and the worker do the same
 
 from __future__ import annotations
 
+import contextlib
 import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pg
 import pytest
@@ -54,15 +56,7 @@ PHASE_LOG_LINES = {
 }
 
 postgres_server = pg.postgres_server
-
-
-@pytest.fixture(params=["sqlite", "postgresql"])
-def database_url(request: pytest.FixtureRequest) -> str | None:
-    """None: the cluster's own SQLite file; else a fresh PostgreSQL database."""
-    if request.param == "sqlite":
-        return None
-    server = request.getfixturevalue("postgres_server")
-    return pg.fresh_database_url(server)
+cluster_database_url = pg.cluster_database_url
 
 
 @pytest.fixture
@@ -71,16 +65,32 @@ def redis(tmp_path: Path) -> Iterator[RedisServer]:
         yield server
 
 
+def _outage_cluster(
+    tmp_path: Path,
+    redis: RedisServer,
+    heartbeat_timeout_s: float = SHORT_HEARTBEAT_TIMEOUT_S,
+    **options: Any,
+) -> contextlib.AbstractContextManager[Cluster]:
+    """One simulated robot, the API in its own process (``cluster.api``)."""
+    return start_cluster(
+        tmp_path / "cluster",
+        redis.url,
+        robots=[ROBOT],
+        api_process=True,
+        heartbeat_timeout_s=heartbeat_timeout_s,
+        **options,
+    )
+
+
+def _wait_log(cluster: Cluster, pattern: str, what: str) -> None:
+    found = re.compile(pattern)
+    wait_for(lambda: found.search(cluster.worker_log_text(ROBOT)), 240, what, 0.05)
+
+
 def _kill_api_at(cluster: Cluster, job_id: int, phase: str, down_s: float) -> None:
     """SIGKILL the API once the job reaches ``phase``; start it again ``down_s`` later."""
     assert cluster.api is not None
-    pattern = re.compile(PHASE_LOG_LINES[phase].format(job=job_id))
-    wait_for(
-        lambda: pattern.search(cluster.worker_log_text(ROBOT)),
-        240,
-        f"job {job_id} to reach {phase}",
-        0.05,
-    )
+    _wait_log(cluster, PHASE_LOG_LINES[phase].format(job=job_id), f"job {job_id} in {phase}")
     cluster.api.kill()
     time.sleep(down_s)
     cluster.api.start()
@@ -113,17 +123,14 @@ def _times_offline(cluster: Cluster) -> int:
 
 @pytest.mark.timeout(900)
 def test_api_killed_in_every_phase_of_a_job_changes_no_outcome(
-    tmp_path: Path, redis: RedisServer, database_url: str | None
+    tmp_path: Path, redis: RedisServer, cluster_database_url: str | None
 ) -> None:
     repo = scripted_push_repo(tmp_path / "repo")
-    with start_cluster(
-        tmp_path / "cluster",
-        redis.url,
-        robots=[ROBOT],
-        api_process=True,
+    with _outage_cluster(
+        tmp_path,
+        redis,
         worker_env=SHORT_LIVE_REPORT_PATIENCE,
-        heartbeat_timeout_s=SHORT_HEARTBEAT_TIMEOUT_S,
-        database_url=database_url,
+        database_url=cluster_database_url,
     ) as cluster:
         for phase in PHASE_LOG_LINES:
             job_id = cluster.submit(f"file://{repo}", episode_length=30)
@@ -140,14 +147,8 @@ def test_api_down_35_s_during_the_uploads_keeps_the_results(
     down, with the default heartbeat timeout of 30 s. Before, the reaper took the robot
     as lost: a host error, and the job ran a second time."""
     repo = scripted_push_repo(tmp_path / "repo")
-    with start_cluster(
-        tmp_path / "cluster",
-        redis.url,
-        robots=[ROBOT],
-        api_process=True,
-        heartbeat_timeout_s=30.0,
-    ) as cluster:
-        job_id = cluster.submit(f"file://{repo}", episode_length=300)
+    with _outage_cluster(tmp_path, redis, heartbeat_timeout_s=30.0) as cluster:
+        job_id = cluster.submit(f"file://{repo}", episode_length=30)
         _kill_api_at(cluster, job_id, "uploading", LONG_OUTAGE_S)
         _assert_one_attempt_succeeded(cluster, job_id)
         assert _times_offline(cluster) == 0, "the robot was blamed for the API's outage"
@@ -161,30 +162,15 @@ def test_worker_restarted_during_the_outage_sends_the_report_it_kept(
     report unsent. Restarted, it finds the report it kept on the robot PC and sends it:
     the job succeeds on its one attempt instead of being handed back as a host error."""
     repo = scripted_push_repo(tmp_path / "repo")
-    with start_cluster(
-        tmp_path / "cluster",
-        redis.url,
-        robots=[ROBOT],
-        api_process=True,
-        heartbeat_timeout_s=SHORT_HEARTBEAT_TIMEOUT_S,
-    ) as cluster:
+    with _outage_cluster(tmp_path, redis) as cluster:
         assert cluster.api is not None
         job_id = cluster.submit(f"file://{repo}", episode_length=30)
-        wait_for(
-            lambda: re.search(
-                PHASE_LOG_LINES["running"].format(job=job_id), cluster.worker_log_text(ROBOT)
-            ),
-            240,
-            f"job {job_id} to run",
-            0.05,
-        )
+        _wait_log(cluster, PHASE_LOG_LINES["running"].format(job=job_id), f"job {job_id} to run")
         cluster.api.kill()
-        kept = re.compile(rf"event=final_report_kept job={job_id} ")
-        wait_for(
-            lambda: kept.search(cluster.worker_log_text(ROBOT)),
-            240,
+        _wait_log(
+            cluster,
+            rf"event=final_report_kept job={job_id} ",
             "the worker to keep the job's end on the robot PC",
-            0.2,
         )
         cluster.kill_worker(ROBOT)
         cluster.start_worker(ROBOT, wait=False)

@@ -36,15 +36,7 @@ SLOW = "time.sleep(0.1)\nreturn np.zeros(9)"
 
 
 postgres_server = pg.postgres_server
-
-
-@pytest.fixture(params=["sqlite", "postgresql"])
-def database_url(request: pytest.FixtureRequest) -> str | None:
-    """None: the cluster's own SQLite file; else a fresh PostgreSQL database."""
-    if request.param == "sqlite":
-        return None
-    server = request.getfixturevalue("postgres_server")
-    return pg.fresh_database_url(server)
+cluster_database_url = pg.cluster_database_url
 
 
 @pytest.fixture
@@ -61,7 +53,7 @@ def _claims(cluster: Cluster, job_id: int) -> int:
 
 
 def test_two_users_take_turns_on_two_robots(
-    tmp_path: Path, redis: RedisServer, database_url: str | None
+    tmp_path: Path, redis: RedisServer, cluster_database_url: str | None
 ) -> None:
     """A submits 4 jobs, then B 2: the robots take them A, B, A, B, A, A.
 
@@ -72,7 +64,7 @@ def test_two_users_take_turns_on_two_robots(
     with start_cluster(
         tmp_path / "cluster",
         redis.url,
-        database_url=database_url,
+        database_url=cluster_database_url,
         robots=[R1, R2],
         users=["anna", "bert"],
         worker_env=KINEMATIC,
@@ -120,7 +112,7 @@ def test_two_users_take_turns_on_two_robots(
 
 
 def test_job_of_a_killed_worker_finishes_on_the_other_robot(
-    tmp_path: Path, redis: RedisServer, database_url: str | None
+    tmp_path: Path, redis: RedisServer, cluster_database_url: str | None
 ) -> None:
     """``kill -9`` while running; the worker stays dead. The reaper (heartbeat timeout
     5 s) calls it a host error, the job goes back to the queue as attempt 2 and runs on
@@ -128,7 +120,7 @@ def test_job_of_a_killed_worker_finishes_on_the_other_robot(
     with start_cluster(
         tmp_path / "cluster",
         redis.url,
-        database_url=database_url,
+        database_url=cluster_database_url,
         robots=[R1, R2],
         worker_env=KINEMATIC,
         heartbeat_timeout_s=5.0,
@@ -201,7 +193,7 @@ def _dispatched_to(cluster: Cluster, job_ids: list[int], robot: str) -> int:
 
 
 def test_redis_restart_loses_no_job_and_runs_none_twice(
-    tmp_path: Path, redis: RedisServer, database_url: str | None
+    tmp_path: Path, redis: RedisServer, cluster_database_url: str | None
 ) -> None:
     """Robot 2's worker is down (killed; its last heartbeat is still fresh), so the jobs
     sent to it wait in its Redis queue, unclaimed; robot 1 runs jobs; the rest are queued
@@ -212,7 +204,7 @@ def test_redis_restart_loses_no_job_and_runs_none_twice(
     with start_cluster(
         tmp_path / "cluster",
         redis.url,
-        database_url=database_url,
+        database_url=cluster_database_url,
         robots=[R1, R2],
         users=["anna", "bert"],
         worker_env=KINEMATIC,
