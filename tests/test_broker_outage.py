@@ -1,7 +1,9 @@
 """Redis down for two minutes, with real parts only (see ``live_cluster``): a real
 ``redis-server`` that is stopped (its port closed) and started again on the same port
 and append-only file, the API and the dispatcher, two robots on the kinematic backend
-with a real ``trifinger-worker serve`` process each.
+with a real ``trifinger-worker serve`` process each. One outage serves two such
+clusters side by side on the same redis-server, one on SQLite and one on PostgreSQL
+(robot names differ between them: the queues are ``robot.<name>``).
 
 The rule (docs/job-outcomes.md, "When the broker is down"): a broker outage loses no
 job and runs none twice; every job ends with the results of its one attempt; the robots
@@ -12,12 +14,14 @@ queued in the database) and the dispatcher sends them once the broker is back.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import re
 import secrets
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pg
@@ -25,7 +29,9 @@ import pytest
 import redis as redis_client
 from live_cluster import (
     ADMIN,
+    FINAL,
     Cluster,
+    GitRepo,
     RedisServer,
     make_policy_repo,
     start_cluster,
@@ -40,7 +46,9 @@ from trifinger_cluster.server.models import RobotEvent
 from trifinger_cluster.server.settings import ServerSettings
 from trifinger_cluster.worker.celery_app import app as worker_app
 
-R1, R2 = "kin-1", "kin-2"
+#: label -> that cluster's robots: both clusters share one redis-server, and a robot's
+#: Celery queue is ``robot.<name>``, so no name is in both
+CLUSTER_ROBOTS = {"sqlite": ("lite-1", "lite-2"), "postgresql": ("pg-1", "pg-2")}
 KINEMATIC = {"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"}
 #: How long redis-server stays down: real, not shortened.
 OUTAGE_S = 120.0
@@ -51,15 +59,6 @@ LONG_STEPS = 1450
 MEDIUM_STEPS = 150
 
 postgres_server = pg.postgres_server
-
-
-@pytest.fixture(params=["sqlite", "postgresql"])
-def database_url(request: pytest.FixtureRequest) -> str | None:
-    """None: the cluster's own SQLite file; else a fresh PostgreSQL database."""
-    if request.param == "sqlite":
-        return None
-    server = request.getfixturevalue("postgres_server")
-    return pg.fresh_database_url(server)
 
 
 @pytest.fixture
@@ -106,149 +105,271 @@ def _running(cluster: Cluster, job_id: int) -> bool:
     return bool(job["state"] == "running" and job["progress"]["step"] > 0)
 
 
+@dataclass
+class _Scenario:
+    """One cluster's part of the outage test: its robots, its jobs and what was seen."""
+
+    label: str
+    cluster: Cluster
+    robots: tuple[str, str]
+    #: the slow policy (the long and the medium job) and the quick one (all others)
+    repo: GitRepo
+    short: GitRepo
+    started: float = field(default_factory=time.monotonic)
+    long_job: int = 0
+    medium_job: int = 0
+    #: the long job's robot, and the medium job's (which frees up during the outage)
+    first: str = ""
+    other: str = ""
+    queued_before: list[int] = field(default_factory=list)
+    queued_during: list[int] = field(default_factory=list)
+    #: the job given to ``other`` during the outage, and when it was sent (wall clock)
+    next_job: int = 0
+    sent_at: float = 0.0
+    #: job id -> seconds after Redis came back when the test saw it succeeded
+    done_at: dict[int, float] = field(default_factory=dict)
+
+    @property
+    def owners(self) -> dict[int, str]:
+        return {
+            self.long_job: "anna",
+            self.medium_job: "bert",
+            **dict(zip(self.queued_before, ["anna", "bert", "anna"], strict=True)),
+            **dict(zip(self.queued_during, ["bert", "anna"], strict=True)),
+        }
+
+
+def _submit_before_outage(s: _Scenario) -> None:
+    """The long job (dispatched first), the medium job and three that will have to wait."""
+    cluster = s.cluster
+    s.long_job = cluster.submit(s.repo, user="anna", episode_length=LONG_STEPS)
+    s.first = wait_for(
+        lambda: cluster.job(s.long_job, ADMIN)["robot"],
+        30,
+        f"the long job to be dispatched ({s.label})",
+    )
+    s.medium_job = cluster.submit(s.repo, user="bert", episode_length=MEDIUM_STEPS)
+    s.queued_before = [cluster.submit(s.short, user=user) for user in ["anna", "bert", "anna"]]
+
+
+def _both_robots_busy(s: _Scenario) -> None:
+    cluster = s.cluster
+    wait_for(lambda: _running(cluster, s.long_job), 60, f"the long job's first steps ({s.label})")
+    wait_for(
+        lambda: _running(cluster, s.medium_job), 60, f"the medium job's first steps ({s.label})"
+    )
+    s.other = cluster.job(s.medium_job, ADMIN)["robot"]
+    assert {s.first, s.other} == set(s.robots), (s.label, s.first, s.other)
+    for job_id in s.queued_before:  # both robots are busy: these wait in the database
+        job = cluster.job(job_id, ADMIN)
+        assert job["state"] == "queued" and job["robot"] is None, (s.label, job)
+
+
+def _submit_during_outage(s: _Scenario) -> None:
+    s.queued_during = [s.cluster.submit(s.short, user=user) for user in ["bert", "anna"]]
+
+
+def _during_outage(s: _Scenario, down_at: float, log: _Records) -> None:
+    """The medium job ends while the broker is down: its results reach the API; its robot
+    is given the next job, which cannot be sent yet. The long job runs on."""
+    cluster = s.cluster
+    # ends with 20 s of the outage left at least (the same deadline for both clusters)
+    left = down_at + OUTAGE_S - 20 - time.monotonic()
+    cluster.wait_state(s.medium_job, {"succeeded"}, timeout=max(left, 0.1), user="bert")
+    s.next_job = wait_for(
+        lambda: next(
+            (j for j in s.queued_before if cluster.job(j, ADMIN)["robot"] == s.other),
+            None,
+        ),
+        30,
+        f"the freed robot to be given the next job ({s.label})",
+    )
+    # job ids repeat between the clusters, robot names do not
+    failed = re.compile(rf"event=send_failed job={s.next_job} robot={re.escape(s.other)}( |$)")
+    wait_for(
+        lambda: any(failed.match(m) for m in log.messages),
+        30,
+        f"the dispatcher to fail sending the next job ({s.label})",
+    )
+    for job_id in [*s.queued_before, *s.queued_during]:
+        assert cluster.job(job_id, ADMIN)["state"] == "queued", (s.label, job_id)
+    assert cluster.job(s.long_job, ADMIN)["state"] == "running", s.label
+
+
+def _at_the_end_of_the_outage(s: _Scenario) -> None:
+    # the long job ran through the whole outage, on its first attempt
+    job = s.cluster.job(s.long_job, ADMIN)
+    assert job["state"] == "running" and job["attempt"] == 1, (s.label, job)
+    for name in s.robots:
+        assert s.cluster.robot(name)["state"] != "offline", (s.label, s.cluster.robot(name))
+
+
+def _sent_once_redis_is_back(s: _Scenario, up_wall: float, log: _Records) -> None:
+    """The unsent job goes out within seconds of the broker's return (the sender's retry),
+    not at the dispatcher's next resend of unclaimed jobs (30 s)."""
+    dispatched = re.compile(rf"event=dispatched job={s.next_job} robot={re.escape(s.other)}( |$)")
+    s.sent_at = wait_for(
+        lambda: next((t for t, m in log.records if t >= up_wall and dispatched.match(m)), None),
+        RESEND_AFTER_S + 10,
+        f"job {s.next_job} to be sent ({s.label})",
+    )
+    assert s.sent_at - up_wall < RESEND_AFTER_S / 3, (s.label, s.sent_at - up_wall, s.next_job)
+
+
+def _all_succeed(scenarios: list[_Scenario], up_at: float) -> None:
+    """Every job of every cluster succeeds; polled together, so that ``done_at`` says
+    when each was seen to (not when the test got round to that cluster)."""
+
+    def all_done() -> bool:
+        done = True
+        for s in scenarios:
+            for job_id in [*s.queued_before, *s.queued_during, s.long_job]:
+                if job_id in s.done_at:
+                    continue
+                job = s.cluster.job(job_id, s.owners[job_id])
+                if job["state"] == "succeeded":
+                    s.done_at[job_id] = time.monotonic() - up_at
+                    continue
+                assert job["state"] not in FINAL, (s.label, job, s.cluster.worker_tail())
+                done = False
+        return done
+
+    try:
+        wait_for(all_done, 180, "every job to succeed", 0.3)
+    except AssertionError as error:
+        if "timed out" not in str(error):
+            raise
+        tails = "\n".join(f"{s.label}:\n{s.cluster.worker_tail()}" for s in scenarios)
+        raise AssertionError(f"{error}\n{tails}") from None
+
+
+def _check_outcomes(s: _Scenario) -> None:
+    """Every job succeeded on attempt 1, claimed once, without a host error; the long
+    job's results are its single attempt's; the robots were not blamed."""
+    cluster = s.cluster
+    for job_id, user in s.owners.items():
+        job = cluster.job(job_id, user)
+        assert job["state"] == "succeeded" and job["attempt"] == 1, (s.label, job)
+        assert job["results"] is not None, (s.label, job)
+        events = cluster.events(job_id, user=user)
+        states = states_of(events)
+        assert "host_error" not in states, (s.label, job_id, states)
+        assert states == ["queued", "preparing", "running", "succeeded"], (s.label, job_id, states)
+        assert _claims(cluster, job_id) == 1, (s.label, job_id, cluster.worker_tail())
+
+    # the long job's results are its single attempt's
+    long_job = s.long_job
+    artifacts = cluster.artifacts(long_job, user="anna")
+    names = {a["name"] for a in artifacts}
+    assert {"info.json", "results.json", "episodes.hdf5", "report.json"} <= names, names
+    assert all(a["attempt"] == 1 for a in artifacts), artifacts
+    anna = cluster.client("anna")
+    info = json.loads(anna.get(f"/api/v1/jobs/{long_job}/artifacts/info.json").content)
+    assert info["attempt"] == 1 and info["job_id"] == long_job, info
+    report = json.loads(anna.get(f"/api/v1/jobs/{long_job}/artifacts/report.json").content)
+    assert report["status"] == "succeeded", report
+    results = json.loads(anna.get(f"/api/v1/jobs/{long_job}/artifacts/results.json").content)
+    assert results["aggregate"] == cluster.job(long_job, "anna")["results"], results
+    assert [e["n_steps"] for e in results["episodes"]] == [LONG_STEPS], results
+    assert cluster.job(long_job, ADMIN)["robot"] == s.first
+
+    # the robots were not blamed: no host error, never offline
+    with cluster.db.read() as session:
+        robot_events = session.scalars(select(RobotEvent)).all()
+        blamed = [
+            (e.kind, e.reason, e.data)
+            for e in robot_events
+            if e.kind == "host_error" or (e.kind == "state" and e.data.get("to") == "offline")
+        ]
+    assert blamed == [], (s.label, blamed)
+    for robot in s.robots:
+        cluster.wait_idle(robot, timeout=30)
+
+
+def _claimed_once(s: _Scenario) -> None:
+    for job_id in s.owners:
+        assert _claims(s.cluster, job_id) == 1, (s.label, job_id, s.cluster.worker_tail())
+
+
 def test_redis_down_two_minutes_while_jobs_queue_and_one_runs(
-    tmp_path: Path, redis: RedisServer, database_url: str | None, dispatcher_log: _Records
+    tmp_path: Path,
+    redis: RedisServer,
+    postgres_server: pg.PostgresServer,
+    dispatcher_log: _Records,
 ) -> None:
-    """Robot A runs a long job through the whole outage; robot B's job ends during it
-    (the worker cannot acknowledge its message; the dispatcher gives B the next job but
-    cannot send it); three jobs wait in the database when Redis stops and two more are
-    submitted while it is down. Redis comes back on the same port after 120 s: every job
+    """One redis-server, two clusters on it, side by side: one on its own SQLite file,
+    one on a fresh PostgreSQL database, each with two robots of its own (the queues are
+    ``robot.<name>``: the names differ between the clusters). In each, robot A runs a
+    long job through the whole outage; robot B's job ends during it (the worker cannot
+    acknowledge its message; the dispatcher gives B the next job but cannot send it);
+    three jobs wait in the database when Redis stops and two more are submitted while it
+    is down. Redis comes back on the same port after 120 s: in both clusters every job
     succeeds, each claimed once, attempt 1, without a host error; no robot went offline."""
-    with start_cluster(
-        tmp_path / "cluster",
-        redis.url,
-        database_url=database_url,
-        robots=[R1, R2],
-        users=["anna", "bert"],
-        worker_env=KINEMATIC,
-    ) as cluster:
-        started = time.monotonic()
-        repo = make_policy_repo(tmp_path / "repo", SLOW)
-        short = make_policy_repo(tmp_path / "short")
+    repo = make_policy_repo(tmp_path / "repo", SLOW)
+    short = make_policy_repo(tmp_path / "short")
+    with contextlib.ExitStack() as stack:
+        scenarios = []
+        for label, robots in CLUSTER_ROBOTS.items():
+            database_url = None  # the cluster's own SQLite file
+            if label == "postgresql":
+                database_url = pg.fresh_database_url(postgres_server)
+                # dropped once the cluster (its connections) is gone
+                stack.callback(postgres_server.drop_database, pg.database_name(database_url))
+            cluster = stack.enter_context(
+                start_cluster(
+                    tmp_path / label,
+                    redis.url,
+                    database_url=database_url,
+                    robots=list(robots),
+                    users=["anna", "bert"],
+                    worker_env=KINEMATIC,
+                )
+            )
+            scenarios.append(_Scenario(label, cluster, robots, repo, short))
 
-        long_job = cluster.submit(repo, user="anna", episode_length=LONG_STEPS)
-        first = wait_for(
-            lambda: cluster.job(long_job, ADMIN)["robot"], 30, "the long job to be dispatched"
-        )
-        medium_job = cluster.submit(repo, user="bert", episode_length=MEDIUM_STEPS)
-        queued_before = [cluster.submit(short, user=user) for user in ["anna", "bert", "anna"]]
-        wait_for(lambda: _running(cluster, long_job), 60, "the long job's first steps")
-        wait_for(lambda: _running(cluster, medium_job), 60, "the medium job's first steps")
-        other = cluster.job(medium_job, ADMIN)["robot"]
-        assert {first, other} == {R1, R2}
-        for job_id in queued_before:  # both robots are busy: these wait in the database
-            job = cluster.job(job_id, ADMIN)
-            assert job["state"] == "queued" and job["robot"] is None, job
+        for s in scenarios:
+            _submit_before_outage(s)
+        for s in scenarios:
+            _both_robots_busy(s)
 
-        # -- the outage ------------------------------------------------------------------
+        # -- the outage: one for both clusters -----------------------------------------
         redis.stop()
         down_at = time.monotonic()
         assert not redis.answers()
-        queued_during = [cluster.submit(short, user=user) for user in ["bert", "anna"]]
-        # the medium job ends while the broker is down: its results reach the API
-        cluster.wait_state(medium_job, {"succeeded"}, timeout=OUTAGE_S - 20, user="bert")
-        # its robot is given the next job, which cannot be sent yet
-        next_job = wait_for(
-            lambda: next(
-                (j for j in queued_before if cluster.job(j, ADMIN)["robot"] == other),
-                None,
-            ),
-            30,
-            "the freed robot to be given the next job",
-        )
-        wait_for(
-            lambda: any(f"event=send_failed job={next_job} " in m for m in dispatcher_log.messages),
-            30,
-            "the dispatcher to fail sending the next job",
-        )
-        for job_id in [*queued_before, *queued_during]:
-            assert cluster.job(job_id, ADMIN)["state"] == "queued"
-        assert cluster.job(long_job, ADMIN)["state"] == "running"
+        for s in scenarios:
+            _submit_during_outage(s)
+        for s in scenarios:
+            _during_outage(s, down_at, dispatcher_log)
         time.sleep(max(0.0, OUTAGE_S - (time.monotonic() - down_at)))
         assert not redis.answers()
-        # the long job ran through the whole outage, on its first attempt
-        job = cluster.job(long_job, ADMIN)
-        assert job["state"] == "running" and job["attempt"] == 1, job
-        for name in (R1, R2):
-            assert cluster.robot(name)["state"] != "offline", cluster.robot(name)
+        for s in scenarios:
+            _at_the_end_of_the_outage(s)
+        # taken before start() returns: a sender's retry can get through between
+        # redis-server's first answer and then, and its record must still count
+        up_wall = time.time()
         redis.start()
         up_at = time.monotonic()
-        up_wall = time.time()
-        # the unsent job goes out within seconds of the broker's return (the sender's
-        # retry), not at the dispatcher's next resend of unclaimed jobs (30 s)
-        sent_at = wait_for(
-            lambda: next(
-                (
-                    t
-                    for t, m in dispatcher_log.records
-                    if t >= up_wall and m.startswith(f"event=dispatched job={next_job} ")
-                ),
-                None,
-            ),
-            RESEND_AFTER_S + 10,
-            f"job {next_job} to be sent",
-        )
-        assert sent_at - up_wall < RESEND_AFTER_S / 3, (sent_at - up_wall, next_job)
+        for s in scenarios:
+            _sent_once_redis_is_back(s, up_wall, dispatcher_log)
 
-        # -- after it ------------------------------------------------------------------
-        owners = {
-            long_job: "anna",
-            medium_job: "bert",
-            **dict(zip(queued_before, ["anna", "bert", "anna"], strict=True)),
-            **dict(zip(queued_during, ["bert", "anna"], strict=True)),
-        }
-        done_at: dict[int, float] = {}
-        for job_id in [*queued_before, *queued_during, long_job]:
-            cluster.wait_state(job_id, {"succeeded"}, timeout=180, user=owners[job_id])
-            done_at[job_id] = time.monotonic() - up_at
-        for job_id, user in owners.items():
-            job = cluster.job(job_id, user)
-            assert job["state"] == "succeeded" and job["attempt"] == 1, job
-            assert job["results"] is not None, job
-            events = cluster.events(job_id, user=user)
-            states = states_of(events)
-            assert "host_error" not in states, (job_id, states)
-            assert states == ["queued", "preparing", "running", "succeeded"], (job_id, states)
-            assert _claims(cluster, job_id) == 1, (job_id, cluster.worker_tail())
-
-        # the long job's results are its single attempt's
-        artifacts = cluster.artifacts(long_job, user="anna")
-        names = {a["name"] for a in artifacts}
-        assert {"info.json", "results.json", "episodes.hdf5", "report.json"} <= names, names
-        assert all(a["attempt"] == 1 for a in artifacts), artifacts
-        anna = cluster.client("anna")
-        info = json.loads(anna.get(f"/api/v1/jobs/{long_job}/artifacts/info.json").content)
-        assert info["attempt"] == 1 and info["job_id"] == long_job, info
-        report = json.loads(anna.get(f"/api/v1/jobs/{long_job}/artifacts/report.json").content)
-        assert report["status"] == "succeeded", report
-        results = json.loads(anna.get(f"/api/v1/jobs/{long_job}/artifacts/results.json").content)
-        assert results["aggregate"] == cluster.job(long_job, "anna")["results"], results
-        assert [e["n_steps"] for e in results["episodes"]] == [LONG_STEPS], results
-        assert cluster.job(long_job, ADMIN)["robot"] == first
-
-        # the robots were not blamed: no host error, never offline
-        with cluster.db.read() as session:
-            robot_events = session.scalars(select(RobotEvent)).all()
-            blamed = [
-                (e.kind, e.reason, e.data)
-                for e in robot_events
-                if e.kind == "host_error" or (e.kind == "state" and e.data.get("to") == "offline")
-            ]
-        assert blamed == [], blamed
-        for robot in (R1, R2):
-            cluster.wait_idle(robot, timeout=30)
+        # -- after it --------------------------------------------------------------------
+        _all_succeed(scenarios, up_at)
+        for s in scenarios:
+            _check_outcomes(s)
         # no claim of any of the test's jobs more than once, also not after the end
         time.sleep(2)
-        for job_id in owners:
-            assert _claims(cluster, job_id) == 1, (job_id, cluster.worker_tail())
+        for s in scenarios:
+            _claimed_once(s)
 
-        print(
-            f"\nbroker outage ({database_url or 'sqlite'}): down {up_at - down_at:.0f} s, "
-            f"started {down_at - started:.0f} s after the cluster; after Redis came back: "
-            + ", ".join(f"job {j} succeeded at +{t:.1f} s" for j, t in done_at.items())
-            + f"; job {next_job} sent at +{sent_at - up_wall:.1f} s"
-            + f"; total {time.monotonic() - started:.0f} s"
-        )
+        for s in scenarios:
+            print(
+                f"\nbroker outage ({s.label}): down {up_at - down_at:.0f} s, "
+                f"started {down_at - s.started:.0f} s after the cluster; after Redis came "
+                "back: "
+                + ", ".join(f"job {j} succeeded at +{t:.1f} s" for j, t in s.done_at.items())
+                + f"; job {s.next_job} sent at +{s.sent_at - up_wall:.1f} s"
+                + f"; total {time.monotonic() - s.started:.0f} s"
+            )
 
 
 def test_worker_retries_the_broker_forever() -> None:
