@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -109,15 +110,9 @@ def db_backup(
 
     SQLite: its online backup API; PostgreSQL: pg_dump (custom format). See
     docs/database.md."""
-    from .backup import BackupError, backup
+    from .backup import backup
 
-    settings = load_settings()
-    try:
-        summary = backup(settings.database_url, path)
-    except BackupError as error:
-        console.print(f"error: {error}", markup=False, highlight=False, soft_wrap=True)
-        raise typer.Exit(1) from None
-    console.print(summary, markup=False, highlight=False, soft_wrap=True)
+    _database_tool(backup, path)
 
 
 @db_app.command("restore")
@@ -128,11 +123,18 @@ def db_restore(
 
     Refused while they have the database open, or if the backup is not sound. See
     docs/database.md."""
-    from .backup import BackupError, restore
+    from .backup import restore
+
+    _database_tool(restore, path)
+
+
+def _database_tool(tool: Callable[[str, Path], str], path: Path) -> None:
+    """Run ``backup`` or ``restore`` on the configured database; exit 1 with its error."""
+    from .backup import BackupError
 
     settings = load_settings()
     try:
-        summary = restore(settings.database_url, path)
+        summary = tool(settings.database_url, path)
     except BackupError as error:
         console.print(f"error: {error}", markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(1) from None

@@ -29,6 +29,7 @@ import pytest
 import server_fixtures as sf
 import uvicorn
 from live_cluster import RedisServer, free_port, make_policy_repo, start_cluster, wait_for
+from small_disk import tmpfs
 
 from trifinger_cluster.server import auth
 from trifinger_cluster.server.app import create_app
@@ -46,16 +47,8 @@ CHUNK = 256 * 1024
 
 @pytest.fixture
 def small_disk(tmp_path: Path) -> Iterator[Path]:
-    mount_point = tmp_path / "disk"
-    mount_point.mkdir()
-    subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", f"size={DISK_BYTES}", "tmpfs", str(mount_point)],
-        check=True,
-    )
-    try:
+    with tmpfs(tmp_path / "disk", DISK_BYTES) as mount_point:
         yield mount_point
-    finally:
-        subprocess.run(["umount", "-l", str(mount_point)], check=False)
 
 
 def fill(path: Path, leave: int = 0) -> None:

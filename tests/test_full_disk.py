@@ -9,13 +9,13 @@ from __future__ import annotations
 import contextlib
 import errno
 import json
-import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 from policies import SCRIPTED_PUSH_CLASS, SCRIPTED_PUSH_DIR
+from small_disk import tmpfs
 
 from trifinger_cluster.policy_interface.job_status import JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH
@@ -28,16 +28,8 @@ DISK_BYTES = 24 * 1024 * 1024
 
 @pytest.fixture
 def small_disk(tmp_path: Path) -> Iterator[Path]:
-    mount_point = tmp_path / "disk"
-    mount_point.mkdir()
-    subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", f"size={DISK_BYTES}", "tmpfs", str(mount_point)],
-        check=True,
-    )
-    try:
+    with tmpfs(tmp_path / "disk", DISK_BYTES) as mount_point:
         yield mount_point
-    finally:
-        subprocess.run(["umount", "-l", str(mount_point)], check=False)
 
 
 def fill(directory: Path) -> None:
