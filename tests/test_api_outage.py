@@ -33,9 +33,12 @@ from live_cluster import Cluster, RedisServer, start_cluster, wait_for
 from policies import scripted_push_repo
 from sqlalchemy import select
 
-from trifinger_cluster.server.models import Robot, RobotEvent
+from trifinger_cluster.server.models import RobotEvent
 
-ROBOT = "sim-outage-1"
+#: the simulated robot (with its self-test), and one on the kinematic backend, which
+#: has no self-test and no physics but the same reports: quicker for the other phases
+SIM_ROBOT, KIN_ROBOT = "sim-outage-1", "kin-outage-1"
+KINEMATIC = {"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"}
 #: a short heartbeat timeout, and an outage three times as long
 SHORT_HEARTBEAT_TIMEOUT_S = 4.0
 SHORT_OUTAGE_S = 3 * SHORT_HEARTBEAT_TIMEOUT_S
@@ -54,6 +57,8 @@ PHASE_LOG_LINES = {
     # all reported: the robot is idle when the API dies, and must not be blamed
     "ended": r"event=job_done job={job} ",
 }
+#: the robot each phase is tried on (only the simulated robot has a self-test)
+PHASE_ROBOT = {phase: SIM_ROBOT if phase == "self_test" else KIN_ROBOT for phase in PHASE_LOG_LINES}
 
 postgres_server = pg.postgres_server
 cluster_database_url = pg.cluster_database_url
@@ -71,34 +76,45 @@ def _outage_cluster(
     heartbeat_timeout_s: float = SHORT_HEARTBEAT_TIMEOUT_S,
     **options: Any,
 ) -> contextlib.AbstractContextManager[Cluster]:
-    """One simulated robot, the API in its own process (``cluster.api``)."""
+    """The two robots, the API in its own process (``cluster.api``); workers started by
+    :func:`_start_workers`."""
     return start_cluster(
         tmp_path / "cluster",
         redis.url,
-        robots=[ROBOT],
+        robots=[SIM_ROBOT, KIN_ROBOT],
+        start_workers=False,
         api_process=True,
         heartbeat_timeout_s=heartbeat_timeout_s,
         **options,
     )
 
 
-def _wait_log(cluster: Cluster, pattern: str, what: str) -> None:
+def _start_workers(cluster: Cluster, env: dict[str, str] | None = None) -> None:
+    cluster.start_worker(SIM_ROBOT, env=env, wait=False)
+    cluster.start_worker(KIN_ROBOT, env={**KINEMATIC, **(env or {})}, wait=False)
+    for robot in (SIM_ROBOT, KIN_ROBOT):
+        cluster.wait_worker_ready(robot)
+
+
+def _wait_log(cluster: Cluster, robot: str, pattern: str, what: str) -> None:
     found = re.compile(pattern)
-    wait_for(lambda: found.search(cluster.worker_log_text(ROBOT)), 240, what, 0.05)
+    wait_for(lambda: found.search(cluster.worker_log_text(robot)), 240, what, 0.05)
 
 
-def _kill_api_at(cluster: Cluster, job_id: int, phase: str, down_s: float) -> None:
+def _kill_api_at(cluster: Cluster, job_id: int, robot: str, phase: str, down_s: float) -> None:
     """SIGKILL the API once the job reaches ``phase``; start it again ``down_s`` later."""
     assert cluster.api is not None
-    _wait_log(cluster, PHASE_LOG_LINES[phase].format(job=job_id), f"job {job_id} in {phase}")
+    pattern = PHASE_LOG_LINES[phase].format(job=job_id)
+    _wait_log(cluster, robot, pattern, f"job {job_id} in {phase}")
     cluster.api.kill()
     time.sleep(down_s)
     cluster.api.start()
 
 
-def _assert_one_attempt_succeeded(cluster: Cluster, job_id: int) -> None:
+def _assert_one_attempt_succeeded(cluster: Cluster, job_id: int, robot_name: str) -> None:
     job = cluster.wait_state(job_id, {"succeeded"}, timeout=300)
-    log = cluster.worker_log_text(ROBOT)
+    assert job["robot"] == robot_name, job
+    log = cluster.worker_log_text(robot_name)
     assert len(re.findall(rf"event=claimed job={job_id} ", log)) == 1, "the job ran twice"
     assert job["attempt"] == 1, job
     assert job["results"] is not None, "the results of the attempt that ran were lost"
@@ -108,16 +124,14 @@ def _assert_one_attempt_succeeded(cluster: Cluster, job_id: int) -> None:
     assert "host_error" not in states, states
     names = {a["name"] for a in cluster.artifacts(job_id)}
     assert {"report.json", "results.json"} <= names, names
-    robot = cluster.robot(ROBOT)
+    robot = cluster.robot(robot_name)
     assert robot["state"] == "idle", robot
 
 
 def _times_offline(cluster: Cluster) -> int:
+    """How often any robot of the cluster was taken offline."""
     with cluster.db.read() as session:
-        robot = session.scalars(select(Robot).where(Robot.name == ROBOT)).one()
-        events = session.scalars(
-            select(RobotEvent).where(RobotEvent.robot_id == robot.id, RobotEvent.kind == "state")
-        ).all()
+        events = session.scalars(select(RobotEvent).where(RobotEvent.kind == "state")).all()
         return sum(1 for event in events if event.data.get("to") == "offline")
 
 
@@ -132,10 +146,11 @@ def test_api_killed_in_every_phase_of_a_job_changes_no_outcome(
         worker_env=SHORT_LIVE_REPORT_PATIENCE,
         database_url=cluster_database_url,
     ) as cluster:
-        for phase in PHASE_LOG_LINES:
-            job_id = cluster.submit(f"file://{repo}", episode_length=30)
-            _kill_api_at(cluster, job_id, phase, SHORT_OUTAGE_S)
-            _assert_one_attempt_succeeded(cluster, job_id)
+        _start_workers(cluster, SHORT_LIVE_REPORT_PATIENCE)
+        for phase, robot in PHASE_ROBOT.items():
+            job_id = cluster.submit(f"file://{repo}", episode_length=30, robot=robot)
+            _kill_api_at(cluster, job_id, robot, phase, SHORT_OUTAGE_S)
+            _assert_one_attempt_succeeded(cluster, job_id, robot)
         assert _times_offline(cluster) == 0, "the robot was blamed for the API's outage"
 
 
@@ -148,9 +163,10 @@ def test_api_down_35_s_during_the_uploads_keeps_the_results(
     as lost: a host error, and the job ran a second time."""
     repo = scripted_push_repo(tmp_path / "repo")
     with _outage_cluster(tmp_path, redis, heartbeat_timeout_s=30.0) as cluster:
-        job_id = cluster.submit(f"file://{repo}", episode_length=30)
-        _kill_api_at(cluster, job_id, "uploading", LONG_OUTAGE_S)
-        _assert_one_attempt_succeeded(cluster, job_id)
+        _start_workers(cluster)
+        job_id = cluster.submit(f"file://{repo}", episode_length=30, robot=SIM_ROBOT)
+        _kill_api_at(cluster, job_id, SIM_ROBOT, "uploading", LONG_OUTAGE_S)
+        _assert_one_attempt_succeeded(cluster, job_id, SIM_ROBOT)
         assert _times_offline(cluster) == 0, "the robot was blamed for the API's outage"
 
 
@@ -164,18 +180,22 @@ def test_worker_restarted_during_the_outage_sends_the_report_it_kept(
     repo = scripted_push_repo(tmp_path / "repo")
     with _outage_cluster(tmp_path, redis) as cluster:
         assert cluster.api is not None
-        job_id = cluster.submit(f"file://{repo}", episode_length=30)
-        _wait_log(cluster, PHASE_LOG_LINES["running"].format(job=job_id), f"job {job_id} to run")
+        _start_workers(cluster)
+        job_id = cluster.submit(f"file://{repo}", episode_length=30, robot=SIM_ROBOT)
+        running = PHASE_LOG_LINES["running"].format(job=job_id)
+        _wait_log(cluster, SIM_ROBOT, running, f"job {job_id} to run")
         cluster.api.kill()
         _wait_log(
             cluster,
+            SIM_ROBOT,
             rf"event=final_report_kept job={job_id} ",
             "the worker to keep the job's end on the robot PC",
         )
-        cluster.kill_worker(ROBOT)
-        cluster.start_worker(ROBOT, wait=False)
+        cluster.kill_worker(SIM_ROBOT)
+        cluster.start_worker(SIM_ROBOT, wait=False)
         time.sleep(SHORT_OUTAGE_S)
         cluster.api.start()
-        _assert_one_attempt_succeeded(cluster, job_id)
-        assert "event=final_report_resumed" in cluster.worker_log_text(ROBOT)
-        assert not list(cluster.work_dir(ROBOT).glob(f"job-{job_id}-*")), "folder left behind"
+        _assert_one_attempt_succeeded(cluster, job_id, SIM_ROBOT)
+        assert "event=final_report_resumed" in cluster.worker_log_text(SIM_ROBOT)
+        leftovers = list(cluster.work_dir(SIM_ROBOT).glob(f"job-{job_id}-*"))
+        assert leftovers == [], "the job's folder was left behind"
