@@ -524,10 +524,41 @@ def mounts_under(path: Path) -> list[str]:
     return found
 
 
+def host_disk_bytes(folder: Path) -> int:
+    """Bytes the files under ``folder`` take on ``folder``'s own filesystem (what a job
+    wrote to the host's disk; its capped tmpfs and other mounts are not counted)."""
+    try:
+        device = folder.stat().st_dev
+    except OSError:
+        return 0
+    total = 0
+    for root, dirs, files in os.walk(folder):
+        kept = []
+        for name in dirs:
+            try:
+                if os.lstat(os.path.join(root, name)).st_dev == device:
+                    kept.append(name)
+            except OSError:
+                continue
+        dirs[:] = kept
+        for name in files:
+            try:
+                info = os.lstat(os.path.join(root, name))
+            except OSError:
+                continue
+            if info.st_dev == device:
+                total += info.st_blocks * 512
+    return total
+
+
 class HostSampler:
     """Samples the host's MemAvailable and free disk every ``interval_s`` while it runs,
     and counts the processes of a job's uid (found through :func:`job_uid`): the lowest
-    and highest values seen, against the values before."""
+    and highest values seen, against the values before. ``peak_job_disk`` is the most
+    the job's folder took on the host's disk (sampled every ``JOB_DISK_EVERY`` rounds):
+    unlike the free disk, no other process on the machine moves it."""
+
+    JOB_DISK_EVERY = 25
 
     def __init__(self, disk_path: Path, job_dir: Path | None = None, interval_s: float = 0.02):
         self.disk_path = disk_path
@@ -539,13 +570,18 @@ class HostSampler:
         self.min_disk = self.disk_before
         self.uids: set[int] = set()
         self.peak_processes = 0
+        self.peak_job_disk = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
+        rounds = 0
         while not self._stop.is_set():
             self.min_mem = min(self.min_mem, mem_available())
             self.min_disk = min(self.min_disk, free_disk(self.disk_path))
+            if self.job_dir is not None and rounds % self.JOB_DISK_EVERY == 0:
+                self.peak_job_disk = max(self.peak_job_disk, host_disk_bytes(self.job_dir))
+            rounds += 1
             if self.job_dir is not None:
                 uid = job_uid(self.job_dir)
                 if uid is not None:

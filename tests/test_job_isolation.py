@@ -171,6 +171,20 @@ def _report(job_dir: Path) -> dict[str, Any]:
     return found[-1]
 
 
+def _pids_of(uid: int, job_dir: Path) -> list[int]:
+    """Processes of ``uid`` that belong to the job in ``job_dir`` (its sandbox's python
+    runs from the job's folder), or that cannot be told apart (counted, to be safe)."""
+    mine = []
+    for pid in uid_pids(uid):
+        try:
+            command = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
+        except OSError:
+            continue  # gone
+        if not command or str(job_dir).encode() in command:
+            mine.append(pid)
+    return mine
+
+
 @pytest.mark.timeout(400)
 def test_concurrent_jobs_have_their_own_processes_and_keyrings(tmp_path: Path) -> None:
     secret = f"secret-{uuid.uuid4().hex}"
@@ -226,7 +240,8 @@ def test_concurrent_jobs_have_their_own_processes_and_keyrings(tmp_path: Path) -
     # afterwards: nothing of job 1 is left, and neither are its keys
     uid = watch.uid
     assert uid is not None
-    assert wait_until(lambda: not uid_pids(uid), 10), uid_pids(uid)
+    # (only job 1's own: once its lease is back, a job of another session may take the uid)
+    assert wait_until(lambda: not _pids_of(uid, job1), 10), _pids_of(uid, job1)
     assert not mounts_under(work), mounts_under(work)
     free = UidPool(uid, 1).free_uids()
     try:

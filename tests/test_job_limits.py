@@ -25,7 +25,7 @@ from typing import Any
 import pytest
 from hostile_repos import (
     HostSampler,
-    free_disk,
+    host_disk_bytes,
     mem_available,
     mounts_under,
     policy_repo,
@@ -242,9 +242,10 @@ def test_filling_the_disk_fails_the_job_with_report_and_self_test(tmp_path: Path
     found = _report(outcome)
     assert found["fallocate"] == ["ok", "ENOSPC", "ENOSPC"], found
     assert found["tmp_error"] == "ENOSPC" and found["tmp_written"] <= 10 * MiB, found
-    # the host's disk never saw the job's files, nor did its memory beyond the cap
-    assert host.disk_drop < 100 * MiB, format_bytes(host.disk_drop)
-    assert free_disk(tmp_path) > host.disk_before - 100 * MiB
+    # the host's disk never saw the job's files, nor did its memory beyond the cap (the
+    # job's own folder is measured: other processes on the machine move the free disk)
+    assert host.peak_job_disk < 100 * MiB, format_bytes(host.peak_job_disk)
+    assert host_disk_bytes(job_dir) < 100 * MiB, format_bytes(host_disk_bytes(job_dir))
     assert host.mem_drop < disk + 768 * MiB, format_bytes(host.mem_drop)
     # the job failed naming the limit, and the worker finished it properly
     assert outcome.status is JobStatus.FAILED, outcome.message
