@@ -51,6 +51,7 @@ from trifinger_cluster.server.settings import ServerSettings
 __all__ = [
     "ADMIN",
     "FINAL",
+    "KINEMATIC",
     "Cluster",
     "GitRepo",
     "RedisServer",
@@ -64,6 +65,8 @@ __all__ = [
 ]
 
 FINAL = {"succeeded", "failed", "cancelled", "timed_out"}
+#: a worker's environment for the kinematic backend (no physics, no self-test)
+KINEMATIC = {"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"}
 #: the name of the admin user every cluster has (``cluster.client(ADMIN)``)
 ADMIN = "admin"
 

@@ -29,7 +29,7 @@ from typing import Any
 
 import pg
 import pytest
-from live_cluster import Cluster, RedisServer, start_cluster, wait_for
+from live_cluster import KINEMATIC, Cluster, RedisServer, start_cluster, wait_for
 from policies import scripted_push_repo
 from sqlalchemy import select
 
@@ -38,7 +38,6 @@ from trifinger_cluster.server.models import RobotEvent
 #: the simulated robot (with its self-test), and one on the kinematic backend, which
 #: has no self-test and no physics but the same reports: quicker for the other phases
 SIM_ROBOT, KIN_ROBOT = "sim-outage-1", "kin-outage-1"
-KINEMATIC = {"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"}
 #: a short heartbeat timeout, and an outage three times as long
 SHORT_HEARTBEAT_TIMEOUT_S = 4.0
 SHORT_OUTAGE_S = 3 * SHORT_HEARTBEAT_TIMEOUT_S

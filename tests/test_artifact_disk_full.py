@@ -11,7 +11,6 @@ whole file with its sha256.
 from __future__ import annotations
 
 import contextlib
-import errno
 import hashlib
 import json
 import os
@@ -28,8 +27,15 @@ import httpx
 import pytest
 import server_fixtures as sf
 import uvicorn
-from live_cluster import RedisServer, free_port, make_policy_repo, start_cluster, wait_for
-from small_disk import tmpfs
+from live_cluster import (
+    KINEMATIC,
+    RedisServer,
+    free_port,
+    make_policy_repo,
+    start_cluster,
+    wait_for,
+)
+from small_disk import fill, tmpfs
 
 from trifinger_cluster.server import auth
 from trifinger_cluster.server.app import create_app
@@ -49,27 +55,6 @@ CHUNK = 256 * 1024
 def small_disk(tmp_path: Path) -> Iterator[Path]:
     with tmpfs(tmp_path / "disk", DISK_BYTES) as mount_point:
         yield mount_point
-
-
-def fill(path: Path, leave: int = 0) -> None:
-    """Write ``path`` until the file system refuses (or only ``leave`` bytes are free)."""
-    with path.open("ab", buffering=0) as handle:
-        chunk = b"\0" * (1 << 20)
-        while chunk:
-            room = os.statvfs(path.parent)
-            free = room.f_bavail * room.f_frsize
-            if leave and free - len(chunk) < leave:
-                if len(chunk) == 1:
-                    return
-                chunk = chunk[: len(chunk) // 2]
-                continue
-            try:
-                handle.write(chunk)
-            except OSError as error:
-                assert error.errno == errno.ENOSPC
-                if len(chunk) == 1:
-                    return
-                chunk = chunk[: len(chunk) // 2]
 
 
 def free_bytes(path: Path) -> int:
@@ -277,7 +262,7 @@ def test_job_uploads_wait_out_a_full_disk_and_complete(tmp_path: Path, small_dis
             tmp_path / "cluster",
             redis.url,
             robots=["kin-1"],
-            worker_env={"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"},
+            worker_env=KINEMATIC,
             artifact_dir=small_disk / "artifacts",
         ) as cluster,
     ):

@@ -30,6 +30,7 @@ import redis as redis_client
 from live_cluster import (
     ADMIN,
     FINAL,
+    KINEMATIC,
     Cluster,
     GitRepo,
     RedisServer,
@@ -49,7 +50,6 @@ from trifinger_cluster.worker.celery_app import app as worker_app
 #: label -> that cluster's robots: both clusters share one redis-server, and a robot's
 #: Celery queue is ``robot.<name>``, so no name is in both
 CLUSTER_ROBOTS = {"sqlite": ("lite-1", "lite-2"), "postgresql": ("pg-1", "pg-2")}
-KINEMATIC = {"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"}
 #: How long redis-server stays down: real, not shortened.
 OUTAGE_S = 120.0
 #: ~0.1 s a step. The long job's 1450 steps outlast the outage; the medium job's 150

@@ -20,6 +20,7 @@ import pg
 import pytest
 from live_cluster import (
     ADMIN,
+    KINEMATIC,
     Cluster,
     GitRepo,
     RedisServer,
@@ -30,7 +31,6 @@ from live_cluster import (
 )
 
 R1, R2 = "kin-1", "kin-2"
-KINEMATIC = {"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"}
 #: a policy that takes ~0.1 s a step: 1500 steps last far longer than any test waits
 SLOW = "time.sleep(0.1)\nreturn np.zeros(9)"
 

@@ -22,7 +22,7 @@ from typing import Any
 import pg
 import pytest
 from fastapi.testclient import TestClient
-from live_cluster import ADMIN, RedisServer, make_policy_repo, start_cluster, wait_for
+from live_cluster import ADMIN, KINEMATIC, RedisServer, make_policy_repo, start_cluster, wait_for
 from sqlalchemy import select
 
 from trifinger_cluster.server.app import create_app
@@ -32,7 +32,6 @@ from trifinger_cluster.server.models import ApiToken, Artifact, Job, JobEvent, R
 from trifinger_cluster.server.settings import ServerSettings
 
 R1 = "kin-1"
-KINEMATIC = {"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"}
 #: ~0.1 s a step: 1500 steps last far longer than the test waits (it cancels the job)
 SLOW = "time.sleep(0.1)\nreturn np.zeros(9)"
 

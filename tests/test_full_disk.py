@@ -7,7 +7,6 @@ the test fills it to the last byte, as another process on the robot PC might.
 from __future__ import annotations
 
 import contextlib
-import errno
 import json
 from collections.abc import Iterator
 from pathlib import Path
@@ -15,7 +14,7 @@ from typing import Any
 
 import pytest
 from policies import SCRIPTED_PUSH_CLASS, SCRIPTED_PUSH_DIR
-from small_disk import tmpfs
+from small_disk import fill, tmpfs
 
 from trifinger_cluster.policy_interface.job_status import JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH
@@ -32,20 +31,6 @@ def small_disk(tmp_path: Path) -> Iterator[Path]:
         yield mount_point
 
 
-def fill(directory: Path) -> None:
-    """Write until the file system refuses: not one byte left."""
-    with (directory / "filler").open("wb", buffering=0) as handle:
-        chunk = b"\0" * (1 << 20)
-        while True:
-            try:
-                handle.write(chunk)
-            except OSError as error:
-                assert error.errno == errno.ENOSPC
-                if len(chunk) == 1:
-                    return
-                chunk = chunk[: len(chunk) // 2]
-
-
 class FillDuringFirstEpisode:
     def __init__(self, directory: Path) -> None:
         self.directory = directory
@@ -56,7 +41,7 @@ class FillDuringFirstEpisode:
 
     def on_episode_start(self, episode_index: int, n_episodes: int) -> None:
         if episode_index == 0:
-            fill(self.directory)
+            fill(self.directory / "filler")
 
     def on_step(self, progress: StepProgress) -> None:
         pass

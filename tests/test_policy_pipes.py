@@ -46,10 +46,8 @@ from trifinger_cluster.worker.sandbox import Sandbox, SandboxUnavailable
 #: how late after its deadline a timeout, cancel or wall time may act: the 1 s the
 #: worker promises plus a margin for a loaded machine
 LATE_S = 1.5
-#: the robot's cube reset and self-test after the episodes (~10 s on a quiet machine),
-#: generously: with other test runs beside this one it has taken 86 s. The bound is that
-#: the job returns after its checks, not that they are quick.
-ROBOT_CHECKS_S = 180.0
+#: the robot's cube reset and self-test after the episodes (~10 s), generously
+ROBOT_CHECKS_S = 60.0
 #: one observation frame of Push on the wire
 OBSERVATION_FRAME_BYTES = HEADER.size + 8 * flat_size(PUSH)
 
