@@ -40,7 +40,7 @@ from sqlalchemy import event, insert, select, text
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server import auth
 from trifinger_cluster.server import jobs as job_service
 from trifinger_cluster.server import robots as robot_service

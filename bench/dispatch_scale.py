@@ -50,7 +50,7 @@ from api_throughput import (
     make_users,
 )
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server import robots as robot_service
 from trifinger_cluster.server.db import Database
 from trifinger_cluster.server.dispatch import Assignment

@@ -6,8 +6,9 @@ Values follow the offline-RL benchmark (Gürtler et al., ICLR 2023) and
 
 from __future__ import annotations
 
-import enum
 from dataclasses import dataclass
+
+from .protocol.names import TaskName as TaskName
 
 #: Robot control rate: one tick is one millisecond.
 TICKS_PER_SECOND = 1000
@@ -33,11 +34,6 @@ CUBE_WIDTH_M = 0.065
 N_KEYPOINTS = 8
 #: Radius of the arena (the bowl inside the barrier), metres.
 ARENA_RADIUS_M = 0.195
-
-
-class TaskName(enum.StrEnum):
-    PUSH = "push"
-    LIFT = "lift"
 
 
 @dataclass(frozen=True)

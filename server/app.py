@@ -13,6 +13,8 @@ from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from trifinger_cluster.policy_interface.protocol.names import API_PREFIX
+
 from .api import dashboard, evaluations, internal, jobs, operators, robots
 from .api.inputs import validation_error_response
 from .api_liveness import ApiLiveness
@@ -27,7 +29,6 @@ from .notify import Notifier
 from .robot_states import IllegalRobotTransition
 from .settings import ServerSettings
 
-API_PREFIX = "/api/v1"
 #: Routes whose bodies may exceed the general limit (artifact uploads from workers).
 _LARGE_BODY_PREFIX = f"{API_PREFIX}/internal/jobs/"
 

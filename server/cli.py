@@ -19,6 +19,8 @@ import typer
 from rich.console import Console
 from sqlalchemy import select
 
+from trifinger_cluster.policy_interface.protocol.names import robot_queue
+
 from .auth import create_user, issue_robot_token, issue_user_token
 from .db import Database
 from .models import Robot, RobotState, Role, User
@@ -377,7 +379,7 @@ def up(
                     "--broker-url",
                     settings.broker_url,
                     "--queue",
-                    settings.robot_queue(name),
+                    robot_queue(name),
                 ],
                 {**worker_env, _WORKER_TOKEN_VARIABLES[0]: token},
             )

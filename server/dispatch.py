@@ -17,7 +17,7 @@ from datetime import UTC, datetime, timedelta
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 
 from .job_states import ACTIVE_STATES, transition
 from .jobs import robot_wait

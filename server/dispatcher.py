@@ -15,14 +15,14 @@ from typing import Any
 
 from celery import Celery
 
+from trifinger_cluster.policy_interface.protocol.names import RUN_JOB_TASK, robot_queue
+
 from .db import Database
 from .dispatch import RESEND_AFTER_S, Assignment, assign, expire_robot_waits, unclaimed
 from .robots import reap
 from .settings import ServerSettings
 
 log = logging.getLogger(__name__)
-
-RUN_JOB_TASK = "trifinger.run_job"
 
 
 #: After a failed send (the broker is down), the sender tries the job again this often,
@@ -71,7 +71,7 @@ def celery_sender(
             app.send_task(
                 RUN_JOB_TASK,
                 args=[assignment.job_id],
-                queue=settings.robot_queue(assignment.robot_name),
+                queue=robot_queue(assignment.robot_name),
             )
 
     def sent(assignment: Assignment) -> None:

@@ -8,7 +8,7 @@ import statistics
 from sqlalchemy import Select, select
 from sqlalchemy.orm import Session
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.repository_url import (
     RepositoryUrlError,
     check_repository_url,

@@ -17,7 +17,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES, FINAL_STATES, JobStatus
 
 from .models import Job, JobEvent, utcnow
 
@@ -35,10 +35,7 @@ ALLOWED_TRANSITIONS: dict[JobStatus, frozenset[JobStatus]] = {
     S.CANCELLED: frozenset(),
     S.TIMED_OUT: frozenset(),
 }
-#: States in which a robot is working on the job.
-ACTIVE_STATES = frozenset({S.PREPARING, S.RUNNING, S.SELF_TEST})
-#: Final from the user's point of view (host_error is not: it is retried or failed).
-FINAL_STATES = frozenset({S.SUCCEEDED, S.FAILED, S.CANCELLED, S.TIMED_OUT})
+__all__ = ["ACTIVE_STATES", "ALLOWED_TRANSITIONS", "FINAL_STATES", "can_transition", "transition"]
 
 
 class IllegalTransition(ValueError):

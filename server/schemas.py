@@ -8,7 +8,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 
 #: The largest value of an INTEGER column: 32 bits on PostgreSQL (SQLite's are 64).
 MAX_INT = 2**31 - 1

@@ -203,6 +203,3 @@ class ServerSettings(BaseSettings):
             allowed_hosts=tuple(h.lower() for h in self.allowed_hosts),
             allow_local=self.allow_local_repositories,
         )
-
-    def robot_queue(self, robot_name: str) -> str:
-        return f"robot.{robot_name}"

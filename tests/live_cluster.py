@@ -41,6 +41,7 @@ import uvicorn
 from hostile_repos import GitRepo, git_repo, policy_repo
 from sqlalchemy import select
 
+from trifinger_cluster.policy_interface.protocol.names import robot_queue
 from trifinger_cluster.server import auth
 from trifinger_cluster.server.app import create_app
 from trifinger_cluster.server.db import Database
@@ -307,7 +308,7 @@ class Cluster:
         return self.user if user is None else self.clients[user]
 
     def queue(self, robot: str) -> str:
-        return self.settings.robot_queue(robot)
+        return robot_queue(robot)
 
     def work_dir(self, robot: str) -> Path:
         return self.folder / "work" / robot

@@ -33,7 +33,7 @@ from fastapi.testclient import TestClient
 from httpx import Response
 from sqlalchemy import select
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server import auth
 from trifinger_cluster.server.app import create_app
 from trifinger_cluster.server.db import Database

@@ -10,7 +10,7 @@ import server_fixtures as sf
 from server_fixtures import Cluster
 from sqlalchemy import select
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server import api_liveness
 from trifinger_cluster.server.models import ApiInstance, RobotState, utcnow
 

@@ -14,7 +14,7 @@ import server_fixtures as sf
 from fastapi.testclient import TestClient
 from server_fixtures import API, Cluster, ClusterFactory
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.app import create_app
 from trifinger_cluster.server.models import Role
 

@@ -21,7 +21,7 @@ from server_fixtures import API, Cluster, UserHandle, Worker
 from typer.testing import CliRunner, Result
 
 from trifinger_cluster.client.cli import app
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.models import Role
 
 postgres_server = sf.postgres_server

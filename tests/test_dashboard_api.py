@@ -11,7 +11,7 @@ import pytest
 import server_fixtures as sf
 from server_fixtures import API, Cluster, UserHandle, Worker
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.api import dashboard
 from trifinger_cluster.server.models import ApiToken, Role, utcnow
 

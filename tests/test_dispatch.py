@@ -9,7 +9,7 @@ from __future__ import annotations
 import server_fixtures as sf
 from server_fixtures import API, Cluster, ClusterFactory, UserHandle, Worker
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.dispatch import RESEND_AFTER_S, Assignment
 from trifinger_cluster.server.models import RobotState, Role, User
 

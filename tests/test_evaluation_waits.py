@@ -15,7 +15,7 @@ from typing import Any
 import server_fixtures as sf
 from server_fixtures import API, Cluster, UserHandle, Worker
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.db import Database
 from trifinger_cluster.server.dispatcher import Dispatcher
 from trifinger_cluster.server.evaluations import missing_trials

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from policies import PolicyDir, write_policy
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH, TICKS_PER_STEP
 from trifinger_cluster.worker.control_loop import (
     DEFAULT_WARM_UP_CALLS,

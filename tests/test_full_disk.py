@@ -16,7 +16,7 @@ import pytest
 from policies import SCRIPTED_PUSH_CLASS, SCRIPTED_PUSH_DIR
 from small_disk import fill, tmpfs
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH
 from trifinger_cluster.worker.control_loop import ClockMode, StepProgress
 from trifinger_cluster.worker.disk_reserve import RESERVE_FILE

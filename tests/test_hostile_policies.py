@@ -44,7 +44,7 @@ from hostile_repos import (
     wait_until,
 )
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import LIFT
 from trifinger_cluster.worker.job import JobOutcome, sha256_of
 from trifinger_cluster.worker.output_capture import CappedCapture

@@ -22,7 +22,7 @@ import pybullet
 import pytest
 from policies import write_policy
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.spaces import IMAGE_SHAPE
 from trifinger_cluster.policy_interface.tasks import PUSH
 from trifinger_cluster.worker.backend import CameraObservation

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from policies import ZERO_TORQUE, PolicyDir, write_policy
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH, Task
 from trifinger_cluster.worker.control_loop import ClockMode
 from trifinger_cluster.worker.goals import goal_for

@@ -36,7 +36,7 @@ from hostile_repos import (
     wait_until,
 )
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.worker import cgroups, job_limits
 from trifinger_cluster.worker.cgroups import CgroupLimits, CgroupsUnavailable, JobCgroup
 from trifinger_cluster.worker.job import JobOutcome

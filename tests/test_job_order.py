@@ -21,7 +21,7 @@ from policies import (
     write_policy,
 )
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH
 from trifinger_cluster.worker.control_loop import ClockMode, StepProgress
 from trifinger_cluster.worker.job import (

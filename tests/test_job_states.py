@@ -16,7 +16,7 @@ import pytest
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from trifinger_cluster.policy_interface.job_status import FINISHED_STATES, JobStatus
+from trifinger_cluster.policy_interface.protocol.names import ATTEMPT_OVER_STATES, JobStatus
 from trifinger_cluster.server.db import Database
 from trifinger_cluster.server.job_states import (
     ACTIVE_STATES,
@@ -93,7 +93,7 @@ def test_the_map_covers_every_state_and_the_tables_are_consistent() -> None:
     assert {S.PREPARING, S.RUNNING, S.SELF_TEST} == ACTIVE_STATES
     assert {S.SUCCEEDED, S.FAILED, S.CANCELLED, S.TIMED_OUT} == FINAL_STATES
     # host_error is finished for the worker, but not final: it is retried or failed
-    assert FINAL_STATES | {S.HOST_ERROR} == FINISHED_STATES
+    assert FINAL_STATES | {S.HOST_ERROR} == ATTEMPT_OVER_STATES
     assert len(ALLOWED) + len(REFUSED) == len(S) ** 2
     for state in S:
         assert state not in ALLOWED_TRANSITIONS[state], f"{state} -> itself"

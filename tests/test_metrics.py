@@ -15,7 +15,7 @@ from alert_receivers import free_port
 from prometheus_client.parser import text_string_to_metric_families
 from server_fixtures import Cluster, ClusterFactory
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.app import create_app
 
 postgres_server = sf.postgres_server

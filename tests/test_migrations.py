@@ -19,7 +19,7 @@ from sqlalchemy import Engine, create_engine, event, inspect, pool, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.migrate import current, downgrade, head, upgrade
 from trifinger_cluster.server.models import Base, Job, Robot, Role, User
 

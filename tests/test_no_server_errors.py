@@ -14,7 +14,7 @@ import pytest
 import server_fixtures as sf
 from server_fixtures import API, REPOSITORY, Cluster, UserHandle, Worker
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.models import Job, Role
 
 postgres_server = sf.postgres_server

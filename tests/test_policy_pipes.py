@@ -32,7 +32,7 @@ from hostile_repos import (
 )
 from policies import RAW_WIRE, ZERO_TORQUE, PolicyDir, write_policy
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.spaces import flat_size
 from trifinger_cluster.policy_interface.tasks import PUSH
 from trifinger_cluster.policy_interface.wire import HEADER

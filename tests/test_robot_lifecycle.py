@@ -12,7 +12,7 @@ import server_fixtures as sf
 from server_fixtures import API, Cluster, UserHandle, Worker
 from sqlalchemy import select
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.models import Robot, RobotEvent, RobotState, Role
 from trifinger_cluster.server.robot_states import (
     ALLOWED_TRANSITIONS,

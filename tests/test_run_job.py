@@ -26,7 +26,7 @@ from hostile_repos import (
 )
 from policies import cube_travel_m, scripted_push_repo
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.worker.hdf5_log import read_episodes
 from trifinger_cluster.worker.sandbox import Sandbox, SandboxUnavailable
 

@@ -7,7 +7,7 @@ import json
 import pytest
 from policies import ZERO_TORQUE, write_policy
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH
 from trifinger_cluster.worker.control_loop import ClockMode
 from trifinger_cluster.worker.faults import (

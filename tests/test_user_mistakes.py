@@ -38,7 +38,7 @@ from hostile_repos import (
     wait_until,
 )
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.worker import repository_job
 from trifinger_cluster.worker.job import JobOutcome
 from trifinger_cluster.worker.sandbox import Sandbox, SandboxUnavailable

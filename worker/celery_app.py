@@ -28,9 +28,10 @@ from typing import Any
 from celery import Celery
 from celery.signals import worker_ready, worker_shutdown
 
+from trifinger_cluster.policy_interface.protocol.names import RUN_JOB_TASK
+
 from . import queue_worker
 
-RUN_JOB_TASK = "trifinger.run_job"
 DEFAULT_BROKER_URL = "redis://127.0.0.1:6379/0"
 #: Above the longest job (its wall time, 1 h by default, plus reset and self-test).
 VISIBILITY_TIMEOUT_S = 4 * 3600

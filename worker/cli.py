@@ -28,7 +28,7 @@ from trifinger_cluster.policy_interface.experiment_config import (
     ExperimentConfigError,
     load_experiment_config,
 )
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus, robot_of_queue
 from trifinger_cluster.policy_interface.tasks import UnknownTaskError, get_task
 
 from .control_loop import DEFAULT_WARM_UP_CALLS, ClockMode, StepProgress
@@ -392,7 +392,7 @@ def serve_command(
             f"/proc/PID/cmdline); set {ROBOT_TOKEN_ENV} or pass --robot-token-file PATH "
             "(a file only this user can read, chmod 600)"
         )
-    if not queue.startswith("robot.") or len(queue) <= len("robot."):
+    if robot_of_queue(queue) is None:
         raise _usage_error(f"--queue {queue!r}: use the robot's queue, robot.NAME")
     if robot_token_file is not None:
         os.environ[ROBOT_TOKEN_FILE_ENV] = str(robot_token_file.absolute())

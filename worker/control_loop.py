@@ -43,7 +43,6 @@ fraction of a second whatever the policy does with its pipes.
 
 from __future__ import annotations
 
-import enum
 import math
 import time
 from collections.abc import Callable
@@ -51,6 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from trifinger_cluster.policy_interface.protocol.names import ClockMode
 from trifinger_cluster.policy_interface.spaces import ObservationCodec
 from trifinger_cluster.policy_interface.tasks import (
     N_JOINTS,
@@ -67,14 +67,11 @@ from .pacing import PacedRobot
 from .policy_process import PolicyFailure, PolicyProcess, PolicyStopped, StopPredicate
 from .records import EpisodeEnd, EpisodeRecord, Goal
 
+__all__ = ["ClockMode"]  # re-exported: the loop's callers name the clock through it
+
 #: The reference refuses actions outside its float32 action space; so do we.
 _TORQUE_LOW = np.float32(-TORQUE_LIMIT_NM)
 _TORQUE_HIGH = np.float32(TORQUE_LIMIT_NM)
-
-
-class ClockMode(enum.StrEnum):
-    REALTIME = "realtime"
-    FAST = "fast"
 
 
 @dataclass

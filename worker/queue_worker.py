@@ -49,7 +49,7 @@ from typing import Any, TypeVar, cast
 
 from trifinger_cluster.client.http import ApiError, ServerUnreachable
 from trifinger_cluster.client.robot_client import ClaimedJob, RobotClient, RobotStatus, StateName
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import get_task
 
 from .backend import RobotBackend

@@ -32,7 +32,7 @@ from trifinger_cluster.policy_interface.experiment_config import (
     ExperimentConfigError,
     load_experiment_config,
 )
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.repository_url import (
     RepositoryUrlError,
     check_ref,

@@ -20,7 +20,7 @@ from trifinger_cluster.policy_interface.experiment_config import (
     ExperimentConfigError,
     load_experiment_config,
 )
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import TICKS_PER_SECOND, Task
 
 from .control_loop import ClockMode

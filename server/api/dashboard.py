@@ -54,7 +54,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, joinedload
 from starlette.concurrency import run_in_threadpool
 
-from trifinger_cluster.policy_interface.job_status import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 
 from .. import alerts as alert_service
 from .. import models
