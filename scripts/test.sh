@@ -6,4 +6,5 @@ cd "$(dirname "$0")/.."
 bash scripts/install.sh "test,torch"
 .venv/bin/ruff check .
 .venv/bin/mypy
-.venv/bin/pytest -q "$@"
+# the slowest tests are listed at the end, so that the suite's time has no surprises
+.venv/bin/pytest -q --durations=25 "$@"

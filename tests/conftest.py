@@ -10,7 +10,11 @@ from collections.abc import Callable, Iterator
 from typing import IO, Any
 
 import pytest
+
+# Defined once for the whole session: one PostgreSQL server, not one per test module.
+from pg import cluster_database_url, postgres_server, postgres_url  # noqa: F401
 from policies import PolicyDir
+from server_fixtures import cluster, database_url, make_cluster  # noqa: F401
 
 from trifinger_cluster.policy_interface.tasks import PUSH, Task
 from trifinger_cluster.worker.backend import Action

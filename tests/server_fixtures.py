@@ -27,7 +27,6 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
-import pg
 import pytest
 from fastapi.testclient import TestClient
 from httpx import Response
@@ -55,9 +54,6 @@ API = "/api/v1"
 REPOSITORY = "https://github.com/someone/policy"
 #: random per test process: no pepper is a known value, not even a test's
 PEPPER = secrets.token_urlsafe(32)
-
-postgres_server = pg.postgres_server
-postgres_url = pg.postgres_url
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])

@@ -10,17 +10,11 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-import server_fixtures as sf
 from alert_receivers import WebhookReceiver, body_of, smtp_server
 from server_fixtures import API, Cluster, ClusterFactory, Worker
 
 from trifinger_cluster.server.models import RobotState, Role
 from trifinger_cluster.server.notify import deliver_pending
-
-postgres_server = sf.postgres_server
-postgres_url = sf.postgres_url
-database_url = sf.database_url
-make_cluster = sf.make_cluster
 
 CHECKS = [
     {"name": "robot_driver", "passed": True, "value": 0.0, "threshold": 0.0, "bound": "max"},

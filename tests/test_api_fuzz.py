@@ -91,9 +91,6 @@ def _seed(cluster: sf.Cluster) -> dict[str, dict[str, str]]:
     return {"researcher": researcher.headers, "admin": admin.headers, "robot": robot.headers}
 
 
-postgres_server = pg.postgres_server
-
-
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
 def served(
     request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory

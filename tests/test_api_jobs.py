@@ -13,12 +13,6 @@ from server_fixtures import API, REPOSITORY, Cluster
 
 from trifinger_cluster.server.models import Role
 
-postgres_server = sf.postgres_server
-postgres_url = sf.postgres_url
-database_url = sf.database_url
-make_cluster = sf.make_cluster
-cluster = sf.cluster
-
 
 def _when(value: str) -> datetime:
     return datetime.fromisoformat(value)

@@ -14,12 +14,6 @@ from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server import api_liveness
 from trifinger_cluster.server.models import ApiInstance, RobotState, utcnow
 
-postgres_server = sf.postgres_server
-postgres_url = sf.postgres_url
-database_url = sf.database_url
-make_cluster = sf.make_cluster
-cluster = sf.cluster
-
 
 def _running_job(cluster: Cluster) -> tuple[sf.Worker, int]:
     alice = cluster.user("alice")

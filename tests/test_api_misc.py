@@ -18,12 +18,6 @@ from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.app import create_app
 from trifinger_cluster.server.models import Role
 
-postgres_server = sf.postgres_server
-postgres_url = sf.postgres_url
-database_url = sf.database_url
-make_cluster = sf.make_cluster
-cluster = sf.cluster
-
 
 def test_health_and_readiness(cluster: Cluster) -> None:
     assert cluster.client.get("/healthz").json() == {"status": "ok"}

@@ -27,7 +27,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import pg
 import pytest
 from live_cluster import KINEMATIC, Cluster, RedisServer, start_cluster, wait_for
 from policies import scripted_push_repo
@@ -58,9 +57,6 @@ PHASE_LOG_LINES = {
 }
 #: the robot each phase is tried on (only the simulated robot has a self-test)
 PHASE_ROBOT = {phase: SIM_ROBOT if phase == "self_test" else KIN_ROBOT for phase in PHASE_LOG_LINES}
-
-postgres_server = pg.postgres_server
-cluster_database_url = pg.cluster_database_url
 
 
 @pytest.fixture

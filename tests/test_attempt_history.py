@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import server_fixtures as sf
 from live_cluster import Cluster as LiveCluster
 from live_cluster import RedisServer, make_policy_repo, start_cluster, wait_for
 from server_fixtures import API, Cluster, UserHandle, Worker
@@ -23,12 +22,6 @@ from typer.testing import CliRunner, Result
 from trifinger_cluster.client.cli import app
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.models import Role
-
-postgres_server = sf.postgres_server
-postgres_url = sf.postgres_url
-database_url = sf.database_url
-make_cluster = sf.make_cluster
-cluster = sf.cluster
 
 SELF_TEST_FAILED = "self-test failed: joint 4 stuck"
 

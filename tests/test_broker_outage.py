@@ -58,8 +58,6 @@ SLOW = "time.sleep(0.1)\nreturn np.zeros(9)"
 LONG_STEPS = 1450
 MEDIUM_STEPS = 150
 
-postgres_server = pg.postgres_server
-
 
 @pytest.fixture
 def redis(tmp_path: Path) -> Iterator[RedisServer]:

@@ -16,7 +16,6 @@ import re
 from collections.abc import Iterator
 from pathlib import Path
 
-import pg
 import pytest
 from live_cluster import (
     ADMIN,
@@ -33,10 +32,6 @@ from live_cluster import (
 R1, R2 = "kin-1", "kin-2"
 #: a policy that takes ~0.1 s a step: 1500 steps last far longer than any test waits
 SLOW = "time.sleep(0.1)\nreturn np.zeros(9)"
-
-
-postgres_server = pg.postgres_server
-cluster_database_url = pg.cluster_database_url
 
 
 @pytest.fixture

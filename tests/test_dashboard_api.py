@@ -8,18 +8,11 @@ import time
 from typing import Any
 
 import pytest
-import server_fixtures as sf
 from server_fixtures import API, Cluster, UserHandle, Worker
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.api import dashboard
 from trifinger_cluster.server.models import ApiToken, Role, utcnow
-
-postgres_server = sf.postgres_server
-postgres_url = sf.postgres_url
-database_url = sf.database_url
-make_cluster = sf.make_cluster
-cluster = sf.cluster
 
 DASH = f"{API}/dashboard"
 

@@ -35,8 +35,6 @@ R1 = "kin-1"
 #: ~0.1 s a step: 1500 steps last far longer than the test waits (it cancels the job)
 SLOW = "time.sleep(0.1)\nreturn np.zeros(9)"
 
-postgres_server = pg.postgres_server
-
 
 @pytest.fixture(params=["sqlite", "postgresql"])
 def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:

@@ -13,12 +13,6 @@ from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.dispatch import RESEND_AFTER_S, Assignment
 from trifinger_cluster.server.models import RobotState, Role, User
 
-postgres_server = sf.postgres_server
-postgres_url = sf.postgres_url
-database_url = sf.database_url
-make_cluster = sf.make_cluster
-cluster = sf.cluster
-
 
 def _owners(cluster: Cluster, sent: list[Assignment]) -> list[str]:
     names = []

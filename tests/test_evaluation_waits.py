@@ -21,11 +21,6 @@ from trifinger_cluster.server.dispatcher import Dispatcher
 from trifinger_cluster.server.evaluations import missing_trials
 from trifinger_cluster.server.models import Job, Robot
 
-postgres_server = sf.postgres_server
-postgres_url = sf.postgres_url
-database_url = sf.database_url
-make_cluster = sf.make_cluster
-
 #: the evaluation's wait for a robot in these tests (time is moved, not waited for)
 WAIT_S = 60.0
 SELF_TEST_SUMMARY = "self-test failed: joint 3 did not reach its pose"

@@ -9,7 +9,6 @@ from typing import Any
 
 import httpx
 import pytest
-import server_fixtures as sf
 import uvicorn
 from alert_receivers import free_port
 from prometheus_client.parser import text_string_to_metric_families
@@ -17,11 +16,6 @@ from server_fixtures import Cluster, ClusterFactory
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.app import create_app
-
-postgres_server = sf.postgres_server
-postgres_url = sf.postgres_url
-database_url = sf.database_url
-make_cluster = sf.make_cluster
 
 
 class _Server(uvicorn.Server):

@@ -24,8 +24,6 @@ from trifinger_cluster.server.migrate import current, downgrade, head, upgrade
 from trifinger_cluster.server.models import Base, Job, Robot, Role, User
 
 # The session-scoped server and a fresh database per test (see tests/pg.py).
-postgres_server = pg.postgres_server
-postgres_url = pg.postgres_url
 
 HEAD = "0004_api_instances"
 

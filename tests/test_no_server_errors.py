@@ -11,17 +11,10 @@ import json
 from typing import Any
 
 import pytest
-import server_fixtures as sf
 from server_fixtures import API, REPOSITORY, Cluster, UserHandle, Worker
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.models import Job, Role
-
-postgres_server = sf.postgres_server
-postgres_url = sf.postgres_url
-database_url = sf.database_url
-make_cluster = sf.make_cluster
-cluster = sf.cluster
 
 MAX_ID = 2**31 - 1
 #: Above 2^64: SQLite's OverflowError before.

@@ -30,9 +30,6 @@ from trifinger_cluster.server.db import Database
 from trifinger_cluster.server.migrate import upgrade
 from trifinger_cluster.server.models import Job, JobEvent, JobStatus
 
-postgres_server = sf.postgres_server
-postgres_url = sf.postgres_url
-
 PAGE = 4096
 
 

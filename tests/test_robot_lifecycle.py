@@ -8,7 +8,6 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-import server_fixtures as sf
 from server_fixtures import API, Cluster, UserHandle, Worker
 from sqlalchemy import select
 
@@ -20,12 +19,6 @@ from trifinger_cluster.server.robot_states import (
     can_transition,
     set_state,
 )
-
-postgres_server = sf.postgres_server
-postgres_url = sf.postgres_url
-database_url = sf.database_url
-make_cluster = sf.make_cluster
-cluster = sf.cluster
 
 IDLE, BUSY, DRAIN, DEACT, OFF = (
     RobotState.IDLE,

@@ -28,9 +28,10 @@ from trifinger_cluster.policy_interface.experiment_config import (
     ExperimentConfigError,
     load_experiment_config,
 )
-from trifinger_cluster.policy_interface.protocol.names import JobStatus, robot_of_queue
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import UnknownTaskError, get_task
 
+from .cli_common import EXIT_CODES, console, usage_error
 from .control_loop import DEFAULT_WARM_UP_CALLS, ClockMode, StepProgress
 from .faults import Fault, parse_fault
 from .policy_process import DEFAULT_FIRST_ACTION_TIMEOUT_S
@@ -46,17 +47,6 @@ quiet_imports.install()
 app = typer.Typer(
     help="Robot worker of trifinger-cluster.", no_args_is_help=True, add_completion=False
 )
-console = Console(stderr=True)
-
-#: Exit codes: 0 succeeded, 1 the policy failed, 2 usage error, 4 cancelled, 5 host error.
-EXIT_CODES = {
-    JobStatus.SUCCEEDED: 0,
-    JobStatus.FAILED: 1,
-    JobStatus.CANCELLED: 4,
-    JobStatus.TIMED_OUT: 4,
-    JobStatus.HOST_ERROR: 5,
-}
-EXIT_USAGE = 2
 
 
 @app.callback()
@@ -99,11 +89,6 @@ class ProgressObserver:
         self.progress.console.log(
             f"episode {summary['episode_index'] + 1}: return {summary['return']:.2f}, {verdict}"
         )
-
-
-def _usage_error(message: str) -> typer.Exit:
-    console.print(f"[red]error:[/red] {escape(message)}")
-    return typer.Exit(EXIT_USAGE)
 
 
 @app.command("run-local")
@@ -155,17 +140,17 @@ def run_local(
         level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s %(message)s"
     )
     if not path.is_dir():
-        raise _usage_error(f"{path} is not a directory; pass the policy repository folder")
+        raise usage_error(f"{path} is not a directory; pass the policy repository folder")
     try:
         config = load_experiment_config(path)
         resolved_task = config.resolve_task(task)
         faults: list[Fault] = [parse_fault(f) for f in fault or []]
     except (ExperimentConfigError, UnknownTaskError, ValueError) as error:
-        raise _usage_error(str(error)) from None
+        raise usage_error(str(error)) from None
     if episodes is not None and episodes < 1:
-        raise _usage_error("--episodes must be at least 1")
+        raise usage_error("--episodes must be at least 1")
     if episode_length is not None and episode_length < 1:
-        raise _usage_error("--episode-length must be at least 1")
+        raise usage_error("--episode-length must be at least 1")
     n_episodes = episodes or resolved_task.default_episodes_per_job
     from .job import JobSpec, PolicyLaunch, run_job
 
@@ -265,9 +250,9 @@ def run_job_command(
         resolved_task = get_task(task)
         faults: list[Fault] = [parse_fault(f) for f in fault or []]
     except (UnknownTaskError, ValueError) as error:
-        raise _usage_error(str(error)) from None
+        raise usage_error(str(error)) from None
     if episodes is not None and episodes < 1:
-        raise _usage_error("--episodes must be at least 1")
+        raise usage_error("--episodes must be at least 1")
     n_episodes = episodes or resolved_task.default_episodes_per_job
     if job_dir is None:
         settings.work_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
@@ -318,9 +303,9 @@ def validate_command(
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(message)s")
     if not path.is_dir():
-        raise _usage_error(f"{path} is not a directory; pass the policy repository folder")
+        raise usage_error(f"{path} is not a directory; pass the policy repository folder")
     if steps < 1:
-        raise _usage_error("--steps must be at least 1")
+        raise usage_error("--steps must be at least 1")
     settings = WorkerSettings(work_dir=Path(tempfile.gettempdir()))
     report = validate_policy(path, task, settings, steps=steps, keep=keep)
     if as_json:
@@ -337,117 +322,10 @@ def validate_command(
     raise typer.Exit(0 if report.passed else 1)
 
 
-@app.command("serve")
-def serve_command(
-    queue: Annotated[
-        str,
-        typer.Option(
-            "--queue", envvar="TRIFINGER_WORKER_QUEUE", help="The robot's queue: robot.NAME."
-        ),
-    ],
-    server_url: Annotated[
-        str,
-        typer.Option(
-            "--server-url", envvar="TRIFINGER_WORKER_SERVER_URL", help="e.g. http://server:8000"
-        ),
-    ],
-    robot_token_file: Annotated[
-        Path | None,
-        typer.Option(
-            "--robot-token-file",
-            envvar="TRIFINGER_WORKER_ROBOT_TOKEN_FILE",
-            help="File holding the robot's token, readable by its owner only (chmod 600). "
-            "Or pass the token itself in TRIFINGER_WORKER_ROBOT_TOKEN.",
-        ),
-    ] = None,
-    robot_token: Annotated[
-        str | None,
-        # refused: a command line is readable by every local user (ps, /proc/PID/cmdline)
-        typer.Option("--robot-token", hidden=True),
-    ] = None,
-    broker_url: Annotated[
-        str, typer.Option("--broker-url", envvar="TRIFINGER_BROKER_URL", help="Celery broker.")
-    ] = "redis://127.0.0.1:6379/0",
-    loglevel: Annotated[str, typer.Option("--loglevel", help="Celery's log level.")] = "INFO",
-) -> None:
-    """Run this robot's queue worker: one job at a time, heartbeats, reports to the server.
+# registered here so that `trifinger-worker --help` lists it; its body is the queue worker's
+from .serve_cli import serve_command  # noqa: E402
 
-    One process per robot (Celery solo pool, prefetch 1, late acks). The robot's token
-    comes from TRIFINGER_WORKER_ROBOT_TOKEN or --robot-token-file, never the command
-    line. Job settings come from TRIFINGER_WORKER_* variables (work_dir,
-    allow_local_repositories, ...).
-    """
-    import os
-
-    from .queue_worker import (
-        ROBOT_TOKEN_ENV,
-        ROBOT_TOKEN_FILE_ENV,
-        ConfigurationError,
-        robot_token_from_env,
-    )
-
-    if robot_token is not None:
-        raise _usage_error(
-            "--robot-token would show the token to every user of this machine (ps, "
-            f"/proc/PID/cmdline); set {ROBOT_TOKEN_ENV} or pass --robot-token-file PATH "
-            "(a file only this user can read, chmod 600)"
-        )
-    if robot_of_queue(queue) is None:
-        raise _usage_error(f"--queue {queue!r}: use the robot's queue, robot.NAME")
-    if robot_token_file is not None:
-        os.environ[ROBOT_TOKEN_FILE_ENV] = str(robot_token_file.absolute())
-    try:
-        token = robot_token_from_env()
-    except ConfigurationError as error:
-        raise _usage_error(str(error)) from None
-    if not token:
-        raise _usage_error(
-            f"no robot token: set {ROBOT_TOKEN_ENV} or pass --robot-token-file PATH; an "
-            "operator issues it with 'trifinger-cluster robots add NAME'"
-        )
-    if not server_url.startswith(("http://", "https://")):
-        raise _usage_error(f"--server-url {server_url!r}: use http(s)://HOST[:PORT]")
-    try:
-        settings = WorkerSettings()
-    except ValueError as error:
-        raise _usage_error(f"TRIFINGER_WORKER_* settings: {error}") from None
-    from .job_limits import JobLimitsUnavailable
-    from .repository_job import check_worker_host
-
-    try:
-        # before the first job: sweep what a dead worker left, refuse to run unbounded
-        check_worker_host(settings)
-    except JobLimitsUnavailable as error:
-        console.print(
-            f"[red]this worker refuses to start:[/red] {escape(error.reason)}\n"
-            "(development only: TRIFINGER_WORKER_ALLOW_WITHOUT_JOB_LIMITS=1 runs jobs "
-            "without per-job limits)"
-        )
-        raise typer.Exit(EXIT_CODES[JobStatus.HOST_ERROR]) from None
-    os.environ["TRIFINGER_WORKER_SERVER_URL"] = server_url
-    os.environ["TRIFINGER_BROKER_URL"] = broker_url
-    from .celery_app import app as celery_app
-
-    celery_app.conf.broker_url = broker_url
-    celery_app.worker_main(
-        [
-            "worker",
-            "--pool",
-            "solo",
-            "-c",
-            "1",
-            "--prefetch-multiplier",
-            "1",
-            "-Q",
-            queue,
-            "-n",
-            f"{queue}@%h",
-            "--without-gossip",
-            "--without-mingle",
-            "--loglevel",
-            loglevel,
-        ]
-    )
+app.command("serve")(serve_command)
 
 
 if __name__ == "__main__":
