@@ -4,28 +4,26 @@ from __future__ import annotations
 
 import enum
 from datetime import datetime
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
-
-#: The largest value of an INTEGER column: 32 bits on PostgreSQL (SQLite's are 64).
-MAX_INT = 2**31 - 1
-
-
-def _no_nul(value: str) -> str:
-    if "\x00" in value:
-        raise ValueError("must not contain NUL characters (\\u0000)")
-    return value
-
-
-#: A string stored in a text column: PostgreSQL refuses NUL characters in text.
-StoredText = Annotated[str, AfterValidator(_no_nul)]
-#: A worker's diagnostic text (an error message, a self-test summary): its NULs are
-#: shown as U+FFFD rather than refused, so that a job's final report is never lost for
-#: a NUL in a policy's exception message.
-ReportText = Annotated[str, AfterValidator(lambda value: value.replace("\x00", "\ufffd"))]
+from trifinger_cluster.policy_interface.protocol.robot_api import (
+    MAX_INT,
+    ArtifactStored,
+    CommandAck,
+    ControlPublic,
+    HeartbeatAnswer,
+    JobClaimed,
+    LogReport,
+    ProgressReport,
+    ReportText,
+    RobotRegister,
+    SelfTestReportIn,
+    StateReport,
+    StoredText,
+)
 
 TaskLiteral = Literal["push", "lift"]
 ClockLiteral = Literal["realtime", "fast"]
@@ -201,63 +199,6 @@ class EvaluationPublic(BaseModel):
     waiting_reason: str | None
 
 
-# -- internal (workers) -------------------------------------------------------------
-
-
-class RobotRegister(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    backend: StoredText = Field(default="sim", min_length=1, max_length=16)
-
-
-class JobClaimed(BaseModel):
-    id: int
-    task: str
-    repository: str
-    ref: str
-    n_episodes: int
-    episode_length: int | None
-    clock: ClockLiteral
-    attempt: int
-    wall_time_s: float
-    robot_id: int
-
-
-class StateReport(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    state: JobStatus
-    message: ReportText | None = Field(default=None, max_length=20_000)
-    commit: StoredText | None = Field(default=None, max_length=64)
-    results: dict[str, Any] | None = None
-
-
-class ProgressReport(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    episode: int = Field(ge=0, le=MAX_INT)
-    step: int = Field(ge=0, le=MAX_INT)
-    episode_length: int = Field(ge=0, le=MAX_INT)
-    episode_return: float | None = Field(default=None, allow_inf_nan=False)
-    summary: dict[str, Any] | None = None
-
-
-class LogReport(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    lines: list[str] = Field(max_length=1000)
-
-
-class SelfTestReportIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    passed: bool
-    summary: ReportText = Field(max_length=20_000)
-    checks: list[dict[str, Any]]
-
-
-class ControlPublic(BaseModel):
-    """What the server tells a worker about its job (heartbeat answers)."""
-
-    cancel_requested: bool
-    state: JobStatus
-
-
 class UserCreated(BaseModel):
     name: str
     role: str
@@ -289,3 +230,20 @@ class InvalidRequest(BaseModel):
     from a check beyond it (an unknown robot, a disallowed host, a wrong attempt, ...)."""
 
     detail: str | list[FieldError]
+
+
+__all__ = [  # the robot-facing models are the contract's, served under these names
+    "MAX_INT",
+    "ArtifactStored",
+    "CommandAck",
+    "ControlPublic",
+    "HeartbeatAnswer",
+    "JobClaimed",
+    "LogReport",
+    "ProgressReport",
+    "ReportText",
+    "RobotRegister",
+    "SelfTestReportIn",
+    "StateReport",
+    "StoredText",
+]

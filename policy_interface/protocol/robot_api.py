@@ -1,0 +1,143 @@
+"""The robot-facing HTTP API (``/api/v1/internal``): what a worker sends and is answered.
+
+The server validates requests with these classes and serves its answers as them; the
+worker builds its requests and parses the answers with the very same classes. Answers
+accept fields a newer server adds (pydantic's default ``extra="ignore"``); requests
+refuse unknown fields (``extra="forbid"``), so that a worker's typo is a 422, not a
+silently dropped value.
+
+The bounds on request fields are the database's (an INTEGER column, a text column
+without NUL): checking them on the worker's side too only refuses what the server
+would refuse.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+from .names import ClockMode, JobStatus, TaskName
+
+#: The largest value of an INTEGER column: 32 bits on PostgreSQL (SQLite's are 64).
+MAX_INT = 2**31 - 1
+
+
+def _no_nul(value: str) -> str:
+    if "\x00" in value:
+        raise ValueError("must not contain NUL characters (\\u0000)")
+    return value
+
+
+#: A string stored in a text column: PostgreSQL refuses NUL characters in text. Also
+#: used by the researcher-facing requests (:mod:`.researcher_api`).
+StoredText = Annotated[str, AfterValidator(_no_nul)]
+#: A worker's diagnostic text (an error message, a self-test summary): its NULs are
+#: shown as U+FFFD rather than refused, so that a job's final report is never lost for
+#: a NUL in a policy's exception message.
+ReportText = Annotated[str, AfterValidator(lambda value: value.replace("\x00", "\ufffd"))]
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class _Answer(BaseModel):
+    model_config = ConfigDict(extra="ignore", frozen=True)
+
+
+# -- requests (worker -> server) ----------------------------------------------------
+
+
+class RobotRegister(_Request):
+    """``POST /internal/robots/register``: the worker starts."""
+
+    backend: StoredText = Field(default="sim", min_length=1, max_length=16)
+
+
+class CommandAck(_Request):
+    """``POST /internal/robots/commands/{id}/ack``: the worker ran (or refused) it."""
+
+    result: dict[str, Any] | None = None
+
+
+class StateReport(_Request):
+    """``POST /internal/jobs/{id}/state``: the job moved on (repeating one is harmless)."""
+
+    state: JobStatus
+    message: ReportText | None = Field(default=None, max_length=20_000)
+    commit: StoredText | None = Field(default=None, max_length=64)
+    results: dict[str, Any] | None = None
+
+
+class ProgressReport(_Request):
+    """``POST /internal/jobs/{id}/progress``: where the running job is."""
+
+    episode: int = Field(ge=0, le=MAX_INT)
+    step: int = Field(ge=0, le=MAX_INT)
+    episode_length: int = Field(ge=0, le=MAX_INT)
+    episode_return: float | None = Field(default=None, allow_inf_nan=False)
+    summary: dict[str, Any] | None = None
+
+
+class LogReport(_Request):
+    """``POST /internal/jobs/{id}/logs``: lines of the job's log, in order."""
+
+    lines: list[str] = Field(max_length=1000)
+
+
+class SelfTestReportIn(_Request):
+    """``POST /internal/robots/self-test``: after a job, or for an operator's command."""
+
+    passed: bool
+    summary: ReportText = Field(max_length=20_000)
+    checks: list[dict[str, Any]]
+
+
+# -- answers (server -> worker) -----------------------------------------------------
+
+
+class HeartbeatAnswer(_Answer):
+    """The answer to a registration or a heartbeat."""
+
+    robot: str
+    #: the robot's state as the server sees it (``idle``, ``busy``, ``out_of_service``, ...)
+    state: str
+    job_id: int | None
+    #: the robot's current job was cancelled by its user: stop it safely
+    cancel_requested: bool
+    #: operator commands not yet acknowledged, oldest first, repeated until acknowledged:
+    #: ``{"id": 7, "kind": "selftest", "robot_id": 3}``, ``{"id": 8, "kind":
+    #: "inject_fault", "fault": "stuck_joint:4", ...}``, ``{"id": 9, "kind": "clear_faults"}``
+    commands: list[dict[str, Any]] = Field(default_factory=list)
+
+
+class JobClaimed(_Answer):
+    """``POST /internal/jobs/{id}/claim``: a job this robot claimed, and what to run."""
+
+    id: int
+    task: TaskName
+    repository: str
+    ref: str
+    n_episodes: int
+    #: steps per episode; None is the task's
+    episode_length: int | None
+    clock: ClockMode
+    attempt: int
+    wall_time_s: float
+    robot_id: int
+
+
+class ArtifactStored(_Answer):
+    """``PUT /internal/jobs/{id}/artifacts/{name}``: the file the server kept."""
+
+    name: str
+    size: int
+    sha256: str
+
+
+class ControlPublic(_Answer):
+    """What the server tells a worker about its job."""
+
+    cancel_requested: bool
+    state: JobStatus
