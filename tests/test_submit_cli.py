@@ -30,6 +30,7 @@ from live_cluster import Cluster, RedisServer, start_cluster, wait_for
 from typer.testing import CliRunner, Result
 
 from trifinger_cluster.client.cli import app
+from trifinger_cluster.client.exit_codes import ExitCode
 from trifinger_cluster.client.git_checkout import submit_url
 
 ROBOT = "sim-test-1"
@@ -302,23 +303,24 @@ def test_unreachable_server_exits_3_naming_the_url(tmp_path: Path) -> None:
     assert no_url.exit_code == 2 and "trifinger-submit login" in no_url.stderr
 
 
-def test_bad_or_missing_token_exits_3_with_login_hint(idle: Cluster) -> None:
+def test_bad_or_missing_token_exits_auth_with_login_hint(idle: Cluster) -> None:
     bad = run(["list"], env_for(idle, token="tfr_not_a_token"))
-    assert bad.exit_code == 3
+    assert bad.exit_code == ExitCode.AUTH
     assert "rejected the token from TRIFINGER_TOKEN" in bad.stderr
     assert "trifinger-submit login" in bad.stderr
     missing = run(["list", "--url", idle.base_url])
-    assert missing.exit_code == 3 and "no API token" in missing.stderr
+    assert missing.exit_code == ExitCode.AUTH and "no API token" in missing.stderr
     assert "trifinger-submit login" in missing.stderr
 
 
 def test_login_writes_a_private_config_used_afterwards(idle: Cluster, tmp_path: Path) -> None:
     path = tmp_path / "config" / "config.toml"
     refused = run(["login", "--url", idle.base_url, "--token", "tfr_wrong"])
-    assert refused.exit_code == 3 and not path.exists()
+    assert refused.exit_code == ExitCode.AUTH and not path.exists()
     token = idle.user_tokens["alice"]
     done = run(["login", "--url", idle.base_url, "--token", token])
     assert done.exit_code == 0, done.output
+    assert "shell's history" in done.stderr and "--with-token" in done.stderr
     assert path.stat().st_mode & 0o777 == 0o600
     assert token in path.read_text()
     assert run(["list", "--json"]).exit_code == 0  # no --url, no environment
@@ -326,12 +328,43 @@ def test_login_writes_a_private_config_used_afterwards(idle: Cluster, tmp_path: 
     assert prompted.exit_code == 0 and json.loads(prompted.stdout)["url"] == idle.base_url
 
 
+def test_login_with_token_reads_it_from_stdin(idle: Cluster, tmp_path: Path) -> None:
+    path = tmp_path / "config" / "config.toml"
+    token = idle.user_tokens["alice"]
+    piped = CliRunner().invoke(
+        app, ["login", "--url", idle.base_url, "--with-token"], input=f"{token}\n"
+    )
+    assert piped.exit_code == 0, piped.output
+    assert token in path.read_text() and "history" not in piped.stderr
+    wrong = CliRunner().invoke(
+        app, ["login", "--url", idle.base_url, "--with-token"], input="tfr_wrong\n"
+    )
+    assert wrong.exit_code == ExitCode.AUTH and token in path.read_text()
+    empty = CliRunner().invoke(app, ["login", "--url", idle.base_url, "--with-token"], input="")
+    assert empty.exit_code == ExitCode.USAGE and "held no token" in empty.stderr
+    assert "--with-token" in run(["login", "--help"]).stdout
+    assert "--token" not in run(["login", "--help"]).stdout.replace("--with-token", "")
+
+
+def test_version_completion_and_exit_codes_in_help() -> None:
+    version = run(["--version"])
+    assert version.exit_code == 0 and version.stdout.startswith("trifinger-submit ")
+    top = run(["--help"])
+    assert "--install-completion" in top.stdout and "Exit codes:" in top.stdout
+    for command in ("submit", "status", "list", "watch", "logs", "results", "download"):
+        shown = run([command, "--help"]).stdout
+        assert "Examples:" in shown and f"trifinger-submit {command}" in shown, command
+        assert "7  the server refused" in shown, command
+    submit_help = run(["submit", "--help"]).stdout
+    assert "push|lift" in submit_help and "realtime|fast" in submit_help
+
+
 def test_quota_exceeded_says_the_limit_and_what_is_running(idle: Cluster, tmp_path: Path) -> None:
     work, _ = checkout(tmp_path)
     env = env_for(idle)
     ids = [parsed(run(["submit", str(work), *SHORT, "--json"], env))["id"] for _ in range(2)]
     result = run(["submit", str(work), *SHORT], env)
-    assert result.exit_code == 2
+    assert result.exit_code == ExitCode.REFUSED
     assert "quota exceeded" in result.stderr and "the limit is 2" in result.stderr
     assert f"{ids[0]} (queued), {ids[1]} (queued)" in result.stderr
     assert parsed(run(["submit", str(work), *SHORT, "--json"], env))["error"]["status"] == 429
@@ -340,7 +373,7 @@ def test_quota_exceeded_says_the_limit_and_what_is_running(idle: Cluster, tmp_pa
 def test_host_not_allowed_names_the_allowed_hosts(idle: Cluster) -> None:
     args = ["submit", "--repo", "https://gitlab.com/me/policy", "--ref", "main", "--task", "push"]
     result = run(args, env_for(idle))
-    assert result.exit_code == 2
+    assert result.exit_code == ExitCode.REFUSED
     assert "gitlab.com is not allowed" in result.stderr
     assert "allowed hosts: github.com" in result.stderr
     assert "push the repository there" in result.stderr
@@ -361,7 +394,7 @@ def test_cancelled_job_exits_4_and_wait_timeout_exits_4(idle: Cluster, tmp_path:
     assert run(["results", str(job_id)], env).exit_code == 4
     again = run(["cancel", str(job_id), "--json"], env)
     assert again.exit_code == 0 and parsed(again)["state"] == "cancelled"
-    assert run(["status", "999"], env).exit_code == 2
+    assert run(["status", "999"], env).exit_code == ExitCode.REFUSED
 
 
 def test_watch_in_a_terminal_shows_the_queue_position(idle: Cluster, tmp_path: Path) -> None:
@@ -389,14 +422,14 @@ def test_status_overview_and_validate_without_the_worker(idle: Cluster, tmp_path
     work, _ = checkout(tmp_path)
     # the quick check of trifinger.toml needs nothing installed; the validator itself is
     # the worker's, and its absence is said plainly
-    from trifinger_cluster.client import cli
+    from trifinger_cluster.client import cli_validate
 
-    original = cli._worker_command
-    cli._worker_command = lambda: None  # type: ignore[assignment]
+    original = cli_validate._worker_command
+    cli_validate._worker_command = lambda: None  # type: ignore[assignment]
     try:
         missing = run(["validate", str(work)])
     finally:
-        cli._worker_command = original  # type: ignore[assignment]
+        cli_validate._worker_command = original  # type: ignore[assignment]
     assert missing.exit_code == 2 and "trifinger-worker validate" in missing.stderr
     assert "not installed" in missing.stderr
     broken = tmp_path / "broken"
