@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import shutil
@@ -23,12 +24,14 @@ from rich.progress import (
     TimeElapsedColumn,
 )
 
+from trifinger_cluster.client.cli_common import version_option
+from trifinger_cluster.client.exit_codes import EXIT_CODE_EPILOG, ExitCode
 from trifinger_cluster.policy_interface import quiet_imports
 from trifinger_cluster.policy_interface.experiment_config import (
     ExperimentConfigError,
     load_experiment_config,
 )
-from trifinger_cluster.policy_interface.protocol.names import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus, TaskName
 from trifinger_cluster.policy_interface.tasks import UnknownTaskError, get_task
 
 from .cli_common import EXIT_CODES, console, usage_error
@@ -44,13 +47,34 @@ if TYPE_CHECKING:
 # --help or a usage error, and then without its import-time banner and notice.
 quiet_imports.install()
 
+PROGRAM = "trifinger-worker"
+
 app = typer.Typer(
-    help="Robot worker of trifinger-cluster.", no_args_is_help=True, add_completion=False
+    help="Robot worker of trifinger-cluster.",
+    epilog=EXIT_CODE_EPILOG,
+    no_args_is_help=True,
+    add_completion=True,
+    rich_markup_mode=None,
 )
 
 
+def _examples(*lines: str) -> str:
+    shown = "\n".join(f"  {PROGRAM} {line}" for line in lines)
+    return f"\b\nExamples:\n{shown}\n\n{EXIT_CODE_EPILOG}"
+
+
 @app.callback()
-def main() -> None:
+def main(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version",
+            callback=version_option(PROGRAM),
+            is_eager=True,
+            help="Print the version and exit.",
+        ),
+    ] = False,
+) -> None:
     """Robot worker of trifinger-cluster."""
 
 
@@ -91,12 +115,19 @@ class ProgressObserver:
         )
 
 
-@app.command("run-local")
+@app.command(
+    "run-local",
+    epilog=_examples(
+        "run-local examples/scripted_push --out out/",
+        "run-local . --out out/ --task lift --episodes 1 --episode-length 500 --clock fast",
+        "run-local . --out out/ --overwrite --fault weak_joint:3:0.5",
+    ),
+)
 def run_local(
     path: Annotated[Path, typer.Argument(help="Policy directory with a trifinger.toml.")],
     out: Annotated[Path, typer.Option("--out", help="Folder for the job's outputs.")],
     task: Annotated[
-        str | None, typer.Option(help="push or lift (default: trifinger.toml's task).")
+        TaskName | None, typer.Option(help="The task (default: trifinger.toml's).")
     ] = None,
     robot_id: Annotated[
         int, typer.Option("--robot-id", help="Simulated robot id; fixes the goals.")
@@ -134,6 +165,9 @@ def run_local(
             min=0, help="get_action calls before the first episode (actions thrown away)."
         ),
     ] = DEFAULT_WARM_UP_CALLS,
+    overwrite: Annotated[
+        bool, typer.Option("--overwrite", help="Replace the results a run left in --out.")
+    ] = False,
 ) -> None:
     """Run one job of a local policy directory on a simulated robot, without a server."""
     logging.basicConfig(
@@ -143,7 +177,7 @@ def run_local(
         raise usage_error(f"{path} is not a directory; pass the policy repository folder")
     try:
         config = load_experiment_config(path)
-        resolved_task = config.resolve_task(task)
+        resolved_task = config.resolve_task(None if task is None else task.value)
         faults: list[Fault] = [parse_fault(f) for f in fault or []]
     except (ExperimentConfigError, UnknownTaskError, ValueError) as error:
         raise usage_error(str(error)) from None
@@ -151,6 +185,7 @@ def run_local(
         raise usage_error("--episodes must be at least 1")
     if episode_length is not None and episode_length < 1:
         raise usage_error("--episode-length must be at least 1")
+    _clear_out(out, overwrite)
     n_episodes = episodes or resolved_task.default_episodes_per_job
     from .job import JobSpec, PolicyLaunch, run_job
 
@@ -178,6 +213,33 @@ def run_local(
         ),
     )
     _finish(outcome)
+
+
+def _clear_out(out: Path, overwrite: bool) -> None:
+    """Refuse an ``--out`` that holds a run's results (the new run would fail on them
+    half-way), unless ``--overwrite``: then remove them, and nothing else of the folder."""
+    from . import job
+
+    outputs = (
+        job.INFO_FILE,
+        job.BUILD_OUTPUT_FILE,
+        job.USER_STDOUT_FILE,
+        job.USER_STDERR_FILE,
+        job.RESULTS_FILE,
+        job.EPISODES_FILE,
+        job.REWARD_PLOT_FILE,
+        job.REPORT_FILE,
+    )
+    if out.exists() and not out.is_dir():
+        raise usage_error(f"--out {out} is a file; pass a folder")
+    found = [out / name for name in outputs if (out / name).exists()]
+    if found and not overwrite:
+        raise usage_error(
+            f"{out} already holds the results of a run ({', '.join(p.name for p in found)}); "
+            "pass --overwrite to replace them, or another --out"
+        )
+    for path in found:
+        path.unlink()
 
 
 Runner = Callable[[ProgressObserver], "JobOutcome"]
@@ -210,14 +272,20 @@ def _finish(outcome: JobOutcome) -> NoReturn:
     if self_test and not self_test["passed"]:
         out_console.print(f"[red]{escape(self_test['summary'])}[/red]")
     out_console.print(f"outputs in {escape(str(outcome.out_dir))}")
-    raise typer.Exit(EXIT_CODES.get(outcome.status, 1))
+    raise typer.Exit(EXIT_CODES.get(outcome.status, ExitCode.FAILED))
 
 
-@app.command("run-job")
+@app.command(
+    "run-job",
+    epilog=_examples(
+        "run-job --repo https://github.com/me/policy --ref main --task push",
+        "run-job --repo file:///src/policy --ref HEAD --task lift --allow-local-repositories",
+    ),
+)
 def run_job_command(
     repo: Annotated[str, typer.Option("--repo", help="Repository URL (https; file:// in dev).")],
     ref: Annotated[str, typer.Option("--ref", help="Branch, tag or commit to run.")],
-    task: Annotated[str, typer.Option(help="push or lift.")],
+    task: Annotated[TaskName, typer.Option(help="The task.")],
     out: Annotated[
         Path | None, typer.Option("--out", help="Folder for the outputs (default: JOB/output).")
     ] = None,
@@ -247,7 +315,7 @@ def run_job_command(
         overrides["allow_local_repositories"] = allow_local_repositories
     try:
         settings = WorkerSettings(**overrides)
-        resolved_task = get_task(task)
+        resolved_task = get_task(task.value)
         faults: list[Fault] = [parse_fault(f) for f in fault or []]
     except (UnknownTaskError, ValueError) as error:
         raise usage_error(str(error)) from None
@@ -279,15 +347,18 @@ def run_job_command(
     )
     if out is not None and out.resolve() != outcome.out_dir.resolve():
         shutil.copytree(outcome.out_dir, out, dirs_exist_ok=True)
-        outcome.out_dir = out
+        outcome = dataclasses.replace(outcome, out_dir=out)
     _finish(outcome)
 
 
-@app.command("validate")
+@app.command(
+    "validate",
+    epilog=_examples("validate", "validate path/to/policy --task lift --steps 100 --keep --json"),
+)
 def validate_command(
     path: Annotated[Path, typer.Argument(help="Policy repository folder.")] = Path("."),
     task: Annotated[
-        str | None, typer.Option(help="push or lift (default: trifinger.toml's).")
+        TaskName | None, typer.Option(help="The task (default: trifinger.toml's).")
     ] = None,
     steps: Annotated[int, typer.Option(help="Steps to run on the simulated robot.")] = 20,
     as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
@@ -307,7 +378,8 @@ def validate_command(
     if steps < 1:
         raise usage_error("--steps must be at least 1")
     settings = WorkerSettings(work_dir=Path(tempfile.gettempdir()))
-    report = validate_policy(path, task, settings, steps=steps, keep=keep)
+    task_name = None if task is None else task.value
+    report = validate_policy(path, task_name, settings, steps=steps, keep=keep)
     if as_json:
         typer.echo(report_json(report))
     else:
@@ -319,13 +391,19 @@ def validate_command(
         out_console.print(verdict)
         if report.kept_dir is not None:
             out_console.print(f"the job's folder is kept: {escape(str(report.kept_dir))}")
-    raise typer.Exit(0 if report.passed else 1)
+    raise typer.Exit(ExitCode.OK if report.passed else ExitCode.FAILED)
 
 
 # registered here so that `trifinger-worker --help` lists it; its body is the queue worker's
 from .serve_cli import serve_command  # noqa: E402
 
-app.command("serve")(serve_command)
+app.command(
+    "serve",
+    epilog=_examples(
+        "serve --server-url http://api-host:8000 --broker-url redis://api-host:6379/0 "
+        "--queue robot.robot-1"
+    ),
+)(serve_command)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""What every ``trifinger-worker`` command shares: the error console and the exit codes."""
+"""What every ``trifinger-worker`` command shares: the error console and the exit codes
+(``trifinger_cluster.client.exit_codes``, the table of every command line)."""
 
 from __future__ import annotations
 
@@ -6,19 +7,13 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from trifinger_cluster.policy_interface.protocol.names import JobStatus
+from trifinger_cluster.client.exit_codes import STATE_EXIT, ExitCode
 
 console = Console(stderr=True)
 
-#: Exit codes: 0 succeeded, 1 the policy failed, 2 usage error, 4 cancelled, 5 host error.
-EXIT_CODES = {
-    JobStatus.SUCCEEDED: 0,
-    JobStatus.FAILED: 1,
-    JobStatus.CANCELLED: 4,
-    JobStatus.TIMED_OUT: 4,
-    JobStatus.HOST_ERROR: 5,
-}
-EXIT_USAGE = 2
+#: the exit code of a job's end: the one table of every command line (docs/cli.md)
+EXIT_CODES = STATE_EXIT
+EXIT_USAGE = ExitCode.USAGE
 
 
 def usage_error(message: str) -> typer.Exit:
