@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Installs the system packages and the project into .venv: install.sh [EXTRAS]
-# (EXTRAS as in pyproject.toml, e.g. "torch" or "test,torch").
+# This machine is a whole cluster (robot workers and the server), so the "all" extra is
+# always installed; EXTRAS (as in pyproject.toml) come on top, default "torch" (the
+# policy runtime); the tests add "test".
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -12,4 +14,4 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install --quiet --upgrade pip
 # torch==2.13.0 (CPU) is the policy runtime's; see pyproject.toml's "torch" extra.
-.venv/bin/python -m pip install --quiet -e ".[${1:-torch}]"
+.venv/bin/python -m pip install --quiet -e ".[all,${1:-torch}]"
