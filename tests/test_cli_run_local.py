@@ -103,8 +103,9 @@ def test_unknown_task_is_a_usage_error(tmp_path):
     policy = write_policy(tmp_path, ZERO_TORQUE)
     result = run_cli("run-local", policy.path, "--task", "stack", "--out", tmp_path / "out")
     assert result.returncode == 2
-    assert "unknown task 'stack'" in result.stderr
-    assert "push, lift" in result.stderr
+    # the option's choices (an enum, listed in --help) refuse it before anything runs
+    assert "'--task'" in result.stderr
+    assert "'stack' is not one of 'push', 'lift'" in result.stderr
 
 
 def test_task_without_a_policy_is_a_usage_error(tmp_path):
@@ -147,3 +148,33 @@ def test_failing_policy_exits_1_with_the_reason(tmp_path):
     assert report["status"] == "failed"
     assert report["self_test"] is None
     assert "RuntimeError: no GPU here [/cuda] [bold]" in (out / "user_stderr.txt").read_text()
+
+
+def test_an_out_folder_with_results_is_refused_unless_overwrite(tmp_path):
+    """The second run into the same --out says what to do up front (it used to end in a
+    raw 'File exists' of the HDF5 log and a host error); --overwrite replaces the results.
+    The example policy's runs print neither gym's notice nor pybullet's banner."""
+    example = Path(__file__).resolve().parents[1] / "examples" / "scripted_push"
+    out = tmp_path / "out"
+    (tmp_path / "out").mkdir()
+    (out / "notes.txt").write_text("mine\n")
+    args = ("run-local", example, "--out", out, "--episodes", "1", "--episode-length", "20")
+    first = run_cli(*args, "--clock", "fast")
+    assert first.returncode == 0, first.stdout + first.stderr
+    for noise in ("Gym has been unmaintained", "pybullet build time"):
+        assert noise not in first.stdout + first.stderr
+    report = (out / "report.json").read_text()
+
+    again = run_cli(*args, "--clock", "fast")
+    assert again.returncode == 2, again.stdout + again.stderr
+    message = " ".join(again.stderr.split())
+    assert f"{out} already holds the results of a run" in message
+    assert "--overwrite" in message and "another --out" in message
+    assert "File exists" not in again.stdout + again.stderr
+    assert (out / "report.json").read_text() == report  # nothing of it touched
+
+    replaced = run_cli(*args, "--clock", "fast", "--overwrite")
+    assert replaced.returncode == 0, replaced.stdout + replaced.stderr
+    assert json.loads((out / "report.json").read_text())["status"] == "succeeded"
+    assert (out / "notes.txt").read_text() == "mine\n"  # only the run's own files go
+    assert "Gym has been unmaintained" not in replaced.stdout + replaced.stderr
