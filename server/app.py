@@ -15,7 +15,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from trifinger_cluster.policy_interface.protocol.names import API_PREFIX
 
-from .api import dashboard, evaluations, internal, jobs, operators, robots
+from .api import router as routes
 from .api.inputs import validation_error_response
 from .api_liveness import ApiLiveness
 from .artifacts import ArtifactStore
@@ -161,13 +161,7 @@ def create_app(settings: ServerSettings | None = None, db: Database | None = Non
             headers={"Cache-Control": "public, max-age=86400"},
         )
 
-    app.include_router(jobs.router, prefix=API_PREFIX)
-    app.include_router(evaluations.router, prefix=API_PREFIX)
-    app.include_router(robots.router, prefix=API_PREFIX)
-    app.include_router(internal.router, prefix=API_PREFIX)
-    app.include_router(operators.router, prefix=API_PREFIX)
-    app.include_router(robots.health)
-    app.include_router(dashboard.router)  # pages at /dashboard, stream at /api/v1/dashboard
+    app.include_router(routes)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_request_bytes)
     return app
 

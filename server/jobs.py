@@ -11,7 +11,7 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, joinedload, object_session
 
-from trifinger_cluster.policy_interface.protocol.names import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import API_PREFIX, JobStatus
 from trifinger_cluster.policy_interface.repository_url import (
     RepositoryUrlError,
     check_ref,
@@ -57,7 +57,9 @@ def submit_job(
     if robot is None and request.robot is not None:
         robot = session.scalar(select(Robot).where(Robot.name == request.robot))
         if robot is None:
-            raise Invalid(f"robot {request.robot!r} does not exist; GET /api/v1/robots lists them")
+            raise Invalid(
+                f"robot {request.robot!r} does not exist; GET {API_PREFIX}/robots lists them"
+            )
     job = Job(
         user_id=user.id,
         state=JobStatus.QUEUED,
@@ -105,14 +107,32 @@ def get_job(session: Session, user: User, job_id: int) -> Job:
     return job
 
 
+@dataclass(frozen=True)
+class JobsPage:
+    jobs: list[Job]
+    #: the jobs that match the filters, on all pages together
+    count: int
+    #: the ``before_id`` of the next page; None on the last one
+    next_before_id: int | None
+
+
 def list_jobs(
     session: Session,
     user: User,
     state: JobStatus | None,
     user_name: str | None,
-    offset: int,
     limit: int,
-) -> tuple[list[Job], int]:
+    before_id: int | None = None,
+    offset: int = 0,
+) -> JobsPage:
+    """Newest first. Page with ``before_id`` (keyset: jobs with a smaller id, so that a
+    job submitted meanwhile never pushes one of the next page onto this one), or with
+    ``offset`` (rows to skip), not both."""
+    if before_id is not None and offset:
+        raise Invalid(
+            "page with before_id or with offset, not both: before_id (the next_before_id "
+            "of the page before) neither repeats nor misses a job while new ones arrive"
+        )
     query = select(Job)
     if not may_see_all_jobs(user):
         query = query.where(Job.user_id == user.id)
@@ -121,8 +141,23 @@ def list_jobs(
     if state is not None:
         query = query.where(Job.state == state)
     count = session.scalar(select(func.count()).select_from(query.subquery())) or 0
-    rows = session.scalars(query.order_by(Job.id.desc()).offset(offset).limit(limit)).all()
-    return list(rows), int(count)
+    if before_id is not None:
+        query = query.where(Job.id < before_id)
+    # one row more than the page: whether there is a next page, without another count
+    rows = list(session.scalars(query.order_by(Job.id.desc()).offset(offset).limit(limit + 1)))
+    page = rows[:limit]
+    return JobsPage(page, int(count), page[-1].id if len(rows) > limit else None)
+
+
+def events_after(session: Session, job_id: int, after_id: int, limit: int) -> list[JobEvent]:
+    """The job's events with an id above ``after_id``, oldest first."""
+    query = (
+        select(JobEvent)
+        .where(JobEvent.job_id == job_id, JobEvent.id > after_id)
+        .order_by(JobEvent.id)
+        .limit(limit)
+    )
+    return list(session.scalars(query).all())
 
 
 def cancel_job(session: Session, user: User, job_id: int) -> Job:

@@ -11,7 +11,7 @@ import pytest
 from server_fixtures import API, Cluster, UserHandle, Worker
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
-from trifinger_cluster.server.api import dashboard
+from trifinger_cluster.server.api import dashboard, deps
 from trifinger_cluster.server.models import ApiToken, Role, utcnow
 
 DASH = f"{API}/dashboard"
@@ -138,22 +138,22 @@ def test_the_stream_needs_a_valid_ticket_or_token(cluster: Cluster) -> None:
     assert refused.status_code == 401
 
     good = ticket(cluster, operator)
-    assert good["scope"] == "fleet" and good["expires_in"] == dashboard.TICKET_TTL_S
+    assert good["scope"] == "fleet" and good["expires_in"] == deps.TICKET_TTL_S
     assert good["url"] == f"{DASH}/events?ticket={good['ticket']}"
     body, _, signature = good["ticket"].partition(".")
     for bad in (
         "nonsense",
         f"{body}.{'A' * len(signature)}",
         f"{body}x.{signature}",
-        f"{dashboard._b64(b'{}')}.{signature}",
+        f"{deps._b64(b'{}')}.{signature}",
     ):
         response = stream(cluster, f"{DASH}/events?ticket={bad}")
         assert response.status_code == 401, bad
         assert "ticket" in response.json()["detail"]
     # signed with another pepper: not ours
     other = cluster.settings.model_copy(update={"token_pepper": "another"})
-    caller = dashboard.Caller(operator.id, operator.name, "operator", 1)
-    foreign = dashboard.issue_ticket(other, caller, "fleet")
+    caller = deps.Caller(operator.id, operator.name, "operator", 1)
+    foreign = deps.issue_ticket(other, caller, "fleet")
     assert stream(cluster, f"{DASH}/events?ticket={foreign}").status_code == 401
 
     ok = stream(cluster, good["url"], n=2)
@@ -171,8 +171,8 @@ def test_the_stream_needs_a_valid_ticket_or_token(cluster: Cluster) -> None:
 def test_an_expired_ticket_is_refused(cluster: Cluster, monkeypatch: pytest.MonkeyPatch) -> None:
     operator = cluster.user("olga", Role.OPERATOR)
     url = ticket(cluster, operator)["url"]
-    later = time.time() + dashboard.TICKET_TTL_S + 1
-    monkeypatch.setattr(dashboard.time, "time", lambda: later)
+    later = time.time() + deps.TICKET_TTL_S + 1
+    monkeypatch.setattr(deps.time, "time", lambda: later)
     response = stream(cluster, url)
     assert response.status_code == 401
     assert "expired" in response.json()["detail"]
@@ -196,7 +196,7 @@ def test_a_revoked_token_ends_an_open_stream(
     monkeypatch.setattr(dashboard, "RECHECK_S", 0.0)
     url = ticket(cluster, operator)["url"]
     revoke_after = [2]
-    real_reload = dashboard._reload_caller
+    real_reload = dashboard.reload_caller
 
     def reload_then_revoke(*args: Any) -> Any:
         revoke_after[0] -= 1
@@ -206,7 +206,7 @@ def test_a_revoked_token_ends_an_open_stream(
                     token.revoked_at = utcnow()
         return real_reload(*args)
 
-    monkeypatch.setattr(dashboard, "_reload_caller", reload_then_revoke)
+    monkeypatch.setattr(dashboard, "reload_caller", reload_then_revoke)
     response = stream(cluster, url, n=50)
     assert response.status_code == 200
     events = sse(response.text)

@@ -1,6 +1,7 @@
 """The dashboard: its pages and static files, and one live stream of fleet snapshots.
 
-Pages (plain HTML and one ES module each, no build step; see ``server/dashboard/``):
+Pages (plain HTML and one ES module each, no build step; see ``server/dashboard/``),
+served by ``pages``:
 
 - ``GET /dashboard``: the fleet view (robots, queue per user, running jobs, recent
   failures, open alerts, operator actions);
@@ -8,73 +9,63 @@ Pages (plain HTML and one ES module each, no build step; see ``server/dashboard/
 - ``GET /dashboard/static/{file}``: their scripts and style sheet.
 
 The pages themselves carry no data and need no login; every datum comes from the API
-with the token the user typed in (kept in the tab's ``sessionStorage``).
+(``router``, under the API prefix) with the token the user typed in (kept in the tab's
+``sessionStorage``).
 
-The live stream, ``GET /api/v1/dashboard/events``, pushes a snapshot about every second.
-A browser's ``EventSource`` cannot send an ``Authorization`` header, so the stream also
-accepts a *ticket* in the query string: ``POST /api/v1/dashboard/ticket`` (with the
-bearer token) returns one, signed with a key derived from the token pepper, valid for
-``TICKET_TTL_S`` seconds, naming the token it was issued for and the snapshot scope.
-
-Why a ticket and not ``?token=``: a query string lands in access logs, proxy logs and
-browser history. An API token there would be a long-lived credential for the whole API
-sitting in log files; a ticket in the same place only opens this one read-only stream,
-and only for a minute. The cost: tickets are stateless, so one can be replayed within
-its minute by whoever saw the URL (not single-use; that would need shared server state
-across API processes), and a client needs one extra request per (re)connection. A
-revoked token ends its streams: the stream re-checks its token every
+The live stream, ``GET /dashboard/events``, pushes a snapshot about every second. It
+takes a bearer token or a short-lived *ticket* from ``POST /dashboard/ticket`` (a
+browser's ``EventSource`` cannot send headers; why a ticket and not the token is told in
+``deps``). A revoked token ends its streams: the stream re-checks its token every
 ``RECHECK_S`` seconds and every stream closes after ``STREAM_MAX_S`` (the page then asks
 for a new ticket).
 
 Scopes: ``fleet`` (operators and admins) is everything: robots with self-test history,
 every user's queue, running jobs, recent failures and open alerts. ``own`` (anyone) is
-what ``GET /api/v1/robots`` shows plus the caller's own jobs; a researcher asking for
+what ``GET /robots`` shows plus the caller's own jobs; a researcher asking for
 ``fleet`` gets 403.
 """
 
 from __future__ import annotations
 
 import asyncio
-import base64
-import binascii
-import hashlib
-import hmac
 import json
 import time
 from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
-from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
+from fastapi import APIRouter, HTTPException, Query, Request, status
 from fastapi.responses import FileResponse, StreamingResponse
 from pydantic import BaseModel
-from sqlalchemy import func, select
-from sqlalchemy.orm import Session, joinedload
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from trifinger_cluster.policy_interface.protocol.names import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES, JobStatus
 
-from .. import alerts as alert_service
-from .. import models
-from ..auth import lookup_token
-from ..db import Database
+from .. import fleet, models
 from ..errors import refusals
-from ..job_states import ACTIVE_STATES
 from ..jobs import QueueSnapshot, current_error
-from ..models import ApiToken, Job, Robot, SelfTestRecord, User
-from ..settings import ServerSettings
-from .deps import Credentials, DatabaseDep, SettingsDep
+from ..models import Job, SelfTestRecord
+from .deps import (
+    TICKET_TTL_S,
+    Caller,
+    CurrentCaller,
+    DatabaseDep,
+    Scope,
+    SettingsDep,
+    StreamCallerDep,
+    issue_ticket,
+    reload_caller,
+)
 from .inputs import MAX_ID, StrictJSONRoute
-from .operators import alert_public
 
-router = APIRouter(tags=["dashboard"], route_class=StrictJSONRoute)
+#: The pages, outside the API prefix.
+pages = APIRouter(tags=["dashboard"], route_class=StrictJSONRoute)
+#: What the pages read, under the API prefix.
+router = APIRouter(prefix="/dashboard", tags=["dashboard"], route_class=StrictJSONRoute)
 
-API = "/api/v1/dashboard"
 STATIC_DIR = Path(__file__).resolve().parent.parent / "dashboard"
-#: Seconds a stream ticket stays valid (to connect; a connected stream lives on).
-TICKET_TTL_S = 60
 #: Seconds between snapshots.
 SNAPSHOT_INTERVAL_S = 1.0
 #: Seconds between checks that the stream's token is still valid.
@@ -92,7 +83,6 @@ ERROR_CHARS = 400
 #: The self-test checks whose largest value the sparkline draws (joint position error).
 SPARKLINE_CHECK_PREFIX = "reach_pose_"
 
-Scope = Literal["fleet", "own"]
 #: "Recent failures" are jobs that ended so: a host error is retried (the job is queued
 #: again and may still succeed), and a cancel is no failure.
 _FAILURE_STATES = (JobStatus.FAILED, JobStatus.TIMED_OUT)
@@ -135,13 +125,13 @@ def _page(name: str) -> FileResponse:
     return FileResponse(path, media_type=_CONTENT_TYPES[".html"], headers=_PAGE_HEADERS)
 
 
-@router.get("/dashboard", include_in_schema=False)
-@router.get("/dashboard/", include_in_schema=False)
+@pages.get("/dashboard", include_in_schema=False)
+@pages.get("/dashboard/", include_in_schema=False)
 def fleet_page() -> FileResponse:
     return _page("index.html")
 
 
-@router.get("/dashboard/jobs/{job_id}", include_in_schema=False)
+@pages.get("/dashboard/jobs/{job_id}", include_in_schema=False)
 def job_page(job_id: int) -> FileResponse:
     # The page reads the id from its own URL; an int here refuses nonsense paths early.
     del job_id
@@ -159,7 +149,7 @@ def _static_files() -> dict[str, Path]:
     }
 
 
-@router.get("/dashboard/static/{name}", include_in_schema=False)
+@pages.get("/dashboard/static/{name}", include_in_schema=False)
 def static_file(name: str) -> FileResponse:
     path = _static_files().get(name)  # a lookup by name: no path ever reaches the disk
     if path is None:
@@ -167,53 +157,7 @@ def static_file(name: str) -> FileResponse:
     return FileResponse(path, media_type=_CONTENT_TYPES[path.suffix], headers=_PAGE_HEADERS)
 
 
-# -- who is calling ---------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class Caller:
-    user_id: int
-    name: str
-    role: str
-    token_id: int
-
-    @property
-    def is_operator(self) -> bool:
-        return self.role in (models.Role.OPERATOR.value, models.Role.ADMIN.value)
-
-
-def _unauthorized(message: str) -> HTTPException:
-    return HTTPException(
-        status.HTTP_401_UNAUTHORIZED, detail=message, headers={"WWW-Authenticate": "Bearer"}
-    )
-
-
-def _caller_of(token: ApiToken | None) -> Caller | None:
-    if token is None or token.user is None:
-        return None
-    return Caller(token.user.id, token.user.name, token.user.role.value, token.id)
-
-
-def bearer_caller(credentials: Credentials, db: DatabaseDep, settings: SettingsDep) -> Caller:
-    if credentials is None:
-        raise _unauthorized("missing token: pass 'Authorization: Bearer <token>'")
-    with db.read() as session:
-        caller = _caller_of(lookup_token(session, credentials.credentials, settings.token_pepper))
-    if caller is None:
-        raise _unauthorized("token not valid (revoked, mistyped, or a robot's)")
-    return caller
-
-
-BearerCaller = Annotated[Caller, Depends(bearer_caller)]
-
-
-def _reload_caller(db: Database, token_id: int, user_id: int) -> Caller | None:
-    """The caller behind a token id, if the token is still valid and still that user's."""
-    with db.read() as session:
-        token = session.get(ApiToken, token_id, options=[joinedload(ApiToken.user)])
-        if token is None or token.revoked_at is not None or token.user_id != user_id:
-            return None
-        return _caller_of(token)
+# -- who is calling, and what they may see ------------------------------------------------
 
 
 def _resolve_scope(caller: Caller, requested: str | None) -> Scope:
@@ -238,13 +182,10 @@ class Me(BaseModel):
     operator: bool
 
 
-@router.get(f"{API}/me", response_model=Me, operation_id="dashboard_me", responses=refusals(401))
-def me(caller: BearerCaller) -> Me:
+@router.get("/me", response_model=Me, operation_id="dashboard_me", responses=refusals(401))
+def me(caller: CurrentCaller) -> Me:
     """Who the token belongs to: the page checks a typed-in token with this."""
     return Me(name=caller.name, role=caller.role, operator=caller.is_operator)
-
-
-# -- tickets ----------------------------------------------------------------------------
 
 
 class Ticket(BaseModel):
@@ -255,69 +196,25 @@ class Ticket(BaseModel):
     url: str
 
 
-def _b64(data: bytes) -> str:
-    return base64.urlsafe_b64encode(data).rstrip(b"=").decode()
-
-
-def _unb64(text: str) -> bytes:
-    return base64.urlsafe_b64decode(text + "=" * (-len(text) % 4))
-
-
-def _ticket_key(pepper: str) -> bytes:
-    # A key of its own, so that a ticket signature can never pass for a token hash.
-    return hmac.new(pepper.encode(), b"trifinger-dashboard-ticket-v1", hashlib.sha256).digest()
-
-
-def issue_ticket(settings: ServerSettings, caller: Caller, scope: Scope) -> str:
-    claims = {
-        "t": caller.token_id,
-        "u": caller.user_id,
-        "s": scope,
-        "e": int(time.time()) + TICKET_TTL_S,
-    }
-    body = _b64(json.dumps(claims, separators=(",", ":")).encode())
-    signature = _b64(hmac.new(_ticket_key(settings.token_pepper), body.encode(), "sha256").digest())
-    return f"{body}.{signature}"
-
-
-def read_ticket(settings: ServerSettings, ticket: str) -> dict[str, Any] | None:
-    """The ticket's claims if its signature holds and it has not expired; else None."""
-    body, _, signature = ticket.partition(".")
-    expected = hmac.new(_ticket_key(settings.token_pepper), body.encode(), "sha256").digest()
-    try:
-        if not hmac.compare_digest(_unb64(signature), expected):
-            return None
-        claims = json.loads(_unb64(body))
-    except (binascii.Error, ValueError):
-        return None
-    if not isinstance(claims, dict) or not isinstance(claims.get("e"), int):
-        return None
-    if claims["e"] < time.time() or claims.get("s") not in ("fleet", "own"):
-        return None
-    if not isinstance(claims.get("t"), int) or not isinstance(claims.get("u"), int):
-        return None
-    return claims
-
-
 @router.post(
-    f"{API}/ticket",
+    "/ticket",
+    name="dashboard_ticket",
     response_model=Ticket,
     operation_id="dashboard_ticket",
     responses=refusals(401, 403, 422),
 )
 def ticket(
-    caller: BearerCaller,
+    request: Request,
+    caller: CurrentCaller,
     settings: SettingsDep,
     scope: str | None = Query(default=None, description="fleet, own or auto (by role)"),
 ) -> Ticket:
     """A short-lived ticket for the event stream (EventSource cannot send headers)."""
     resolved = _resolve_scope(caller, scope)
     value = issue_ticket(settings, caller, resolved)
+    events_path = request.app.url_path_for("dashboard_events")
     return Ticket(
-        ticket=value,
-        scope=resolved,
-        expires_in=TICKET_TTL_S,
-        url=f"{API}/events?ticket={value}",
+        ticket=value, scope=resolved, expires_in=TICKET_TTL_S, url=f"{events_path}?ticket={value}"
     )
 
 
@@ -385,122 +282,76 @@ def _sparkline_point(record: SelfTestRecord) -> dict[str, Any]:
     }
 
 
-def _robots(session: Session, caller: Caller, scope: Scope) -> list[dict[str, Any]]:
-    robots = session.scalars(select(Robot).order_by(Robot.name)).all()
-    current_ids = [r.current_job_id for r in robots if r.current_job_id is not None]
-    current = {
-        j.id: j
-        for j in session.scalars(
-            select(Job)
-            .options(joinedload(Job.user), joinedload(Job.robot))
-            .where(Job.id.in_(current_ids))
-        ).all()
+def _robot(row: fleet.FleetRow, caller: Caller, scope: Scope) -> dict[str, Any]:
+    robot, job, last = row.robot, row.current_job, row.last_self_test
+    if job is not None and scope == "own" and job.user_id != caller.user_id:
+        job = None  # someone else's: the id is public (GET /robots), the rest is not
+    shown: dict[str, Any] = {
+        "name": robot.name,
+        "backend": robot.backend,
+        "state": robot.state.value,
+        "state_reason": robot.state_reason,
+        "current_job_id": robot.current_job_id,
+        "current_job": None if job is None else _job(job),
+        "last_heartbeat_at": _iso(robot.last_heartbeat_at),
+        "last_self_test": None if last is None else fleet.self_test_brief(last),
     }
-    rows = []
-    for robot in robots:
-        history = session.scalars(
-            select(SelfTestRecord)
-            .where(SelfTestRecord.robot_id == robot.id)
-            .order_by(SelfTestRecord.id.desc())
-            .limit(HISTORY_LENGTH if scope == "fleet" else 1)
-        ).all()
-        last = history[0] if history else None
-        job = current.get(robot.current_job_id) if robot.current_job_id is not None else None
-        if job is not None and scope == "own" and job.user_id != caller.user_id:
-            job = None  # someone else's: the id is public (GET /robots), the rest is not
-        row: dict[str, Any] = {
-            "name": robot.name,
-            "backend": robot.backend,
-            "state": robot.state.value,
-            "state_reason": robot.state_reason,
-            "current_job_id": robot.current_job_id,
-            "current_job": None if job is None else _job(job),
-            "last_heartbeat_at": _iso(robot.last_heartbeat_at),
-            "last_self_test": None
-            if last is None
-            else {
-                "passed": last.passed,
-                "summary": last.summary,
-                "at": _iso(last.created_at),
-                "job_id": last.job_id,
-            },
-        }
-        if scope == "fleet":
-            row["state_changed_at"] = _iso(robot.state_changed_at)
-            row["state_changed_by"] = robot.state_changed_by
-            row["self_tests"] = [_sparkline_point(r) for r in reversed(history)]
-        rows.append(row)
-    return rows
+    if scope == "fleet":
+        shown["state_changed_at"] = _iso(robot.state_changed_at)
+        shown["state_changed_by"] = robot.state_changed_by
+        shown["self_tests"] = [_sparkline_point(r) for r in reversed(row.self_tests)]
+    return shown
 
 
 def _queue(session: Session, caller: Caller, scope: Scope) -> list[dict[str, Any]]:
     """Per user: queued (waiting, and dispatched to a robot) and running jobs, and where
     the user's next job stands in the fair-share queue."""
-    open_states = [JobStatus.QUEUED, *ACTIVE_STATES]
-    query = (
-        select(User.id, User.name, Job.state, Job.robot_id.is_not(None), func.count())
-        .join(User, Job.user_id == User.id)
-        .where(Job.state.in_(open_states))
-        .group_by(User.id, User.name, Job.state, Job.robot_id.is_not(None))
-    )
-    if scope == "own":
-        query = query.where(Job.user_id == caller.user_id)
-    per_user: dict[int, dict[str, Any]] = {}
-    for user_id, name, state, dispatched, count in session.execute(query).all():
-        entry = per_user.setdefault(
-            user_id,
-            {"user": name, "queued": 0, "dispatched": 0, "running": 0, "next_job_id": None},
-        )
-        if state is JobStatus.QUEUED:
-            entry["dispatched" if dispatched else "queued"] += int(count)
-        else:
-            entry["running"] += int(count)
-    snapshot = QueueSnapshot(session)
-    for user_id, entry in per_user.items():
-        first = session.scalar(
-            select(Job)
-            .where(Job.user_id == user_id, Job.state == JobStatus.QUEUED, Job.robot_id.is_(None))
-            .order_by(Job.id)
-            .limit(1)
-        )
-        if first is not None:
-            entry["next_job_id"] = first.id
-            entry["next_position"] = snapshot.position(first)
-            entry["waiting_since"] = _iso(first.queued_at)
-    return sorted(per_user.values(), key=lambda e: (-e["queued"] - e["dispatched"], e["user"]))
-
-
-def _jobs(session: Session, caller: Caller, scope: Scope, *conditions: Any) -> list[Any]:
-    query = select(Job).options(joinedload(Job.user), joinedload(Job.robot)).where(*conditions)
-    if scope == "own":
-        query = query.where(Job.user_id == caller.user_id)
-    return list(session.scalars(query.order_by(Job.state_changed_at.desc()).limit(LIST_LIMIT)))
-
-
-def _alerts(session: Session) -> list[dict[str, Any]]:
-    """Open (unacknowledged) alerts, as ``GET /api/v1/alerts?open=true`` has them."""
-    found = alert_service.list_alerts(session, True, ALERT_LIMIT)
-    return [alert_public(a).model_dump(mode="json") for a in found]
+    queues = fleet.queues_by_user(session, None if scope == "fleet" else caller.user_id)
+    positions = QueueSnapshot(session)
+    shown = []
+    for queue in queues:
+        entry: dict[str, Any] = {
+            "user": queue.user,
+            "queued": queue.queued,
+            "dispatched": queue.dispatched,
+            "running": queue.running,
+            "next_job_id": None,
+        }
+        if queue.next_job is not None:
+            entry["next_job_id"] = queue.next_job.id
+            entry["next_position"] = positions.position(queue.next_job)
+            entry["waiting_since"] = _iso(queue.next_job.queued_at)
+        shown.append(entry)
+    return shown
 
 
 def build_snapshot(session: Session, caller: Caller, scope: Scope) -> dict[str, Any]:
     """Everything the fleet view shows, as plain JSON-ready data."""
-    failures = _jobs(session, caller, scope, Job.state.in_(_FAILURE_STATES))
+    own = None if scope == "fleet" else caller.user_id
+
+    def latest(*states: JobStatus) -> list[dict[str, Any]]:
+        return [_job(j) for j in fleet.latest_jobs(session, states, own, LIST_LIMIT)]
+
+    rows = fleet.load_fleet(session, self_tests=HISTORY_LENGTH if scope == "fleet" else 1)
     snapshot: dict[str, Any] = {
         "scope": scope,
         "user": {"name": caller.name, "role": caller.role, "operator": caller.is_operator},
-        "robots": _robots(session, caller, scope),
+        "robots": [_robot(row, caller, scope) for row in rows],
         "queue": _queue(session, caller, scope),
-        "running": [_job(j) for j in _jobs(session, caller, scope, Job.state.in_(ACTIVE_STATES))],
-        "failures": [_job(j) for j in failures],
+        "running": latest(*ACTIVE_STATES),
+        "failures": latest(*_FAILURE_STATES),
     }
     if scope == "fleet":
-        snapshot["alerts"] = _alerts(session)
+        # the open (unacknowledged) alerts, as GET /alerts?open=true has them
+        alerts = fleet.alerts_public(session, True, ALERT_LIMIT)
+        snapshot["alerts"] = [a.model_dump(mode="json") for a in alerts]
     if scope == "own":
-        snapshot["queued"] = [
-            _job(j) for j in _jobs(session, caller, scope, Job.state == JobStatus.QUEUED)
-        ]
+        snapshot["queued"] = latest(JobStatus.QUEUED)
     return snapshot
+
+
+def _timed_snapshot(session: Session, caller: Caller, scope: Scope) -> dict[str, Any]:
+    return {"at": _iso(models.utcnow()), **build_snapshot(session, caller, scope)}
 
 
 class _SnapshotCache:
@@ -532,23 +383,29 @@ def _cache(request: Request) -> _SnapshotCache:
     return cache
 
 
-@router.get(f"{API}/snapshot", operation_id="dashboard_snapshot", responses=refusals(401, 403, 422))
+@router.get("/snapshot", operation_id="dashboard_snapshot", responses=refusals(401, 403, 422))
 def snapshot(
-    caller: BearerCaller, db: DatabaseDep, scope: str | None = Query(default=None)
+    caller: CurrentCaller, db: DatabaseDep, scope: str | None = Query(default=None)
 ) -> dict[str, Any]:
     """One snapshot, as the stream sends them (for scripts, and the page's first paint)."""
     resolved = _resolve_scope(caller, scope)
     with db.read() as session:
-        return {"at": _iso(models.utcnow()), **build_snapshot(session, caller, resolved)}
+        return _timed_snapshot(session, caller, resolved)
 
 
-@router.get(f"{API}/events", operation_id="dashboard_events", responses=refusals(401, 403, 422))
+# -- the stream ---------------------------------------------------------------------------
+
+
+@router.get(
+    "/events",
+    name="dashboard_events",
+    operation_id="dashboard_events",
+    responses=refusals(401, 403, 422),
+)
 async def events(
     request: Request,
-    credentials: Credentials,
+    auth: StreamCallerDep,
     db: DatabaseDep,
-    settings: SettingsDep,
-    ticket: str | None = Query(default=None, description="from POST /dashboard/ticket"),
     scope: str | None = Query(default=None, description="with a bearer token: fleet or own"),
     limit: int | None = Query(default=None, ge=1, le=MAX_ID, description="close after this many"),
 ) -> StreamingResponse:
@@ -558,27 +415,15 @@ async def events(
     An ``end`` event says why the stream closes (``reconnect`` after STREAM_MAX_S, or
     ``unauthorized`` when the token was revoked).
     """
-    caller: Caller | None
-    resolved: Scope
-    if ticket is not None:
-        claims = read_ticket(settings, ticket)
-        if claims is None:
-            raise _unauthorized("ticket not valid or expired: POST /api/v1/dashboard/ticket")
-        caller = await run_in_threadpool(_reload_caller, db, claims["t"], claims["u"])
-        if caller is None:
-            raise _unauthorized("the ticket's token was revoked")
-        resolved = _resolve_scope(caller, claims["s"])  # the role may have changed since
-    else:
-        caller = await run_in_threadpool(bearer_caller, credentials, db, settings)
-        resolved = _resolve_scope(caller, scope)
+    caller = auth.caller
+    # a ticket's scope is checked again: the role may have changed since it was issued
+    resolved = _resolve_scope(caller, scope if auth.ticket_scope is None else auth.ticket_scope)
     cache = _cache(request)
     key = (resolved, 0 if resolved == "fleet" else caller.user_id)
-    token_id, user_id = caller.token_id, caller.user_id
 
     def build() -> dict[str, Any]:
-        assert caller is not None
         with db.read() as session:
-            return {"at": _iso(models.utcnow()), **build_snapshot(session, caller, resolved)}
+            return _timed_snapshot(session, caller, resolved)
 
     async def stream() -> AsyncIterator[str]:
         started = checked = time.monotonic()
@@ -588,7 +433,10 @@ async def events(
             now = time.monotonic()
             if now - checked >= RECHECK_S:
                 checked = now
-                if await run_in_threadpool(_reload_caller, db, token_id, user_id) is None:
+                if (
+                    await run_in_threadpool(reload_caller, db, caller.token_id, caller.user_id)
+                    is None
+                ):
                     yield 'event: end\ndata: {"reason": "unauthorized"}\n\n'
                     return
             if now - started >= STREAM_MAX_S:
@@ -610,4 +458,4 @@ async def events(
     )
 
 
-__all__ = ["API", "STATIC_DIR", "build_snapshot", "issue_ticket", "read_ticket", "router"]
+__all__ = ["STATIC_DIR", "build_snapshot", "pages", "router"]

@@ -1,9 +1,10 @@
 """What every route accepts, checked before a route runs: no input reaches the database
 or a response that either cannot hold.
 
-- Ids, offsets and attempts in paths and queries are whole numbers the database's id
-  columns can hold (``Id``, ``IdQuery``, ``Offset``, ...): above that, SQLite raises
-  ``OverflowError`` and PostgreSQL "integer out of range", which were 500s.
+- Ids, offsets, page keys and attempts in paths and queries are whole numbers the
+  database's id columns can hold (``Id``, ``IdQuery``, ``Offset``, ``BeforeId``, ...):
+  above that, SQLite raises ``OverflowError`` and PostgreSQL "integer out of range",
+  which were 500s.
 - JSON bodies are strict JSON (``StrictJSONRoute``): no ``NaN``/``Infinity``, no number
   too large for a float (``1e999``), no lone UTF-16 surrogate (``"\\ud800"``), none of
   which a database or a JSON response can hold; path and query values hold no NUL
@@ -27,6 +28,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
+from pydantic import BeforeValidator
 
 from ..schemas import MAX_INT
 
@@ -42,6 +44,32 @@ IdQuery = Annotated[int, Query(ge=1, le=MAX_ID, description=_ID_TEXT)]
 OptionalIdQuery = Annotated[int | None, Query(ge=1, le=MAX_ID, description=_ID_TEXT)]
 #: A count of rows to skip, or an id to start after: 0 or more, at most ``MAX_ID``.
 Offset = Annotated[int, Query(ge=0, le=MAX_ID)]
+
+
+def _page_key(value: object) -> object:
+    """A ``before_id`` as text, checked here so that the 422 says what to send (a bare
+    integer check says only "a valid integer" or "less than or equal to ...")."""
+    if value is None or isinstance(value, int):
+        return value
+    text = str(value).strip()
+    if re.fullmatch(r"[0-9]{1,10}", text) and 1 <= int(text) <= MAX_ID:
+        return int(text)
+    raise ValueError(
+        f"before_id must be {_ID_TEXT}: send the next_before_id of the page before, or no "
+        "before_id for the newest jobs"
+    )
+
+
+#: Keyset paging: only rows with a smaller id (``?before_id=`` a page's ``next_before_id``).
+BeforeId = Annotated[
+    int | None,
+    BeforeValidator(_page_key),
+    Query(
+        ge=1,
+        le=MAX_ID,
+        description="Only jobs with a smaller id: the next_before_id of the page before",
+    ),
+]
 #: An event id in the ``Last-Event-ID`` header an EventSource sends when it reconnects.
 LastEventId = Annotated[
     int | None,

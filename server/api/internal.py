@@ -5,18 +5,20 @@ A robot can act only on jobs dispatched to it; it holds no database credentials.
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter, Header, Request, status
 from fastapi.concurrency import run_in_threadpool
-from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy.exc import DBAPIError
+
+from trifinger_cluster.policy_interface.protocol.names import ClockMode, TaskName
 
 from .. import robots as robot_service
 from ..artifacts import check_artifact_name, database_full_error, record_artifact, storage_full
 from ..errors import Invalid, refusals
 from ..models import Robot, RobotState
 from ..schemas import (
+    ArtifactStored,
+    CommandAck,
+    HeartbeatAnswer,
     JobClaimed,
     LogReport,
     ProgressReport,
@@ -30,28 +32,6 @@ from .inputs import Id, IdQuery, OptionalIdQuery, StrictJSONRoute
 router = APIRouter(
     prefix="/internal", tags=["internal"], route_class=StrictJSONRoute, responses=refusals(401)
 )
-
-
-class HeartbeatAnswer(BaseModel):
-    robot: str
-    state: str
-    job_id: int | None
-    cancel_requested: bool
-    #: operator commands not yet acknowledged, oldest first, repeated until acknowledged:
-    #: ``{"id": 7, "kind": "selftest", "robot_id": 3}``, ``{"id": 8, "kind":
-    #: "inject_fault", "fault": "stuck_joint:4", ...}``, ``{"id": 9, "kind": "clear_faults"}``
-    commands: list[dict[str, Any]] = Field(default_factory=list)
-
-
-class CommandAck(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    result: dict[str, Any] | None = None
-
-
-class ArtifactStored(BaseModel):
-    name: str
-    size: int
-    sha256: str
 
 
 def _robot_in(session: WriteSessionDep, robot: Robot) -> Robot:
@@ -116,12 +96,12 @@ def claim(job_id: Id, session: WriteSessionDep, robot: CurrentRobot) -> JobClaim
     job = robot_service.claim(session, row, job_id)
     return JobClaimed(
         id=job.id,
-        task=job.task,
+        task=TaskName(job.task),
         repository=job.repository,
         ref=job.ref,
         n_episodes=job.n_episodes,
         episode_length=job.episode_length,
-        clock=job.clock,  # type: ignore[arg-type]
+        clock=ClockMode(job.clock),
         attempt=job.attempt,
         wall_time_s=job.wall_time_s,
         robot_id=row.id,

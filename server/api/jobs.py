@@ -9,7 +9,6 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, status
 from fastapi.responses import FileResponse, StreamingResponse
-from sqlalchemy import select
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 
@@ -17,7 +16,7 @@ from .. import artifacts as artifact_service
 from .. import jobs as job_service
 from ..errors import refusals
 from ..job_states import FINAL_STATES
-from ..models import JobEvent, User
+from ..models import User
 from ..schemas import (
     ArtifactPublic,
     ArtifactsPublic,
@@ -28,7 +27,7 @@ from ..schemas import (
     JobSubmitted,
 )
 from .deps import CurrentUser, DatabaseDep, SessionDep, SettingsDep, StoreDep, WriteSessionDep
-from .inputs import Id, LastEventId, Offset, OptionalIdQuery, StrictJSONRoute
+from .inputs import BeforeId, Id, LastEventId, Offset, OptionalIdQuery, StrictJSONRoute
 
 router = APIRouter(
     prefix="/jobs", tags=["jobs"], route_class=StrictJSONRoute, responses=refusals(401)
@@ -37,6 +36,8 @@ router = APIRouter(
 #: How often the event stream looks for new events, and how long it stays open.
 _EVENT_POLL_S = 0.25
 _EVENT_KEEPALIVE_S = 15.0
+#: At most this many events are read at a time.
+_EVENTS_PER_POLL = 500
 
 
 def _user_in(session: SessionDep | WriteSessionDep, user: User) -> User:
@@ -68,12 +69,18 @@ def list_jobs(
     settings: SettingsDep,
     state: JobStatus | None = None,
     user_name: str | None = Query(default=None, alias="user"),
-    offset: Offset = 0,
+    before_id: BeforeId = None,
+    offset: Annotated[Offset, Query(description="Rows to skip (before_id does not miss jobs)")] = 0,
     limit: int = Query(default=50, ge=1, le=500),
 ) -> JobsPublic:
-    rows, count = job_service.list_jobs(session, user, state, user_name, offset, limit)
+    """Newest first. The next page: ``before_id`` = this page's ``next_before_id``."""
+    page = job_service.list_jobs(session, user, state, user_name, limit, before_id, offset)
     queue = job_service.QueueSnapshot(session)
-    return JobsPublic(data=job_service.jobs_public(session, rows, queue, settings), count=count)
+    return JobsPublic(
+        data=job_service.jobs_public(session, page.jobs, queue, settings),
+        count=page.count,
+        next_before_id=page.next_before_id,
+    )
 
 
 @router.get(
@@ -116,12 +123,7 @@ async def job_events(
         idle = 0.0
         while True:
             with db.read() as session:
-                events = session.scalars(
-                    select(JobEvent)
-                    .where(JobEvent.job_id == job_id, JobEvent.id > last_id)
-                    .order_by(JobEvent.id)
-                    .limit(500)
-                ).all()
+                events = job_service.events_after(session, job_id, last_id, _EVENTS_PER_POLL)
                 job = job_service.get_job(session, user, job_id)
                 state = job.state  # read now: the session expires ``job`` when it closes
                 finished = state in FINAL_STATES
@@ -162,7 +164,11 @@ async def job_events(
     responses=refusals(404, 422),
 )
 def list_artifacts(
-    job_id: Id, session: SessionDep, user: CurrentUser, attempt: OptionalIdQuery = None
+    job_id: Id,
+    request: Request,
+    session: SessionDep,
+    user: CurrentUser,
+    attempt: OptionalIdQuery = None,
 ) -> ArtifactsPublic:
     job = job_service.get_job(session, user, job_id)
     rows = artifact_service.list_artifacts(session, job, attempt)
@@ -172,7 +178,8 @@ def list_artifacts(
             size=a.size,
             sha256=a.sha256,
             attempt=a.attempt,
-            url=f"/api/v1/jobs/{job_id}/artifacts/{a.name}?attempt={a.attempt}",
+            url=request.app.url_path_for("download_artifact", job_id=str(job_id), name=a.name)
+            + f"?attempt={a.attempt}",
         )
         for a in rows
     ]
@@ -180,7 +187,10 @@ def list_artifacts(
 
 
 @router.get(
-    "/{job_id}/artifacts/{name}", operation_id="download_artifact", responses=refusals(404, 422)
+    "/{job_id}/artifacts/{name}",
+    name="download_artifact",
+    operation_id="download_artifact",
+    responses=refusals(404, 422),
 )
 def download_artifact(
     job_id: Id,

@@ -1,12 +1,11 @@
-"""Robots and health."""
+"""Robots (as every user sees them) and health."""
 
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException
-from sqlalchemy import select
 
+from .. import fleet
 from ..errors import refusals
-from ..models import Robot, SelfTestRecord
 from ..schemas import RobotPublic, RobotsPublic
 from .deps import CurrentUser, DatabaseDep, SessionDep
 from .inputs import StrictJSONRoute
@@ -14,37 +13,24 @@ from .inputs import StrictJSONRoute
 router = APIRouter(tags=["robots"], route_class=StrictJSONRoute)
 
 
+def _robot_public(row: fleet.FleetRow) -> RobotPublic:
+    robot, last = row.robot, row.last_self_test
+    return RobotPublic(
+        name=robot.name,
+        backend=robot.backend,
+        state=robot.state.value,
+        state_reason=robot.state_reason,
+        current_job_id=robot.current_job_id,
+        last_heartbeat_at=robot.last_heartbeat_at,
+        last_self_test=None if last is None else fleet.self_test_brief(last),
+    )
+
+
 @router.get(
     "/robots", response_model=RobotsPublic, operation_id="list_robots", responses=refusals(401)
 )
-def list_robots(session: SessionDep, user: CurrentUser) -> RobotsPublic:
-    robots = session.scalars(select(Robot).order_by(Robot.name)).all()
-    data = []
-    for robot in robots:
-        last = session.scalar(
-            select(SelfTestRecord)
-            .where(SelfTestRecord.robot_id == robot.id)
-            .order_by(SelfTestRecord.id.desc())
-            .limit(1)
-        )
-        data.append(
-            RobotPublic(
-                name=robot.name,
-                backend=robot.backend,
-                state=robot.state.value,
-                state_reason=robot.state_reason,
-                current_job_id=robot.current_job_id,
-                last_heartbeat_at=robot.last_heartbeat_at,
-                last_self_test=None
-                if last is None
-                else {
-                    "passed": last.passed,
-                    "summary": last.summary,
-                    "at": last.created_at.isoformat(),
-                    "job_id": last.job_id,
-                },
-            )
-        )
+def list_robots(session: SessionDep, _user: CurrentUser) -> RobotsPublic:
+    data = [_robot_public(row) for row in fleet.load_fleet(session)]
     return RobotsPublic(data=data, count=len(data))
 
 
