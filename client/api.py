@@ -30,43 +30,70 @@ import os
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from datetime import datetime
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import httpx
-from pydantic import BaseModel, ConfigDict
+
+from trifinger_cluster.policy_interface.protocol.names import (
+    ACTIVE_STATES,
+    API_PREFIX,
+    FINAL_STATES,
+    ClockMode,
+    JobStatus,
+    TaskName,
+)
+from trifinger_cluster.policy_interface.protocol.researcher_api import ArtifactPublic as Artifact
+from trifinger_cluster.policy_interface.protocol.researcher_api import (
+    ArtifactsPublic,
+    EvaluationState,
+    JobSubmitted,
+    MetricSummary,
+    Progress,
+    RobotsPublic,
+    TrialStatus,
+)
+from trifinger_cluster.policy_interface.protocol.researcher_api import AttemptPublic as Attempt
+from trifinger_cluster.policy_interface.protocol.researcher_api import (
+    EvaluationPublic as Evaluation,
+)
+from trifinger_cluster.policy_interface.protocol.researcher_api import EventPublic as JobEvent
+from trifinger_cluster.policy_interface.protocol.researcher_api import JobPublic as Job
+from trifinger_cluster.policy_interface.protocol.researcher_api import JobsPublic as JobList
+from trifinger_cluster.policy_interface.protocol.researcher_api import RobotPublic as Robot
+from trifinger_cluster.policy_interface.protocol.researcher_api import TrialPublic as Trial
 
 from .http import DEFAULT_RETRY, DEFAULT_TIMEOUT, ApiError, HttpClient, RetryPolicy
 from .http import ServerUnreachable as ServerUnreachable
 
 log = logging.getLogger(__name__)
 
-API_PREFIX = "/api/v1"
 _CHUNK = 1 << 16
 
-TaskName = Literal["push", "lift"]
-ClockName = Literal["realtime", "fast"]
-
-#: States a job ends in (``host_error`` is not one: the server retries the job).
-FINAL_STATES = frozenset({"succeeded", "failed", "cancelled", "timed_out"})
-ACTIVE_STATES = frozenset({"preparing", "running", "self_test"})
-
 __all__ = [
+    # re-exported from the contract, so that client code needs one import
+    "ACTIVE_STATES",
     "FINAL_STATES",
     "ApiError",
     "Artifact",
     "Attempt",
     "ChecksumMismatch",
+    "ClockMode",
     "DownloadResult",
     "Evaluation",
+    "EvaluationState",
     "Job",
     "JobEvent",
     "JobList",
+    "JobStatus",
     "JobSubmitted",
+    "MetricSummary",
+    "Progress",
     "Robot",
     "ServerUnreachable",
+    "TaskName",
     "Trial",
+    "TrialStatus",
     "TrifingerClient",
     "WaitTimeout",
 ]
@@ -95,156 +122,9 @@ class ChecksumMismatch(Exception):
 
 
 # -- answers ------------------------------------------------------------------------------
-
-
-class _Answer(BaseModel):
-    model_config = ConfigDict(extra="ignore", frozen=True)
-
-
-class JobSubmitted(_Answer):
-    id: int
-    state: str
-    queue_position: int
-
-
-class Progress(_Answer):
-    episode: int
-    n_episodes: int
-    step: int
-    episode_length: int
-
-
-class Attempt(_Answer):
-    """One run of a job: the first, or a retry after a host error (``state`` host_error)."""
-
-    attempt: int
-    robot: str | None
-    state: str
-    error: str | None
-    started_at: datetime | None
-    ended_at: datetime | None
-
-
-class Job(_Answer):
-    id: int
-    user: str
-    state: str
-    task: str
-    repository: str
-    ref: str
-    commit: str | None
-    robot: str | None
-    #: the robot it must run on (an evaluation's, or ``robot=`` at submission)
-    requested_robot: str | None = None
-    n_episodes: int
-    episode_length: int | None
-    clock: str
-    attempt: int
-    progress: Progress
-    queue_position: int | None
-    #: why a queued job does not start, e.g. "waiting for sim-2, out of service since ..."
-    waiting_reason: str | None = None
-    #: the current (or final) attempt's error; earlier attempts' are in ``attempts``
-    error: str | None
-    #: every attempt, oldest first
-    attempts: list[Attempt] = []
-    #: the aggregate over the job's episodes (see ``results`` for each episode's)
-    results: dict[str, Any] | None
-    evaluation_id: int | None
-    created_at: datetime
-    started_at: datetime | None
-    finished_at: datetime | None
-
-    @property
-    def is_finished(self) -> bool:
-        return self.state in FINAL_STATES
-
-
-class JobList(_Answer):
-    data: list[Job]
-    count: int
-
-
-class JobEvent(_Answer):
-    """One server-sent event: ``kind`` is ``state`` (data: from, to, reason, attempt: the
-    attempt it belongs to, 2 from the re-queue after a host error on), ``progress``
-    (episode, step, episode_length, episode_return, summary when an episode ended),
-    ``log`` (line) or ``end`` (state; the stream's last event, ``id`` None)."""
-
-    id: int | None
-    kind: str
-    created_at: datetime | None = None
-    data: dict[str, Any]
-
-
-class Artifact(_Answer):
-    name: str
-    size: int
-    sha256: str
-    attempt: int
-    url: str
-
-
-class MetricSummary(_Answer):
-    mean: float | None
-    std: float | None
-
-
-class Trial(_Answer):
-    """One robot's part of an evaluation: ``status`` is queued, waiting (for its robot,
-    out of service), running, succeeded (in the aggregate), failed or missing (its robot
-    stayed out of service too long); ``reason`` the job's error or why it waits."""
-
-    robot: str
-    job_id: int
-    status: str
-    reason: str | None
-
-
-class Evaluation(_Answer):
-    id: int
-    task: str
-    repository: str
-    ref: str
-    n_robots: int
-    jobs: list[Job]
-    trials: list[Trial] = []
-    state: str
-    #: episodes in the aggregate
-    n_trials: int
-    #: robots in the aggregate (their trial succeeded)
-    n_counted: int = 0
-    #: success, transient_success, mean_momentary_success, return: mean ± std over the
-    #: robots whose trial succeeded
-    aggregate: dict[str, MetricSummary]
-    waiting_reason: str | None = None
-
-    @property
-    def is_finished(self) -> bool:
-        return self.state == "finished"
-
-    def robots_with(self, status: str) -> list[str]:
-        return [t.robot for t in self.trials if t.status == status]
-
-    @property
-    def aggregate_scope(self) -> str:
-        """What the aggregate is over: "over 5 of 6 robots; 1 failed (sim-3), 0 missing"."""
-        apart = []
-        for status in ("failed", "missing"):
-            robots = self.robots_with(status)
-            named = f" ({', '.join(robots)})" if robots else ""
-            apart.append(f"{len(robots)} {status}{named}")
-        return f"over {self.n_counted} of {self.n_robots} robots; {', '.join(apart)}"
-
-
-class Robot(_Answer):
-    name: str
-    backend: str
-    state: str
-    state_reason: str | None
-    current_job_id: int | None
-    last_heartbeat_at: datetime | None
-    last_self_test: dict[str, Any] | None
+# The answers are the contract's models, the very classes the server serves, under the
+# client's names (imported above: ``Job`` is ``JobPublic``, ``JobEvent`` is
+# ``EventPublic``, ...).
 
 
 @dataclass(frozen=True)
@@ -351,7 +231,7 @@ class TrifingerClient:
         n_episodes: int | None = None,
         robot: str | None = None,
         episode_length: int | None = None,
-        clock: ClockName = "realtime",
+        clock: ClockMode = ClockMode.REALTIME,
     ) -> JobSubmitted:
         """Queue a job (sent once: not retried, so it cannot be submitted twice)."""
         body: dict[str, Any] = {"repository": repository, "ref": ref, "task": task}
@@ -367,27 +247,40 @@ class TrifingerClient:
 
     def list_jobs(
         self,
-        state: str | None = None,
+        state: JobStatus | str | None = None,
         user: str | None = None,
         offset: int = 0,
         limit: int = 50,
+        *,
+        before_id: int | None = None,
     ) -> JobList:
-        params: dict[str, str | int] = {"offset": offset, "limit": limit}
+        """One page of jobs, newest first: the ``limit`` newest, or (``before_id``) the
+        ``limit`` newest older than that job; the answer's ``next_before_id`` asks for
+        the page after it. ``offset`` skips that many first (it shifts when new jobs
+        arrive: :meth:`iter_jobs` pages by ``before_id`` instead)."""
+        params: dict[str, str | int] = {"limit": limit}
+        if offset:
+            params["offset"] = offset
+        if before_id is not None:
+            params["before_id"] = before_id
         if state is not None:
             params["state"] = state
         if user is not None:
             params["user"] = user
         return JobList.model_validate(self.http.request("GET", "/jobs", params=params).json())
 
-    def iter_jobs(self, state: str | None = None, user: str | None = None) -> Iterator[Job]:
-        """Every job (newest first), page by page."""
-        offset = 0
+    def iter_jobs(
+        self, state: JobStatus | str | None = None, user: str | None = None, page_size: int = 500
+    ) -> Iterator[Job]:
+        """Every job (newest first), page by page: each job once, even while new jobs
+        arrive (they are newer than the first page and so not in this listing)."""
+        before_id: int | None = None
         while True:
-            page = self.list_jobs(state, user, offset=offset, limit=500)
+            page = self.list_jobs(state, user, limit=page_size, before_id=before_id)
             yield from page.data
-            offset += len(page.data)
-            if not page.data or offset >= page.count:
+            if page.next_before_id is None or not page.data:
                 return
+            before_id = page.next_before_id
 
     def get_job(self, job_id: int) -> Job:
         return Job.model_validate(self.http.request("GET", f"/jobs/{job_id}").json())
@@ -504,8 +397,9 @@ class TrifingerClient:
     # -- artifacts ----------------------------------------------------------------------
     def list_artifacts(self, job_id: int, attempt: int | None = None) -> list[Artifact]:
         params = {} if attempt is None else {"attempt": attempt}
-        document = self.http.request("GET", f"/jobs/{job_id}/artifacts", params=params).json()
-        return [Artifact.model_validate(a) for a in document["data"]]
+        response = self.http.request("GET", f"/jobs/{job_id}/artifacts", params=params)
+        artifacts: list[Artifact] = ArtifactsPublic.model_validate(response.json()).data
+        return artifacts
 
     def read_artifact(self, job_id: int, name: str, attempt: int | None = None) -> bytes:
         """A small artifact's content, verified against its sha256."""
@@ -618,7 +512,7 @@ class TrifingerClient:
         *,
         n_robots: int = 6,
         episode_length: int | None = None,
-        clock: ClockName = "realtime",
+        clock: ClockMode = ClockMode.REALTIME,
     ) -> Evaluation:
         """One submission on ``n_robots`` robots with each robot's fixed goals (sent once)."""
         body: dict[str, Any] = {
@@ -657,7 +551,8 @@ class TrifingerClient:
     # -- the cluster --------------------------------------------------------------------
     def list_robots(self) -> list[Robot]:
         document = self.http.request("GET", "/robots").json()
-        return [Robot.model_validate(r) for r in document["data"]]
+        robots: list[Robot] = RobotsPublic.model_validate(document).data
+        return robots
 
 
 def _bind(callback: Callable[[int, JobEvent], None], job_id: int) -> Callable[[JobEvent], None]:
