@@ -239,21 +239,28 @@ def test_unbound_host_files_are_invisible(tmp_path: Path) -> None:
 
 
 def test_root_shows_only_the_python_prefix(tmp_path: Path) -> None:
-    host_root = set(os.listdir("/root"))
+    """Of a top folder that holds the interpreter or the venv (``/root`` for a pyenv
+    Python, the checkout's folder for the venv), the sandbox shows only the entry on the
+    way to them; ``/root`` and ``/home`` are not there at all when they hold neither."""
+    bound = [Path(sys.base_prefix), VENV, tmp_path / "job"]
+    holders = {
+        Path("/", path.parts[1])
+        for path in bound[:2]
+        if len(path.parts) > 2 and not path.is_relative_to("/usr")
+    }
+    probes = sorted(map(str, holders | {Path("/root"), Path("/home")}))
     code = (
-        "import json, os\n"
-        "print(json.dumps([sorted(os.listdir('/root')) if os.path.isdir('/root') else None,"
-        " sorted(os.listdir('/work')) if os.path.isdir('/work') else None]))"
+        "import json, os, sys\n"
+        "print(json.dumps({t: sorted(os.listdir(t)) if os.path.isdir(t) else None"
+        " for t in sys.argv[1:]}))"
     )
-    inside_root, inside_work = out_json(run_in_sandbox(tmp_path, code))
-    base = Path(sys.base_prefix)
-    if base.is_relative_to("/root"):
-        assert inside_root == [base.parts[2]]
-        assert host_root - {base.parts[2]}, "host /root has other entries to hide"
-    else:
-        assert inside_root is None
-    if VENV.is_relative_to("/work"):
-        assert inside_work == [VENV.parts[2]]
+    inside = out_json(run_in_sandbox(tmp_path, code, *probes))
+    for top in map(Path, probes):
+        if top in holders:
+            on_the_way = sorted({p.parts[2] for p in bound if p.is_relative_to(top)})
+            assert inside[str(top)] == on_the_way, top
+        else:
+            assert inside[str(top)] is None, top
 
 
 def test_host_tmp_is_not_writable_or_visible(tmp_path: Path) -> None:
