@@ -1,20 +1,45 @@
 """The operator commands of ``trifinger-cluster`` (robots list/drain/resume/..., alerts):
 calls of the API with the same HTTP client, login configuration (``--url``/``--token``,
 ``TRIFINGER_URL``/``TRIFINGER_TOKEN``, ``trifinger-submit login``'s file) and exit codes
-as ``trifinger-submit``; they need no server settings and no database here."""
+as ``trifinger-submit``; the answers are parsed with the contract's models
+(``policy_interface/protocol/operator_api.py``). They need no server settings and no
+database here."""
 
 from __future__ import annotations
 
-import json
 import time
-from typing import Annotated, Any
+from datetime import datetime
+from typing import Annotated, Any, TypeVar
 
 import typer
+from pydantic import BaseModel
 from rich.console import Console
 from rich.table import Table
 
-from trifinger_cluster.client.cli_common import Cli, JsonOption, TokenOption, UrlOption, session
+from trifinger_cluster.client.cli_common import (
+    Cli,
+    JsonOption,
+    TokenOption,
+    UrlOption,
+    print_json,
+    session,
+)
 from trifinger_cluster.client.exit_codes import ExitCode
+from trifinger_cluster.policy_interface.protocol.operator_api import (
+    AlertPublic,
+    AlertsPublic,
+    CommandPublic,
+    CommandsPublic,
+    FaultRequest,
+    FleetPublic,
+    FleetRobot,
+    RobotAction,
+    RobotActionDone,
+    SelfTestPublic,
+    SelfTestsPublic,
+)
+
+Answer = TypeVar("Answer", bound=BaseModel)
 
 EXAMPLES = {
     "list": ["robots list", "robots list --json --url http://api-host:8000"],
@@ -32,13 +57,19 @@ EXAMPLES = {
 }
 
 
-def _call(cli: Cli, method: str, path: str, **kwargs: Any) -> Any:
+def _call(
+    cli: Cli,
+    answer: type[Answer],
+    method: str,
+    path: str,
+    body: BaseModel | None = None,
+    **kwargs: Any,
+) -> Answer:
+    """One request of the operator API, its answer parsed with the contract's model."""
+    if body is not None:
+        kwargs["json"] = body.model_dump(mode="json", exclude_unset=True)
     response = cli.client.http.request(method, path, **kwargs)
-    return response.json() if response.content else None
-
-
-def _echo(document: Any) -> None:
-    typer.echo(json.dumps(document, indent=2))
+    return answer.model_validate_json(response.content)
 
 
 def _print_table(title: str, columns: list[str], rows: list[list[str]]) -> None:
@@ -50,8 +81,8 @@ def _print_table(title: str, columns: list[str], rows: list[list[str]]) -> None:
     Console().print(table)
 
 
-def _short_time(value: str | None) -> str:
-    return "-" if not value else value.replace("T", " ")[:19]
+def _short_time(value: datetime | None) -> str:
+    return "-" if value is None else value.isoformat(sep=" ", timespec="seconds")[:19]
 
 
 def robots_list(
@@ -59,41 +90,40 @@ def robots_list(
 ) -> None:
     """The fleet: state, reason, current job, last self-test, open alerts."""
     with session(url, token, as_json) as cli:
-        fleet = _call(cli, "GET", "/operators/robots")
+        fleet = _call(cli, FleetPublic, "GET", "/operators/robots")
     if as_json:
-        _echo(fleet)
+        print_json(fleet)
         return
-    rows = [_fleet_row(robot) for robot in fleet["data"]]
     _print_table(
-        f"{fleet['count']} robots",
+        f"{fleet.count} robots",
         ["robot", "backend", "state", "reason", "job", "self-test", "alerts", "heartbeat"],
-        rows,
+        [_fleet_row(robot) for robot in fleet.data],
     )
 
 
-def _fleet_row(robot: dict[str, Any]) -> list[str]:
-    job, test = robot["current_job"], robot["last_self_test"]
+def _fleet_row(robot: FleetRobot) -> list[str]:
+    job, test = robot.current_job, robot.last_self_test
     return [
-        robot["name"],
-        robot["backend"],
-        robot["state"],
-        (robot["state_reason"] or "")[:60],
-        "-"
-        if job is None
-        else f"{job['id']} {job['state']} ep {job['episode']}/{job['n_episodes']}",
-        "-" if test is None else ("passed" if test["passed"] else "FAILED"),
-        str(robot["open_alerts"]),
-        _short_time(robot["last_heartbeat_at"]),
+        robot.name,
+        robot.backend,
+        robot.state,
+        (robot.state_reason or "")[:60],
+        "-" if job is None else f"{job.id} {job.state} ep {job.episode}/{job.n_episodes}",
+        "-" if test is None else ("passed" if test.passed else "FAILED"),
+        str(robot.open_alerts),
+        _short_time(robot.last_heartbeat_at),
     ]
 
 
-def _robot_action(cli: Cli, name: str, action: str, body: dict[str, Any] | None) -> dict[str, Any]:
-    done: dict[str, Any] = _call(cli, "POST", f"/robots/{name}/{action}", json=body)
+def _say_done(cli: Cli, done: RobotActionDone) -> None:
     if cli.as_json:
-        typer.echo(json.dumps(done))
+        print_json(done)
     else:
-        cli.err.print(f"{done['robot']}: {done['state']}; {done['message']}", markup=False)
-    return done
+        cli.err.print(f"{done.robot}: {done.state}; {done.message}", markup=False)
+
+
+def _robot_action(cli: Cli, name: str, action: str, body: BaseModel | None = None) -> None:
+    _say_done(cli, _call(cli, RobotActionDone, "POST", f"/robots/{name}/{action}", body))
 
 
 NameArgument = Annotated[str, typer.Argument(help="The robot's name.")]
@@ -109,7 +139,7 @@ def robots_drain(
 ) -> None:
     """Let the robot finish its current job and take no new one."""
     with session(url, token, as_json) as cli:
-        _robot_action(cli, name, "drain", {"reason": reason})
+        _robot_action(cli, name, "drain", RobotAction(reason=reason))
 
 
 def robots_deactivate(
@@ -121,7 +151,7 @@ def robots_deactivate(
 ) -> None:
     """Take the robot out of service (resume runs its self-test first)."""
     with session(url, token, as_json) as cli:
-        _robot_action(cli, name, "deactivate", {"reason": reason})
+        _robot_action(cli, name, "deactivate", RobotAction(reason=reason))
 
 
 WaitOption = Annotated[
@@ -130,13 +160,12 @@ WaitOption = Annotated[
 TimeoutOption = Annotated[float, typer.Option(help="Seconds to wait (then exit 4).")]
 
 
-def _wait_command(cli: Cli, name: str, command_id: int, timeout_s: float) -> dict[str, Any]:
+def _wait_command(cli: Cli, name: str, command_id: int, timeout_s: float) -> CommandPublic:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        for command in _call(cli, "GET", f"/robots/{name}/commands")["data"]:
-            if command["id"] == command_id and command["acked_at"] is not None:
-                found: dict[str, Any] = command
-                return found
+        for command in _call(cli, CommandsPublic, "GET", f"/robots/{name}/commands").data:
+            if command.id == command_id and command.acked_at is not None:
+                return command
         time.sleep(1.0)
     cli.err.print(
         f"[yellow]timeout:[/yellow] robot {name}'s worker has not run command {command_id} "
@@ -146,22 +175,20 @@ def _wait_command(cli: Cli, name: str, command_id: int, timeout_s: float) -> dic
 
 
 def _self_test_command(cli: Cli, name: str, action: str, wait: bool, timeout: float) -> None:
-    done = _call(cli, "POST", f"/robots/{name}/{action}")
-    command_id = done.get("command_id")
-    if not wait or command_id is None:
-        if cli.as_json:
-            typer.echo(json.dumps(done))
-        else:
-            cli.err.print(f"{done['robot']}: {done['state']}; {done['message']}", markup=False)
+    """Ask for a self-test (``resume`` of a deactivated robot, or ``selftest``); with
+    ``wait``, report its outcome and exit 1 when it failed."""
+    done = _call(cli, RobotActionDone, "POST", f"/robots/{name}/{action}")
+    if not wait or done.command_id is None:
+        _say_done(cli, done)
         return
     if not cli.as_json:
-        cli.err.print(f"{name}: {done['message']}; waiting for the self-test ...", markup=False)
-    command = _wait_command(cli, name, command_id, timeout)
-    result = command.get("result") or {}
-    fleet = _call(cli, "GET", "/operators/robots")["data"]
-    state = next(r["state"] for r in fleet if r["name"] == name)
+        cli.err.print(f"{name}: {done.message}; waiting for the self-test ...", markup=False)
+    command = _wait_command(cli, name, done.command_id, timeout)
+    result = command.result or {}
+    fleet = _call(cli, FleetPublic, "GET", "/operators/robots").data
+    state = next(r.state for r in fleet if r.name == name)
     if cli.as_json:
-        typer.echo(json.dumps({"command": command, "state": state}))
+        print_json({"command": command, "state": state})
     elif result.get("passed"):
         cli.err.print(f"[green]{name}: self-test passed[/green]; robot is {state}")
     else:
@@ -213,7 +240,7 @@ def robots_inject_fault(
     self-test, until --clear."""
     if (fault is None) == (not clear):
         raise typer.BadParameter("give a FAULT or --clear")
-    body: dict[str, Any] = {"clear": True} if clear else {"fault": fault}
+    body = FaultRequest(clear=True) if clear else FaultRequest(fault=fault)
     with session(url, token, as_json) as cli:
         _robot_action(cli, name, "inject-fault", body)
 
@@ -227,26 +254,31 @@ def robots_self_tests(
 ) -> None:
     """The robot's self-test history with every check's value and threshold."""
     with session(url, token, as_json) as cli:
-        history = _call(cli, "GET", f"/robots/{name}/self-tests", params={"limit": limit})
+        history = _call(
+            cli, SelfTestsPublic, "GET", f"/robots/{name}/self-tests", params={"limit": limit}
+        )
     if as_json:
-        _echo(history)
+        print_json(history)
         return
-    rows = []
-    for record in history["data"]:
-        failed = [c for c in record["checks"] if c.get("passed") is False]
-        checks = "; ".join(
-            f"{c['name']} {c.get('value', 0):.3g} vs {c.get('threshold')}" for c in failed
-        )
-        rows.append(
-            [
-                str(record["id"]),
-                _short_time(record["created_at"]),
-                "passed" if record["passed"] else "FAILED",
-                str(record["job_id"] or "-"),
-                checks[:80],
-            ]
-        )
-    _print_table(f"self-tests of {name}", ["id", "at", "result", "job", "failed checks"], rows)
+    _print_table(
+        f"self-tests of {name}",
+        ["id", "at", "result", "job", "failed checks"],
+        [_self_test_row(record) for record in history.data],
+    )
+
+
+def _self_test_row(record: SelfTestPublic) -> list[str]:
+    failed = [c for c in record.checks if c.get("passed") is False]
+    checks = "; ".join(
+        f"{c['name']} {c.get('value', 0):.3g} vs {c.get('threshold')}" for c in failed
+    )
+    return [
+        str(record.id),
+        _short_time(record.created_at),
+        "passed" if record.passed else "FAILED",
+        str(record.job_id or "-"),
+        checks[:80],
+    ]
 
 
 def alerts_list(
@@ -258,31 +290,31 @@ def alerts_list(
     """Open alerts (--all: acknowledged too), with each channel's delivery status."""
     params = {} if all_alerts else {"open": "true"}
     with session(url, token, as_json) as cli:
-        found = _call(cli, "GET", "/alerts", params=params)
+        found = _call(cli, AlertsPublic, "GET", "/alerts", params=params)
     if as_json:
-        _echo(found)
+        print_json(found)
         return
     _print_table(
-        f"{found['count']} alerts",
+        f"{found.count} alerts",
         ["id", "robot", "kind", "title", "count", "last seen", "delivery", "acked by"],
-        [_alert_row(alert) for alert in found["data"]],
+        [_alert_row(alert) for alert in found.data],
     )
 
 
-def _alert_row(alert: dict[str, Any]) -> list[str]:
+def _alert_row(alert: AlertPublic) -> list[str]:
     deliveries = ", ".join(
-        f"{d['channel']} {d['status']}" + (f" ({d['attempts']})" if d["attempts"] > 1 else "")
-        for d in alert["deliveries"]
+        f"{d.channel} {d.status}" + (f" ({d.attempts})" if d.attempts > 1 else "")
+        for d in alert.deliveries
     )
     return [
-        str(alert["id"]),
-        alert["robot"],
-        alert["kind"],
-        alert["title"][:60],
-        str(alert["count"]),
-        _short_time(alert["last_seen_at"]),
+        str(alert.id),
+        alert.robot,
+        alert.kind,
+        alert.title[:60],
+        str(alert.count),
+        _short_time(alert.last_seen_at),
         deliveries or "-",
-        "-" if alert["acknowledged_by"] is None else alert["acknowledged_by"],
+        alert.acknowledged_by or "-",
     ]
 
 
@@ -294,10 +326,8 @@ def alerts_ack(
 ) -> None:
     """Acknowledge an alert (the next repeat opens a new one)."""
     with session(url, token, as_json) as cli:
-        alert = _call(cli, "POST", f"/alerts/{alert_id}/ack")
-    if as_json:
-        typer.echo(json.dumps(alert))
-    else:
-        Console(stderr=True).print(
-            f"alert {alert['id']} acknowledged by {alert['acknowledged_by']}", markup=False
-        )
+        alert = _call(cli, AlertPublic, "POST", f"/alerts/{alert_id}/ack")
+        if as_json:
+            print_json(alert)
+        else:
+            cli.err.print(f"alert {alert.id} acknowledged by {alert.acknowledged_by}", markup=False)

@@ -10,7 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from sqlalchemy import select
@@ -21,6 +21,7 @@ from trifinger_cluster.policy_interface.protocol.names import robot_queue
 from .auth import create_user, issue_robot_token, issue_user_token
 from .cli_settings import console, database, load_settings, settings_error, upgrade_database
 from .models import Robot, RobotState, Role, User
+from .settings import ServerSettings
 
 
 def _interrupt(_signum: int, _frame: object) -> None:
@@ -62,10 +63,42 @@ def up(
     the data folder, with random secrets of its own (DATA_DIR/secrets.env, made once and
     reused). Prints the URL and an admin token; Ctrl-C stops everything.
     """
-    from .local_secrets import SECRET_SETTINGS, SecretsFileError, load_or_create, secrets_path
-
     data_dir = data_dir.resolve()
     data_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
+    env = _cluster_env(data_dir, allow_local_repositories)
+    os.environ.update(env)
+    settings = load_settings()
+    upgrade_database(settings)
+    admin_token, robot_tokens = _issue_tokens(settings, robots)
+    url = f"http://127.0.0.1:{port}"
+    cluster = _Children(data_dir / "logs", env)
+    # SIGTERM (a service manager, or a shell's background job, which ignores SIGINT)
+    # stops the cluster the way Ctrl-C does.
+    signal.signal(signal.SIGTERM, _interrupt)
+    cluster.start("api", [_EXE_DIR / "trifinger-cluster", "serve", "--port", str(port)])
+    try:
+        _wait_ready(url)
+        cluster.start("dispatcher", [_EXE_DIR / "trifinger-cluster", "dispatcher"])
+        for name, token in robot_tokens.items():
+            cluster.start_worker(name, token, url, settings.broker_url)
+        typer.echo(
+            json.dumps({"url": url, "admin_token": admin_token, "robots": list(robot_tokens)})
+        )
+        console.print(f"cluster up at {url} with {robots} simulated robots; logs in {cluster.logs}")
+        console.print("Ctrl-C stops it")
+        failed = cluster.wait_for_an_exit()
+        console.print(f"[red]a cluster process exited:[/red] {failed}; see {cluster.logs}")
+        raise typer.Exit(ExitCode.FAILED)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        cluster.stop()
+
+
+def _cluster_env(data_dir: Path, allow_local_repositories: bool) -> dict[str, str]:
+    """This shell's environment with the data folder's secrets and embedded defaults."""
+    from .local_secrets import SecretsFileError, load_or_create, secrets_path
+
     had_database = (data_dir / "cluster.db").exists()
     try:
         # random per folder, made once and reused: a fixed default is a secret everyone
@@ -74,37 +107,35 @@ def up(
     except SecretsFileError as error:
         raise settings_error(str(error)) from None
     if made and had_database:
-        console.print(
+        _note(
             f"note: made new secrets in {secrets_path(data_dir)}; tokens issued for this "
-            "folder before (hashed with the old built-in pepper) are no longer valid",
-            markup=False,
-            highlight=False,
-            soft_wrap=True,
+            "folder before (hashed with the old built-in pepper) are no longer valid"
         )
     overridden = [k for k, v in folder_secrets.items() if os.environ.get(k, v) != v]
     if overridden:
-        console.print(
+        _note(
             f"note: {', '.join(overridden)} of this shell ignored: 'up' uses the data folder's "
-            f"({secrets_path(data_dir)})",
-            markup=False,
-            highlight=False,
-            soft_wrap=True,
+            f"({secrets_path(data_dir)})"
         )
-    env = {
+    local = "true" if allow_local_repositories else "false"
+    return {
         **os.environ,
         **folder_secrets,
         "TRIFINGER_DATABASE_URL": f"sqlite:///{data_dir / 'cluster.db'}",
         "TRIFINGER_BROKER_URL": f"sqla+sqlite:///{data_dir / 'broker.db'}",
         "TRIFINGER_ARTIFACT_DIR": str(data_dir / "artifacts"),
-        "TRIFINGER_ALLOW_LOCAL_REPOSITORIES": "true" if allow_local_repositories else "false",
+        "TRIFINGER_ALLOW_LOCAL_REPOSITORIES": local,
         "TRIFINGER_WORKER_WORK_DIR": str(data_dir / "jobs"),
-        "TRIFINGER_WORKER_ALLOW_LOCAL_REPOSITORIES": "true"
-        if allow_local_repositories
-        else "false",
+        "TRIFINGER_WORKER_ALLOW_LOCAL_REPOSITORIES": local,
     }
-    os.environ.update(env)
-    settings = load_settings()
-    upgrade_database(settings)
+
+
+def _note(message: str) -> None:
+    console.print(message, markup=False, highlight=False, soft_wrap=True)
+
+
+def _issue_tokens(settings: ServerSettings, robots: int) -> tuple[str, dict[str, str]]:
+    """A fresh token for the admin user and for each robot sim-1 .. sim-N (made if new)."""
     db = database(settings)
     with db.write() as session:
         admin = session.scalar(select(User).where(User.name == "admin"))
@@ -121,66 +152,58 @@ def up(
                 session.flush()
             robot_tokens[name] = issue_robot_token(session, robot, settings.token_pepper)
     db.dispose()
-    url = f"http://127.0.0.1:{port}"
-    exe = Path(sys.executable).parent
-    children: list[subprocess.Popen[bytes]] = []
-    logs = data_dir / "logs"
-    logs.mkdir(exist_ok=True)
-    # No child inherits a robot token from this shell; each worker gets its own below.
-    base_env = {k: v for k, v in env.items() if k not in _WORKER_TOKEN_VARIABLES}
-    # The server's secrets are the API's and the dispatcher's; a worker (which runs
-    # researchers' code) never has them.
-    worker_env = {k: v for k, v in base_env.items() if k not in SECRET_SETTINGS}
+    return admin_token, robot_tokens
 
-    def start(name: str, command: list[str], child_env: dict[str, str] | None = None) -> None:
+
+_EXE_DIR = Path(sys.executable).parent
+
+
+class _Children:
+    """The cluster's processes, each logging to LOGS/NAME.log; stopped in reverse order."""
+
+    def __init__(self, logs: Path, env: dict[str, str]) -> None:
+        from .local_secrets import SECRET_SETTINGS
+
+        self.logs = logs
+        logs.mkdir(exist_ok=True)
+        self.children: list[subprocess.Popen[bytes]] = []
+        # No child inherits a robot token from this shell; each worker gets its own.
+        self.env = {k: v for k, v in env.items() if k not in _WORKER_TOKEN_VARIABLES}
+        # The server's secrets are the API's and the dispatcher's; a worker (which runs
+        # researchers' code) never has them.
+        self.worker_env = {k: v for k, v in self.env.items() if k not in SECRET_SETTINGS}
+
+    def start(
+        self, name: str, command: list[Path | str], env: dict[str, str] | None = None
+    ) -> None:
         # Secrets go to a child in its environment (readable only by this user and root),
         # never in its command line (/proc/PID/cmdline is readable by every local user).
-        log_file = (logs / f"{name}.log").open("ab")
-        children.append(
+        log_file = (self.logs / f"{name}.log").open("ab")
+        self.children.append(
             subprocess.Popen(
-                command,
-                env=base_env if child_env is None else child_env,
+                [str(part) for part in command],
+                env=self.env if env is None else env,
                 stdout=log_file,
                 stderr=log_file,
             )
         )
 
-    # SIGTERM (a service manager, or a shell's background job, which ignores SIGINT)
-    # stops the cluster the way Ctrl-C does.
-    signal.signal(signal.SIGTERM, _interrupt)
-    start("api", [str(exe / "trifinger-cluster"), "serve", "--port", str(port)])
-    try:
-        _wait_ready(url)
-        start("dispatcher", [str(exe / "trifinger-cluster"), "dispatcher"])
-        for name, token in robot_tokens.items():
-            start(
-                f"worker-{name}",
-                [
-                    str(exe / "trifinger-worker"),
-                    "serve",
-                    "--server-url",
-                    url,
-                    "--broker-url",
-                    settings.broker_url,
-                    "--queue",
-                    robot_queue(name),
-                ],
-                {**worker_env, _WORKER_TOKEN_VARIABLES[0]: token},
-            )
-        typer.echo(
-            json.dumps({"url": url, "admin_token": admin_token, "robots": list(robot_tokens)})
+    def start_worker(self, robot: str, token: str, url: str, broker_url: str) -> None:
+        command: list[Path | str] = [_EXE_DIR / "trifinger-worker", "serve", "--server-url", url]
+        command += ["--broker-url", broker_url, "--queue", robot_queue(robot)]
+        self.start(
+            f"worker-{robot}", command, {**self.worker_env, _WORKER_TOKEN_VARIABLES[0]: token}
         )
-        console.print(f"cluster up at {url} with {robots} simulated robots; logs in {logs}")
-        console.print("Ctrl-C stops it")
-        while all(child.poll() is None for child in children):
+
+    def wait_for_an_exit(self) -> list[Any]:
+        """Wait until one of them exits; their command lines of those that did."""
+        while all(child.poll() is None for child in self.children):
             time.sleep(0.5)
-        failed = [c.args for c in children if c.poll() is not None]
-        console.print(f"[red]a cluster process exited:[/red] {failed}; see {logs}")
-        raise typer.Exit(ExitCode.FAILED)
-    except KeyboardInterrupt:
-        pass
-    finally:
+        return [c.args for c in self.children if c.poll() is not None]
+
+    def stop(self) -> None:
         # Workers first (their last reports need the API), then the dispatcher, the API.
+        children = self.children
         for group in (children[2:], children[1:2], children[:1]):
             for child in group:
                 if child.poll() is None:

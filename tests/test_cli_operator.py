@@ -94,6 +94,11 @@ def test_drain_then_resume_and_alerts(idle: Cluster) -> None:
     assert fleet[0]["state"] != "draining"
     alerts = run(["alerts", "list", "--all", "--json"], as_user(idle))
     assert alerts.exit_code == 0 and "data" in json.loads(alerts.stdout)
+    assert "alerts" in run(["alerts", "list"], as_user(idle)).stdout
+    history = run(["robots", "self-tests", ROBOT, "--json"], as_user(idle))
+    assert history.exit_code == 0 and json.loads(history.stdout)["robot"] == ROBOT
+    assert run(["robots", "self-tests", ROBOT], as_user(idle)).exit_code == 0
+    assert run(["alerts", "ack", "999999"], as_user(idle)).exit_code == ExitCode.REFUSED
 
 
 def test_version_completion_and_help() -> None:
