@@ -1,5 +1,6 @@
-"""Health, the OpenAPI schema, the internal API's guards, and the API under concurrency
-(a locked SQLite database, many submissions at once), on SQLite and PostgreSQL."""
+"""Health, the OpenAPI schema, the internal API's guards, the API under concurrency (a
+locked SQLite database, many submissions at once), and what the fleet views cost the
+database, on SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
@@ -8,13 +9,17 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import pytest
 import server_fixtures as sf
 from fastapi.testclient import TestClient
-from server_fixtures import API, Cluster, ClusterFactory
+from server_fixtures import API, Cluster, ClusterFactory, UserHandle
+from sqlalchemy import event
 
-from trifinger_cluster.policy_interface.protocol.names import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import API_PREFIX, JobStatus
+from trifinger_cluster.server import api as api_package
+from trifinger_cluster.server.api import dashboard
 from trifinger_cluster.server.app import create_app
 from trifinger_cluster.server.models import Role
 
@@ -68,6 +73,19 @@ def test_openapi_has_stable_operation_ids(cluster: Cluster) -> None:
         assert operations[name][1].startswith(f"{API}/internal/"), name
     # every operation has a hand-given id (no generated "submit_job_api_v1_jobs_post")
     assert all("_api_v1_" not in op_id for op_id in operations), sorted(operations)
+
+
+def test_the_api_prefix_is_written_in_one_place(cluster: Cluster) -> None:
+    """The routers are put together once, under API_PREFIX (``server/api/__init__.py``):
+    no route module writes the prefix, and the dashboard's scripts take it from one
+    constant."""
+    for module in Path(api_package.__file__).parent.glob("*.py"):
+        assert API_PREFIX not in module.read_text(), module.name
+    scripts = {p.name: p.read_text() for p in dashboard.STATIC_DIR.glob("*.js")}
+    assert [name for name, text in scripts.items() if API_PREFIX in text] == ["common.js"]
+    paths = cluster.client.get("/openapi.json").json()["paths"]
+    at_root = [path for path in paths if not path.startswith(f"{API_PREFIX}/")]
+    assert sorted(at_root) == ["/healthz", "/readyz"]
 
 
 def test_robots_list_needs_a_user_token(cluster: Cluster) -> None:
@@ -215,3 +233,72 @@ def test_concurrent_submissions_all_succeed(make_cluster: ClusterFactory) -> Non
     # whatever interleaving: never two jobs for one robot
     robots = [a.robot_name for a in cluster.sent]
     assert len(robots) == len(set(robots)) <= 2
+
+
+# -- what the fleet views cost ------------------------------------------------------------
+
+
+def _grow_fleet(cluster: Cluster, operator: UserHandle, researcher: UserHandle, n: int) -> None:
+    """``n`` more robots, each with everything a fleet view shows beside a robot: two
+    self-tests and an operator's pending command; every second one runs a job, the
+    others were deactivated by a failed self-test (an open alert)."""
+    start = len(cluster.client.get(f"{API}/robots", headers=operator.headers).json()["data"])
+    for i in range(start, start + n):
+        name = f"r{i:02d}"
+        worker = cluster.robot(name)
+        for _ in range(2):
+            assert worker.self_test(True).status_code == 204
+        asked = cluster.client.post(f"{API}/robots/{name}/selftest", headers=operator.headers)
+        assert asked.status_code == 200, asked.text
+        if i % 2:
+            assert worker.self_test(False, "reach_pose_0 over its threshold").status_code == 204
+            continue
+        job_id = cluster.submit_ok(researcher, robot=name)
+        assert [a.robot_name for a in cluster.dispatch()] == [name]
+        assert worker.claim(job_id).status_code == 200
+        assert worker.report(job_id, JobStatus.RUNNING).status_code == 204
+
+
+def _statements(cluster: Cluster, path: str, user: UserHandle) -> int:
+    """The SQL statements answering ``GET path`` (the server's own threads, which beat and
+    send alerts in the background, are not counted)."""
+    seen: list[str] = []
+
+    def count(*args: Any) -> None:
+        if not threading.current_thread().name.startswith("trifinger-"):
+            seen.append(args[2])
+
+    event.listen(cluster.db.engine, "before_cursor_execute", count)
+    try:
+        response = cluster.client.get(f"{API}{path}", headers=user.headers)
+    finally:
+        event.remove(cluster.db.engine, "before_cursor_execute", count)
+    assert response.status_code == 200, response.text
+    return len(seen)
+
+
+def test_the_fleet_views_cost_the_same_for_2_and_for_20_robots(
+    make_cluster: ClusterFactory,
+) -> None:
+    cluster = make_cluster(max_running_jobs_per_user=100)
+    operator = cluster.user("olga", Role.OPERATOR)
+    researcher = cluster.user("alice")
+    views = {
+        "/robots": researcher,
+        "/operators/robots": operator,
+        "/dashboard/snapshot?scope=fleet": operator,
+        "/dashboard/snapshot?scope=own": researcher,
+    }
+    _grow_fleet(cluster, operator, researcher, 2)
+    few = {path: _statements(cluster, path, user) for path, user in views.items()}
+    _grow_fleet(cluster, operator, researcher, 18)
+    many = {path: _statements(cluster, path, user) for path, user in views.items()}
+    assert many == few
+    # what the 20 robots look like: every part was there to be loaded
+    fleet = cluster.client.get(f"{API}/operators/robots", headers=operator.headers).json()
+    robots = fleet["data"]
+    assert len(robots) == 20
+    assert sum(r["current_job"] is not None for r in robots) == 10
+    assert sum(r["open_alerts"] for r in robots) == 10
+    assert all(len(r["pending_commands"]) == 1 for r in robots)
+    assert all(r["last_self_test"] is not None for r in robots)

@@ -4,6 +4,8 @@
 // Every value from the server goes into the page through textContent or an attribute,
 // never parsed as HTML: job errors and self-test summaries are not trusted text.
 
+/** Where the server's API lives (its API_PREFIX, policy_interface/protocol/names.py). */
+export const API = "/api/v1";
 const TOKEN_KEY = "trifinger-cluster.token";
 const SVG_NS = "http://www.w3.org/2000/svg";
 
@@ -262,7 +264,7 @@ export function loginBar(container, { onLogin, onLogout }) {
 
   async function check() {
     try {
-      const me = await api("/api/v1/dashboard/me");
+      const me = await api(`${API}/dashboard/me`);
       message.textContent = "";
       fill(
         container,

@@ -1,8 +1,9 @@
 // The fleet view: robots, alerts, queue per user, running jobs and recent failures,
-// live from GET /api/v1/dashboard/events (an EventSource with a short-lived ticket),
+// live from GET {API}/dashboard/events (an EventSource with a short-lived ticket),
 // and the operators' actions on robots and alerts.
 
 import {
+  API,
   ApiError,
   api,
   badge,
@@ -83,7 +84,7 @@ async function connect() {
   if (!getToken()) return;
   let ticket;
   try {
-    ticket = await api("/api/v1/dashboard/ticket", { method: "POST" });
+    ticket = await api(`${API}/dashboard/ticket`, { method: "POST" });
   } catch (error) {
     if (error.status === 401) {
       login.expired(error);
@@ -337,7 +338,7 @@ async function alertsFallback() {
   if (Date.now() - view.alertsFetchedAt < ALERTS_FALLBACK_MS) return;
   view.alertsFetchedAt = Date.now();
   try {
-    const answer = await api("/api/v1/alerts?open=true");
+    const answer = await api(`${API}/alerts?open=true`);
     renderAlerts(Array.isArray(answer) ? answer : answer.data || [], null);
   } catch (error) {
     renderAlerts([], explain(error, "Loading the alerts"));
@@ -426,7 +427,7 @@ async function act(robot, action, button) {
   button.disabled = true;
   showMessage(`${action} ${robot}…`, "pending");
   try {
-    const answer = await api(`/api/v1/robots/${encodeURIComponent(robot)}/${action}`, {
+    const answer = await api(`${API}/robots/${encodeURIComponent(robot)}/${action}`, {
       method: "POST",
       body,
     });
@@ -453,7 +454,7 @@ async function act(robot, action, button) {
 async function ack(id, button) {
   button.disabled = true;
   try {
-    await api(`/api/v1/alerts/${encodeURIComponent(id)}/ack`, { method: "POST" });
+    await api(`${API}/alerts/${encodeURIComponent(id)}/ack`, { method: "POST" });
     showMessage(`alert ${id} acknowledged`, "ok");
     button.closest("li").remove();
     view.alertsFetchedAt = 0;

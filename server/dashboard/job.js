@@ -2,10 +2,10 @@
 // token and shown through a blob URL), per-episode success (results.json, or the episode
 // summaries of the live stream until it exists) and downloads.
 //
-// The live part reads GET /api/v1/jobs/{id}/events with fetch(), which, unlike
+// The live part reads GET {API}/jobs/{id}/events with fetch(), which, unlike
 // EventSource, can send the Authorization header: no ticket is needed here.
 
-import { api, badge, download, explain, fill, getToken, h, localTime, loginBar, progressBar } from "./common.js";
+import { API, api, badge, download, explain, fill, getToken, h, localTime, loginBar, progressBar } from "./common.js";
 
 const FINAL = new Set(["succeeded", "failed", "cancelled", "timed_out"]);
 const RETRY_MS = 3000;
@@ -45,7 +45,7 @@ async function load() {
   }
   let job;
   try {
-    job = await api(`/api/v1/jobs/${jobId}`);
+    job = await api(`${API}/jobs/${jobId}`);
   } catch (error) {
     if (error.status === 401) login.expired(error);
     else message(explain(error, `Loading job ${jobId}`));
@@ -94,7 +94,7 @@ function renderJob(job) {
 async function loadArtifacts() {
   let artifacts;
   try {
-    artifacts = (await api(`/api/v1/jobs/${jobId}/artifacts`)).data;
+    artifacts = (await api(`${API}/jobs/${jobId}/artifacts`)).data;
   } catch (error) {
     message(explain(error, "Listing the artifacts"));
     return;
@@ -210,7 +210,7 @@ async function followEvents() {
   page.follow = controller;
   setLive("connecting", "connecting…");
   try {
-    const response = await fetch(`/api/v1/jobs/${jobId}/events?after=${page.lastEventId}`, {
+    const response = await fetch(`${API}/jobs/${jobId}/events?after=${page.lastEventId}`, {
       headers: { Authorization: `Bearer ${getToken()}`, Accept: "text/event-stream" },
       signal: controller.signal,
     });
@@ -258,7 +258,7 @@ async function onFrame(frame) {
       renderEpisodes([...page.liveEpisodes.values()], null);
     }
   } else if (kind === "state") {
-    const job = await api(`/api/v1/jobs/${jobId}`).catch(() => null);
+    const job = await api(`${API}/jobs/${jobId}`).catch(() => null);
     if (job) renderJob(job);
     if (job && FINAL.has(job.state)) await loadArtifacts();
   } else if (kind === "end") {
