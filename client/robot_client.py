@@ -1,21 +1,27 @@
 """The robot worker's client of the internal API (``/api/v1/internal``).
 
 Every call carries the robot's own token, which can act only on jobs dispatched to
-that robot. One method per endpoint::
+that robot. One typed method per endpoint; requests are built and answers parsed with
+the contract's own classes (:mod:`~trifinger_cluster.policy_interface.protocol.robot_api`)::
 
     robot = RobotClient("http://server:8000", token)
-    robot.register("sim")                       -> RobotStatus
-    robot.heartbeat()                           -> RobotStatus (cancel_requested)
-    robot.claim_job(job_id)                     -> ClaimedJob   (409: ApiError)
-    robot.report_state(job_id, "running")
+    robot.register("sim")                       -> HeartbeatAnswer (cancel flag, commands)
+    robot.heartbeat()                           -> HeartbeatAnswer
+    robot.ack_command(command_id, result)
+    robot.claim_job(job_id)                     -> JobClaimed   (409: ApiError)
+    robot.report_state(job_id, JobStatus.RUNNING)
     robot.report_progress(job_id, episode, step, episode_length, episode_return, summary)
     robot.report_logs(job_id, ["line", ...])
-    robot.report_self_test(job_id, passed, summary, checks)
-    robot.upload_artifact(job_id, attempt, path) -> StoredArtifact
+    robot.report_self_test(passed, summary, checks, job_id=... | command_id=...)
+    robot.upload_artifact(job_id, attempt, path) -> ArtifactStored
 
-``base_url`` may be the server's root (``http://server:8000``) or already end in
-``/api/v1``. The types here mirror the server's schemas; the client imports none of
-the server's code.
+Each request is sent once: this client does not retry (``NO_RETRY``). The worker
+retries at one level, its own (``worker/delivery.py``), with the patience each report
+deserves. A request the server would refuse for its form (a field out of range) is
+refused here, as the same :class:`ApiError` 422, without being sent.
+
+``base_url`` may be the server's root (``http://server:8000``) or already end in the
+API prefix.
 """
 
 from __future__ import annotations
@@ -23,63 +29,31 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, TypeVar
 
 import httpx
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ValidationError
 
-from .http import DEFAULT_RETRY, DEFAULT_TIMEOUT, HttpClient, RetryPolicy
+from trifinger_cluster.policy_interface.protocol.names import API_PREFIX, JobStatus
+from trifinger_cluster.policy_interface.protocol.robot_api import (
+    ArtifactStored,
+    CommandAck,
+    HeartbeatAnswer,
+    JobClaimed,
+    LogReport,
+    ProgressReport,
+    RobotRegister,
+    SelfTestReportIn,
+    StateReport,
+)
 
-API_PREFIX = "/api/v1"
+from .http import DEFAULT_TIMEOUT, NO_RETRY, ApiError, HttpClient, RetryPolicy
+
 _CHUNK = 1 << 20
+#: An upload may take long to send and to be checked (its sha256) by the server.
+_UPLOAD_TIMEOUT = httpx.Timeout(60.0, connect=5.0, read=300.0, write=300.0)
 
-ClockName = Literal["realtime", "fast"]
-StateName = Literal[
-    "queued",
-    "preparing",
-    "running",
-    "self_test",
-    "succeeded",
-    "failed",
-    "host_error",
-    "cancelled",
-    "timed_out",
-]
-
-
-class _Answer(BaseModel):
-    model_config = ConfigDict(extra="ignore", frozen=True)
-
-
-class RobotStatus(_Answer):
-    """The answer to a registration or heartbeat."""
-
-    robot: str
-    state: str
-    job_id: int | None
-    #: the robot's current job was cancelled by its user: stop it safely
-    cancel_requested: bool
-
-
-class ClaimedJob(_Answer):
-    """A job this robot claimed: what to run."""
-
-    id: int
-    task: str
-    repository: str
-    ref: str
-    n_episodes: int
-    episode_length: int | None
-    clock: ClockName
-    attempt: int
-    wall_time_s: float
-    robot_id: int
-
-
-class StoredArtifact(_Answer):
-    name: str
-    size: int
-    sha256: str
+_Request = TypeVar("_Request", bound=BaseModel)
 
 
 def api_base(base_url: str) -> str:
@@ -109,7 +83,7 @@ class RobotClient:
         token: str,
         *,
         timeout: httpx.Timeout | float = DEFAULT_TIMEOUT,
-        retry: RetryPolicy = DEFAULT_RETRY,
+        retry: RetryPolicy = NO_RETRY,
         transport: httpx.BaseTransport | None = None,
     ) -> None:
         self.http = HttpClient(
@@ -129,60 +103,89 @@ class RobotClient:
     def __exit__(self, *_exc: object) -> None:
         self.close()
 
-    # -- the robot ---------------------------------------------------------------
-    def register(self, backend: str = "sim") -> RobotStatus:
-        """Announce the worker (at its start); a repeat is harmless."""
-        response = self.http.request(
-            "POST", "/internal/robots/register", json={"backend": backend}, safe_to_retry=True
-        )
-        return RobotStatus.model_validate(response.json())
+    def _body(self, model: type[_Request], path: str, **fields: Any) -> dict[str, Any]:
+        """``fields`` as the JSON of ``model``; a 422 :class:`ApiError` (unsent) when
+        the server would refuse them."""
+        try:
+            request = model(**fields)
+        except ValidationError as error:
+            detail = error.errors(include_url=False, include_context=False, include_input=False)
+            raise ApiError(422, detail, "POST", self.http.url_of(path)) from None
+        document: dict[str, Any] = request.model_dump(mode="json")
+        return document
 
-    def heartbeat(self) -> RobotStatus:
-        response = self.http.request("POST", "/internal/robots/heartbeat", safe_to_retry=True)
-        return RobotStatus.model_validate(response.json())
+    def _post(
+        self,
+        path: str,
+        body: dict[str, Any] | None = None,
+        *,
+        params: dict[str, int] | None = None,
+        timeout: httpx.Timeout | float | None = None,
+    ) -> httpx.Response:
+        return self.http.request("POST", path, json=body, params=params, timeout=timeout)
+
+    # -- the robot ---------------------------------------------------------------
+    def register(
+        self, backend: str = "sim", *, timeout: httpx.Timeout | float | None = None
+    ) -> HeartbeatAnswer:
+        """Announce the worker (at its start); a repeat is harmless."""
+        path = "/internal/robots/register"
+        body = self._body(RobotRegister, path, backend=backend)
+        return HeartbeatAnswer.model_validate(self._post(path, body, timeout=timeout).json())
+
+    def heartbeat(self, *, timeout: httpx.Timeout | float | None = None) -> HeartbeatAnswer:
+        """The robot is alive; the answer carries its job's cancel flag and the
+        operators' commands not acknowledged yet."""
+        response = self._post("/internal/robots/heartbeat", timeout=timeout)
+        return HeartbeatAnswer.model_validate(response.json())
+
+    def ack_command(self, command_id: int, result: dict[str, Any] | None) -> None:
+        """The worker ran (or refused) an operator's command: it is not sent again."""
+        path = f"/internal/robots/commands/{command_id}/ack"
+        self._post(path, self._body(CommandAck, path, result=result))
 
     def report_self_test(
         self,
-        job_id: int | None,
         passed: bool,
         summary: str,
         checks: list[dict[str, Any]],
+        *,
+        job_id: int | None = None,
+        command_id: int | None = None,
     ) -> None:
-        """A failed self-test takes the robot out of service (server-side)."""
-        params = {} if job_id is None else {"job_id": job_id}
-        self.http.request(
-            "POST",
-            "/internal/robots/self-test",
-            params=params,
-            json={"passed": passed, "summary": summary, "checks": checks},
-        )
+        """After a job (``job_id``) or for an operator's command (``command_id``). A
+        failed self-test takes the robot out of service (server-side)."""
+        path = "/internal/robots/self-test"
+        params = {
+            name: value
+            for name, value in (("job_id", job_id), ("command_id", command_id))
+            if value is not None
+        }
+        body = self._body(SelfTestReportIn, path, passed=passed, summary=summary, checks=checks)
+        self._post(path, body, params=params)
 
     # -- its jobs ------------------------------------------------------------------
-    def claim_job(self, job_id: int) -> ClaimedJob:
+    def claim_job(self, job_id: int) -> JobClaimed:
         """Start the job (queued -> preparing). 409 when it is not claimable: already
         started (a redelivered message), cancelled, or not dispatched to this robot.
-
-        Not retried here: after a lost answer a repeat gets 409 although the first try
-        may have claimed it; the caller decides (see ``queue_worker``).
-        """
-        response = self.http.request("POST", f"/internal/jobs/{job_id}/claim")
-        return ClaimedJob.model_validate(response.json())
+        After a lost answer a repeat gets 409 although the first try may have claimed
+        it; the caller decides (``worker/claims.py``)."""
+        return JobClaimed.model_validate(self._post(f"/internal/jobs/{job_id}/claim").json())
 
     def report_state(
         self,
         job_id: int,
-        state: StateName,
+        state: JobStatus,
         message: str | None = None,
         commit: str | None = None,
         results: dict[str, Any] | None = None,
     ) -> None:
         """Safe to repeat: the server ignores a report of the state the job is in."""
-        body: dict[str, Any] = {"state": state, "message": message}
-        if commit is not None:
-            body["commit"] = commit
-        if results is not None:
-            body["results"] = results
-        self.http.request("POST", f"/internal/jobs/{job_id}/state", json=body, safe_to_retry=True)
+        path = f"/internal/jobs/{job_id}/state"
+        body = self._body(
+            StateReport, path, state=state, message=message, commit=commit, results=results
+        )
+        self._post(path, body)
 
     def report_progress(
         self,
@@ -193,21 +196,25 @@ class RobotClient:
         episode_return: float | None = None,
         summary: dict[str, Any] | None = None,
     ) -> None:
-        body: dict[str, Any] = {
-            "episode": episode,
-            "step": step,
-            "episode_length": episode_length,
-            "episode_return": episode_return,
-            "summary": summary,
-        }
-        self.http.request("POST", f"/internal/jobs/{job_id}/progress", json=body)
+        path = f"/internal/jobs/{job_id}/progress"
+        body = self._body(
+            ProgressReport,
+            path,
+            episode=episode,
+            step=step,
+            episode_length=episode_length,
+            episode_return=episode_return,
+            summary=summary,
+        )
+        self._post(path, body)
 
     def report_logs(self, job_id: int, lines: list[str]) -> None:
-        self.http.request("POST", f"/internal/jobs/{job_id}/logs", json={"lines": lines})
+        path = f"/internal/jobs/{job_id}/logs"
+        self._post(path, self._body(LogReport, path, lines=lines))
 
     def upload_artifact(
         self, job_id: int, attempt: int, path: Path, name: str | None = None
-    ) -> StoredArtifact:
+    ) -> ArtifactStored:
         """Stream ``path`` to the server with its sha256; the server checks it (422 on a
         mismatch). A PUT: repeating it replaces the same file."""
         name = name or path.name
@@ -222,6 +229,6 @@ class RobotClient:
                 "Content-Type": "application/octet-stream",
                 "Content-Length": str(path.stat().st_size),
             },
-            timeout=httpx.Timeout(60.0, connect=5.0, read=300.0, write=300.0),
+            timeout=_UPLOAD_TIMEOUT,
         )
-        return StoredArtifact.model_validate(response.json())
+        return ArtifactStored.model_validate(response.json())

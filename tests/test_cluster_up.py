@@ -31,7 +31,7 @@ import pytest
 from hostile_repos import git_repo
 from live_cluster import free_port, wait_for
 
-from trifinger_cluster.worker.queue_worker import ConfigurationError, read_token_file
+from trifinger_cluster.worker.robot_token import ConfigurationError, read_token_file
 
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE = REPO / "examples" / "torchscript_mlp"

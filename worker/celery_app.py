@@ -17,28 +17,23 @@ One worker process per robot, consuming only its robot's queue (``robot.NAME``):
   a running job runs on and reports its end; only the acknowledgement of its message
   fails, the message is restored to the queue on reconnection, and the claim refuses it.
 
-The server sends the task by name and imports none of this.
+The app is built from a :class:`~.settings.WorkerSettings` passed to
+:func:`build_celery_app` (``trifinger-worker serve`` passes its own); nothing is read
+from the environment at import time. The server sends the task by name and imports
+none of this.
 """
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
 from celery import Celery
-from celery.signals import worker_ready, worker_shutdown
-
-from trifinger_cluster.policy_interface.protocol.names import RUN_JOB_TASK
 
 from . import queue_worker
+from .settings import WorkerSettings
 
-DEFAULT_BROKER_URL = "redis://127.0.0.1:6379/0"
 #: Above the longest job (its wall time, 1 h by default, plus reset and self-test).
 VISIBILITY_TIMEOUT_S = 4 * 3600
-
-
-def broker_url_from_env() -> str:
-    return os.environ.get("TRIFINGER_BROKER_URL", DEFAULT_BROKER_URL)
 
 
 def transport_options_for(broker_url: str) -> dict[str, Any]:
@@ -51,44 +46,41 @@ def transport_options_for(broker_url: str) -> dict[str, Any]:
     return {}
 
 
-_BROKER_URL = broker_url_from_env()
-app = Celery("trifinger_worker")
-app.conf.update(
-    broker_url=_BROKER_URL,
-    broker_connection_retry_on_startup=True,
-    broker_connection_retry=True,
-    #: None: retry forever (the default, 100, makes the worker exit after ~45 minutes)
-    broker_connection_max_retries=None,
-    broker_transport_options=transport_options_for(_BROKER_URL),
-    task_serializer="json",
-    result_serializer="json",
-    accept_content=["json"],
-    task_ignore_result=True,
-    task_acks_late=True,
-    task_reject_on_worker_lost=True,
-    worker_prefetch_multiplier=1,
-    worker_concurrency=1,
-    worker_pool="solo",
-    worker_cancel_long_running_tasks_on_connection_loss=True,
-    worker_hijack_root_logger=True,
-    task_track_started=False,
-)
+def celery_config(broker_url: str) -> dict[str, Any]:
+    """The worker's Celery configuration (the module docstring says why each)."""
+    return {
+        "broker_url": broker_url,
+        "broker_connection_retry_on_startup": True,
+        "broker_connection_retry": True,
+        #: None: retry forever (the default, 100, makes the worker exit after ~45 minutes)
+        "broker_connection_max_retries": None,
+        "broker_transport_options": transport_options_for(broker_url),
+        "task_serializer": "json",
+        "result_serializer": "json",
+        "accept_content": ["json"],
+        "task_ignore_result": True,
+        "task_acks_late": True,
+        "task_reject_on_worker_lost": True,
+        "worker_prefetch_multiplier": 1,
+        "worker_concurrency": 1,
+        "worker_pool": "solo",
+        "worker_cancel_long_running_tasks_on_connection_loss": True,
+        "worker_hijack_root_logger": True,
+        "task_track_started": False,
+    }
 
 
-def _run_job(job_id: int) -> None:
-    """Claim job ``job_id`` through the API and run it; a refused claim does nothing."""
-    queue_worker.run_claimed_job(int(job_id))
+def build_celery_app(settings: WorkerSettings) -> Celery:
+    """The robot worker's Celery app for ``settings``: its broker, its one task, and
+    the robot's worker started when Celery's worker is ready."""
+    app = Celery("trifinger_worker", set_as_current=False)
+    app.conf.update(celery_config(settings.broker_url))
+    queue_worker.wire(app, settings)
+    return app
 
 
-def _start_heartbeat(**_kwargs: Any) -> None:
-    # Register the robot and keep it alive while idle, not only during jobs.
-    queue_worker.start_worker()
-
-
-def _stop_heartbeat(**_kwargs: Any) -> None:
-    queue_worker.stop_worker()
-
-
-run_job = app.task(name=RUN_JOB_TASK, ignore_result=True, acks_late=True)(_run_job)
-worker_ready.connect(_start_heartbeat, weak=False)
-worker_shutdown.connect(_stop_heartbeat, weak=False)
+#: For Celery's own command line only (``celery -A trifinger_cluster.worker.celery_app
+#: inspect ping``, the containers' health check): the same configuration, its broker
+#: from ``TRIFINGER_BROKER_URL`` when the configuration is first used; no task.
+app = Celery("trifinger_worker", set_as_current=False)
+app.add_defaults(lambda: celery_config(WorkerSettings().broker_url))

@@ -7,20 +7,34 @@ fsync of the folder). The folder, with the job's output files, stays until the s
 has acknowledged every file, the self-test and the final state. A worker that restarts
 finds the report of the job the server still counts as its own and sends it again,
 instead of handing the job back as a host error.
+
+The report is made from the runner's :class:`~.job.JobOutcome` alone; the file is read
+back only by a restarted worker.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
-from dataclasses import asdict, dataclass
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
+
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
+
+from .job import JobOutcome
+from .results import json_safe
 
 FINAL_REPORT_FILE = "final_report.json"
 
 
-@dataclass
+#: The server keeps at most this many characters of a message or a self-test summary.
+MAX_TEXT = 20_000
+
+
+@dataclass(frozen=True)
 class FinalReport:
     job_id: int
     attempt: int
@@ -33,10 +47,53 @@ class FinalReport:
     results: dict[str, Any] | None
     #: ``{"passed": bool, "summary": str, "checks": [...]}`` when the self-test ran
     self_test: dict[str, Any] | None
-    #: the job's output files, each uploaded as an artifact
+    #: the folder of the job's output files
     out_dir: str | None
     #: the server recorded the self-test (it is not sent twice)
     self_test_delivered: bool = False
+    #: the names of the output files in ``out_dir``, each uploaded as an artifact
+    files: list[str] = field(default_factory=list)
+
+    @classmethod
+    def of_outcome(
+        cls,
+        job_id: int,
+        attempt: int,
+        status: JobStatus,
+        message: str,
+        outcome: JobOutcome | None,
+        states: Sequence[str],
+    ) -> FinalReport:
+        """What to send of a job that ended ``status``: ``outcome`` is None when the
+        runner itself crashed (nothing but the state to report)."""
+        report = cls(
+            job_id=job_id,
+            attempt=attempt,
+            states=[str(state) for state in states],
+            state=status.value,
+            message=message[:MAX_TEXT] or None,
+            commit=None,
+            results=None,
+            self_test=None,
+            out_dir=None,
+        )
+        if outcome is None:
+            return report
+        self_test = outcome.self_test
+        return dataclasses.replace(
+            report,
+            commit=outcome.commit,
+            results=None if outcome.aggregate is None else json_safe(dict(outcome.aggregate)),
+            self_test=None
+            if self_test is None
+            else {
+                "passed": bool(self_test.get("passed")),
+                "summary": str(self_test.get("summary", ""))[:MAX_TEXT],
+                "checks": json_safe(list(self_test.get("checks", []))),
+            },
+            out_dir=str(outcome.out_dir),
+            files=list(outcome.files),
+        )
 
     def save(self, job_dir: Path) -> Path:
         """Write durably to ``job_dir``; returns the file's path."""

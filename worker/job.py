@@ -1,6 +1,6 @@
 """A job on one robot: start the policy, run its episodes, reset, self-test, report.
 
-Order (the seed's "Data Collection" appendix; ``docs/design.md``): for each episode,
+Order (``docs/design.md``, "A job on one robot"): for each episode,
 fingers to the start pose, the deterministic goal of (robot, episode), the episode, the
 cube moved off the barrier -- after *every* episode, the last one and a broken-off one
 included; then the self-test, then the cube re-centred. So the self-test never starts
@@ -11,6 +11,11 @@ a full disk still yields one.
 The robot is acquired only once the policy process is ready, so a policy that cannot
 even start never moves the robot. Once the robot has moved, whatever happens, it ends
 at zero torque and gets its self-test.
+
+What to run is immutable: a :class:`JobOrder` (the job as asked, before its policy is
+known) and a :class:`JobSpec` (the order plus the policy class). A job of a repository
+gets its spec from its preparation, once the checkout's ``trifinger.toml`` named the
+class; the runner then returns one complete :class:`JobOutcome`.
 """
 
 from __future__ import annotations
@@ -21,8 +26,8 @@ import json
 import logging
 import os
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, fields
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Protocol
@@ -81,11 +86,12 @@ IMAGE_OBS_REALTIME_MESSAGE = (
 )
 
 
-@dataclass
-class JobSpec:
+@dataclass(frozen=True)
+class JobOrder:
+    """A job as asked: everything but the policy class, which its repository names."""
+
     task: Task
     robot_id: int
-    policy_class: str
     n_episodes: int
     clock: ClockMode = ClockMode.REALTIME
     charge_policy_time: bool = True
@@ -105,7 +111,20 @@ class JobSpec:
     #: validator, whose simulated robot is discarded
     post_job_checks: bool = True
     #: repository, commit, user, ... copied into info.json
-    info: dict[str, Any] = field(default_factory=dict)
+    info: Mapping[str, Any] = field(default_factory=dict)
+
+    def with_policy(self, policy_class: str, info: Mapping[str, Any] | None = None) -> JobSpec:
+        """The spec that runs ``policy_class``; ``info`` is added to the order's."""
+        values = {f.name: getattr(self, f.name) for f in fields(JobOrder)}
+        values["info"] = {**self.info, **(info or {})}
+        return JobSpec(**values, policy_class=policy_class)
+
+
+@dataclass(frozen=True, kw_only=True)
+class JobSpec(JobOrder):
+    """What the job runner runs: the order and the policy class to start."""
+
+    policy_class: str
 
 
 @dataclass
@@ -132,12 +151,12 @@ class PreparationFailed(Exception):
         self.message = message
 
 
-@dataclass
+@dataclass(frozen=True)
 class Prepared:
     launch: PolicyLaunch
-    policy_class: str
-    #: added to info.json (resolved commit, ...)
-    info: dict[str, Any] = field(default_factory=dict)
+    #: the order with the policy class the repository names and what preparing found
+    #: (resolved commit, ...) in its info
+    spec: JobSpec
 
 
 #: Fetch and build a policy into a launchable form; runs as the job's first stage.
@@ -168,12 +187,41 @@ class SilentObserver:
         pass
 
 
-@dataclass
+@dataclass(frozen=True)
+class Artifact:
+    """One output file of a job, as ``report.json`` lists it."""
+
+    name: str
+    sha256: str
+    size: int
+
+
+@dataclass(frozen=True)
 class JobOutcome:
+    """Everything a job's end is: nothing of it needs to be read back from the files.
+
+    ``report`` is the document written to ``report.json``; the other fields are the
+    facts a caller reports (the commit comes from the job's preparation).
+    """
+
     status: JobStatus
     message: str
-    report: dict[str, Any]
+    report: Mapping[str, Any]
     out_dir: Path
+    #: the commit the job ran; None when it never got that far (or a local folder ran)
+    commit: str | None = None
+    #: the metrics over the episodes (``results.json``'s ``aggregate``); None when that
+    #: file could not be written
+    aggregate: Mapping[str, Any] | None = None
+    #: ``SelfTestReport.to_dict()`` when the self-test ran
+    self_test: Mapping[str, Any] | None = None
+    #: the output files (``report.json`` itself not among them), by name
+    artifacts: tuple[Artifact, ...] = ()
+
+    @property
+    def files(self) -> tuple[str, ...]:
+        """The names of every output file to hand over: the artifacts and the report."""
+        return (*(a.name for a in self.artifacts), REPORT_FILE)
 
 
 def _now() -> str:
@@ -218,9 +266,13 @@ def sim_robot_factory(faults: Sequence[Fault] = ()) -> RobotFactory:
 
 
 class JobRunner:
+    """Runs one job: ``spec`` is a :class:`JobSpec` with ``launch``, or a
+    :class:`JobOrder` with ``prepare``, whose :class:`Prepared` gives the spec and the
+    launch (fetching and building are the job's first stage, inside its wall time)."""
+
     def __init__(
         self,
-        spec: JobSpec,
+        spec: JobOrder,
         out_dir: Path,
         launch: PolicyLaunch | None = None,
         observer: JobObserver | None = None,
@@ -229,7 +281,9 @@ class JobRunner:
         prepare: Preparer | None = None,
         output_cap_bytes: int = DEFAULT_CAP_BYTES,
     ) -> None:
-        self.spec = spec
+        if prepare is None and not isinstance(spec, JobSpec):
+            raise TypeError("a JobOrder needs prepare= to name its policy class")
+        self.order = spec
         self.out_dir = Path(out_dir)
         self.launch = launch or PolicyLaunch()
         self.observer = observer or SilentObserver()
@@ -249,6 +303,8 @@ class JobRunner:
         #: an episode moved the cube and it has not been moved off the barrier since
         self._cube_needs_reset = False
         self.started_at = _now()
+        #: info.json's facts: the order's, then what preparing added (the commit, ...)
+        self.info: Mapping[str, Any] = spec.info
         self._deadline = None if spec.wall_time_s is None else time.monotonic() + spec.wall_time_s
 
     def _timed_out(self) -> bool:
@@ -263,17 +319,30 @@ class JobRunner:
         self._reserve.take()
         status, message = JobStatus.HOST_ERROR, "job runner did not finish"
         try:
-            self._write_info()
+            self._write_info(self.order)
             status, message = self._run()
             status, message = self._apply_limits(status, message)
         except Exception as error:
-            log.exception("event=job_crashed robot=%s", self.spec.robot_id)
+            log.exception("event=job_crashed robot=%s", self.order.robot_id)
             status, message = JobStatus.HOST_ERROR, f"worker error: {type(error).__name__}: {error}"
         report = self._write_report(status, message)
         # writing the report may have found the outputs incomplete (a full disk)
         status, message = JobStatus(report["status"]), str(report["message"])
         self.observer.on_status(status, message)
-        return JobOutcome(status, message, report, self.out_dir)
+        commit = self.info.get("commit")
+        return JobOutcome(
+            status,
+            message,
+            report,
+            self.out_dir,
+            commit=commit if isinstance(commit, str) else None,
+            aggregate=report["aggregate"],
+            self_test=report["self_test"],
+            artifacts=tuple(
+                Artifact(name, entry["sha256"], entry["size"])
+                for name, entry in report["artifacts"].items()
+            ),
+        )
 
     def _limit_hit(self) -> str | None:
         check = self.launch.limits_exceeded
@@ -294,7 +363,6 @@ class JobRunner:
         return JobStatus.FAILED, f"{hit} ({message})"
 
     def _run(self) -> tuple[JobStatus, str]:
-        spec = self.spec
         self.observer.on_status(JobStatus.PREPARING, "preparing the policy")
         if self.prepare is not None:
             try:
@@ -302,9 +370,12 @@ class JobRunner:
             except PreparationFailed as failure:
                 return failure.status, failure.message
             self.launch = prepared.launch
-            spec.policy_class = prepared.policy_class
-            spec.info.update(prepared.info)
-            self._write_info()
+            spec = prepared.spec
+            self.info = spec.info
+            self._write_info(spec)
+        else:
+            assert isinstance(self.order, JobSpec)  # checked in __init__
+            spec = self.order
         if not (self.out_dir / BUILD_OUTPUT_FILE).exists():
             (self.out_dir / BUILD_OUTPUT_FILE).write_text(
                 "no build step: the policy was imported from its source directory\n",
@@ -358,18 +429,17 @@ class JobRunner:
                 assert policy.info is not None
                 if policy.info.image_obs and spec.clock is ClockMode.REALTIME:
                     return JobStatus.FAILED, IMAGE_OBS_REALTIME_MESSAGE
-                return self._run_on_robot(policy)
+                return self._run_on_robot(spec, policy)
             finally:
                 policy.shutdown()
 
-    def _run_on_robot(self, policy: PolicyProcess) -> tuple[JobStatus, str]:
-        spec = self.spec
+    def _run_on_robot(self, spec: JobSpec, policy: PolicyProcess) -> tuple[JobStatus, str]:
         assert policy.info is not None
         robot = self.robot_factory(spec.robot_id, policy.info.image_obs)
         robot.set_camera_images(False)
         try:
             try:
-                status, message = self._run_episodes(robot, policy)
+                status, message = self._run_episodes(spec, robot, policy)
             except Exception as error:
                 # Ours (a full disk, the log writer, ...), never the policy's: the robot
                 # still gets its reset and self-test below.
@@ -404,7 +474,7 @@ class JobRunner:
         if self.self_test.passed:
             return status, message
         summary = self.self_test.summary()
-        log.warning("event=self_test_failed robot=%s %s", self.spec.robot_id, summary)
+        log.warning("event=self_test_failed robot=%s %s", self.order.robot_id, summary)
         if status is JobStatus.SUCCEEDED or status is JobStatus.HOST_ERROR:
             return JobStatus.HOST_ERROR, summary
         return status, f"{message}; {summary}"
@@ -415,16 +485,17 @@ class JobRunner:
         self._cube_needs_reset = False
 
     def _warm_up(self, loop: ControlLoop, goal: Goal) -> None:
-        seconds = loop.warm_up(goal, self.spec.warm_up_calls)
+        seconds = loop.warm_up(goal, self.order.warm_up_calls)
         self.warm_up_latency_s = seconds
         log.info(
             "event=policy_warm_up robot=%s calls_ms=%s",
-            self.spec.robot_id,
+            self.order.robot_id,
             ",".join(f"{s * 1000:.1f}" for s in seconds),
         )
 
-    def _run_episodes(self, robot: RobotBackend, policy: PolicyProcess) -> tuple[JobStatus, str]:
-        spec = self.spec
+    def _run_episodes(
+        self, spec: JobSpec, robot: RobotBackend, policy: PolicyProcess
+    ) -> tuple[JobStatus, str]:
         if spec.clock is ClockMode.REALTIME:
             paced = PacedRobot(robot)
             robot = paced
@@ -519,13 +590,13 @@ class JobRunner:
         return status, message
 
     # -- outputs -----------------------------------------------------------------
-    def _write_info(self) -> None:
-        spec = self.spec
+    def _write_info(self, spec: JobOrder) -> None:
+        """info.json: the order's facts at the start, the spec's once it is known."""
         info = {
             **spec.info,
             "task": spec.task.name.value,
             "robot_id": spec.robot_id,
-            "policy_class": spec.policy_class,
+            "policy_class": spec.policy_class if isinstance(spec, JobSpec) else "",
             "n_episodes": spec.n_episodes,
             "episode_length": spec.episode_length or spec.task.episode_length,
             "clock": spec.clock.value,
@@ -536,7 +607,7 @@ class JobRunner:
         _write_json(self.out_dir / INFO_FILE, info)
 
     def _write_report(self, status: JobStatus, message: str) -> dict[str, Any]:
-        spec = self.spec
+        spec = self.order
         # the space held back for exactly this moment, in case the disk is full now
         self._reserve.release()
         aggregate: Any = None

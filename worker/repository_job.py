@@ -21,6 +21,7 @@ acquired before anything is fetched and released after the runner wrote the repo
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import subprocess
 from collections.abc import Callable
@@ -45,9 +46,9 @@ from .fetch import FetchError, fetch_repository
 from .job import (
     BUILD_OUTPUT_FILE,
     JobObserver,
+    JobOrder,
     JobOutcome,
     JobRunner,
-    JobSpec,
     PolicyLaunch,
     PreparationFailed,
     Prepared,
@@ -62,11 +63,13 @@ from .settings import WorkerSettings
 _HOST_FETCH_REASONS = frozenset({"timeout", "git_failed"})
 
 
-@dataclass
+@dataclass(frozen=True)
 class RepositoryJobRequest:
     repository: str
     ref: str
-    spec: JobSpec
+    #: the job as asked; the policy class comes from the checkout's ``trifinger.toml``
+    #: (a :class:`JobSpec`'s own ``policy_class`` is not used)
+    spec: JobOrder
     submodules: bool = False
     #: validator only: copy this local folder instead of fetching ``repository``
     local_source: Path | None = None
@@ -133,7 +136,7 @@ class RepositoryPreparer:
                 JobStatus.HOST_ERROR if error.reason in _HOST_FETCH_REASONS else JobStatus.FAILED
             )
             raise PreparationFailed(status, f"fetching the repository failed: {error}") from None
-        info = {
+        info: dict[str, Any] = {
             "repository": url,
             "ref": ref,
             "commit": fetched.commit,
@@ -165,8 +168,7 @@ class RepositoryPreparer:
         repo_dir = self.sandbox_dir / "repo"
         try:
             config = load_experiment_config(repo_dir)
-            task = self.request.spec.task
-            policy_class = config.policy_for(task)
+            policy_class = config.policy_for(self.request.spec.task)
         except ExperimentConfigError as error:
             raise PreparationFailed(JobStatus.FAILED, str(error)) from None
         venv_dir = self.sandbox_dir / "venv"
@@ -215,7 +217,7 @@ class RepositoryPreparer:
             limits_exceeded=self.limits.exceeded if self.limits is not None else None,
         )
         info["build_duration_s"] = round(build.duration_s, 3)
-        return Prepared(launch=launch, policy_class=policy_class, info=info)
+        return Prepared(launch=launch, spec=self.request.spec.with_policy(policy_class, info))
 
     def _sandbox_spec(self, cwd: Path, env: dict[str, str] | None = None) -> SandboxSpec:
         return SandboxSpec(
@@ -254,13 +256,22 @@ def run_repository_job(
     job_dir.mkdir(parents=True, exist_ok=True)
     output_dir = job_dir / "output"
     runtime = PolicyRuntime.current()
-    spec = request.spec
-    spec.info = {"repository": request.repository, "ref": request.ref, **spec.info}
-    if spec.wall_time_s is None:
-        spec.wall_time_s = settings.job_wall_time_s
-    spec.startup_timeout_s = settings.startup_timeout_s
-    spec.step_timeout_s = settings.step_timeout_s
-    spec.first_action_timeout_s = settings.first_action_timeout_s
+    # the order as this worker runs it: its settings' timeouts, and for queue scale tests
+    # (no physics, so no meaningful self-test either) no post-job checks
+    order = dataclasses.replace(
+        request.spec,
+        info={"repository": request.repository, "ref": request.ref, **request.spec.info},
+        wall_time_s=(
+            settings.job_wall_time_s
+            if request.spec.wall_time_s is None
+            else request.spec.wall_time_s
+        ),
+        startup_timeout_s=settings.startup_timeout_s,
+        step_timeout_s=settings.step_timeout_s,
+        first_action_timeout_s=settings.first_action_timeout_s,
+        post_job_checks=request.spec.post_job_checks and settings.robot_backend != "kinematic",
+    )
+    request = dataclasses.replace(request, spec=order)
     limits: JobLimits | None = None
     refusal: str | None = None
     try:
@@ -291,14 +302,12 @@ def run_repository_job(
         preparer = refuse
     robot_factory = None
     if settings.robot_backend == "kinematic":
-        # queue scale tests: no physics, so no meaningful self-test either
-        spec.post_job_checks = False
 
         def robot_factory(robot_id: int, _render_cameras: bool) -> RobotBackend:
             return KinematicRobot(robot_id)
 
     runner = JobRunner(
-        spec,
+        order,
         output_dir,
         observer=observer,
         should_stop=should_stop,

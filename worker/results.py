@@ -40,6 +40,17 @@ STEP_SECONDS = TICKS_PER_STEP / TICKS_PER_SECOND
 Summary = dict[str, Any]
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with NaN and infinities as None, at any depth (JSON has neither)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def _json_float(x: float | np.floating[Any]) -> float | None:
     value = float(x)
     return value if math.isfinite(value) else None

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.markup import escape
@@ -11,7 +11,8 @@ from rich.markup import escape
 from trifinger_cluster.policy_interface.protocol.names import JobStatus, robot_of_queue
 
 from .cli_common import EXIT_CODES, console, usage_error
-from .settings import WorkerSettings
+from .robot_token import ConfigurationError
+from .settings import DEFAULT_BROKER_URL, WorkerSettings
 
 
 def serve_command(
@@ -43,7 +44,7 @@ def serve_command(
     ] = None,
     broker_url: Annotated[
         str, typer.Option("--broker-url", envvar="TRIFINGER_BROKER_URL", help="Celery broker.")
-    ] = "redis://127.0.0.1:6379/0",
+    ] = DEFAULT_BROKER_URL,
     loglevel: Annotated[str, typer.Option("--loglevel", help="Celery's log level.")] = "INFO",
 ) -> None:
     """Run this robot's queue worker: one job at a time, heartbeats, reports to the server.
@@ -53,40 +54,27 @@ def serve_command(
     line. Job settings come from TRIFINGER_WORKER_* variables (work_dir,
     allow_local_repositories, ...).
     """
-    import os
-
-    from .queue_worker import (
-        ROBOT_TOKEN_ENV,
-        ROBOT_TOKEN_FILE_ENV,
-        ConfigurationError,
-        robot_token_from_env,
-    )
-
     if robot_token is not None:
         raise usage_error(
             "--robot-token would show the token to every user of this machine (ps, "
-            f"/proc/PID/cmdline); set {ROBOT_TOKEN_ENV} or pass --robot-token-file PATH "
-            "(a file only this user can read, chmod 600)"
+            "/proc/PID/cmdline); set TRIFINGER_WORKER_ROBOT_TOKEN or pass "
+            "--robot-token-file PATH (a file only this user can read, chmod 600)"
         )
     if robot_of_queue(queue) is None:
         raise usage_error(f"--queue {queue!r}: use the robot's queue, robot.NAME")
-    if robot_token_file is not None:
-        os.environ[ROBOT_TOKEN_FILE_ENV] = str(robot_token_file.absolute())
-    try:
-        token = robot_token_from_env()
-    except ConfigurationError as error:
-        raise usage_error(str(error)) from None
-    if not token:
-        raise usage_error(
-            f"no robot token: set {ROBOT_TOKEN_ENV} or pass --robot-token-file PATH; an "
-            "operator issues it with 'trifinger-cluster robots add NAME'"
-        )
     if not server_url.startswith(("http://", "https://")):
         raise usage_error(f"--server-url {server_url!r}: use http(s)://HOST[:PORT]")
+    given: dict[str, Any] = {"queue": queue, "server_url": server_url, "broker_url": broker_url}
+    if robot_token_file is not None:
+        given["robot_token_file"] = robot_token_file.absolute()
     try:
-        settings = WorkerSettings()
+        settings = WorkerSettings(**given)
     except ValueError as error:
         raise usage_error(f"TRIFINGER_WORKER_* settings: {error}") from None
+    try:
+        settings.token()  # refuses a token file others may read, before Celery starts
+    except ConfigurationError as error:
+        raise usage_error(str(error)) from None
     from .job_limits import JobLimitsUnavailable
     from .repository_job import check_worker_host
 
@@ -100,11 +88,9 @@ def serve_command(
             "without per-job limits)"
         )
         raise typer.Exit(EXIT_CODES[JobStatus.HOST_ERROR]) from None
-    os.environ["TRIFINGER_WORKER_SERVER_URL"] = server_url
-    os.environ["TRIFINGER_BROKER_URL"] = broker_url
-    from .celery_app import app as celery_app
+    from .celery_app import build_celery_app
 
-    celery_app.conf.broker_url = broker_url
+    celery_app = build_celery_app(settings)
     celery_app.worker_main(
         [
             "worker",

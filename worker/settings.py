@@ -1,4 +1,9 @@
-"""Settings of a robot worker: one validated place, read from ``TRIFINGER_WORKER_*``."""
+"""Settings of a robot worker: one validated place, read from ``TRIFINGER_WORKER_*``
+(and the broker from ``TRIFINGER_BROKER_URL``, the name the server uses too).
+
+Every part of the worker gets its settings from one :class:`WorkerSettings` passed to
+it; nothing hands a setting on through the environment.
+"""
 
 from __future__ import annotations
 
@@ -6,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from trifinger_cluster.policy_interface.repository_url import RepositoryPolicy
@@ -19,12 +24,45 @@ from .policy_process import (
     DEFAULT_STARTUP_TIMEOUT_S,
     DEFAULT_STEP_TIMEOUT_S,
 )
+from .robot_token import ConfigurationError, read_token_file
 from .sandbox import SandboxLimits
 from .sandbox_identity import DEFAULT_LOCK_DIR, DEFAULT_UID_COUNT, DEFAULT_UID_FIRST
 
+DEFAULT_BROKER_URL = "redis://127.0.0.1:6379/0"
+
 
 class WorkerSettings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="TRIFINGER_WORKER_", extra="forbid")
+    model_config = SettingsConfigDict(
+        env_prefix="TRIFINGER_WORKER_", extra="forbid", populate_by_name=True
+    )
+
+    # -- the cluster it serves (``trifinger-worker serve``) ----------------------------
+    #: The API, e.g. http://server:8000.
+    server_url: str = ""
+    #: The robot's own token (from an operator: ``trifinger-cluster robots add NAME``).
+    robot_token: SecretStr | None = None
+    #: Or a file holding it, readable by its owner only (chmod 600).
+    robot_token_file: Path | None = None
+    #: The Celery broker the dispatcher sends jobs through.
+    broker_url: str = Field(default=DEFAULT_BROKER_URL, validation_alias="TRIFINGER_BROKER_URL")
+    #: The robot's queue, ``robot.NAME``.
+    queue: str = ""
+    #: What the robot registers as; the server injects faults only into "sim" robots.
+    #: (Not the robot the jobs run on: that is ``robot_backend``.)
+    backend: str = "sim"
+    #: A heartbeat every this many seconds, idle or busy; its answer carries the cancel
+    #: flag and the operators' commands.
+    heartbeat_interval_s: float = Field(default=2.0, gt=0)
+    #: One heartbeat waits at most this long for each of connecting, sending and the
+    #: answer, and is never retried (the next beat is): see ``heartbeat_bound_s``.
+    heartbeat_timeout_s: float = Field(default=5.0, gt=0)
+    #: How long a claim is retried while the server is unreachable.
+    claim_patience_s: float = Field(default=60.0, gt=0)
+    #: How long a report outside a job (a stale job handed back, an operator command's
+    #: answer) is retried.
+    control_report_patience_s: float = Field(default=60.0, gt=0)
+
+    # -- the jobs it runs --------------------------------------------------------------
 
     #: Folder under which each job gets its own folder.
     work_dir: Path = Path("/var/lib/trifinger-worker/jobs")
@@ -100,6 +138,34 @@ class WorkerSettings(BaseSettings):
                 f"{os.geteuid()}); make it the worker's (mode 0700) or choose another folder"
             )
         return work_dir
+
+    @property
+    def heartbeat_bound_s(self) -> float:
+        """The longest a robot that is up goes without reaching the server: the wait
+        between two beats plus one beat's request (connect, send, answer, and a
+        connection from the pool, each at most ``heartbeat_timeout_s``). It stays below
+        the server's heartbeat timeout, so that a slow or silent API never makes the
+        server take a working robot for a dead one."""
+        return self.heartbeat_interval_s + 4 * self.heartbeat_timeout_s
+
+    def token(self) -> SecretStr:
+        """The robot's token, from ``robot_token`` or the file ``robot_token_file``.
+        Raises :class:`ConfigurationError` when neither or both are set."""
+        token = "" if self.robot_token is None else self.robot_token.get_secret_value().strip()
+        if token and self.robot_token_file is not None:
+            raise ConfigurationError(
+                "both TRIFINGER_WORKER_ROBOT_TOKEN and TRIFINGER_WORKER_ROBOT_TOKEN_FILE "
+                "(--robot-token-file) are set; set only one"
+            )
+        if self.robot_token_file is not None:
+            return SecretStr(read_token_file(self.robot_token_file))
+        if not token:
+            raise ConfigurationError(
+                "no robot token: set TRIFINGER_WORKER_ROBOT_TOKEN or pass --robot-token-file "
+                "PATH (TRIFINGER_WORKER_ROBOT_TOKEN_FILE); an operator issues it with "
+                "'trifinger-cluster robots add NAME'"
+            )
+        return SecretStr(token)
 
     def repository_policy(self) -> RepositoryPolicy:
         return RepositoryPolicy(
