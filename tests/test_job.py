@@ -6,6 +6,7 @@ tests run one short episode; failures before the robot is acquired cost almost n
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any
@@ -21,7 +22,9 @@ from trifinger_cluster.worker.goals import goal_for
 from trifinger_cluster.worker.hdf5_log import read_episodes
 from trifinger_cluster.worker.job import (
     IMAGE_OBS_REALTIME_MESSAGE,
+    JobOrder,
     JobOutcome,
+    JobRunner,
     JobSpec,
     PolicyLaunch,
     run_job,
@@ -113,6 +116,25 @@ def test_successful_job_writes_every_output(tmp_path):
     np.testing.assert_allclose(log.goal_position[0], goal_for(PUSH, 1, 0).position)
     results = json.loads((out / "results.json").read_text())
     assert results["aggregate"]["n_completed"] == 1
+    # the outcome holds every fact of the job's end: nothing needs reading back
+    assert outcome.commit == "abc123"
+    assert outcome.aggregate == results["aggregate"]
+    assert outcome.self_test == report["self_test"]
+    assert {a.name: {"sha256": a.sha256, "size": a.size} for a in outcome.artifacts} == (
+        report["artifacts"]
+    )
+    assert set(outcome.files) == {p.name for p in out.iterdir() if not p.name.startswith(".")}
+
+
+def test_a_job_order_runs_only_with_a_preparation_that_names_its_policy(tmp_path):
+    order = JobOrder(task=PUSH, robot_id=1, n_episodes=1)
+    with pytest.raises(TypeError, match="prepare"):
+        JobRunner(order, tmp_path / "out")
+    spec = order.with_policy("pkg.Policy", {"commit": "abc"})
+    assert spec.policy_class == "pkg.Policy" and spec.info == {"commit": "abc"}
+    assert spec.task is order.task and spec.n_episodes == order.n_episodes
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        spec.policy_class = "other.Policy"  # type: ignore[misc]
 
 
 def test_invalid_action_fails_the_job_but_keeps_episodes_and_self_test(tmp_path):

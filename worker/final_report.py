@@ -24,7 +24,7 @@ from typing import Any
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 
-from .job import JobOutcome
+from .job_types import JobOutcome
 from .results import json_safe
 
 FINAL_REPORT_FILE = "final_report.json"

@@ -38,8 +38,8 @@ from .commands import CommandHandler
 from .delivery import deliver
 from .final_report import FinalReport, find_pending
 from .heartbeat import Heartbeat
-from .job import JobOrder, JobOutcome
 from .job_end import JobEndSender
+from .job_types import JobOrder, JobOutcome
 from .reporting import ApiObserver, JobReporter
 from .repository_job import RepositoryJobRequest, run_repository_job
 from .robot_token import ConfigurationError
