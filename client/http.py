@@ -6,8 +6,12 @@ Retried (transport errors, 500/502/503/504): ``GET``, ``HEAD``, ``PUT``, ``DELET
 dedupes it, as a heartbeat or a state report). Any other ``POST`` is sent once: sending
 it again after a lost answer could do the thing twice.
 
-    http = HttpClient("https://cluster.example.org/api/v1", token="tfr_...")
-    answer = http.request("POST", "/internal/robots/heartbeat", safe_to_retry=True)
+    http = HttpClient("https://cluster.example.org/api/v1", token="tfc_...")
+    answer = http.request("GET", "/jobs/42")
+
+The researcher's client (``api.py``) uses ``DEFAULT_RETRY``. The robot's client
+(``robot_client.py``) uses ``NO_RETRY``: the worker retries at one level of its own,
+with the patience each report deserves.
 """
 
 from __future__ import annotations
