@@ -30,8 +30,12 @@ log = logging.getLogger(__name__)
 
 #: Progress reports at most this often (the last step of an episode is always sent).
 PROGRESS_INTERVAL_S = 0.5
-#: The server takes at most this many log lines a request.
-MAX_LOG_LINES = LogReport.model_fields["lines"].metadata[0].max_length
+#: The server takes at most this many log lines a request (the contract's bound).
+MAX_LOG_LINES: int = next(
+    bound.max_length
+    for bound in LogReport.model_fields["lines"].metadata
+    if isinstance(getattr(bound, "max_length", None), int)
+)
 
 
 @dataclass(frozen=True)
