@@ -122,9 +122,9 @@ class ChecksumMismatch(Exception):
 
 
 # -- answers ------------------------------------------------------------------------------
-# The answers are the contract's models, the very classes the server serves, under the
-# client's names (imported above: ``Job`` is ``JobPublic``, ``JobEvent`` is
-# ``EventPublic``, ...).
+# The server's answers are the contract's models, the very classes it serves them as,
+# imported above under the client's names (``Job`` is ``JobPublic``, ``JobEvent`` is
+# ``EventPublic``, ...). A download's outcome is the client's own.
 
 
 @dataclass(frozen=True)

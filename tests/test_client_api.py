@@ -79,6 +79,11 @@ def test_a_notebook_loop_submits_seeds_and_collects_results(live: Cluster, tmp_p
         assert again.skipped
         page = client.list_jobs(state="succeeded")
         assert {s.id for s in submitted} <= {j.id for j in page.data}
+        # page by page (one job a page, by before_id): each job once, newest first
+        every = [j.id for j in client.iter_jobs(page_size=1)]
+        assert every == sorted(set(every), reverse=True)
+        assert len(every) == client.list_jobs(limit=1).count
+        assert {s.id for s in submitted} <= set(every)
         assert [r.name for r in client.list_robots()] == [ROBOT]
         assert any("episode 1/1 started" in line for line in client.logs(finished[0].id))
 
