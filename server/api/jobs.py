@@ -70,10 +70,11 @@ def list_jobs(
     state: JobStatus | None = None,
     user_name: str | None = Query(default=None, alias="user"),
     before_id: BeforeId = None,
-    offset: Annotated[Offset, Query(description="Rows to skip (before_id does not miss jobs)")] = 0,
+    offset: Annotated[Offset, Query(description="Rows to skip; not with before_id")] = 0,
     limit: int = Query(default=50, ge=1, le=500),
 ) -> JobsPublic:
-    """Newest first. The next page: ``before_id`` = this page's ``next_before_id``."""
+    """Newest first. The next page: ``before_id`` = this page's ``next_before_id``, which
+    neither repeats nor misses a job while new ones arrive (an ``offset`` shifts)."""
     page = job_service.list_jobs(session, user, state, user_name, limit, before_id, offset)
     queue = job_service.QueueSnapshot(session)
     return JobsPublic(
