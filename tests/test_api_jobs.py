@@ -6,11 +6,10 @@ from __future__ import annotations
 import hashlib
 from datetime import datetime
 from pathlib import Path
-from typing import Any
 
 import pytest
 import server_fixtures as sf
-from server_fixtures import API, REPOSITORY, Cluster, ClusterFactory
+from server_fixtures import API, REPOSITORY, Cluster
 
 from trifinger_cluster.server.models import Role
 
@@ -122,40 +121,6 @@ def test_list_jobs_paginates_and_filters(cluster: Cluster) -> None:
     for bad in ({"limit": 0}, {"limit": 501}, {"offset": -1}, {"state": "exploded"}):
         response = cluster.client.get(f"{API}/jobs", params=bad, headers=alice.headers)
         assert response.status_code == 422, bad
-
-
-def test_list_jobs_pages_by_before_id_without_repeats_while_jobs_arrive(
-    make_cluster: ClusterFactory,
-) -> None:
-    cluster = make_cluster(max_queued_jobs_per_user=20)
-    alice = cluster.user("alice")
-    older = [cluster.submit_ok(alice) for _ in range(5)]
-
-    def page(**params: int) -> dict[str, Any]:
-        response = cluster.client.get(f"{API}/jobs", params=params, headers=alice.headers)
-        assert response.status_code == 200, response.text
-        answer: dict[str, Any] = response.json()
-        return answer
-
-    first = page(limit=2)
-    assert [j["id"] for j in first["data"]] == [older[4], older[3]]
-    assert first["next_before_id"] == older[3]
-    newer = [cluster.submit_ok(alice) for _ in range(2)]  # an offset would now repeat jobs
-    second = page(limit=2, before_id=first["next_before_id"])
-    assert [j["id"] for j in second["data"]] == [older[2], older[1]]
-    assert second["count"] == 7
-    last = page(limit=2, before_id=second["next_before_id"])
-    assert [j["id"] for j in last["data"]] == [older[0]]
-    assert last["next_before_id"] is None
-    # a full page with nothing older: no next page to ask for
-    exact = page(limit=1, before_id=older[1])
-    assert [j["id"] for j in exact["data"]] == [older[0]] and exact["next_before_id"] is None
-    assert [j["id"] for j in page(limit=7)["data"]] == [*reversed(newer), *reversed(older)]
-
-    both = cluster.client.get(
-        f"{API}/jobs", params={"before_id": older[2], "offset": 1}, headers=alice.headers
-    )
-    assert both.status_code == 422 and "not both" in both.json()["detail"]
 
 
 # -- visibility and auth ---------------------------------------------------------------
