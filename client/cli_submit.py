@@ -91,8 +91,8 @@ def submit(
             min=1,
             max=100,
             show_default=False,
-            help="Episodes (default: the task's). Not with --robots: an evaluation runs each "
-            "robot's fixed goals, one episode per goal.",
+            help="Not with --robots (an evaluation runs each robot's fixed goals, one "
+            "episode per goal). Episodes, default: the task's.",
         ),
     ] = None,
     episode_length: Annotated[

@@ -32,7 +32,7 @@ PROGRAM = "trifinger-cluster"
 
 
 def _typer(help_text: str) -> typer.Typer:
-    return typer.Typer(help=help_text, no_args_is_help=True, rich_markup_mode=None)
+    return typer.Typer(help=help_text, no_args_is_help=True)
 
 
 app = typer.Typer(
@@ -40,7 +40,6 @@ app = typer.Typer(
     epilog=EXIT_CODE_EPILOG,
     no_args_is_help=True,
     add_completion=True,
-    rich_markup_mode=None,
 )
 users_app = _typer("Users and their API tokens.")
 robots_app = _typer("Robots: register them, and operate them over the API.")

@@ -54,7 +54,6 @@ app = typer.Typer(
     epilog=EXIT_CODE_EPILOG,
     no_args_is_help=True,
     add_completion=True,
-    rich_markup_mode=None,
 )
 
 
