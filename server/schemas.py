@@ -3,12 +3,10 @@
 The models of both HTTP APIs are the contract's (``policy_interface/protocol``), which
 the researcher's client and the robot workers parse their answers with; they are
 re-exported here under their names, so that the routes and services import every
-schema from one place. Only what no client reads is declared here.
+schema from one place.
 """
 
 from __future__ import annotations
-
-from pydantic import BaseModel
 
 from trifinger_cluster.policy_interface.protocol.errors_api import (
     ErrorMessage,
@@ -38,7 +36,6 @@ from trifinger_cluster.policy_interface.protocol.robot_api import (
     MAX_INT,
     ArtifactStored,
     CommandAck,
-    ControlPublic,
     HeartbeatAnswer,
     JobClaimed,
     LogReport,
@@ -50,15 +47,6 @@ from trifinger_cluster.policy_interface.protocol.robot_api import (
     StoredText,
 )
 
-
-class UserCreated(BaseModel):
-    """A new user's one-time answer: the token is shown only here."""
-
-    name: str
-    role: str
-    token: str
-
-
 __all__ = [
     "MAX_INT",
     "ArtifactPublic",
@@ -66,7 +54,6 @@ __all__ = [
     "ArtifactsPublic",
     "AttemptPublic",
     "CommandAck",
-    "ControlPublic",
     "ErrorMessage",
     "EvaluationCreate",
     "EvaluationPublic",
@@ -93,5 +80,4 @@ __all__ = [
     "StoredText",
     "TrialPublic",
     "TrialStatus",
-    "UserCreated",
 ]

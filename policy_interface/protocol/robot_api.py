@@ -101,7 +101,7 @@ class HeartbeatAnswer(_Answer):
     """The answer to a registration or a heartbeat."""
 
     robot: str
-    #: the robot's state as the server sees it (``idle``, ``busy``, ``out_of_service``, ...)
+    #: the robot's state as the server sees it: ``idle``, ``busy``, ``draining``, ``deactivated``
     state: str
     job_id: int | None
     #: the robot's current job was cancelled by its user: stop it safely
@@ -134,10 +134,3 @@ class ArtifactStored(_Answer):
     name: str
     size: int
     sha256: str
-
-
-class ControlPublic(_Answer):
-    """What the server tells a worker about its job."""
-
-    cancel_requested: bool
-    state: JobStatus
