@@ -148,3 +148,17 @@ def test_a_command_without_its_extra_names_it(plain: Path, command: str, extra: 
         f"{command} needs the {extra} extra: pip install 'trifinger-cluster[{extra}]'"
     )
     assert "Traceback" not in done.stderr
+
+
+def test_validate_without_the_worker_names_the_extra(plain: Path, tmp_path: Path) -> None:
+    policy = tmp_path / "policy"
+    policy.mkdir()
+    (policy / "trifinger.toml").write_text(
+        '[trifinger_rl_experiment]\ntask = "push"\n'
+        'push_policy = "pkg.policies.Push"\nlift_policy = "pkg.policies.Lift"\n'
+    )
+    done = run(plain, "trifinger-submit", "validate", str(policy))
+    output = done.stdout + done.stderr
+    assert done.returncode == ExitCode.USAGE, output
+    assert "pip install 'trifinger-cluster[worker]'" in " ".join(output.split())
+    assert "Traceback" not in output
