@@ -77,6 +77,6 @@ def test_worker_image_has_the_policy_runtime_and_bubblewrap() -> None:
     dockerfile = (DOCKER / "Dockerfile.worker").read_text()
     assert "bubblewrap" in dockerfile
     assert "torch==2.13.0" in dockerfile
-    assert '".[torch]"' in dockerfile
+    assert '".[worker,torch]"' in dockerfile
     cmd = re.search(r"^CMD (.+)$", dockerfile, re.MULTILINE)
     assert cmd is not None and "trifinger-worker" in cmd.group(1)
