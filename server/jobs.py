@@ -282,7 +282,7 @@ class RobotWait:
         reason = (self.robot.state_reason or "").strip()
         if len(reason) > _ROBOT_REASON_CHARS:
             reason = reason[: _ROBOT_REASON_CHARS - 3] + "..."
-        return self.robot.state.value + (f": {reason}" if reason else "")
+        return f"{self.robot.state.value}: {reason}" if reason else f"{self.robot.state.value}"
 
     def reason(self, settings: ServerSettings | None) -> str:
         text = (

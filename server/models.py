@@ -25,6 +25,7 @@ from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import RobotState as RobotState
 
 
 def utcnow() -> datetime:
@@ -63,17 +64,6 @@ class Role(enum.StrEnum):
     RESEARCHER = "researcher"
     OPERATOR = "operator"
     ADMIN = "admin"
-
-
-class RobotState(enum.StrEnum):
-    IDLE = "idle"
-    BUSY = "busy"
-    #: finishes its current job, takes no new one
-    DRAINING = "draining"
-    #: self-test failed or an operator said so
-    DEACTIVATED = "deactivated"
-    #: no heartbeat
-    OFFLINE = "offline"
 
 
 def _enum(enum_class: type[enum.Enum], name: str) -> Enum:

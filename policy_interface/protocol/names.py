@@ -43,6 +43,17 @@ FINAL_STATES = frozenset(
 ATTEMPT_OVER_STATES = FINAL_STATES | {JobStatus.HOST_ERROR}
 
 
+class RobotState(enum.StrEnum):
+    IDLE = "idle"
+    BUSY = "busy"
+    #: finishes its current job, takes no new one
+    DRAINING = "draining"
+    #: self-test failed or an operator said so
+    DEACTIVATED = "deactivated"
+    #: no heartbeat
+    OFFLINE = "offline"
+
+
 class TaskName(enum.StrEnum):
     PUSH = "push"
     LIFT = "lift"

@@ -28,6 +28,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from .names import JobStatus, RobotState
 from .robot_api import StoredText
 
 
@@ -122,7 +123,7 @@ class CurrentJob(_Answer):
     """The job a robot is working on, and how far it is."""
 
     id: int
-    state: str
+    state: JobStatus
     user: str
     episode: int
     n_episodes: int
@@ -133,7 +134,7 @@ class CurrentJob(_Answer):
 class FleetRobot(_Answer):
     name: str
     backend: str
-    state: str
+    state: RobotState
     state_reason: str | None
     state_changed_at: datetime
     state_changed_by: str | None
@@ -155,7 +156,7 @@ class FleetPublic(_Answer):
 class RobotActionDone(_Answer):
     robot: str
     #: the robot's state after the action
-    state: str
+    state: RobotState
     #: the command queued for the worker (resume of a deactivated robot: its self-test)
     command_id: int | None
     message: str

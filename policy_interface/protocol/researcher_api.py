@@ -16,7 +16,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from .names import ClockMode, JobStatus, TaskName
+from .names import ClockMode, JobStatus, RobotState, TaskName
 from .robot_api import StoredText
 
 
@@ -165,7 +165,7 @@ class RobotPublic(_Answer):
     name: str
     backend: str
     #: ``idle``, ``busy``, ``draining``, ``deactivated`` or ``offline``
-    state: str
+    state: RobotState
     state_reason: str | None
     current_job_id: int | None
     last_heartbeat_at: datetime | None

@@ -17,7 +17,7 @@ from typing import Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-from .names import ClockMode, JobStatus, TaskName
+from .names import ClockMode, JobStatus, RobotState, TaskName
 
 #: The largest value of an INTEGER column: 32 bits on PostgreSQL (SQLite's are 64).
 MAX_INT = 2**31 - 1
@@ -102,7 +102,7 @@ class HeartbeatAnswer(_Answer):
 
     robot: str
     #: the robot's state as the server sees it: ``idle``, ``busy``, ``draining``, ``deactivated``
-    state: str
+    state: RobotState
     job_id: int | None
     #: the robot's current job was cancelled by its user: stop it safely
     cancel_requested: bool
