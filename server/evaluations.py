@@ -23,6 +23,7 @@ from .models import Evaluation, Job, Robot, RobotState, User
 from .schemas import (
     EvaluationCreate,
     EvaluationPublic,
+    EvaluationState,
     JobCreate,
     JobPublic,
     MetricSummary,
@@ -147,7 +148,7 @@ def evaluation_public(
         ).all()
     )
     done = [j for j in jobs if j.state in FINAL_STATES]
-    state = "finished" if len(done) == len(jobs) else "running"
+    state = EvaluationState.FINISHED if len(done) == len(jobs) else EvaluationState.RUNNING
     public = jobs_public(session, jobs, QueueSnapshot(session), settings)
     trials = [_trial(job, view) for job, view in zip(jobs, public, strict=True)]
     aggregate, episodes = _aggregate(jobs)

@@ -8,6 +8,10 @@ schema from one place.
 
 from __future__ import annotations
 
+from typing import Literal
+
+from pydantic import BaseModel
+
 from trifinger_cluster.policy_interface.protocol.errors_api import (
     ErrorMessage,
     FieldError,
@@ -54,6 +58,8 @@ __all__ = [
     "ArtifactsPublic",
     "AttemptPublic",
     "CommandAck",
+    "DashboardCaller",
+    "DashboardScope",
     "ErrorMessage",
     "EvaluationCreate",
     "EvaluationPublic",
@@ -78,6 +84,32 @@ __all__ = [
     "SelfTestReportIn",
     "StateReport",
     "StoredText",
+    "StreamTicket",
     "TrialPublic",
     "TrialStatus",
 ]
+
+
+# -- the dashboard's own answers (the pages read them; no client parses them) -----------
+
+#: What a dashboard stream shows: ``fleet`` (operators) or the caller's ``own`` jobs.
+DashboardScope = Literal["fleet", "own"]
+
+
+class DashboardCaller(BaseModel):
+    """Who a dashboard token belongs to."""
+
+    name: str
+    role: str
+    operator: bool
+
+
+class StreamTicket(BaseModel):
+    """A short-lived ticket for the dashboard's event stream (an EventSource cannot send
+    an Authorization header)."""
+
+    ticket: str
+    scope: DashboardScope
+    expires_in: int
+    #: the stream's URL with the ticket in it, ready for ``new EventSource(url)``
+    url: str

@@ -37,7 +37,6 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, Query, Request, status
 from fastapi.responses import FileResponse, StreamingResponse
-from pydantic import BaseModel
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
@@ -47,12 +46,12 @@ from .. import fleet, models
 from ..errors import refusals
 from ..jobs import QueueSnapshot, current_error
 from ..models import Job, SelfTestRecord
+from ..schemas import DashboardCaller, DashboardScope, StreamTicket
 from .deps import (
     TICKET_TTL_S,
     Caller,
     CurrentCaller,
     DatabaseDep,
-    Scope,
     SettingsDep,
     StreamCallerDep,
     issue_ticket,
@@ -160,7 +159,7 @@ def static_file(name: str) -> FileResponse:
 # -- who is calling, and what they may see ------------------------------------------------
 
 
-def _resolve_scope(caller: Caller, requested: str | None) -> Scope:
+def _resolve_scope(caller: Caller, requested: str | None) -> DashboardScope:
     if requested in (None, "", "auto"):
         return "fleet" if caller.is_operator else "own"
     if requested == "own":
@@ -176,30 +175,18 @@ def _resolve_scope(caller: Caller, requested: str | None) -> Scope:
     raise HTTPException(422, detail="scope: fleet, own or auto")
 
 
-class Me(BaseModel):
-    name: str
-    role: str
-    operator: bool
-
-
-@router.get("/me", response_model=Me, operation_id="dashboard_me", responses=refusals(401))
-def me(caller: CurrentCaller) -> Me:
+@router.get(
+    "/me", response_model=DashboardCaller, operation_id="dashboard_me", responses=refusals(401)
+)
+def me(caller: CurrentCaller) -> DashboardCaller:
     """Who the token belongs to: the page checks a typed-in token with this."""
-    return Me(name=caller.name, role=caller.role, operator=caller.is_operator)
-
-
-class Ticket(BaseModel):
-    ticket: str
-    scope: Scope
-    expires_in: int
-    #: the stream's URL with the ticket in it, ready for ``new EventSource(url)``
-    url: str
+    return DashboardCaller(name=caller.name, role=caller.role, operator=caller.is_operator)
 
 
 @router.post(
     "/ticket",
     name="dashboard_ticket",
-    response_model=Ticket,
+    response_model=StreamTicket,
     operation_id="dashboard_ticket",
     responses=refusals(401, 403, 422),
 )
@@ -208,12 +195,12 @@ def ticket(
     caller: CurrentCaller,
     settings: SettingsDep,
     scope: str | None = Query(default=None, description="fleet, own or auto (by role)"),
-) -> Ticket:
+) -> StreamTicket:
     """A short-lived ticket for the event stream (EventSource cannot send headers)."""
     resolved = _resolve_scope(caller, scope)
     value = issue_ticket(settings, caller, resolved)
     events_path = request.app.url_path_for("dashboard_events")
-    return Ticket(
+    return StreamTicket(
         ticket=value, scope=resolved, expires_in=TICKET_TTL_S, url=f"{events_path}?ticket={value}"
     )
 
@@ -282,7 +269,7 @@ def _sparkline_point(record: SelfTestRecord) -> dict[str, Any]:
     }
 
 
-def _robot(row: fleet.FleetRow, caller: Caller, scope: Scope) -> dict[str, Any]:
+def _robot(row: fleet.FleetRow, caller: Caller, scope: DashboardScope) -> dict[str, Any]:
     robot, job, last = row.robot, row.current_job, row.last_self_test
     if job is not None and scope == "own" and job.user_id != caller.user_id:
         job = None  # someone else's: the id is public (GET /robots), the rest is not
@@ -303,7 +290,7 @@ def _robot(row: fleet.FleetRow, caller: Caller, scope: Scope) -> dict[str, Any]:
     return shown
 
 
-def _queue(session: Session, caller: Caller, scope: Scope) -> list[dict[str, Any]]:
+def _queue(session: Session, caller: Caller, scope: DashboardScope) -> list[dict[str, Any]]:
     """Per user: queued (waiting, and dispatched to a robot) and running jobs, and where
     the user's next job stands in the fair-share queue."""
     queues = fleet.queues_by_user(session, None if scope == "fleet" else caller.user_id)
@@ -325,7 +312,7 @@ def _queue(session: Session, caller: Caller, scope: Scope) -> list[dict[str, Any
     return shown
 
 
-def build_snapshot(session: Session, caller: Caller, scope: Scope) -> dict[str, Any]:
+def build_snapshot(session: Session, caller: Caller, scope: DashboardScope) -> dict[str, Any]:
     """Everything the fleet view shows, as plain JSON-ready data."""
     own = None if scope == "fleet" else caller.user_id
 
@@ -350,7 +337,7 @@ def build_snapshot(session: Session, caller: Caller, scope: Scope) -> dict[str, 
     return snapshot
 
 
-def _timed_snapshot(session: Session, caller: Caller, scope: Scope) -> dict[str, Any]:
+def _timed_snapshot(session: Session, caller: Caller, scope: DashboardScope) -> dict[str, Any]:
     return {"at": _iso(models.utcnow()), **build_snapshot(session, caller, scope)}
 
 

@@ -28,7 +28,7 @@ import json
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import Depends, HTTPException, Query, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -38,6 +38,7 @@ from ..artifacts import ArtifactStore
 from ..auth import lookup_token
 from ..db import Database
 from ..models import ApiToken, Robot, Role, User
+from ..schemas import DashboardScope as Scope
 from ..settings import ServerSettings
 
 _bearer = HTTPBearer(auto_error=False)
@@ -177,8 +178,6 @@ def reload_caller(db: Database, token_id: int, user_id: int) -> Caller | None:
 
 #: Seconds a stream ticket stays valid (to connect; a connected stream lives on).
 TICKET_TTL_S = 60
-#: What a dashboard stream shows: ``fleet`` (operators) or the caller's ``own`` jobs.
-Scope = Literal["fleet", "own"]
 
 
 @dataclass(frozen=True)
