@@ -43,7 +43,7 @@ def _wait_ready(url: str, timeout_s: float = 30.0) -> None:
 
 
 #: how ``trifinger-worker serve`` takes its robot's token (the variable, or a file named by
-#: the second); see ``worker/queue_worker.py``
+#: the second); see ``worker/robot_token.py``
 _WORKER_TOKEN_VARIABLES = ("TRIFINGER_WORKER_ROBOT_TOKEN", "TRIFINGER_WORKER_ROBOT_TOKEN_FILE")
 
 

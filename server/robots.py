@@ -32,7 +32,7 @@ from .robot_states import UNAVAILABLE as UNAVAILABLE
 from .robot_states import record_event, set_state
 from .settings import ServerSettings
 
-#: Commands a worker understands (see ``worker/queue_worker.py``'s CommandHandler).
+#: Commands a worker understands (see ``worker/commands.py``).
 SELFTEST = "selftest"
 INJECT_FAULT = "inject_fault"
 CLEAR_FAULTS = "clear_faults"

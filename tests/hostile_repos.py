@@ -30,7 +30,7 @@ from typing import Any
 
 from trifinger_cluster.policy_interface.tasks import PUSH, Task
 from trifinger_cluster.worker.control_loop import ClockMode
-from trifinger_cluster.worker.job import JobOutcome, JobSpec
+from trifinger_cluster.worker.job import JobOrder, JobOutcome
 from trifinger_cluster.worker.repository_job import RepositoryJobRequest, run_repository_job
 from trifinger_cluster.worker.sandbox import DEFAULT_UID
 from trifinger_cluster.worker.settings import WorkerSettings
@@ -255,15 +255,14 @@ def run_repo(
     ``job_dir/output``. Settings: :func:`settings_for` with ``work_dir`` the parent of
     ``job_dir``."""
     settings = settings_for(job_dir.parent, **settings_overrides)
-    spec = JobSpec(
+    order = JobOrder(
         task=task,
         robot_id=1,
-        policy_class="",
         n_episodes=n_episodes,
         clock=ClockMode.FAST,
         episode_length=episode_length,
     )
-    request = RepositoryJobRequest(repository=url, ref=ref, spec=spec)
+    request = RepositoryJobRequest(repository=url, ref=ref, order=order)
     return run_repository_job(request, job_dir, settings, keep_sandbox_dir=keep_sandbox_dir)
 
 
@@ -454,15 +453,14 @@ def run_repo_watched(
 ) -> JobOutcome:
     """:func:`run_repo` with an observer and a ``should_stop`` (a cancel)."""
     settings = settings_for(job_dir.parent, **settings_overrides)
-    spec = JobSpec(
+    order = JobOrder(
         task=PUSH,
         robot_id=1,
-        policy_class="",
         n_episodes=n_episodes,
         clock=ClockMode.FAST,
         episode_length=episode_length,
     )
-    request = RepositoryJobRequest(repository=url, ref="main", spec=spec)
+    request = RepositoryJobRequest(repository=url, ref="main", order=order)
     return run_repository_job(
         request, job_dir, settings, observer=observer, should_stop=should_stop
     )

@@ -267,7 +267,7 @@ def _finish(outcome: JobOutcome) -> NoReturn:
         out_console.print(results_table(document))
     colour = "green" if outcome.status is JobStatus.SUCCEEDED else "red"
     out_console.print(f"[{colour}]{outcome.status.value}[/{colour}]: {escape(outcome.message)}")
-    self_test = outcome.report.get("self_test")
+    self_test = outcome.self_test
     if self_test and not self_test["passed"]:
         out_console.print(f"[red]{escape(self_test['summary'])}[/red]")
     out_console.print(f"outputs in {escape(str(outcome.out_dir))}")
@@ -324,20 +324,19 @@ def run_job_command(
     if job_dir is None:
         settings.work_dir.mkdir(parents=True, exist_ok=True, mode=0o700)
         job_dir = Path(tempfile.mkdtemp(prefix="job-", dir=settings.work_dir))
-    from .job import JobSpec
+    from .job import JobOrder
     from .repository_job import RepositoryJobRequest, run_repository_job
 
-    spec = JobSpec(
+    order = JobOrder(
         task=resolved_task,
         robot_id=robot_id,
-        policy_class="",
         n_episodes=n_episodes,
         clock=clock,
         charge_policy_time=charge_policy_time,
         episode_length=episode_length,
         faults=faults,
     )
-    request = RepositoryJobRequest(repository=repo, ref=ref, spec=spec)
+    request = RepositoryJobRequest(repository=repo, ref=ref, order=order)
     outcome = _run_with_progress(
         n_episodes,
         lambda observer: run_repository_job(

@@ -68,8 +68,7 @@ class RepositoryJobRequest:
     repository: str
     ref: str
     #: the job as asked; the policy class comes from the checkout's ``trifinger.toml``
-    #: (a :class:`JobSpec`'s own ``policy_class`` is not used)
-    spec: JobOrder
+    order: JobOrder
     submodules: bool = False
     #: validator only: copy this local folder instead of fetching ``repository``
     local_source: Path | None = None
@@ -168,7 +167,7 @@ class RepositoryPreparer:
         repo_dir = self.sandbox_dir / "repo"
         try:
             config = load_experiment_config(repo_dir)
-            policy_class = config.policy_for(self.request.spec.task)
+            policy_class = config.policy_for(self.request.order.task)
         except ExperimentConfigError as error:
             raise PreparationFailed(JobStatus.FAILED, str(error)) from None
         venv_dir = self.sandbox_dir / "venv"
@@ -217,7 +216,7 @@ class RepositoryPreparer:
             limits_exceeded=self.limits.exceeded if self.limits is not None else None,
         )
         info["build_duration_s"] = round(build.duration_s, 3)
-        return Prepared(launch=launch, spec=self.request.spec.with_policy(policy_class, info))
+        return Prepared(launch=launch, spec=self.request.order.with_policy(policy_class, info))
 
     def _sandbox_spec(self, cwd: Path, env: dict[str, str] | None = None) -> SandboxSpec:
         return SandboxSpec(
@@ -259,19 +258,19 @@ def run_repository_job(
     # the order as this worker runs it: its settings' timeouts, and for queue scale tests
     # (no physics, so no meaningful self-test either) no post-job checks
     order = dataclasses.replace(
-        request.spec,
-        info={"repository": request.repository, "ref": request.ref, **request.spec.info},
+        request.order,
+        info={"repository": request.repository, "ref": request.ref, **request.order.info},
         wall_time_s=(
             settings.job_wall_time_s
-            if request.spec.wall_time_s is None
-            else request.spec.wall_time_s
+            if request.order.wall_time_s is None
+            else request.order.wall_time_s
         ),
         startup_timeout_s=settings.startup_timeout_s,
         step_timeout_s=settings.step_timeout_s,
         first_action_timeout_s=settings.first_action_timeout_s,
-        post_job_checks=request.spec.post_job_checks and settings.robot_backend != "kinematic",
+        post_job_checks=request.order.post_job_checks and settings.robot_backend != "kinematic",
     )
-    request = dataclasses.replace(request, spec=order)
+    request = dataclasses.replace(request, order=order)
     limits: JobLimits | None = None
     refusal: str | None = None
     try:

@@ -25,7 +25,7 @@ from trifinger_cluster.policy_interface.tasks import TICKS_PER_SECOND, Task
 
 from .control_loop import ClockMode
 from .hdf5_log import read_episodes
-from .job import EPISODES_FILE, USER_STDERR_FILE, JobSpec
+from .job import EPISODES_FILE, USER_STDERR_FILE, JobOrder
 from .repository_job import RepositoryJobRequest, run_repository_job
 from .settings import WorkerSettings
 
@@ -87,17 +87,16 @@ def validate_policy(
     report.checks.append(
         Check("trifinger.toml", True, f"{task.name.value} policy {config.policy_for(task)}")
     )
-    spec = JobSpec(
+    order = JobOrder(
         task=task,
         robot_id=1,
-        policy_class="",
         n_episodes=1,
         clock=ClockMode.FAST,
         charge_policy_time=True,
         episode_length=steps,
         post_job_checks=False,
     )
-    request = RepositoryJobRequest(repository=str(path), ref="", spec=spec, local_source=path)
+    request = RepositoryJobRequest(repository=str(path), ref="", order=order, local_source=path)
     if keep:
         job_dir = Path(tempfile.mkdtemp(prefix="trifinger-validate-"))
         report.kept_dir = job_dir
