@@ -18,47 +18,29 @@ imports the worker or the server: a plain install (no extras) runs every command
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Annotated, Any
+from typing import Any
 
 import typer
 
 from . import cli_download, cli_jobs, cli_login, cli_submit, cli_validate
-from .cli_common import version_option
+from .cli_common import command_line_app, examples
 from .exit_codes import EXIT_CODE_EPILOG
 
 PROGRAM = "trifinger-submit"
 
-app = typer.Typer(
-    name=PROGRAM,
-    help="Submit policies to the TriFinger robot cluster, watch them live, get results.",
-    epilog=EXIT_CODE_EPILOG,
-    no_args_is_help=True,
-    add_completion=True,
+app: typer.Typer = command_line_app(
+    PROGRAM,
+    "Submit policies to the TriFinger robot cluster, watch them live, get results.",
     pretty_exceptions_enable=False,
 )
 
 
-@app.callback()
-def main(
-    version: Annotated[
-        bool,
-        typer.Option(
-            "--version",
-            callback=version_option(PROGRAM),
-            is_eager=True,
-            help="Print the version and exit.",
-        ),
-    ] = False,
-) -> None:
-    """Submit policies to the TriFinger robot cluster, watch them live, get results."""
-
-
 def _example(*lines: str) -> str:
-    return "\b\nExamples:\n" + "\n".join(f"  {PROGRAM} {line}" for line in lines)
+    return examples(PROGRAM, *lines, exit_codes=False)
 
 
-def _register(command: Callable[..., Any], examples: str, name: str | None = None) -> None:
-    app.command(name, epilog=examples + "\n\n" + EXIT_CODE_EPILOG)(command)
+def _register(command: Callable[..., Any], shown: str, name: str | None = None) -> None:
+    app.command(name, epilog=f"{shown}\n\n{EXIT_CODE_EPILOG}")(command)
 
 
 _register(cli_login.login, cli_login.EXAMPLES)

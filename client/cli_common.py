@@ -24,7 +24,7 @@ from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES
 
 from .api import ChecksumMismatch, TrifingerClient, WaitTimeout
 from .config import LOGIN_HINT, ClientConfig, ConfigError, resolve
-from .exit_codes import ExitCode
+from .exit_codes import EXIT_CODE_EPILOG, ExitCode
 from .git_checkout import CheckoutError
 from .http import ApiError, ServerUnreachable
 
@@ -47,6 +47,41 @@ def version_option(program: str) -> Callable[[bool], None]:
             raise typer.Exit(ExitCode.OK)
 
     return show
+
+
+def command_line_app(program: str, summary: str, **typer_options: Any) -> typer.Typer:
+    """The root of one of the project's CLIs: its summary, the exit-code table as the
+    epilog, shell completion and ``--version``, the same for all three commands."""
+    app = typer.Typer(
+        name=program,
+        help=summary,
+        epilog=EXIT_CODE_EPILOG,
+        no_args_is_help=True,
+        add_completion=True,
+        **typer_options,
+    )
+
+    # the option as a default value, not Annotated: the callback closes over ``program``
+    def main(
+        version: bool = typer.Option(
+            False,
+            "--version",
+            callback=version_option(program),
+            is_eager=True,
+            help="Print the version and exit.",
+        ),
+    ) -> None:
+        del version
+
+    main.__doc__ = summary
+    app.callback()(main)
+    return app
+
+
+def examples(program: str, *lines: str, exit_codes: bool = True) -> str:
+    """A command's help epilog: example command lines, then the exit-code table."""
+    shown = "\b\nExamples:\n" + "\n".join(f"  {program} {line}" for line in lines)
+    return f"{shown}\n\n{EXIT_CODE_EPILOG}" if exit_codes else shown
 
 
 UrlOption = Annotated[

@@ -20,8 +20,8 @@ from typing import Annotated, Any
 import typer
 from sqlalchemy import select
 
-from trifinger_cluster.client.cli_common import version_option
-from trifinger_cluster.client.exit_codes import EXIT_CODE_EPILOG, ExitCode
+from trifinger_cluster.client.cli_common import command_line_app, examples
+from trifinger_cluster.client.exit_codes import ExitCode
 
 from . import cli_operator, cli_up
 from .auth import create_user, issue_robot_token, issue_user_token
@@ -35,11 +35,8 @@ def _typer(help_text: str) -> typer.Typer:
     return typer.Typer(help=help_text, no_args_is_help=True)
 
 
-app = typer.Typer(
-    help="The trifinger-cluster service: run it, administer it, operate its robots.",
-    epilog=EXIT_CODE_EPILOG,
-    no_args_is_help=True,
-    add_completion=True,
+app: typer.Typer = command_line_app(
+    PROGRAM, "The trifinger-cluster service: run it, administer it, operate its robots."
 )
 users_app = _typer("Users and their API tokens.")
 robots_app = _typer("Robots: register them, and operate them over the API.")
@@ -51,24 +48,9 @@ app.add_typer(alerts_app, name="alerts")
 app.add_typer(db_app, name="db")
 
 
-@app.callback()
-def main(
-    version: Annotated[
-        bool,
-        typer.Option(
-            "--version",
-            callback=version_option(PROGRAM),
-            is_eager=True,
-            help="Print the version and exit.",
-        ),
-    ] = False,
-) -> None:
-    """The trifinger-cluster service: run it, administer it, operate its robots."""
-
-
 def _examples(*lines: str) -> str:
-    shown = "\n".join(f"  {PROGRAM} {line}" for line in lines)
-    return f"\b\nExamples:\n{shown}\n\n{EXIT_CODE_EPILOG}"
+    shown: str = examples(PROGRAM, *lines)
+    return shown
 
 
 @db_app.command("upgrade", epilog=_examples("db upgrade"))

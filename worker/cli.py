@@ -24,8 +24,8 @@ from rich.progress import (
     TimeElapsedColumn,
 )
 
-from trifinger_cluster.client.cli_common import version_option
-from trifinger_cluster.client.exit_codes import EXIT_CODE_EPILOG, ExitCode
+from trifinger_cluster.client.cli_common import command_line_app, examples
+from trifinger_cluster.client.exit_codes import ExitCode
 from trifinger_cluster.policy_interface import quiet_imports
 from trifinger_cluster.policy_interface.experiment_config import (
     ExperimentConfigError,
@@ -49,32 +49,12 @@ quiet_imports.install()
 
 PROGRAM = "trifinger-worker"
 
-app = typer.Typer(
-    help="Robot worker of trifinger-cluster.",
-    epilog=EXIT_CODE_EPILOG,
-    no_args_is_help=True,
-    add_completion=True,
-)
+app: typer.Typer = command_line_app(PROGRAM, "Robot worker of trifinger-cluster.")
 
 
 def _examples(*lines: str) -> str:
-    shown = "\n".join(f"  {PROGRAM} {line}" for line in lines)
-    return f"\b\nExamples:\n{shown}\n\n{EXIT_CODE_EPILOG}"
-
-
-@app.callback()
-def main(
-    version: Annotated[
-        bool,
-        typer.Option(
-            "--version",
-            callback=version_option(PROGRAM),
-            is_eager=True,
-            help="Print the version and exit.",
-        ),
-    ] = False,
-) -> None:
-    """Robot worker of trifinger-cluster."""
+    shown: str = examples(PROGRAM, *lines)
+    return shown
 
 
 class ProgressObserver:
