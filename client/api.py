@@ -19,6 +19,10 @@ Retries: reads (GET) are retried on transport errors and 5xx by :class:`HttpClie
 submission or cancel (POST) is sent once, because repeating it after a lost answer could
 submit twice. The event stream reconnects with ``Last-Event-ID`` and so misses nothing;
 a download resumes with ``Range`` from the bytes it already has.
+
+Why one file of about 550 lines: it is one class with one short method per API
+operation (the answers' models are the contract's, ``policy_interface/protocol``), so a
+researcher reads the whole client surface on one page of contents.
 """
 
 from __future__ import annotations

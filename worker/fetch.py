@@ -46,6 +46,9 @@ Safety decisions:
   excluded.
 - On any failure ``dest`` is left removed (or empty, if it existed empty before): no half
   clone is ever handed on.
+
+Why one file of about 550 lines: every git process the fetch starts is built here with
+the same clean environment and options; split, a reviewer could miss one that is not.
 """
 
 from __future__ import annotations

@@ -13,6 +13,9 @@ the job's wall time) at least every ``STOP_CHECK_INTERVAL_S`` and raises
 :class:`PolicyStopped` once it is true. After either, or after garbage, the stream is
 out of step and the process is killed at once. Only a policy that answered everything
 gets SHUTDOWN and a grace to exit; one that reported its own error, the grace alone.
+
+Why one file of about 550 lines: every read and write on the policy's pipes, with its
+deadline and stop check, is in this one class, so the rule above can be checked here alone.
 """
 
 from __future__ import annotations

@@ -121,6 +121,10 @@ loud warning; never by default.
 Note: the returned ``preexec_fn`` only writes the child's pid to ``cgroup.procs`` and calls
 ``setrlimit`` (plain syscalls), but Python documents ``preexec_fn`` as unsafe with threads
 in general; it is what ``subprocess`` offers for work between fork and exec.
+
+Why one file of about 600 lines: a third of it is this statement of what the sandbox
+shuts out and why; the rest builds one bubblewrap command line, which a reviewer checks
+against that statement in one read.
 """
 
 from __future__ import annotations
