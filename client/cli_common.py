@@ -20,7 +20,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from trifinger_cluster.policy_interface.experiment_config import ExperimentConfigError
-from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES
+from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES, JobStatus
 
 from .api import ChecksumMismatch, TrifingerClient, WaitTimeout
 from .config import LOGIN_HINT, ClientConfig, ConfigError, resolve
@@ -216,7 +216,7 @@ class Cli:
         try:
             jobs = [
                 j
-                for state in ("queued", *sorted(ACTIVE_STATES))
+                for state in (JobStatus.QUEUED, *sorted(ACTIVE_STATES))
                 for j in self.client.list_jobs(state=state, limit=50).data
             ]
         except ApiError:

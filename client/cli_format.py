@@ -10,7 +10,9 @@ from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
-from .api import Attempt, Evaluation, Job, Robot
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
+
+from .api import Attempt, Evaluation, Job, Robot, TrialStatus
 
 
 def fmt(value: Any, digits: int = 3) -> str:
@@ -37,12 +39,12 @@ def mean_std(summary: Any, digits: int = 3) -> str:
 
 
 _STATE_STYLE = {
-    "succeeded": "green",
-    "failed": "red",
-    "cancelled": "yellow",
-    "timed_out": "yellow",
-    "host_error": "magenta",
-    "running": "cyan",
+    JobStatus.SUCCEEDED: "green",
+    JobStatus.FAILED: "red",
+    JobStatus.CANCELLED: "yellow",
+    JobStatus.TIMED_OUT: "yellow",
+    JobStatus.HOST_ERROR: "magenta",
+    JobStatus.RUNNING: "cyan",
 }
 
 
@@ -63,7 +65,7 @@ def jobs_table(jobs: list[Job]) -> Table:
     for job in jobs:
         if job.waiting_reason:
             progress = f"waiting for {job.requested_robot}"
-        elif job.state == "queued":
+        elif job.state == JobStatus.QUEUED:
             progress = f"position {job.queue_position}" if job.queue_position else "queued"
         else:
             p = job.progress
@@ -103,7 +105,7 @@ def job_detail(job: Job) -> Table:
         ("ref", escape(job.ref) + (f" (commit {job.commit})" if job.commit else "")),
         ("robot", job.robot or _runs_on(job)),
     ]
-    if job.state == "queued":
+    if job.state == JobStatus.QUEUED:
         rows.append(("queue position", str(job.queue_position or "-")))
         if job.waiting_reason:
             rows.append(("waiting", f"[yellow]{escape(job.waiting_reason)}[/yellow]"))
@@ -155,7 +157,12 @@ def episodes_table(job: Job, document: dict[str, Any] | None) -> Table:
     return table
 
 
-_TRIAL_STYLE = {"succeeded": "green", "failed": "red", "missing": "red", "waiting": "yellow"}
+_TRIAL_STYLE = {
+    TrialStatus.SUCCEEDED: "green",
+    TrialStatus.FAILED: "red",
+    TrialStatus.MISSING: "red",
+    TrialStatus.WAITING: "yellow",
+}
 
 
 def _trial_status(status: str) -> str:
@@ -176,7 +183,7 @@ def evaluation_table(evaluation: Evaluation) -> Group:
     jobs = {j.id: j for j in evaluation.jobs}
     for trial in evaluation.trials:
         results = jobs[trial.job_id].results or {}
-        counted = trial.status == "succeeded"
+        counted = trial.status is TrialStatus.SUCCEEDED
         table.add_row(
             trial.robot,
             str(trial.job_id),
@@ -199,7 +206,7 @@ def evaluation_table(evaluation: Evaluation) -> Group:
     )
     notes = [Text(f"mean ± std {evaluation.aggregate_scope}")]
     for trial in evaluation.trials:
-        if trial.status != "succeeded" and trial.reason:
+        if trial.status is not TrialStatus.SUCCEEDED and trial.reason:
             status = _trial_status(trial.status)
             notes.append(
                 Text.from_markup(f"{escape(trial.robot)} ({status}): {escape(trial.reason)}")

@@ -9,7 +9,7 @@ from typing import Annotated, Any
 import typer
 from rich.markup import escape
 
-from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES
+from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES, JobStatus
 
 from .cli_common import (
     JsonOption,
@@ -51,7 +51,9 @@ def status(
             return
         robots = cli.client.list_robots()
         active = [
-            j for s in ("queued", *sorted(ACTIVE_STATES)) for j in cli.client.list_jobs(s).data
+            j
+            for s in (JobStatus.QUEUED, *sorted(ACTIVE_STATES))
+            for j in cli.client.list_jobs(s).data
         ]
         active.sort(key=lambda j: j.id)
         if as_json:
@@ -188,7 +190,7 @@ def cancel(
         found = cli.client.cancel_job(job)
         if as_json:
             print_json(found)
-        elif found.state == "cancelled":
+        elif found.state == JobStatus.CANCELLED:
             cli.out.print(f"job {job} cancelled")
         else:
             cli.out.print(

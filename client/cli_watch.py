@@ -20,7 +20,7 @@ from rich.progress import (
 )
 from rich.text import Text
 
-from trifinger_cluster.policy_interface.protocol.names import FINAL_STATES
+from trifinger_cluster.policy_interface.protocol.names import FINAL_STATES, JobStatus
 
 from .api import ApiError, Job, JobEvent, ServerUnreachable, TrifingerClient
 from .cli_common import Cli, print_json_line
@@ -75,19 +75,19 @@ class JobView:
             f"[bold]job {self.job.id}[/bold] · {self.job.task} · {escape(job_where(self.job))}"
         )
         state = Text.from_markup(f"\nstate: {state_text(self.state)}")
-        if self.state == "queued" and self.waiting_reason:
+        if self.state == JobStatus.QUEUED and self.waiting_reason:
             state.append(f" — {self.waiting_reason}")
-        elif self.state == "queued":
+        elif self.state == JobStatus.QUEUED:
             where = f"position {self.queue_position}" if self.queue_position else "waiting"
             state.append(f" — {where} in the queue")
         elif self.robot:
             state.append(f" on {self.robot}")
-        if self.episode_return is not None and self.state != "queued":
+        if self.episode_return is not None and self.state != JobStatus.QUEUED:
             state.append(f" · episode return {self.episode_return:.3f}")
         return line + state
 
     def __rich__(self) -> Group:
-        if self.state == "queued":
+        if self.state == JobStatus.QUEUED:
             return Group(self.header())
         return Group(self.header(), self.progress)
 
@@ -106,13 +106,17 @@ class JobView:
         if event.kind == "state":
             self.state = str(data.get("to", self.state))
             self.robot = data.get("robot", self.robot)
-            if self.state != "queued":
+            if self.state != JobStatus.QUEUED:
                 self.waiting_reason = None
             reason = data.get("reason")
             attempt = int(data.get("attempt") or 1)
             if not self.live or self.state in FINAL_STATES or reason:
                 # the attempt is worth saying once there is (or is about to be) a second
-                label = f" (attempt {attempt})" if attempt > 1 or self.state == "host_error" else ""
+                label = (
+                    f" (attempt {attempt})"
+                    if attempt > 1 or self.state == JobStatus.HOST_ERROR
+                    else ""
+                )
                 tail = f": {escape(str(reason))}" if reason else ""
                 self.note(f"state {state_text(self.state)}{label}{tail}")
         elif event.kind == "progress":
@@ -145,11 +149,11 @@ def _queue_poller(cli: Cli, view: JobView, stop: threading.Event) -> threading.T
     def run() -> None:
         with TrifingerClient(config.url, config.token) as client:
             while not stop.wait(QUEUE_POLL_S):
-                if view.state != "queued":
+                if view.state != JobStatus.QUEUED:
                     continue
                 with contextlib.suppress(ApiError, ServerUnreachable):
                     job = client.get_job(view.job.id)
-                    if view.state == "queued":
+                    if view.state == JobStatus.QUEUED:
                         view.on_queue(job)
 
     thread = threading.Thread(target=run, name="queue-position", daemon=True)
@@ -169,7 +173,9 @@ def watch_job(cli: Cli, job_id: int, timeout: float | None) -> Job:
     live = console.is_terminal
     view = JobView(job, console, live)
     if not live:
-        where = f"position {job.queue_position}" if job.state == "queued" else job.robot or "-"
+        where = (
+            f"position {job.queue_position}" if job.state == JobStatus.QUEUED else job.robot or "-"
+        )
         console.print(
             f"job {job.id}: {state_text(job.state)} ({escape(job.waiting_reason or where)})"
         )
