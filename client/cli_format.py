@@ -48,9 +48,13 @@ _STATE_STYLE = {
 }
 
 
+def _styled(word: str, styles: dict[str, str]) -> str:
+    style = styles.get(word)
+    return f"[{style}]{word}[/{style}]" if style else word
+
+
 def state_text(state: str) -> str:
-    style = _STATE_STYLE.get(state)
-    return f"[{style}]{state}[/{style}]" if style else state
+    return _styled(state, _STATE_STYLE)
 
 
 def job_where(job: Job) -> str:
@@ -166,8 +170,7 @@ _TRIAL_STYLE = {
 
 
 def _trial_status(status: str) -> str:
-    style = _TRIAL_STYLE.get(status)
-    return f"[{style}]{status}[/{style}]" if style else status
+    return _styled(status, _TRIAL_STYLE)
 
 
 def evaluation_table(evaluation: Evaluation) -> Group:
