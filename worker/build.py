@@ -13,9 +13,11 @@ import signal
 import subprocess
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from .cpu_affinity import shared_cpu
 from .output_capture import DEFAULT_CAP_BYTES, CappedCapture
 from .process_tree import left_behind
 from .sandbox import Sandbox, SandboxSpec
@@ -25,6 +27,15 @@ DEFAULT_BUILD_TIMEOUT_S = 600.0
 #: pip's own subprocesses come and go within this; a leftover that stays longer is one
 LEFT_BEHIND_GRACE_S = 3.0
 _POLL_S = 0.25
+#: pip's options: part of the build cache's key, as they shape what a build installs
+PIP_FLAGS = (
+    "--no-deps",
+    "--no-build-isolation",
+    "--no-index",
+    "--no-cache-dir",
+    "--disable-pip-version-check",
+    "--no-input",
+)
 
 
 class BuildError(RuntimeError):
@@ -75,6 +86,34 @@ def _wait_for_build(process: subprocess.Popen[bytes], deadline: float, watch: bo
             return None
 
 
+def background_cpus() -> set[int]:
+    """The CPUs a background build may use: all allowed but the one the control loop
+    and its policy share on the fast clock (:func:`.cpu_affinity.shared_cpu`); all of
+    them on a one-CPU machine, where idle priority alone keeps it out of the way."""
+    allowed = os.sched_getaffinity(0)
+    loop_cpu = shared_cpu()
+    return allowed - {loop_cpu} if loop_cpu is not None else allowed
+
+
+def in_background(then: Callable[[], None] | None = None) -> Callable[[], None]:
+    """A preexec_fn for a build that must never delay a running job: ``SCHED_IDLE``
+    (it runs only on a CPU with nothing else to do; inherited by everything it starts,
+    pip's compilers included), nice 19 where SCHED_IDLE is refused, and the CPUs of
+    :func:`background_cpus`; then ``then`` (the sandbox's own preexec)."""
+    cpus = background_cpus()
+
+    def preexec() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        except OSError:
+            os.nice(19)
+        os.sched_setaffinity(0, cpus)
+        if then is not None:
+            then()
+
+    return preexec
+
+
 def build_repository(
     repository: Path,
     venv_python: Path,
@@ -83,7 +122,10 @@ def build_repository(
     build_output: Path,
     timeout_s: float = DEFAULT_BUILD_TIMEOUT_S,
     cap_bytes: int = DEFAULT_CAP_BYTES,
+    background: bool = False,
 ) -> BuildResult:
+    """``background``: a speculative build while a job runs (prefetch): idle priority
+    and off the control loop's CPU, see :func:`in_background`."""
     started = time.monotonic()
     if not is_installable(repository):
         build_output.write_text(
@@ -97,15 +139,12 @@ def build_repository(
         "-m",
         "pip",
         "install",
-        "--no-deps",
-        "--no-build-isolation",
-        "--no-index",
-        "--no-cache-dir",
-        "--disable-pip-version-check",
-        "--no-input",
+        *PIP_FLAGS,
         str(repository),
     ]
     argv, preexec = sandbox.wrap(spec, command)
+    if background:
+        preexec = in_background(preexec)
     with CappedCapture(build_output, cap_bytes) as capture:
         process = subprocess.Popen(
             argv,

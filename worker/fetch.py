@@ -86,6 +86,7 @@ __all__ = [
     "FetchLimits",
     "FetchedRepository",
     "fetch_repository",
+    "resolve_commit",
 ]
 
 #: Submodules inside submodules inside ...: more levels than this are refused.
@@ -553,3 +554,30 @@ def fetch_repository(
         size_bytes=size,
         n_files=n_files,
     )
+
+
+def resolve_commit(
+    url: str,
+    ref: str,
+    policy: RepositoryPolicy,
+    limits: FetchLimits = FetchLimits(),
+) -> str | None:
+    """The commit (40 hex) ``ref`` names in ``url`` now, from ``git ls-remote`` alone:
+    nothing is downloaded. None when that needs the objects (a short commit id) or the
+    ref is not advertised; :func:`fetch_repository` then says what is wrong. The build
+    cache uses it to skip the clone of a commit it already holds."""
+    try:
+        checked_url = check_repository_url(url, policy)
+        checked_ref = check_ref(ref)
+    except RepositoryUrlError as err:
+        raise FetchError(err.reason, str(err)) from err
+    if is_full_sha(checked_ref):
+        return str(checked_ref).lower()
+    with tempfile.TemporaryDirectory(prefix="trifinger-git-home-") as home:
+        # dest is only the cwd of ls-remote here; nothing is written to it
+        refs = _ls_remote(_Runner(checked_url, Path(home), Path(home), policy, limits), checked_url)
+    name = _remote_ref_name(checked_ref, refs)
+    if name is None:
+        return None
+    # an annotated tag names a tag object; its commit is advertised as NAME^{}
+    return refs.get(f"{name}^{{}}", refs[name])

@@ -21,6 +21,7 @@ acquired before anything is fetched and released after the runner wrote the repo
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import shutil
 import subprocess
@@ -41,8 +42,9 @@ from trifinger_cluster.policy_interface.repository_url import (
 )
 
 from .backend import RobotBackend
-from .build import BuildError, build_repository
-from .fetch import FetchError, fetch_repository
+from .build import PIP_FLAGS, BuildError, BuildResult, build_repository
+from .build_cache import BuildCache, CachedBuild, build_key
+from .fetch import FetchError, fetch_repository, resolve_commit
 from .job import (
     BUILD_OUTPUT_FILE,
     JobObserver,
@@ -55,7 +57,7 @@ from .job import (
 )
 from .job_limits import JobLimits, JobLimitsUnavailable, startup_check, warn_without_limits
 from .kinematic_backend import KinematicRobot
-from .runtime import PolicyRuntime, create_job_venv
+from .runtime import PolicyRuntime, create_job_venv, job_venv_python
 from .sandbox import Sandbox, SandboxSpec, SandboxUnavailable
 from .settings import WorkerSettings
 
@@ -91,6 +93,7 @@ class RepositoryPreparer:
         sandbox: Sandbox,
         runtime: PolicyRuntime,
         limits: JobLimits | None = None,
+        background: bool = False,
     ) -> None:
         self.request = request
         self.job_dir = job_dir
@@ -99,8 +102,32 @@ class RepositoryPreparer:
         self.runtime = runtime
         #: None only with the development setting allow_without_job_limits
         self.limits = limits
+        #: a prefetch's build: idle priority, off the control loop's CPU
+        self.background = background
         self.sandbox_dir = job_dir / "sandbox"
         self.output_dir = job_dir / "output"
+        self.cache = settings.build_cache()
+        #: the build cache's key of this job, once its commit is known
+        self.cache_key: str | None = None
+        self._cached_build: CachedBuild | None = None
+
+    def _key(self, commit: str) -> str:
+        return build_key(commit, self.runtime.identity(), PIP_FLAGS, self.request.submodules)
+
+    def _from_cache(self, cache: BuildCache, url: str, ref: str) -> dict[str, Any] | None:
+        """The job's info when its build came from the cache (files restored), else None."""
+        try:
+            commit = resolve_commit(url, ref, self.settings.repository_policy())
+        except FetchError:
+            return None  # the fetch says what is wrong
+        if commit is None:
+            return None
+        self.cache_key = self._key(commit)
+        cached = cache.restore(self.cache_key, self.sandbox_dir)
+        if cached is None:
+            return None
+        self._cached_build = cached
+        return {"repository": url, "ref": ref, "commit": commit, **cached.info}
 
     def _limit_hit(self) -> str | None:
         return self.limits.exceeded() if self.limits is not None else None
@@ -115,6 +142,10 @@ class RepositoryPreparer:
         except RepositoryUrlError as error:
             raise PreparationFailed(JobStatus.FAILED, str(error)) from None
         self.sandbox_dir.mkdir(parents=True, exist_ok=True)
+        if self.cache is not None:
+            restored = self._from_cache(self.cache, url, ref)
+            if restored is not None:
+                return self._prepare({**restored, **request.extra_info})
         repo_dir = self.sandbox_dir / "repo"
         try:
             fetched = fetch_repository(
@@ -143,6 +174,7 @@ class RepositoryPreparer:
             "repository_files": fetched.n_files,
             **request.extra_info,
         }
+        self.cache_key = self._key(fetched.commit)
         return self._prepare(info)
 
     def _copy_local(self, source: Path) -> dict[str, Any]:
@@ -163,13 +195,52 @@ class RepositoryPreparer:
         return {"repository": str(source.resolve()), "ref": None, "commit": None}
 
     def _prepare(self, info: dict[str, Any]) -> Prepared:
-        settings = self.settings
         repo_dir = self.sandbox_dir / "repo"
         try:
             config = load_experiment_config(repo_dir)
             policy_class = config.policy_for(self.request.order.task)
         except ExperimentConfigError as error:
             raise PreparationFailed(JobStatus.FAILED, str(error)) from None
+        venv_python = job_venv_python(self.sandbox_dir / "venv")
+        if self._cached_build is not None:
+            build = self._restored_build(self._cached_build)
+            info["build_cache"] = "hit"
+        else:
+            build = self._build(repo_dir, info)
+            info["build_cache"] = "off" if self.cache is None else "miss"
+        env = sandbox_env()
+        if build.python_path:
+            env["PYTHONPATH"] = ":".join(str(p) for p in build.python_path)
+        run_spec = self._sandbox_spec(cwd=self.sandbox_dir, env=env)
+
+        def wrap(command: list[str]) -> tuple[list[str], Callable[[], None] | None]:
+            return self.sandbox.wrap(run_spec, command)
+
+        launch = PolicyLaunch(
+            python=str(venv_python),
+            wrap_command=wrap,
+            limits_exceeded=self.limits.exceeded if self.limits is not None else None,
+        )
+        info["build_duration_s"] = round(build.duration_s, 3)
+        return Prepared(launch=launch, spec=self.request.order.with_policy(policy_class, info))
+
+    def _restored_build(self, cached: CachedBuild) -> BuildResult:
+        if self.cache is not None and self.cache_key is not None:
+            kept = self.cache.build_output(self.cache_key)
+            target = self.output_dir / BUILD_OUTPUT_FILE
+            target.parent.mkdir(parents=True, exist_ok=True)
+            note = (
+                "build cache hit: this commit was built on this robot PC by an earlier "
+                f"job ({cached.built_in_s:.1f} s); its build output follows\n\n"
+            )
+            with contextlib.suppress(OSError):
+                target.write_bytes(note.encode() + kept.read_bytes())
+        python_path = tuple(self.sandbox_dir / p for p in cached.python_path)
+        return BuildResult(cached.installed, python_path, 0.0)
+
+    def _build(self, repo_dir: Path, info: dict[str, Any]) -> BuildResult:
+        """Venv and build, then kept in the build cache for the next job of the commit."""
+        settings = self.settings
         venv_dir = self.sandbox_dir / "venv"
         try:
             venv_python = create_job_venv(self.runtime, venv_dir)
@@ -190,6 +261,7 @@ class RepositoryPreparer:
                 self.output_dir / BUILD_OUTPUT_FILE,
                 timeout_s=settings.build_timeout_s,
                 cap_bytes=settings.output_cap_bytes,
+                background=self.background,
             )
         except SandboxUnavailable as error:
             raise PreparationFailed(JobStatus.HOST_ERROR, f"sandbox unavailable: {error}") from None
@@ -202,21 +274,21 @@ class RepositoryPreparer:
             if self.limits is not None:
                 # nothing the build started may live on into the policy's run
                 self.limits.kill_processes()
-        env = sandbox_env()
-        if build.python_path:
-            env["PYTHONPATH"] = ":".join(str(p) for p in build.python_path)
-        run_spec = self._sandbox_spec(cwd=self.sandbox_dir, env=env)
-
-        def wrap(command: list[str]) -> tuple[list[str], Callable[[], None] | None]:
-            return self.sandbox.wrap(run_spec, command)
-
-        launch = PolicyLaunch(
-            python=str(venv_python),
-            wrap_command=wrap,
-            limits_exceeded=self.limits.exceeded if self.limits is not None else None,
-        )
-        info["build_duration_s"] = round(build.duration_s, 3)
-        return Prepared(launch=launch, spec=self.request.order.with_policy(policy_class, info))
+        if self.cache is not None and self.cache_key is not None:
+            # kept before the policy runs: the entry is the build's result, nothing else
+            kept_info: dict[str, int] = {
+                k: int(info[k]) for k in ("repository_bytes", "repository_files") if k in info
+            }
+            self.cache.store(
+                self.cache_key,
+                self.sandbox_dir,
+                self.output_dir / BUILD_OUTPUT_FILE,
+                build.installed,
+                build.python_path,
+                build.duration_s,
+                kept_info,
+            )
+        return build
 
     def _sandbox_spec(self, cwd: Path, env: dict[str, str] | None = None) -> SandboxSpec:
         return SandboxSpec(

@@ -9,6 +9,9 @@ on top of it, so the user's package is installed without touching the runtime.
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import importlib.metadata
 import subprocess
 import sys
 import sysconfig
@@ -43,6 +46,24 @@ class PolicyRuntime:
             site_packages=site_packages,
             read_only_paths=tuple(sorted(paths)),
         )
+
+    def identity(self) -> str:
+        """What a job venv built on this runtime depends on, as a hex digest: the
+        interpreter (path and exact version), the runtime's site-packages and every
+        distribution installed in it with its version. A build cache keyed by it never
+        hands a build to a runtime that would have built it differently."""
+        return _identity(self.python, self.site_packages)
+
+
+@functools.cache
+def _identity(python: Path, site_packages: Path) -> str:
+    # once per worker process: reading every distribution's metadata takes ~50 ms
+    distributions = sorted(
+        f"{d.metadata['Name']}=={d.version}"
+        for d in importlib.metadata.distributions(path=[str(site_packages)])
+    )
+    text = "\n".join([str(python.resolve()), sys.version, str(site_packages), *distributions])
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def job_venv_python(venv_dir: Path) -> Path:

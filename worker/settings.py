@@ -16,6 +16,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from trifinger_cluster.policy_interface.repository_url import RepositoryPolicy
 
+from .build_cache import BuildCache
 from .fetch import FetchLimits
 from .job_limits import JobLimitConfig
 from .output_capture import DEFAULT_CAP_BYTES
@@ -114,6 +115,14 @@ class WorkerSettings(BaseSettings):
     allow_without_job_limits: bool = False
     #: Development only: run user code without bubblewrap. Never the default.
     allow_unsandboxed: bool = False
+    #: Builds kept for the next job of the same commit (build_cache.py); default
+    #: WORK_DIR/.build-cache. Workers of one PC may share it.
+    build_cache_dir: Path | None = None
+    #: Its size; least recently used builds beyond it are evicted. 0: no build cache.
+    build_cache_bytes: int = Field(default=2 * 1024**3, ge=0)
+    #: While a job runs, fetch and build the job the scheduler expects next for this
+    #: robot, at idle priority (prefetch.py), so that it starts from the build cache.
+    prefetch: bool = True
     #: "sim" (PyBullet TriFingerPro) or "kinematic" (no physics, no self-test: for
     #: scale tests of the queue only; its results mean nothing about a policy)
     robot_backend: Literal["sim", "kinematic"] = "sim"
@@ -166,6 +175,12 @@ class WorkerSettings(BaseSettings):
                 "'trifinger-cluster robots add NAME'"
             )
         return SecretStr(token)
+
+    def build_cache(self) -> BuildCache | None:
+        if self.build_cache_bytes == 0:
+            return None
+        root = self.build_cache_dir or self.work_dir / ".build-cache"
+        return BuildCache(root, self.build_cache_bytes)
 
     def repository_policy(self) -> RepositoryPolicy:
         return RepositoryPolicy(
