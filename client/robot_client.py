@@ -8,6 +8,7 @@ the contract's own classes (:mod:`~trifinger_cluster.policy_interface.protocol.r
     robot.register("sim")                       -> HeartbeatAnswer (cancel flag, commands)
     robot.heartbeat()                           -> HeartbeatAnswer
     robot.ack_command(command_id, result)
+    robot.expected_jobs(name)                   -> ExpectedJobs (the next jobs, a guess)
     robot.claim_job(job_id)                     -> JobClaimed   (409: ApiError)
     robot.report_state(job_id, JobStatus.RUNNING)
     robot.report_progress(job_id, episode, step, episode_length, episode_return, summary)
@@ -38,6 +39,7 @@ from trifinger_cluster.policy_interface.protocol.names import API_PREFIX, JobSta
 from trifinger_cluster.policy_interface.protocol.robot_api import (
     ArtifactStored,
     CommandAck,
+    ExpectedJobs,
     HeartbeatAnswer,
     JobClaimed,
     LogReport,
@@ -143,6 +145,14 @@ class RobotClient:
         """The worker ran (or refused) an operator's command: it is not sent again."""
         path = f"/internal/robots/commands/{command_id}/ack"
         self._post(path, self._body(CommandAck, path, result=result))
+
+    def expected_jobs(self, robot_name: str, limit: int = 2) -> ExpectedJobs:
+        """The queued jobs this robot is expected to run next, most likely first (empty
+        when nothing is queued for it): the worker builds them ahead (prefetch)."""
+        response = self.http.request(
+            "GET", f"/internal/robots/{robot_name}/next", params={"limit": limit}
+        )
+        return ExpectedJobs.model_validate(response.json())
 
     def report_self_test(
         self,

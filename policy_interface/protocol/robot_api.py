@@ -134,3 +134,21 @@ class ArtifactStored(_Answer):
     name: str
     size: int
     sha256: str
+
+
+class ExpectedJob(_Answer):
+    """A queued job the robot is expected to run next: what its worker needs to fetch
+    and build it ahead of time."""
+
+    id: int
+    task: TaskName
+    repository: str
+    ref: str
+
+
+class ExpectedJobs(_Answer):
+    """``GET /internal/robots/{name}/next``: the queued jobs this robot is expected to
+    run next, most likely first; empty when nothing is queued for it. A guess, not a
+    reservation: the job is the robot's only once it claimed it."""
+
+    jobs: list[ExpectedJob]

@@ -5,15 +5,20 @@ A robot can act only on jobs dispatched to it; it holds no database credentials.
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Header, Request, status
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Request, status
+from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.exc import DBAPIError
 
 from trifinger_cluster.policy_interface.protocol.names import ClockMode, TaskName
+from trifinger_cluster.policy_interface.protocol.robot_api import ExpectedJob, ExpectedJobs
 
+from .. import prefetch
 from .. import robots as robot_service
 from ..artifacts import check_artifact_name, database_full_error, record_artifact, storage_full
-from ..errors import Invalid, refusals
+from ..errors import Forbidden, Invalid, refusals
 from ..models import Robot, RobotState
 from ..schemas import (
     ArtifactStored,
@@ -26,7 +31,14 @@ from ..schemas import (
     SelfTestReportIn,
     StateReport,
 )
-from .deps import CurrentRobot, DatabaseDep, SettingsDep, StoreDep, WriteSessionDep
+from .deps import (
+    CurrentRobot,
+    DatabaseDep,
+    SessionDep,
+    SettingsDep,
+    StoreDep,
+    WriteSessionDep,
+)
 from .inputs import Id, IdQuery, OptionalIdQuery, StrictJSONRoute
 
 router = APIRouter(
@@ -69,6 +81,34 @@ def heartbeat(session: WriteSessionDep, robot: CurrentRobot) -> HeartbeatAnswer:
         job_id=None if job is None else job.id,
         cancel_requested=bool(job is not None and job.cancel_requested),
         commands=robot_service.pending_commands(session, row),
+    )
+
+
+@router.get(
+    "/robots/{name}/next",
+    response_model=ExpectedJobs,
+    operation_id="expected_jobs",
+    responses=refusals(403, 422),
+)
+def expected_jobs(
+    name: Annotated[str, PathParam(max_length=64)],
+    session: SessionDep,
+    settings: SettingsDep,
+    robot: CurrentRobot,
+    limit: Annotated[int, Query(ge=1, le=10)] = 2,
+) -> ExpectedJobs:
+    """The queued jobs this robot is expected to run next (read-only, a guess): its
+    worker fetches and builds them while its current job runs."""
+    if name != robot.name:
+        raise Forbidden("a robot may ask only for its own next jobs")
+    row = session.get(type(robot), robot.id)
+    assert row is not None
+    jobs = prefetch.expected_jobs(session, settings, row, limit)
+    return ExpectedJobs(
+        jobs=[
+            ExpectedJob(id=j.id, task=TaskName(j.task), repository=j.repository, ref=j.ref)
+            for j in jobs
+        ]
     )
 
 
