@@ -252,6 +252,7 @@ class RepositoryPreparer:
                 JobStatus.FAILED, f"creating the job venv failed: {hit}"
             ) from None
         spec = self._sandbox_spec(cwd=repo_dir)
+        self.output_dir.mkdir(parents=True, exist_ok=True)  # a prefetch has no runner
         try:
             build = build_repository(
                 repo_dir,
@@ -399,3 +400,40 @@ def run_repository_job(
                 kept.rename(sandbox_dir)
         if not keep_sandbox_dir:
             shutil.rmtree(sandbox_dir, ignore_errors=True)
+
+
+def prebuild(request: RepositoryJobRequest, job_dir: Path, settings: WorkerSettings) -> str:
+    """Fetch and build ``request`` into the build cache only, in the background (idle
+    priority, off the control loop's CPU): the prefetch of a job expected next. Its own
+    sandbox uid, cgroup and workspace, like any job's, released before returning; nothing
+    runs but the build. Returns what happened: "cached" (built and kept), "already"
+    (the cache held it), or why not ("failed: ...", "unavailable: ...")."""
+    if settings.build_cache() is None:
+        return "unavailable: no build cache"
+    runtime = PolicyRuntime.current()
+    limits: JobLimits | None = None
+    try:
+        limits = JobLimits.acquire(settings.job_limit_config(), job_dir / "sandbox")
+    except JobLimitsUnavailable as error:
+        if not settings.allow_without_job_limits:
+            return f"unavailable: {error.reason}"
+    try:
+        identity = {} if limits is None else {"uid": limits.uid, "gid": limits.gid}
+        sandbox = Sandbox.create(
+            allow_unsandboxed=settings.allow_unsandboxed,
+            runtime_paths=list(runtime.read_only_paths),
+            **identity,
+        )
+        preparer = RepositoryPreparer(
+            request, job_dir, settings, sandbox, runtime, limits, background=True
+        )
+        prepared = preparer()
+        return "already" if prepared.spec.info.get("build_cache") == "hit" else "cached"
+    except SandboxUnavailable as error:
+        return f"unavailable: {error}"
+    except PreparationFailed as error:
+        return f"failed: {error}"
+    finally:
+        if limits is not None:
+            limits.close()
+        shutil.rmtree(job_dir, ignore_errors=True)

@@ -11,6 +11,14 @@ it claims, runs and reports.
                      (reporting.py, from a thread: the control loop never waits)
            should_stop: the heartbeat's cancel flag for job 42, or the job lost
       -> the final report, kept on this PC, then sent (final_report.py, job_end.py)
+    meanwhile, from the first episode on: the prefetch of the jobs expected next
+    (prefetch.py), so that they start from the build cache
+
+Robot time between jobs is logged with wall-clock timestamps (``t=`` seconds since the
+epoch), so that an idle gap can be measured from the logs of one robot:
+``event=job_first_progress`` (the first progress report of the job's first episode, at
+its step 50 at the latest: an upper bound of its first action) and ``event=job_end_sent``
+(the final report, report.json included, acknowledged by the server).
 
 A job that ran is not lost because the server was away: its end is kept on this PC and
 retried until the server has acknowledged it, by a restarted worker too
@@ -25,7 +33,9 @@ import logging
 import shutil
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from trifinger_cluster.client.http import ApiError
 from trifinger_cluster.client.robot_client import RobotClient
@@ -35,17 +45,57 @@ from trifinger_cluster.policy_interface.tasks import get_task
 
 from .claims import claim_job
 from .commands import CommandHandler
+from .control_loop import StepProgress
 from .delivery import deliver
 from .final_report import FinalReport, find_pending
 from .heartbeat import Heartbeat
 from .job_end import JobEndSender
-from .job_types import JobOrder, JobOutcome
+from .job_types import JobObserver, JobOrder, JobOutcome
+from .prefetch import Prefetcher
 from .reporting import ApiObserver, JobReporter
 from .repository_job import RepositoryJobRequest, run_repository_job
 from .robot_token import ConfigurationError
 from .settings import WorkerSettings
 
 log = logging.getLogger(__name__)
+
+
+class _RobotTimeObserver:
+    """Forwards to the job's observer; logs when the job's robot time starts (its first
+    progress) and starts the prefetch once the first episode runs (the job's own
+    start-up, which needs the CPU, is over by then)."""
+
+    def __init__(
+        self, inner: JobObserver, context: str, on_first_episode: Callable[[], None]
+    ) -> None:
+        self.inner = inner
+        self.context = context
+        self.on_first_episode = on_first_episode
+        self.episode_started = False
+        self.progressed = False
+
+    def on_status(self, status: JobStatus, message: str) -> None:
+        self.inner.on_status(status, message)
+
+    def on_episode_start(self, episode_index: int, n_episodes: int) -> None:
+        self.inner.on_episode_start(episode_index, n_episodes)
+        if not self.episode_started:
+            self.episode_started = True
+            self.on_first_episode()
+
+    def on_step(self, progress: StepProgress) -> None:
+        if not self.progressed:
+            self.progressed = True
+            log.info(
+                "event=job_first_progress %s step=%d t=%.3f",
+                self.context,
+                progress.step,
+                time.time(),
+            )
+        self.inner.on_step(progress)
+
+    def on_episode_end(self, summary: dict[str, Any]) -> None:
+        self.inner.on_episode_end(summary)
 
 
 class RobotWorker:
@@ -67,6 +117,7 @@ class RobotWorker:
             on_registered=self._on_registered,
             on_commands=self.commands.submit,
         )
+        self.prefetcher = Prefetcher(client, settings, lambda: self.robot)
 
     @classmethod
     def create(cls, settings: WorkerSettings) -> RobotWorker:
@@ -143,6 +194,8 @@ class RobotWorker:
         )
         if claim is None:
             return None
+        # a prefetch building this very job finishes first: the job then starts from it
+        self.prefetcher.wait_for(job_id, self.settings.build_timeout_s)
         self.current_job_id = job_id
         try:
             with self.robot_lock:  # an operator's self-test in progress ends first
@@ -189,7 +242,11 @@ class RobotWorker:
             if job_dir.exists():
                 shutil.rmtree(job_dir)
             job_dir.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-            observer = ApiObserver(reporter, order.episode_length or order.task.episode_length)
+            observer = _RobotTimeObserver(
+                ApiObserver(reporter, order.episode_length or order.task.episode_length),
+                context,
+                functools.partial(self.prefetcher.kick, claim.id),
+            )
             outcome = run_repository_job(
                 RepositoryJobRequest(claim.repository, claim.ref, order),
                 job_dir,
@@ -227,4 +284,5 @@ class RobotWorker:
             shutil.rmtree(job_dir, ignore_errors=True)
             return status
         job_end.send(report, job_dir)
+        log.info("event=job_end_sent %s t=%.3f", context, time.time())
         return status
