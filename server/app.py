@@ -15,6 +15,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from trifinger_cluster.policy_interface.protocol.names import API_PREFIX
 
+from . import wakeup
 from .api import router as routes
 from .api.inputs import validation_error_response
 from .api_liveness import ApiLiveness
@@ -22,6 +23,7 @@ from .artifacts import ArtifactStore
 from .backup import check_on_start
 from .db import Database
 from .errors import ServiceError
+from .event_hub import JobEventHub
 from .favicon import favicon_ico
 from .job_states import IllegalTransition
 from .metrics import registry
@@ -96,6 +98,10 @@ def create_app(settings: ServerSettings | None = None, db: Database | None = Non
     database = db or Database(settings.database_url)
     # refuse to serve a corrupt SQLite file (quick_check), with what to do (backup.py)
     check_on_start(database.url)
+    # this process's commits wake the dispatcher and the job event streams (wakeup.py)
+    wakeups = wakeup.wakeups_for(settings) if settings.wakeups else None
+    if wakeups is not None:
+        wakeup.attach(database, wakeups)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
@@ -124,6 +130,7 @@ def create_app(settings: ServerSettings | None = None, db: Database | None = Non
     app.state.settings = settings
     app.state.db = database
     app.state.store = ArtifactStore(settings.artifact_dir)
+    app.state.event_hub = JobEventHub(database, wakeups)
     metrics_registry = registry(database, settings)
 
     @app.exception_handler(ServiceError)

@@ -14,9 +14,11 @@ from collections.abc import Callable
 from typing import Any
 
 from celery import Celery
+from sqlalchemy import text
 
 from trifinger_cluster.policy_interface.protocol.names import RUN_JOB_TASK, robot_queue
 
+from . import wakeup
 from .db import Database
 from .dispatch import RESEND_AFTER_S, Assignment, assign, expire_robot_waits, unclaimed
 from .robots import reap
@@ -33,6 +35,8 @@ RETRY_UNSENT_S = 1.0
 #: A broker that does not answer (a network partition, no "connection refused") must not
 #: hang a dispatch round, whose reaper and assignments need no broker.
 BROKER_SOCKET_TIMEOUT_S = 5.0
+#: the PostgreSQL advisory lock that one dispatch round holds ("tfdisp")
+_ROUND_LOCK = 0x7466_6469_7370
 
 
 def _transport_options(broker_url: str) -> dict[str, Any]:
@@ -132,6 +136,11 @@ class Dispatcher:
 
     def run_once(self) -> list[Assignment]:
         with self.db.write() as session:
+            # One round at a time: two rounds that both see a robot idle would both give
+            # it a job. SQLite's write lock (BEGIN IMMEDIATE) serialises them already; on
+            # PostgreSQL this lock does, until the round's commit.
+            if session.get_bind().dialect.name == "postgresql":
+                session.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": _ROUND_LOCK})
             for robot in reap(session, self.settings):
                 log.warning("event=robot_offline robot=%s", robot.name)
             for job in expire_robot_waits(session, self.settings):
@@ -152,9 +161,22 @@ class Dispatcher:
         return assignments
 
     def run_forever(self, stop: threading.Event) -> None:
-        while not stop.is_set():
-            try:
-                self.run_once()
-            except Exception:
-                log.exception("event=dispatch_round_failed")
-            stop.wait(self.settings.dispatch_interval_s)
+        """A round every ``dispatch_interval_s``, and one right after each wake-up (a job
+        queued, a robot free; server/wakeup.py) when ``settings.wakeups`` is on."""
+        woken = threading.Event()
+        unsubscribe = None
+        if self.settings.wakeups:
+            wakeups = wakeup.wakeups_for(self.settings)
+            wakeup.attach(self.db, wakeups)
+            unsubscribe = wakeups.subscribe(wakeup.DISPATCH, lambda _message: woken.set())
+        try:
+            while not stop.is_set():
+                woken.clear()  # a wake-up during the round asks for another one
+                try:
+                    self.run_once()
+                except Exception:
+                    log.exception("event=dispatch_round_failed")
+                wakeup.wait_for(woken, self.settings.dispatch_interval_s, stop)
+        finally:
+            if unsubscribe is not None:
+                unsubscribe()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import Literal
 from urllib.parse import unquote, urlsplit
 
 from pydantic import model_validator
@@ -137,8 +138,17 @@ class ServerSettings(BaseSettings):
     max_request_bytes: int = 1024 * 1024
     #: Uploads from workers (artifacts) may be larger.
     max_artifact_bytes: int = 2 * 1024**3
-    #: Seconds the dispatcher sleeps between rounds.
+    #: Seconds the dispatcher sleeps between rounds, unless a wake-up comes first (a job
+    #: queued, a robot free: ``wakeups``); the rounds are the durable path, a wake-up that
+    #: gets lost only waits for the next one.
     dispatch_interval_s: float = 0.2
+    #: Wake the dispatcher and the job event streams right after a commit that concerns
+    #: them (server/wakeup.py). False: polling only (the benchmarks' baseline).
+    wakeups: bool = True
+    #: How wake-ups reach other processes: "auto" (PostgreSQL NOTIFY on a PostgreSQL
+    #: database, else Redis pub/sub with a Redis broker, else Unix sockets beside the
+    #: SQLite file), "postgresql", "redis", "socket", or "in-process" (this process only).
+    wakeup_transport: Literal["auto", "postgresql", "redis", "socket", "in-process"] = "auto"
     #: How long an evaluation's job waits for its robot (its goals are that robot's)
     #: while the robot is out of service (draining, deactivated, offline); then the job
     #: is cancelled and the evaluation counts that robot's trial as missing.

@@ -2,19 +2,20 @@
 
 from __future__ import annotations
 
-import asyncio
 import json
 from collections.abc import AsyncIterator
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, status
 from fastapi.responses import FileResponse, StreamingResponse
+from starlette.concurrency import run_in_threadpool
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 
 from .. import artifacts as artifact_service
 from .. import jobs as job_service
 from ..errors import refusals
+from ..event_hub import JobEventHub
 from ..job_states import FINAL_STATES
 from ..models import User
 from ..schemas import (
@@ -33,8 +34,8 @@ router = APIRouter(
     prefix="/jobs", tags=["jobs"], route_class=StrictJSONRoute, responses=refusals(401)
 )
 
-#: How often the event stream looks for new events, and how long it stays open.
-_EVENT_POLL_S = 0.25
+#: A stream sleeps until the job has news (server/event_hub.py), at most this long: then
+#: it sends a keep-alive comment (and reads anyway).
 _EVENT_KEEPALIVE_S = 15.0
 #: At most this many events are read at a time.
 _EVENTS_PER_POLL = 500
@@ -119,37 +120,42 @@ async def job_events(
         job_service.get_job(session, user, job_id)
         attempts = job_service.AttemptCounter(session, job_id, last_id)
 
+    hub: JobEventHub = request.app.state.event_hub
+
     async def stream() -> AsyncIterator[str]:
         nonlocal last_id
-        idle = 0.0
-        while True:
-            with db.read() as session:
-                events = job_service.events_after(session, job_id, last_id, _EVENTS_PER_POLL)
-                job = job_service.get_job(session, user, job_id)
-                state = job.state  # read now: the session expires ``job`` when it closes
-                finished = state in FINAL_STATES
-                payloads = [
-                    EventPublic(
-                        id=e.id,
-                        kind=e.kind,
-                        created_at=e.created_at,
-                        data=attempts.label(e.kind, e.data),
-                    )
-                    for e in events
-                ]
-            for event in payloads:
-                last_id = event.id
-                yield f"id: {event.id}\nevent: {event.kind}\ndata: {event.model_dump_json()}\n\n"
-            if finished and not payloads:
-                yield f"event: end\ndata: {json.dumps({'state': state.value})}\n\n"
-                return
-            if await request.is_disconnected():
-                return
-            idle = 0.0 if payloads else idle + _EVENT_POLL_S
-            if idle >= _EVENT_KEEPALIVE_S:
-                idle = 0.0
-                yield ": keep-alive\n\n"
-            await asyncio.sleep(_EVENT_POLL_S)
+        with hub.subscribe(job_id) as news:  # before the first read: no event slips by
+            while True:
+                payloads, state = await run_in_threadpool(read, last_id)
+                for event in payloads:
+                    last_id = event.id
+                    data = event.model_dump_json()
+                    yield f"id: {event.id}\nevent: {event.kind}\ndata: {data}\n\n"
+                if state in FINAL_STATES and not payloads:
+                    yield f"event: end\ndata: {json.dumps({'state': state.value})}\n\n"
+                    return
+                if len(payloads) == _EVENTS_PER_POLL:
+                    continue  # more are waiting
+                if await request.is_disconnected():
+                    return
+                # the hub wakes us when the job has events; the keep-alive re-reads anyway
+                if not await news.wait(_EVENT_KEEPALIVE_S):
+                    yield ": keep-alive\n\n"
+
+    def read(after_id: int) -> tuple[list[EventPublic], JobStatus]:
+        with db.read() as session:
+            events = job_service.events_after(session, job_id, after_id, _EVENTS_PER_POLL)
+            job = job_service.get_job(session, user, job_id)
+            payloads = [
+                EventPublic(
+                    id=e.id,
+                    kind=e.kind,
+                    created_at=e.created_at,
+                    data=attempts.label(e.kind, e.data),
+                )
+                for e in events
+            ]
+            return payloads, job.state
 
     return StreamingResponse(
         stream(),
