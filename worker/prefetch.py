@@ -22,6 +22,7 @@ starts (git, pip, setup.py) inherits its idle priority and CPUs.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -81,9 +82,13 @@ class Prefetcher:
             self._thread.start()
 
     def wait_for(self, job_id: int, timeout_s: float) -> None:
-        """Return when no build of ``job_id`` is under way (at most ``timeout_s``)."""
+        """Return when no build of ``job_id`` is under way (at most ``timeout_s``). The
+        robot waits for that build now: it goes on at normal priority."""
         deadline = time.monotonic() + timeout_s
         with self._done:
+            if self._building == job_id and self._process is not None:
+                log.info("event=prefetch_awaited job=%s", job_id)
+                _to_foreground(self._process.pid)
             while self._building == job_id and time.monotonic() < deadline:
                 self._done.wait(timeout=max(0.0, deadline - time.monotonic()))
 
@@ -148,6 +153,27 @@ class Prefetcher:
             time.monotonic() - started,
         )
         return result
+
+
+def _descendants(pid: int) -> list[int]:
+    """``pid`` and every process below it (``/proc/PID/task/TID/children``)."""
+    found, todo = [], [pid]
+    while todo:
+        current = todo.pop()
+        found.append(current)
+        for children in Path(f"/proc/{current}/task").glob("*/children"):
+            with contextlib.suppress(OSError, ValueError):
+                todo.extend(int(child) for child in children.read_text().split())
+    return found
+
+
+def _to_foreground(pid: int) -> None:
+    """Normal priority for a background build the robot now waits for (best effort: a
+    process that just ended or a kernel that refuses is no error)."""
+    for process in _descendants(pid):
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(process, os.SCHED_OTHER, os.sched_param(0))
+            os.setpriority(os.PRIO_PROCESS, process, 0)
 
 
 def _prebuild_main() -> int:

@@ -1,0 +1,182 @@
+"""Robot idle time between queued jobs: 10 jobs from 3 users on 2 robots, a TorchScript
+policy (1 MB model), each job a different commit (so only a prefetch, not an earlier
+job's build, can warm the build cache). A real local cluster: redis-server, the API
+under uvicorn, the dispatcher, two real ``trifinger-worker serve`` processes on the
+fast clock with short episodes, self-test included.
+
+The gap, per robot, between one job and the next it runs: from the previous job's
+``report.json`` uploaded (``event=artifact_uploaded name=report.json`` in the worker's
+log) to the next job's first progress report (``event=job_first_progress``, logged at
+the first episode's step 50 at the latest: an upper bound of its first action). Printed
+as p50 and max with prefetch off (the baseline) and on, in one run.
+
+    python bench/robot_idle.py [--jobs 10] [--episode-length 300]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+import _common
+from job_startup import make_torchscript
+from live_cluster import RedisServer, start_cluster
+
+USERS = ("alice", "bob", "carol")
+ROBOTS = ("r1", "r2")
+ADMIN = "admin"
+_CELERY_TIME = re.compile(r"^\[(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}): ")
+_JOB = re.compile(r"job=(\d+)")
+
+
+def _git(repo: Path, *args: str) -> str:
+    done = subprocess.run(
+        ["git", "-c", "user.email=b@e", "-c", "user.name=bench", *args],
+        cwd=repo,
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    return done.stdout.strip()
+
+
+def branch_per_job(repo: Path, n: int, tag: str) -> list[str]:
+    """``n`` branches, each one commit on top of main: every job builds anew."""
+    branches = []
+    for i in range(n):
+        name = f"{tag}-{i}"
+        _git(repo, "checkout", "-q", "-b", name, "main")
+        (repo / "JOB").write_text(f"{tag} {i}\n")
+        _git(repo, "add", "JOB")
+        _git(repo, "commit", "-q", "-m", name)
+        branches.append(name)
+    _git(repo, "checkout", "-q", "main")
+    return branches
+
+
+def _log_time(line: str) -> float | None:
+    match = _CELERY_TIME.match(line)
+    if match is None:
+        return None
+    return datetime.strptime(match.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+
+
+def robot_timeline(log_text: str) -> list[tuple[int, float | None, float | None]]:
+    """(job, first progress, report.json uploaded) of each job in the order it ran."""
+    jobs: dict[int, list[float | None]] = {}
+    order: list[int] = []
+    for line in log_text.splitlines():
+        job_match = _JOB.search(line)
+        if job_match is None:
+            continue
+        job = int(job_match.group(1))
+        if "event=job_first_progress" in line:
+            t = float(line.rsplit("t=", 1)[1].split()[0])
+            jobs.setdefault(job, [None, None])[0] = t
+            order.append(job)
+        elif "event=artifact_uploaded" in line and "name=report.json" in line:
+            jobs.setdefault(job, [None, None])[1] = _log_time(line)
+    return [(job, jobs[job][0], jobs[job][1]) for job in order]
+
+
+def gaps(timeline: list[tuple[int, float | None, float | None]]) -> list[float]:
+    found = []
+    for (_, _, uploaded), (_, first, _) in itertools.pairwise(timeline):
+        if uploaded is not None and first is not None:
+            found.append(first - uploaded)
+    return found
+
+
+def run_mode(
+    folder: Path, repo: Path, prefetch: bool, n_jobs: int, episode_length: int
+) -> dict[str, object]:
+    refs = branch_per_job(repo, n_jobs, "prefetch" if prefetch else "baseline")
+    env = {"TRIFINGER_WORKER_PREFETCH": "true" if prefetch else "false"}
+    load = _common.MachineLoad()
+    started = time.perf_counter()
+    with (
+        RedisServer(folder / "redis") as redis,
+        start_cluster(
+            folder, redis.url, robots=ROBOTS, users=USERS, worker_env=env, job_wall_time_s=600.0
+        ) as cluster,
+    ):
+        for pid in (w.pid for w in cluster.workers.values()):
+            load.track(pid)
+        # all queued at once, users in turn (fair share serves them in turn too)
+        jobs = [
+            cluster.submit(
+                f"file://{repo}",
+                user=USERS[i % len(USERS)],
+                ref=ref,
+                episode_length=episode_length,
+            )
+            for i, ref in enumerate(refs)
+        ]
+        states = [
+            cluster.wait_state(job, {"succeeded"}, timeout=900, user=ADMIN)["state"] for job in jobs
+        ]
+        workers_cpu = load.sample_tracked()
+        per_robot = {robot: robot_timeline(cluster.worker_log_text(robot)) for robot in ROBOTS}
+    wall = time.perf_counter() - started
+    all_gaps = [g for timeline in per_robot.values() for g in gaps(timeline)]
+    return {
+        "states": states,
+        "per_robot": per_robot,
+        "gaps": all_gaps,
+        "wall_s": wall,
+        "load": load.report(workers_cpu),
+    }
+
+
+def _describe(name: str, result: dict[str, object]) -> None:
+    gaps_s = result["gaps"]
+    assert isinstance(gaps_s, list)
+    print(f"{name}: {len(gaps_s)} gaps, whole run {result['wall_s']:.1f} s")
+    if gaps_s:
+        print(
+            f"  idle gap report.json -> next first action: p50 {statistics.median(gaps_s):.2f} s,"
+            f" max {max(gaps_s):.2f} s  (each: {', '.join(f'{g:.2f}' for g in gaps_s)})"
+        )
+    per_robot = result["per_robot"]
+    assert isinstance(per_robot, dict)
+    for robot, timeline in per_robot.items():
+        print(f"  {robot} ran jobs {[job for job, _, _ in timeline]}")
+    print(f"  {result['load']}")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--jobs", type=int, default=10)
+    parser.add_argument("--episode-length", type=int, default=300)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="bench-idle-") as tmp:
+        root = Path(tmp)
+        repo, _class_path, model_bytes = make_torchscript(root)
+        print(
+            f"{args.jobs} jobs of {len(USERS)} users on {len(ROBOTS)} robots, TorchScript policy "
+            f"({model_bytes / 1e6:.2f} MB model), 1 episode of {args.episode_length} steps, "
+            "fast clock, self-test on; each job its own commit"
+        )
+        results = {}
+        for prefetch in (False, True):
+            name = "prefetch on" if prefetch else "prefetch off (baseline)"
+            results[name] = run_mode(
+                root / ("on" if prefetch else "off"), repo, prefetch, args.jobs, args.episode_length
+            )
+            _describe(name, results[name])
+    _common.print_footer()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
