@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable, Hashable
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +10,7 @@ import trifinger_rl_datasets
 
 from trifinger_cluster.policy_interface.tasks import INITIAL_FINGER_POSITION
 
-from .backend import Action, RobotBackend
+from .backend import Action, RobotBackend, RobotObservation
 
 #: Ticks of position control to bring the fingers to the start pose and let the cube
 #: settle (the seed's ``Evaluation._reset_time``).
@@ -30,6 +31,64 @@ def hold_position(robot: RobotBackend, position: np.ndarray, ticks: int) -> Acti
     for _ in range(ticks):
         robot.append_desired_action(action)
     return action
+
+
+#: How often :func:`hold_until_settled` looks at the joints, in ticks.
+SETTLE_LOOK_TICKS = 50
+#: At rest: no joint faster than this at two looks in a row...
+SETTLED_VELOCITY_RAD_S = 0.01
+#: ...and the joints moved at most this far between them (norm over all joints).
+SETTLED_MOTION_RAD = 0.001
+
+#: ``verdict(observation, drift_rad)``: what a check concludes from ``observation``, or
+#: None if the joints moving ``drift_rad`` further could change that conclusion.
+Verdict = Callable[[RobotObservation, float], Hashable | None]
+
+
+def _at_rest(observation: RobotObservation) -> bool:
+    return bool(np.max(np.abs(observation.velocity)) <= SETTLED_VELOCITY_RAD_S)
+
+
+def hold_until_settled(
+    robot: RobotBackend,
+    position: np.ndarray,
+    max_ticks: int,
+    verdict: Verdict | None = None,
+) -> tuple[RobotObservation, int]:
+    """Hold ``position`` for ``max_ticks``, or less once holding longer cannot change
+    what the caller will conclude; returns the observation then and the ticks held.
+
+    Stops early only when the joints are at rest at two looks ``SETTLE_LOOK_TICKS``
+    apart (see the constants) and ``verdict`` draws the same conclusion at both, with
+    the drift the joints could still make in the remaining ticks at the rate they moved
+    between the looks (a linear bound; settling motion only slows down). Without
+    ``verdict`` rest is enough. Joints that creep, sag or oscillate, or a reading close
+    to a threshold, are held the full ``max_ticks``, where the reading is the one a
+    plain ``hold_position`` of ``max_ticks`` gives."""
+    action = Action(position=np.asarray(position, dtype=np.float64))
+    ticks = 0
+    resting: RobotObservation | None = None
+    while True:
+        look = min(SETTLE_LOOK_TICKS, max_ticks - ticks)
+        for _ in range(look):
+            robot.append_desired_action(action)
+        ticks += look
+        observation = robot.get_robot_observation(robot.get_current_timeindex())
+        if ticks >= max_ticks:
+            return observation, ticks
+        if not _at_rest(observation):
+            resting = None
+            continue
+        if resting is not None:
+            motion = float(np.linalg.norm(observation.position - resting.position))
+            if motion <= SETTLED_MOTION_RAD:
+                if verdict is None:
+                    return observation, ticks
+                drift = motion * (max_ticks - ticks) / look
+                concluded = verdict(observation, drift)
+                if concluded is not None and concluded == verdict(resting, drift):
+                    return observation, ticks
+        resting = observation
 
 
 #: Ticks the cameras need to deliver a frame rendered after they were switched on: one

@@ -12,11 +12,18 @@ A healthy robot never fails it, whatever the policy did: the job moves the cube 
 barrier before it (see ``job.py``), and the free-space poses keep every finger link above
 any cube lying in the arena, so the cube cannot block them (``FINGER_CLEARANCE_M``).
 The end-stop poses need no free space: a cube under a finger only adds contact.
+
+Each pose is held for at most ``POSE_TICKS``, and less once the joints are at rest and
+holding on could not change the check's verdict (``resets.hold_until_settled``): a healthy
+robot is still within about 500 ticks, a faulty one is held the full time. The report
+keeps how long the whole test and each part of it took (``duration_s``, ``parts``).
 """
 
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Hashable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -24,8 +31,8 @@ import numpy as np
 
 from trifinger_cluster.policy_interface.tasks import CUBE_WIDTH_M, TICKS_PER_SECOND
 
-from .backend import RobotBackend
-from .resets import hold_position
+from .backend import RobotBackend, RobotObservation
+from .resets import Verdict, hold_position, hold_until_settled
 
 POSITION_TOLERANCE_RAD = 0.2
 PUSH_SENSOR_THRESHOLD = 0.2
@@ -90,8 +97,21 @@ class Check:
 
 
 @dataclass
+class Part:
+    """One stage of the test: how long it took, in wall and robot time."""
+
+    name: str
+    duration_s: float
+    ticks: int
+
+
+@dataclass
 class SelfTestReport:
     checks: list[Check] = field(default_factory=list)
+    #: wall time of the whole test
+    duration_s: float = 0.0
+    #: the stages in order (each pose with its checks, the tracker's samples)
+    parts: list[Part] = field(default_factory=list)
 
     @property
     def passed(self) -> bool:
@@ -115,6 +135,8 @@ class SelfTestReport:
             "passed": self.passed,
             "summary": self.summary(),
             "checks": [asdict(c) for c in self.checks],
+            "duration_s": round(self.duration_s, 3),
+            "parts": [{**asdict(p), "duration_s": round(p.duration_s, 3)} for p in self.parts],
         }
 
 
@@ -130,16 +152,73 @@ def _fmt(values: np.ndarray) -> str:
     return "[" + ", ".join(f"{v:.3f}" for v in values) + "]"
 
 
+class _Stopwatch:
+    """Times the stages of one test into its report."""
+
+    def __init__(self, report: SelfTestReport) -> None:
+        self.report = report
+        self.started = self.lap = time.perf_counter()
+        self.ticks = 0
+
+    def hold(
+        self,
+        robot: RobotBackend,
+        joints: tuple[float, ...] | np.ndarray,
+        verdict: Verdict | None = None,
+    ) -> RobotObservation:
+        observation, ticks = hold_until_settled(robot, np.asarray(joints), POSE_TICKS, verdict)
+        self.ticks += ticks
+        return observation
+
+    def part(self, name: str) -> None:
+        now = time.perf_counter()
+        self.report.parts.append(Part(name, now - self.lap, self.ticks))
+        self.lap, self.ticks = now, 0
+        self.report.duration_s = now - self.started
+
+
+def _decided(value: float, threshold: float, drift: float) -> bool:
+    """Whether ``value`` stays on its side of ``threshold`` if it moves ``drift``."""
+    return abs(value - threshold) > drift
+
+
+def _reach_verdict(goal: np.ndarray) -> Verdict:
+    def verdict(observation: RobotObservation, drift: float) -> Hashable | None:
+        error = float(np.linalg.norm(goal - observation.position))
+        if not _decided(error, POSITION_TOLERANCE_RAD, drift):
+            return None
+        return error <= POSITION_TOLERANCE_RAD, float(np.max(observation.tip_force)) <= (
+            PUSH_SENSOR_THRESHOLD
+        )
+
+    return verdict
+
+
+def _contact_verdict(goal: np.ndarray | None) -> Verdict:
+    """End stop (if ``goal``) not reached, and which fingertips feel contact."""
+
+    def verdict(observation: RobotObservation, drift: float) -> Hashable | None:
+        contact = tuple(bool(f >= PUSH_SENSOR_THRESHOLD) for f in observation.tip_force)
+        if goal is None:
+            return contact
+        error = float(np.linalg.norm(goal - observation.position))
+        if not _decided(error, POSITION_TOLERANCE_RAD, drift):
+            return None
+        return error >= POSITION_TOLERANCE_RAD, contact
+
+    return verdict
+
+
 def run_self_test(robot: RobotBackend) -> SelfTestReport:
     report = SelfTestReport()
+    watch = _Stopwatch(report)
     error = robot.get_error()
     report.checks.append(
         Check("robot_driver", error is None, 0.0 if error is None else 1.0, 0.0, "max", error or "")
     )
     for i, joints in enumerate(REACHABLE_POSES):
         goal = np.array(joints * 3)
-        hold_position(robot, goal, POSE_TICKS)
-        observation = robot.get_robot_observation(robot.get_current_timeindex())
+        observation = watch.hold(robot, goal, _reach_verdict(goal))
         joint_error = goal - observation.position
         report.checks.append(
             _max_check(
@@ -157,13 +236,13 @@ def run_self_test(robot: RobotBackend) -> SelfTestReport:
                 f"tip force {_fmt(observation.tip_force)}",
             )
         )
+        watch.part(f"reach_pose_{i}")
     for i, (joints, alternative) in enumerate(
         zip(UNREACHABLE_POSES, ALTERNATIVE_UNREACHABLE_POSES, strict=True)
     ):
-        hold_position(robot, np.array(SAFE_POSE * 3), POSE_TICKS)
+        watch.hold(robot, SAFE_POSE * 3)
         goal = np.array(joints * 3)
-        hold_position(robot, goal, POSE_TICKS)
-        observation = robot.get_robot_observation(robot.get_current_timeindex())
+        observation = watch.hold(robot, goal, _contact_verdict(goal))
         report.checks.append(
             _min_check(
                 f"end_stop_{i}",
@@ -172,7 +251,7 @@ def run_self_test(robot: RobotBackend) -> SelfTestReport:
                 f"position {_fmt(observation.position)} rad",
             )
         )
-        tip_force, detail = _contact_force(robot, observation.tip_force, alternative)
+        tip_force, detail = _contact_force(robot, watch, observation.tip_force, alternative)
         report.checks.append(
             _min_check(
                 f"tip_force_contact_{i}",
@@ -181,13 +260,19 @@ def run_self_test(robot: RobotBackend) -> SelfTestReport:
                 f"tip force {_fmt(tip_force)}{detail}",
             )
         )
-    hold_position(robot, np.array(SAFE_POSE * 3), POSE_TICKS)
-    _check_object_tracking(robot, report)
+        watch.part(f"end_stop_{i}")
+    watch.hold(robot, SAFE_POSE * 3)
+    watch.part("safe_pose")
+    watch.ticks = _check_object_tracking(robot, report)
+    watch.part("object_tracking")
     return report
 
 
 def _contact_force(
-    robot: RobotBackend, tip_force: np.ndarray, alternative: tuple[float, float, float]
+    robot: RobotBackend,
+    watch: _Stopwatch,
+    tip_force: np.ndarray,
+    alternative: tuple[float, float, float],
 ) -> tuple[np.ndarray, str]:
     """Per-finger contact force, retrying at the alternative spot where none was felt."""
     missing = np.flatnonzero(tip_force < PUSH_SENSOR_THRESHOLD)
@@ -195,19 +280,19 @@ def _contact_force(
         return tip_force, ""
     # Only the fingers that felt nothing move; the others wait in the safe pose.
     safe = np.array(SAFE_POSE * 3)
-    hold_position(robot, safe, POSE_TICKS)
+    watch.hold(robot, safe)
     goal = safe.copy()
     for finger in missing:
         goal[3 * finger : 3 * finger + 3] = alternative
-    hold_position(robot, goal, POSE_TICKS)
-    retried = robot.get_robot_observation(robot.get_current_timeindex()).tip_force
+    retried = watch.hold(robot, goal, _contact_verdict(None)).tip_force
     best = tip_force.copy()
     best[missing] = np.maximum(tip_force[missing], retried[missing])
     fingers = ", ".join(str(int(f)) for f in missing)
     return best, f" (finger {fingers} retried at the second spot)"
 
 
-def _check_object_tracking(robot: RobotBackend, report: SelfTestReport) -> None:
+def _check_object_tracking(robot: RobotBackend, report: SelfTestReport) -> int:
+    """The tracker's checks; returns the ticks its samples took."""
     confidences, heights, ages = [], [], []
     hold = np.array(SAFE_POSE * 3)
     for _ in range(TRACKING_SAMPLES):
@@ -232,3 +317,4 @@ def _check_object_tracking(robot: RobotBackend, report: SelfTestReport) -> None:
     report.checks.append(
         _max_check("camera_frame_age", float(max(ages)), MAX_CAMERA_AGE_S, "seconds")
     )
+    return TRACKING_SAMPLES * TRACKING_SAMPLE_TICKS
