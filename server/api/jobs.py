@@ -134,8 +134,8 @@ async def job_events(
                 if state in FINAL_STATES and not payloads:
                     yield f"event: end\ndata: {json.dumps({'state': state.value})}\n\n"
                     return
-                if len(payloads) == _EVENTS_PER_POLL:
-                    continue  # more are waiting
+                if len(payloads) == _EVENTS_PER_POLL or state in FINAL_STATES:
+                    continue  # more are waiting, or only the "end" is
                 if await request.is_disconnected():
                     return
                 # the hub wakes us when the job has events; the keep-alive re-reads anyway
