@@ -18,7 +18,7 @@ from trifinger_cluster.worker.faults import (
     parse_fault,
 )
 from trifinger_cluster.worker.job import JobSpec, PolicyLaunch, run_job
-from trifinger_cluster.worker.self_test import run_self_test
+from trifinger_cluster.worker.self_test import POSE_TICKS, REACHABLE_POSES, run_self_test
 from trifinger_cluster.worker.sim_backend import SimRobot
 
 EXPECTED_CHECKS = {
@@ -48,6 +48,24 @@ def test_healthy_robot_passes(make_robot):
             assert check.value <= check.threshold, check
         else:
             assert check.bound == "min" and check.value >= check.threshold, check
+    # How long it took, and each part of it; a healthy robot rests long before
+    # POSE_TICKS, so its poses are held shorter.
+    assert [p["name"] for p in document["parts"]] == PARTS
+    assert document["duration_s"] == pytest.approx(
+        sum(p["duration_s"] for p in document["parts"]), abs=0.01
+    )
+    assert all(p["duration_s"] > 0 for p in document["parts"])
+    for part in document["parts"][: len(REACHABLE_POSES)]:
+        assert 0 < part["ticks"] < POSE_TICKS, part
+
+
+PARTS = [
+    *(f"reach_pose_{i}" for i in range(4)),
+    "end_stop_0",
+    "end_stop_1",
+    "safe_pose",
+    "object_tracking",
+]
 
 
 #: fault -> (prefix every failed check must have, a check that must fail)
@@ -74,6 +92,10 @@ def test_each_fault_fails_the_check_that_watches_it(make_robot, case):
     for name in failed:
         assert name in summary
     assert report.to_dict()["passed"] is False
+    if case == "weak_joint":
+        # a joint that cannot get there keeps moving: held the full time, as always
+        reach = [p for p in report.parts if p.name.startswith("reach_pose_")]
+        assert [p.ticks for p in reach] == [POSE_TICKS] * len(REACHABLE_POSES)
 
 
 def test_clearing_faults_heals_the_robot(make_robot):
@@ -136,6 +158,8 @@ def test_job_on_a_faulty_robot_is_a_host_error_naming_the_check(tmp_path):
     assert report["self_test"]["passed"] is False
     failed = [c["name"] for c in report["self_test"]["checks"] if not c["passed"]]
     assert failed == ["tracking_confidence"]
+    assert [p["name"] for p in report["self_test"]["parts"]] == PARTS
+    assert report["self_test"]["duration_s"] > 0
     # The user's episode itself ran to the end and is kept.
     assert report["episodes_completed"] == 1
     info = json.loads((out / "info.json").read_text())
