@@ -1,12 +1,24 @@
-"""Realtime clock: one full episode on PacedRobot(SimRobot(1)) with RealtimeClock.
+"""Realtime clock: full episodes on PacedRobot(SimRobot(1)), the loop under SCHED_FIFO.
 
-The policy busy-waits a fraction of its budget (the observation-action delay: 10 ms
-Push, 2 ms Lift) in get_action, in its own process. Reports the episode's wall
-duration (target: episode_length x 20 ms +- 1 %), the fraction of steps whose action
-was first applied exactly at t_obs + delay + 1 (late_ticks == 0; target >= 99.5 %),
-the paced robot's overruns and the policy latency distribution.
+The policy busy-waits ``--busy-ms`` in get_action, in its own process (default: half
+the observation-action delay, 5 ms of Push's 10 ms; ``--task lift --busy-ms 1.5`` is
+1.5 ms of Lift's 2 ms). Per clock it reports the steps on time (the action first
+applied at t_obs + delay + 1, late_ticks == 0; goal >= 99.9 % Push at 5 ms, >= 99.5 %
+Lift at 1.5 ms), the latency the loop adds on top of the policy's own compute (goal
+p50 <= 0.1 ms, p99 <= 0.3 ms) split into the observation's and the action's way, the
+policy's own compute, the paced robot's overruns and the episode's wall duration.
 
-    python bench/realtime_episode.py [--task push|lift] [--budget-fraction 0.5]
+Loop-added latency of a step: the loop's recorded latency (just before sending the
+observation -> the action seen by the loop) minus the policy's compute (get_action
+entry -> return, timed inside the policy process; see ``_realtime_timing.py``).
+
+The product clock runs beside the baseline, the clock as it was before (``sleep-poll``:
+``time.sleep(0.0001)`` between non-blocking looks), episode by episode in turn, in one
+run. ``--candidates`` runs every candidate of ``_realtime_candidates.py`` in turn
+instead (wait strategies, CPU pinning, policy priority).
+
+    python bench/realtime_episode.py [--task push|lift] [--busy-ms 5] [--steps N]
+        [--rounds 1] [--candidates]
 """
 
 from __future__ import annotations
@@ -15,16 +27,26 @@ import argparse
 import os
 import sys
 import time
-from collections import Counter
+from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common
+from _realtime_candidates import CANDIDATES, CLOCKS, Candidate, placed
+from _realtime_timing import (
+    TIMED_POLICY,
+    PolicyTimings,
+    SendTimes,
+    StepTimes,
+    current_cpu,
+    describe,
+    step_times,
+)
 
-from trifinger_cluster.policy_interface.tasks import TICKS_PER_STEP, get_task
-from trifinger_cluster.worker.control_loop import ControlLoop, RealtimeClock
+from trifinger_cluster.policy_interface.tasks import TICKS_PER_STEP, Task, get_task
+from trifinger_cluster.worker.control_loop import ControlLoop
 from trifinger_cluster.worker.goals import goal_for
 from trifinger_cluster.worker.pacing import PacedRobot
 from trifinger_cluster.worker.policy_process import PolicyProcess
@@ -33,96 +55,140 @@ from trifinger_cluster.worker.records import EpisodeEnd
 from trifinger_cluster.worker.resets import move_fingers_to_initial
 from trifinger_cluster.worker.sim_backend import SimRobot
 
+PRODUCT = Candidate("select+spin", policy_fifo=True)
+BASELINE = Candidate("sleep-poll")
+
+
+class Episodes:
+    """One policy process and one simulator; runs an episode per candidate asked."""
+
+    def __init__(self, task: Task, steps: int, busy_s: float) -> None:
+        self.task = task
+        self.steps = steps
+        self.timings = PolicyTimings(steps)
+        self.policy = PolicyProcess.start(
+            task,
+            TIMED_POLICY,
+            steps,
+            python_path=[self.timings.root],
+            env=self.timings.env(busy_s),
+        )
+        self.sends = SendTimes(self.policy)
+        self.sim = SimRobot(1)
+        self.index = 0
+
+    def run(self, candidate: Candidate) -> tuple[StepTimes, int, int, float]:
+        """The step times, overruns, ticks and wall seconds of one episode."""
+        paced = PacedRobot(self.sim)
+        clock = CLOCKS[candidate.clock](paced)
+        loop = ControlLoop(self.task, paced, self.policy, clock, episode_length=self.steps)
+        previous = move_fingers_to_initial(paced)
+        self.policy.reset(self.index)
+        self.timings.clear()
+        self.sends.clear()
+        paced.restart_clock()
+        overruns, ticks = paced.overruns, paced.ticks
+        start = time.perf_counter()
+        # as the job runner does on the realtime clock
+        pid = self.policy.process.pid
+        with (
+            placed(candidate, pid),
+            realtime_priority(policy_pid=pid if candidate.policy_fifo else None) as got_priority,
+        ):
+            loop_cpu = current_cpu()
+            policy_fifo = os.sched_getscheduler(pid) & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
+            assert policy_fifo == candidate.policy_fifo, "the policy's SCHED_FIFO did not take"
+            record = loop.run_episode(self.index, goal_for(self.task, 1, self.index), previous)
+        wall_s = time.perf_counter() - start
+        assert got_priority, "the loop needs SCHED_FIFO (root or CAP_SYS_NICE) for this benchmark"
+        assert record.end is EpisodeEnd.COMPLETED, (record.end, record.message)
+        self.index += 1
+        times = step_times(record, self.timings.read(self.steps), self.sends, loop_cpu)
+        return times, paced.overruns - overruns, paced.ticks - ticks, wall_s
+
+    def close(self) -> None:
+        self.policy.shutdown()
+        self.sim.shutdown()
+
+
+def merged(runs: list[StepTimes]) -> StepTimes:
+    late: dict[int, int] = defaultdict(int)
+    for run in runs:
+        for k, v in run.late_hist.items():
+            late[k] += v
+    steps = sum(late.values())
+    return StepTimes(
+        on_time=late.get(0, 0) / steps,
+        late_hist=dict(late),
+        compute_ms=np.concatenate([r.compute_ms for r in runs]),
+        added_ms=np.concatenate([r.added_ms for r in runs]),
+        obs_path_ms=np.concatenate([r.obs_path_ms for r in runs]),
+        action_path_ms=np.concatenate([r.action_path_ms for r in runs]),
+        send_ms=np.concatenate([r.send_ms for r in runs]),
+        same_cpu_fraction=float(np.mean([r.same_cpu_fraction for r in runs])),
+    )
+
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", choices=("push", "lift"), default="push")
     parser.add_argument(
-        "--budget-fraction",
-        type=float,
-        default=0.5,
-        help="busy-wait this fraction of the delay in get_action",
+        "--busy-ms", type=float, default=None, help="default: half the task's delay"
     )
-    parser.add_argument("--steps", type=int, default=None, help="default: the task's")
+    parser.add_argument("--steps", type=int, default=None, help="per episode; default: the task's")
+    parser.add_argument("--rounds", type=int, default=1, help="episodes per clock, in turn")
+    parser.add_argument(
+        "--candidates", action="store_true", help="every candidate, not product and baseline"
+    )
     args = parser.parse_args()
 
     task = get_task(args.task)
     steps = task.episode_length if args.steps is None else args.steps
-    busy_s = args.budget_fraction * task.obs_action_delay / 1000.0
-    expected_s = steps * TICKS_PER_STEP / 1000.0
+    busy_ms = task.obs_action_delay / 2 if args.busy_ms is None else args.busy_ms
+    candidates = CANDIDATES if args.candidates else [PRODUCT, BASELINE]
+    goal = 0.999 if task.name.value == "push" else 0.995
 
-    root = _common.make_policy_dir()
-    env = dict(os.environ, BENCH_BUSY_WAIT_S=repr(busy_s))
-    policy = PolicyProcess.start(task, _common.BUSY_POLICY, steps, python_path=[root], env=env)
-    sends = _common.time_sends(policy)
-    sim = SimRobot(1)
+    episodes = Episodes(task, steps, busy_ms / 1000)
+    results: dict[Candidate, list[StepTimes]] = defaultdict(list)
+    overruns: dict[Candidate, list[int]] = defaultdict(list)
+    walls: dict[Candidate, list[float]] = defaultdict(list)
     load = _common.MachineLoad()
     try:
-        paced = PacedRobot(sim)
-        loop = ControlLoop(task, paced, policy, RealtimeClock(paced), episode_length=steps)
-        previous = move_fingers_to_initial(paced)
-        policy.reset(0)
-        paced.restart_clock()
-        sends.clear()
-        load.start()
-        load.track(policy.process.pid)
-        overruns_before, ticks_before = paced.overruns, paced.ticks
-        t_start = sim.get_current_timeindex()
-        start = time.perf_counter()
-        # as the job runner does on the realtime clock
-        with realtime_priority() as got_priority:
-            record = loop.run_episode(0, goal_for(task, 1, 0), previous)
-        print(f"loop ran with real-time priority (SCHED_FIFO): {got_priority}")
-        wall_s = time.perf_counter() - start
-        overruns = paced.overruns - overruns_before
-        ticks = paced.ticks - ticks_before
-        t_end = sim.get_current_timeindex()
-        child_peak = _common.proc_peak_rss_mib(policy.process.pid)
+        load.track(episodes.policy.process.pid)
+        for _ in range(args.rounds):
+            for candidate in candidates:
+                times, overrun, _ticks, wall_s = episodes.run(candidate)
+                results[candidate].append(times)
+                overruns[candidate].append(overrun)
+                walls[candidate].append(wall_s)
+        child_peak = _common.proc_peak_rss_mib(episodes.policy.process.pid)
         load_text = load.report(load.sample_tracked())
     finally:
-        policy.shutdown()
-        sim.shutdown()
+        episodes.close()
 
-    assert record.end is EpisodeEnd.COMPLETED, (record.end, record.message)
-    late = record.late_ticks
-    on_time = float(np.mean(late == 0))
-    latency_ms = record.policy_latency_s * 1e3
-    p50, p90, p99, p999 = np.percentile(latency_ms, [50, 90, 99, 99.9])
-    error = (wall_s - expected_s) / expected_s
+    expected_s = steps * TICKS_PER_STEP / 1000
     print(
-        f"task {task.name.value}: {steps} steps, delay {task.obs_action_delay} ticks, policy "
-        f"busy-waits {busy_s * 1e3:g} ms ({args.budget_fraction:g} of the budget)"
+        f"task {task.name.value}: {args.rounds} x {steps} steps per clock, delay "
+        f"{task.obs_action_delay} ticks, policy busy {busy_ms:g} ms in get_action; "
+        f"goal: on time >= {goal * 100:g} %, loop-added latency p50 <= 0.1 ms, p99 <= 0.3 ms"
     )
-    print(
-        f"episode wall duration: {wall_s:.4f} s (record.duration_s {record.duration_s:.4f} s); "
-        f"expected {expected_s:.3f} s; error {error * 100:+.3f} %  "
-        f"(target +-1 %: {'MET' if abs(error) <= 0.01 else 'NOT MET'})"
-    )
-    print(f"robot ticks in the episode: {t_end - t_start} (paced appends {ticks})")
-    print(
-        f"steps with late_ticks == 0: {on_time * 100:.2f} % ({int((late == 0).sum())} of "
-        f"{len(late)})  (target >= 99.5 %: {'MET' if on_time >= 0.995 else 'NOT MET'})"
-    )
-    counts = Counter(int(x) for x in late)
-    print("late_ticks histogram: " + ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())))
-    print(f"paced robot overruns (> 0.5 ms late tick) in the episode: {overruns} of {ticks} ticks")
-    print(
-        f"policy latency (send -> action seen by the loop) ms: p50 {p50:.3f}  p90 {p90:.3f}  "
-        f"p99 {p99:.3f}  p99.9 {p999:.3f}  max {latency_ms.max():.3f}  "
-        f"min {latency_ms.min():.3f}"
-    )
-    overhead = latency_ms - busy_s * 1e3
-    print(
-        f"latency minus busy wait ms: p50 {np.percentile(overhead, 50):.3f}  "
-        f"p99 {np.percentile(overhead, 99):.3f}  max {overhead.max():.3f}"
-    )
-    step_ticks = np.diff(record.t_obs)
-    print(f"ticks between observations: min {step_ticks.min()} max {step_ticks.max()}")
-    print(_common.describe_sends(sends))
-    print(
-        f"steps whose recorded latency < busy wait ({busy_s * 1e3:g} ms), i.e. the policy "
-        f"ran while send_observation blocked: {int((latency_ms < busy_s * 1e3).sum())}"
-    )
+    for candidate in candidates:
+        times = merged(results[candidate])
+        role = {PRODUCT: " (product)", BASELINE: " (baseline: the clock before)"}.get(candidate, "")
+        wall_error = (np.mean(walls[candidate]) - expected_s) / expected_s
+        met = (
+            times.on_time >= goal
+            and np.percentile(times.added_ms, 50) <= 0.1
+            and np.percentile(times.added_ms, 99) <= 0.3
+        )
+        print(f"{candidate.name}{role}: goals {'MET' if met else 'NOT MET'}")
+        for line in describe(times):
+            print(line)
+        print(
+            f"  paced robot overruns (tick > 0.5 ms late): {sum(overruns[candidate])} of "
+            f"{len(walls[candidate]) * steps * TICKS_PER_STEP}; episode wall duration error "
+            f"{wall_error * 100:+.3f} %"
+        )
     print(load_text)
     print(f"policy process peak RSS (VmHWM): {child_peak:.1f} MiB")
     _common.print_footer()

@@ -67,6 +67,8 @@ MAX_CONTROL_PAYLOAD_BYTES = 64 * 1024
 #: A wait with a ``should_stop`` looks at it at least this often, so a cancel acts
 #: within a fraction of a second even while the peer never answers.
 STOP_CHECK_INTERVAL_S = 0.1
+#: select() takes fds below FD_SETSIZE only
+_SELECT_FD_LIMIT = 1024
 
 
 class FrameKind(enum.IntEnum):
@@ -235,9 +237,18 @@ class Channel:
 
     # -- receiving -----------------------------------------------------------------
     def poll(self, timeout_s: float | None) -> bool:
-        """True when a frame (or end of stream) is ready to read within ``timeout_s``."""
-        timeout_ms = None if timeout_s is None else max(0, int(timeout_s * 1000))
-        return bool(self._poller.poll(timeout_ms))
+        """True when a frame (or end of stream) is ready to read within ``timeout_s``.
+
+        Waits to the microsecond: the realtime clock waits for an action until the next
+        tick, less than poll()'s whole millisecond, and the write wakes it at once."""
+        if timeout_s is None:
+            return bool(self._poller.poll(None))
+        timeout_s = max(0.0, timeout_s)
+        if self.read_fd < _SELECT_FD_LIMIT:
+            readable, _, _ = select.select([self.read_fd], [], [], timeout_s)
+            return bool(readable)
+        # select() cannot take this fd: whole milliseconds, rounded down (never late)
+        return bool(self._poller.poll(int(timeout_s * 1000)))
 
     def recv(
         self,

@@ -186,6 +186,56 @@ def test_poll_sees_a_frame(pipe_pair):
     assert b.recv(0.5).kind is FrameKind.ACK
 
 
+def test_poll_waits_a_sub_millisecond_timeout_in_full(pipe_pair):
+    # the realtime clock waits for an action until the next tick, under a millisecond:
+    # rounded down to whole milliseconds that wait would be a busy loop
+    _, b = pipe_pair
+    started = time.perf_counter()
+    assert not b.poll(0.0006)
+    assert time.perf_counter() - started >= 0.0006
+
+
+def test_poll_returns_when_the_frame_arrives_not_at_its_timeout(pipe_pair):
+    a, b = pipe_pair
+    writer = threading.Timer(0.05, a.send, (FrameKind.ACK,))
+    writer.start()
+    started = time.monotonic()
+    try:
+        assert b.poll(30.0)
+    finally:
+        writer.join()
+    assert time.monotonic() - started < 10.0
+    assert b.recv(0.5).kind is FrameKind.ACK
+
+
+def test_poll_sees_the_peer_close():
+    read_fd, write_fd = os.pipe()
+    reply_r, reply_w = os.pipe()
+    b = Channel(read_fd, reply_w)
+    os.close(write_fd)
+    try:
+        assert b.poll(5.0)
+        with pytest.raises(ChannelClosed):
+            b.recv(0.5)
+    finally:
+        b.close()
+        os.close(reply_r)
+
+
+def test_poll_of_an_fd_beyond_select_range(pipe_pair):
+    a, b = pipe_pair
+    high_fd = os.dup2(b.read_fd, 1500)
+    try:
+        high = Channel(high_fd, os.dup(b.write_fd))
+        assert not high.poll(0.0006)
+        a.send(FrameKind.ACK)
+        assert high.poll(0.5)
+        assert high.recv(0.5).kind is FrameKind.ACK
+    finally:
+        os.close(high.write_fd)
+        os.close(high_fd)
+
+
 def _observation_with_images() -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(1)
     flat = rng.normal(size=97)

@@ -111,8 +111,9 @@ class FastClock:
 #: on its first two calls; the third is the first at full speed).
 DEFAULT_WARM_UP_CALLS = 3
 
-#: How often the realtime clock looks for the policy's answer between ticks.
-_ACTION_LOOK_INTERVAL_S = 0.0001
+#: The realtime clock stops blocking on the pipe this long before a tick is due and
+#: looks without pause (a timed wait overshoots; see bench/realtime_episode.py).
+_SPIN_WINDOW_S = 0.0003
 
 
 class RealtimeClock:
@@ -135,22 +136,26 @@ class RealtimeClock:
         # For the first action the robot holds too: the loop re-anchors the episode.
         while True:
             next_due = self.robot.due_time(self.robot.get_current_timeindex() + 1)
-            # Look at the pipe until the next tick is due. poll() counts in whole
-            # milliseconds, a tick's length: waiting with it would notice an action only
-            # a tick late. Short sleeps between non-blocking looks keep it to ~0.1 ms.
-            while True:
-                if policy.action_ready(0.0):
-                    values = policy.receive_action(step, should_stop)
-                    return ActionArrival(
-                        values, time.perf_counter() - sent_s, robot.get_current_timeindex()
-                    )
-                remaining = next_due - time.perf_counter()
-                if remaining <= 0:
-                    break
-                time.sleep(min(remaining, _ACTION_LOOK_INTERVAL_S))
+            if self._look_until(policy, next_due):
+                values = policy.receive_action(step, should_stop)
+                return ActionArrival(
+                    values, time.perf_counter() - sent_s, robot.get_current_timeindex()
+                )
             # raises past the step's deadline, or when the job must stop
             policy.check_waiting(step, should_stop)
             self.robot.append_desired_action(previous)
+
+    def _look_until(self, policy: PolicyProcess, due_s: float) -> bool:
+        """Whether the policy's answer is there before ``due_s`` (perf_counter)."""
+        # Block on the pipe: the policy's write wakes the loop at once. Up to shortly
+        # before the tick, as a timed wait may overshoot; then look without pause.
+        remaining = due_s - time.perf_counter()
+        if remaining > _SPIN_WINDOW_S and policy.action_ready(remaining - _SPIN_WINDOW_S):
+            return True
+        while time.perf_counter() < due_s:
+            if policy.action_ready(0.0):
+                return True
+        return policy.action_ready(0.0)
 
 
 Clock = FastClock | RealtimeClock

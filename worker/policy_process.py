@@ -452,6 +452,8 @@ class PolicyProcess:
             raise PolicyStopped(f"step {step}") from None
 
     def action_ready(self, timeout_s: float) -> bool:
+        """Whether the answer (or end of stream) is there within ``timeout_s``: blocks on
+        the pipe, to the microsecond, and returns as soon as the policy writes."""
         return bool(self.channel.poll(timeout_s))
 
     def check_waiting(self, step: int, should_stop: StopPredicate | None = None) -> None:
