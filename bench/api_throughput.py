@@ -7,6 +7,11 @@ Prints the query plans of the queries behind GET /jobs/{id} and of the dispatche
     python bench/api_throughput.py [--jobs 10000] [--rate 200] [--seconds 20]
     python bench/api_throughput.py --sweep                  # 1k / 10k / 100k jobs, one table
     python bench/api_throughput.py --database postgresql    # throwaway server (tests/pg.py)
+    python bench/api_throughput.py --baseline-commit none   # no baseline run of older code
+
+The GET load runs twice on the same database: first served by the code of
+``--baseline-commit`` (default: the code before issue 14's changes, from a git worktree
+under /tmp), then by this code; both are printed side by side.
 
 The load generator (httpx.AsyncClient, keep-alive) runs in this process and shares the
 2 CPUs with the server: its own CPU time is printed. Latency is measured from the
@@ -39,6 +44,7 @@ from sqlalchemy import event, insert, select, text
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common
+import _sse_old_code
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server import auth
@@ -277,13 +283,14 @@ app = create_app(ServerSettings())
 class ApiServer:
     """uvicorn in a subprocess: 1 worker process, 127.0.0.1, settings from TRIFINGER_*."""
 
-    def __init__(self, url: str, workdir: Path) -> None:
+    def __init__(self, url: str, workdir: Path, old_code: str | None = None) -> None:
+        """``old_code``: an import shim (bench/_sse_old_code.py) to run an older server."""
         workdir.mkdir(parents=True, exist_ok=True)
         (workdir / "bench_launcher.py").write_text(_LAUNCHER)
         self.port = _free_port()
         env = {
             **os.environ,
-            "PYTHONPATH": str(workdir),
+            "PYTHONPATH": os.pathsep.join([*([old_code] if old_code else []), str(workdir)]),
             "TRIFINGER_DATABASE_URL": url,
             "TRIFINGER_TOKEN_PEPPER": PEPPER,
             "TRIFINGER_ARTIFACT_DIR": str(workdir / "artifacts"),
@@ -654,6 +661,29 @@ def run_size(backend: Backend, n_jobs: int, args: argparse.Namespace, plans: boo
         f"{N_USERS} users): filled in {fixture.fill_s:.1f} s (tables: {fixture.schema}; bulk "
         "INSERT ... VALUES, no job_events rows)"
     )
+    baseline = None
+    if args.baseline_commit != "none":
+        # the same GET load on the same database, served by the older code first
+        old = ApiServer(
+            url,
+            backend.tmp / f"server_old_{n_jobs}",
+            _sse_old_code.pythonpath(args.baseline_commit),
+        )
+        try:
+            baseline = asyncio.run(
+                _get_open_loop(
+                    old.base_url,
+                    fixture,
+                    args.rate,
+                    args.seconds,
+                    args.seed,
+                    old.pid,
+                    args.warmup,
+                    args.connections,
+                )
+            )
+        finally:
+            old.stop()
     server = ApiServer(url, backend.tmp / f"server_{n_jobs}")
     try:
         get = asyncio.run(
@@ -676,6 +706,8 @@ def run_size(backend: Backend, n_jobs: int, args: argparse.Namespace, plans: boo
     finally:
         rss, server_cpu = server.stop()
     report_size(n_jobs, get, post, args, rss)
+    if baseline is not None:
+        report_baseline(get, baseline, args)
     if plans:
         show_query_plans(url, fixture)
     return SizeResult(n_jobs, fixture.n_queued, fixture.fill_s, get, post, rss, server_cpu)
@@ -727,6 +759,22 @@ def report_size(
     print(f"  server peak RSS (VmHWM of the uvicorn process): {rss:.1f} MiB")
 
 
+def report_baseline(get: LoadResult, baseline: LoadResult, args: argparse.Namespace) -> None:
+    now, before = _ms(get.latency), _ms(baseline.latency)
+
+    def cpu(result: LoadResult) -> float:
+        return 1000 * result.server_cpu_s / max(1, result.sent)
+
+    print(
+        f"GET /api/v1/jobs/{{id}} at {args.rate:.0f} req/s, this code vs baseline (commit "
+        f"{args.baseline_commit}, same database, same load, run just before): p50 "
+        f"{now['p50']:.2f} vs {before['p50']:.2f} ms, p99 {now['p99']:.2f} vs "
+        f"{before['p99']:.2f} ms, server CPU {cpu(get):.2f} vs {cpu(baseline):.2f} ms per "
+        f"request, errors {sum(get.errors.values())} vs {sum(baseline.errors.values())}; goal "
+        f"p99 <= 20 ms, <= 1 ms CPU: {'MET' if now['p99'] <= 20 and cpu(get) <= 1 else 'NOT MET'}"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -743,6 +791,12 @@ def main() -> None:
     parser.add_argument("--post-per-client", type=int, default=250)
     parser.add_argument("--no-plans", action="store_true")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument(
+        "--baseline-commit",
+        default=_sse_old_code.BEFORE_WAKEUPS,
+        help="also serve the GET load with this commit's server first (a git worktree under "
+        "/tmp), printed beside; 'none' skips it",
+    )
     args = parser.parse_args()
 
     load = _common.MachineLoad()

@@ -15,8 +15,12 @@ Phase "idle" (the target): a job is submitted only when a robot is idle (``GET
 no job waits for a robot. Phase "burst" (queueing, reported separately): ``--burst`` jobs
 submitted at once to the N robots; their POST->preparing includes the wait for a robot.
 
-    python bench/dispatch_latency.py [--jobs 200] [--robots 4] [--burst 40]
-        [--dispatch-interval 0.2] [--episode-length 10]
+The whole run is done twice, same load: polling only (``wakeups=False``, the baseline:
+a job waits for the next dispatcher round) and with wake-ups (a round right after the
+submit's commit, and after each job's end).
+
+    python bench/dispatch_latency.py [--jobs 60] [--robots 4] [--burst 20]
+        [--dispatch-interval 0.2] [--episode-length 10] [--no-baseline]
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import shutil
 import sys
 import tempfile
 import time
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -41,7 +46,7 @@ import live_cluster  # type: ignore[import-not-found]
 
 from trifinger_cluster.server.models import JobEvent
 
-TARGET_P99_S = 1.0
+TARGET_P99_S = 0.1
 
 
 def _ts(moment: datetime) -> float:
@@ -99,131 +104,166 @@ def wait_final(cluster: Any, job_ids: list[int], timeout: float) -> None:
     assert not pending, f"jobs not finished: {sorted(pending)[:10]}"
 
 
+@dataclass
+class Side:
+    """One run of the whole cluster: wake-ups on (this code) or off (polling only)."""
+
+    wakeups: bool
+    idle_ids: list[int] = field(default_factory=list)
+    burst_ids: list[int] = field(default_factory=list)
+    post_done: dict[int, float] = field(default_factory=dict)
+    post_s: list[float] = field(default_factory=list)
+    times: dict[int, dict[str, float]] = field(default_factory=dict)
+    idle_wall: float = 0.0
+    claims: int = 0
+    tracked_s: float = 0.0
+    rss: str = ""
+
+    @property
+    def name(self) -> str:
+        return "wake-ups (this code)" if self.wakeups else "polling only (baseline)"
+
+    def latencies(self, ids: list[int], state: str) -> list[float]:
+        return [self.times[j][state] - self.post_done[j] for j in ids]
+
+
+def run_side(folder: Path, args: argparse.Namespace, side: Side, load: Any) -> None:
+    robots = [f"kin-{i}" for i in range(1, args.robots + 1)]
+    with (
+        live_cluster.RedisServer(folder / "redis") as redis,
+        live_cluster.start_cluster(
+            folder / "cluster",
+            redis.url,
+            robots=robots,
+            users=["bench"],
+            worker_env={"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"},
+            dispatch_interval_s=args.dispatch_interval,
+            wakeups=side.wakeups,
+            max_queued_jobs_per_user=100_000,
+            max_running_jobs_per_user=1_000,
+            heartbeat_timeout_s=30.0,
+        ) as cluster,
+    ):
+        repo = live_cluster.make_policy_repo(folder / "repo")
+        tracker = _common.MachineLoad()
+        for worker in cluster.workers.values():
+            tracker.track(worker.pid)
+        assert redis.process is not None
+        tracker.track(redis.process.pid)
+
+        def submit() -> int:
+            t0 = time.time()
+            job_id: int = cluster.submit(repo, user="bench", episode_length=args.episode_length)
+            side.post_done[job_id] = time.time()
+            side.post_s.append(side.post_done[job_id] - t0)
+            return job_id
+
+        # one warm-up job per robot (first clone, first imports), not measured
+        warm = [submit() for _ in robots]
+        wait_final(cluster, warm, 300)
+        side.post_s.clear()
+
+        started = time.monotonic()
+        while len(side.idle_ids) < args.jobs:
+            free = idle_robots(cluster)
+            # robots shown idle minus jobs submitted and not yet claimed
+            claimed = state_times(cluster, side.idle_ids)
+            unclaimed = sum(1 for j in side.idle_ids if "preparing" not in claimed.get(j, {}))
+            in_flight = max(0, free - unclaimed)
+            for _ in range(min(in_flight, args.jobs - len(side.idle_ids))):
+                side.idle_ids.append(submit())
+            time.sleep(0.05)
+        wait_final(cluster, side.idle_ids, 600)
+        side.idle_wall = time.monotonic() - started
+
+        if args.burst:
+            side.burst_ids = [submit() for _ in range(args.burst)]
+            wait_final(cluster, side.burst_ids, 600)
+
+        worker_rss = {name: _common.proc_peak_rss_mib(w.pid) for name, w in cluster.workers.items()}
+        side.rss = (
+            "workers (VmHWM) "
+            + ", ".join(f"{n} {v:.0f} MiB" for n, v in worker_rss.items())
+            + f"; redis-server {_common.proc_peak_rss_mib(redis.process.pid):.1f} MiB"
+        )
+        side.tracked_s = tracker.sample_tracked()
+        side.times = state_times(cluster, side.idle_ids + side.burst_ids)
+        side.claims = cluster.worker_log_text().count("event=claimed ")
+        print(f"  {side.name}: {tracker.report(side.tracked_s)}")
+
+
+def report(side: Side, args: argparse.Namespace) -> float:
+    """Prints the side's figures; returns its POST -> preparing p99 (s)."""
+    ids = side.idle_ids
+    print(
+        f"\n{side.name}: idle phase {len(ids)} jobs in {side.idle_wall:.1f} s "
+        f"({len(ids) / side.idle_wall:.1f} jobs/s)"
+    )
+    prep = side.latencies(ids, "preparing")
+    print(summary("POST -> preparing", prep))
+    print(summary("POST -> running", side.latencies(ids, "running")))
+    print(
+        summary(
+            "preparing -> running",
+            [side.times[j]["running"] - side.times[j]["preparing"] for j in ids],
+        )
+    )
+    print(summary("POST request itself", side.post_s))
+    if side.burst_ids:
+        print(
+            f"burst phase (queueing included): {len(side.burst_ids)} jobs at once on "
+            f"{args.robots} robots"
+        )
+        print(summary("POST -> preparing", side.latencies(side.burst_ids, "preparing")))
+        print(summary("POST -> running", side.latencies(side.burst_ids, "running")))
+    total = len(ids) + len(side.burst_ids) + args.robots
+    print(f"claims in the worker logs: {side.claims} for {total} jobs (each claimed once)")
+    print(f"peak RSS: {side.rss}")
+    return float(np.percentile(prep, 99))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--jobs", type=int, default=200, help="jobs in the idle phase")
+    parser.add_argument("--jobs", type=int, default=60, help="jobs in the idle phase")
     parser.add_argument("--robots", type=int, default=4)
-    parser.add_argument("--burst", type=int, default=40, help="jobs in the burst phase (0: none)")
+    parser.add_argument("--burst", type=int, default=20, help="jobs in the burst phase (0: none)")
     parser.add_argument("--dispatch-interval", type=float, default=0.2)
     parser.add_argument("--episode-length", type=int, default=10)
+    parser.add_argument(
+        "--no-baseline", action="store_true", help="skip the polling-only run (wakeups=False)"
+    )
     parser.add_argument("--keep", action="store_true", help="keep the temporary folder")
     args = parser.parse_args()
 
     folder = Path(tempfile.mkdtemp(prefix="trifinger-dispatch-latency-"))
-    robots = [f"kin-{i}" for i in range(1, args.robots + 1)]
     print(
         f"dispatch latency: {args.robots} robots (kinematic backend, real workers), "
         f"{args.jobs} jobs submitted to idle robots + {args.burst} in a burst, "
         f"episode_length {args.episode_length} (fast clock), dispatcher interval "
-        f"{args.dispatch_interval:g} s, redis broker, SQLite, {os.cpu_count()} CPUs"
+        f"{args.dispatch_interval:g} s, redis broker, SQLite, {os.cpu_count()} CPUs, load "
+        f"average {' '.join(f'{x:.2f}' for x in os.getloadavg())}; the same load twice: "
+        "polling only (baseline, TRIFINGER_WAKEUPS=false), then with wake-ups"
     )
     load = _common.MachineLoad()
+    sides = [Side(wakeups=True)] if args.no_baseline else [Side(False), Side(True)]
     try:
-        with (
-            live_cluster.RedisServer(folder / "redis") as redis,
-            live_cluster.start_cluster(
-                folder / "cluster",
-                redis.url,
-                robots=robots,
-                users=["bench"],
-                worker_env={"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"},
-                dispatch_interval_s=args.dispatch_interval,
-                max_queued_jobs_per_user=100_000,
-                max_running_jobs_per_user=1_000,
-                heartbeat_timeout_s=30.0,
-            ) as cluster,
-        ):
-            repo = live_cluster.make_policy_repo(folder / "repo")
-            for worker in cluster.workers.values():
-                load.track(worker.pid)
-            load.track(redis.process.pid)
-            post_done: dict[int, float] = {}
-            post_s: list[float] = []
-
-            def submit() -> int:
-                t0 = time.time()
-                job_id: int = cluster.submit(repo, user="bench", episode_length=args.episode_length)
-                post_done[job_id] = time.time()
-                post_s.append(post_done[job_id] - t0)
-                return job_id
-
-            # one warm-up job per robot (first clone, first imports), not measured
-            warm = [submit() for _ in robots]
-            wait_final(cluster, warm, 300)
-            post_s.clear()
-
-            started = time.monotonic()
-            idle_ids: list[int] = []
-            in_flight = 0
-            while len(idle_ids) < args.jobs:
-                free = idle_robots(cluster)
-                # robots shown idle minus jobs submitted and not yet claimed
-                claimed = state_times(cluster, idle_ids)
-                unclaimed = sum(1 for j in idle_ids if "preparing" not in claimed.get(j, {}))
-                in_flight = max(0, free - unclaimed)
-                for _ in range(min(in_flight, args.jobs - len(idle_ids))):
-                    idle_ids.append(submit())
-                time.sleep(0.05)
-            wait_final(cluster, idle_ids, 600)
-            idle_wall = time.monotonic() - started
-
-            burst_ids: list[int] = []
-            if args.burst:
-                burst_ids = [submit() for _ in range(args.burst)]
-                wait_final(cluster, burst_ids, 600)
-
-            worker_rss = {
-                name: _common.proc_peak_rss_mib(w.pid) for name, w in cluster.workers.items()
-            }
-            assert redis.process is not None
-            redis_rss = _common.proc_peak_rss_mib(redis.process.pid)
-            tracked = load.sample_tracked()
-            times = state_times(cluster, idle_ids + burst_ids)
-            claims = cluster.worker_log_text().count("event=claimed ")
+        for index, side in enumerate(sides):
+            run_side(folder / f"side{index}", args, side, load)
     finally:
         if not args.keep:
             shutil.rmtree(folder, ignore_errors=True)
         else:
             print(f"kept {folder}")
-
-    def latencies(ids: list[int], state: str) -> list[float]:
-        return [times[j][state] - post_done[j] for j in ids]
-
-    print()
+    p99s = [report(side, args) for side in sides]
     print(
-        f"idle phase: {len(idle_ids)} jobs in {idle_wall:.1f} s "
-        f"({len(idle_ids) / idle_wall:.1f} jobs/s)"
+        "\nPOST -> preparing p99 on an idle robot: "
+        + "; ".join(f"{side.name} {1000 * p:.1f} ms" for side, p in zip(sides, p99s, strict=True))
     )
-    prep = latencies(idle_ids, "preparing")
-    print(summary("POST -> preparing", prep))
-    print(summary("POST -> running", latencies(idle_ids, "running")))
     print(
-        summary(
-            "preparing -> running", [times[j]["running"] - times[j]["preparing"] for j in idle_ids]
-        )
+        f"target p99 <= {1000 * TARGET_P99_S:.0f} ms (wake-ups): "
+        + ("MET" if p99s[-1] <= TARGET_P99_S else "NOT MET")
     )
-    print(summary("POST request itself", post_s))
-    if burst_ids:
-        print(
-            f"burst phase (queueing included): {len(burst_ids)} jobs at once on "
-            f"{args.robots} robots"
-        )
-        print(summary("POST -> preparing", latencies(burst_ids, "preparing")))
-        print(summary("POST -> running", latencies(burst_ids, "running")))
-    p99 = float(np.percentile(prep, 99))
-    verdict = "MET" if p99 <= TARGET_P99_S else "NOT MET"
-    print(
-        f"target POST->preparing p99 <= {TARGET_P99_S:g} s on an idle robot: {verdict} "
-        f"({p99:.3f} s)"
-    )
-    total = len(idle_ids) + len(burst_ids) + len(robots)
-    print(f"claims in the worker logs: {claims} for {total} jobs (each claimed once)")
-    print(
-        "peak RSS: workers (VmHWM) "
-        + ", ".join(f"{n} {v:.0f} MiB" for n, v in worker_rss.items())
-        + f"; redis-server {redis_rss:.1f} MiB"
-    )
-    print(load.report(tracked))
+    print(load.report(sum(side.tracked_s for side in sides)))
     _common.print_footer()
 
 

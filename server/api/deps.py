@@ -102,6 +102,25 @@ def _user_token(
     return token
 
 
+async def bearer(credentials: Credentials) -> HTTPAuthorizationCredentials:
+    """The bearer token, not checked yet (401 if there is none): for a hot route that
+    checks it in its own session (:func:`user_of`), one session and one thread hop per
+    request instead of one each for the check and the route."""
+    if credentials is None:
+        raise _unauthorized(f"missing token: {_LOGIN_HINT}")
+    return credentials
+
+
+BearerDep = Annotated[HTTPAuthorizationCredentials, Depends(bearer)]
+
+
+def user_of(session: Session, credentials: BearerDep, settings: ServerSettings) -> User:
+    """The user of a valid token (401 otherwise), in the caller's session."""
+    user = _user_token(session, credentials, settings).user
+    assert user is not None
+    return user
+
+
 def current_user(credentials: Credentials, db: DatabaseDep, settings: SettingsDep) -> User:
     with db.read() as session:
         user = _user_token(session, credentials, settings).user

@@ -27,7 +27,16 @@ from ..schemas import (
     JobsPublic,
     JobSubmitted,
 )
-from .deps import CurrentUser, DatabaseDep, SessionDep, SettingsDep, StoreDep, WriteSessionDep
+from .deps import (
+    BearerDep,
+    CurrentUser,
+    DatabaseDep,
+    SessionDep,
+    SettingsDep,
+    StoreDep,
+    WriteSessionDep,
+    user_of,
+)
 from .inputs import BeforeId, Id, LastEventId, Offset, OptionalIdQuery, StrictJSONRoute
 
 router = APIRouter(
@@ -88,9 +97,17 @@ def list_jobs(
 @router.get(
     "/{job_id}", response_model=JobPublic, operation_id="get_job", responses=refusals(404, 422)
 )
-def get_job(job_id: Id, session: SessionDep, user: CurrentUser, settings: SettingsDep) -> JobPublic:
-    job = job_service.get_job(session, user, job_id)
-    return job_service.job_public(job, job_service.QueueSnapshot(session), settings)
+async def get_job(
+    job_id: Id, credentials: BearerDep, db: DatabaseDep, settings: SettingsDep
+) -> JobPublic:
+    # the hottest GET: the token check and the job in one session and one thread hop
+    def read() -> JobPublic:
+        with db.read() as session:
+            user = user_of(session, credentials, settings)
+            job = job_service.get_job(session, user, job_id)
+            return job_service.job_public(job, job_service.QueueSnapshot(session), settings)
+
+    return await run_in_threadpool(read)
 
 
 @router.post(
