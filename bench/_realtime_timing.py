@@ -137,10 +137,17 @@ class StepTimes:
     obs_path_ms: np.ndarray
     action_path_ms: np.ndarray
     send_ms: np.ndarray
+    #: the observation's tick due (wall clock) -> its send started: the loop's own
+    #: work between ticks (simulator step, observation, reward), charged to the budget
+    obs_after_tick_ms: np.ndarray
+    #: the action seen -> the tick that applies it on time was due (negative: late)
+    slack_ms: np.ndarray
     same_cpu_fraction: float
 
 
-def step_times(record: Any, timings: np.ndarray, sends: SendTimes, loop_cpu: int) -> StepTimes:
+def step_times(
+    record: Any, timings: np.ndarray, sends: SendTimes, loop_cpu: int, paced: Any, delay: int
+) -> StepTimes:
     n = len(record.late_ticks)
     sent = np.asarray(sends.started[:n])
     send_returned = np.asarray(sends.returned[:n])
@@ -148,6 +155,9 @@ def step_times(record: Any, timings: np.ndarray, sends: SendTimes, loop_cpu: int
     entered, returned, cpu = timings[:n, 0], timings[:n, 1], timings[:n, 2]
     compute = returned - entered
     late = record.late_ticks
+    tick_due = np.array([paced.due_time(int(t)) for t in record.t_obs])
+    # the action is on time when seen before tick t_obs + delay + 1 is due
+    deadline = np.array([paced.due_time(int(t) + delay + 1) for t in record.t_obs])
     values, counts = np.unique(late, return_counts=True)
     return StepTimes(
         on_time=float(np.mean(late == 0)),
@@ -157,8 +167,32 @@ def step_times(record: Any, timings: np.ndarray, sends: SendTimes, loop_cpu: int
         obs_path_ms=(entered - sent) * 1e3,
         action_path_ms=(seen - returned) * 1e3,
         send_ms=(send_returned - sent) * 1e3,
+        obs_after_tick_ms=(sent - tick_due) * 1e3,
+        slack_ms=(deadline - seen) * 1e3,
         same_cpu_fraction=float(np.mean(cpu == loop_cpu)),
     )
+
+
+class Steal:
+    """CPU time the hypervisor gave to other guests while we ran (/proc/stat "steal"):
+    a vCPU that is not running stalls even a SCHED_FIFO loop."""
+
+    def __init__(self) -> None:
+        self._start = self._read()
+        self._wall = time.perf_counter()
+
+    @staticmethod
+    def _read() -> float:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+
+    def report(self) -> str:
+        steal = self._read() - self._start
+        cpu_s = (time.perf_counter() - self._wall) * (os.cpu_count() or 1)
+        return (
+            f"hypervisor steal meanwhile: {steal:.1f} CPU-s ({steal / cpu_s * 100:.1f} % of "
+            f"the vCPUs' time)"
+        )
 
 
 def p(values: np.ndarray, q: float) -> float:
@@ -177,5 +211,7 @@ def describe(times: StepTimes) -> list[str]:
         row("  action path (return->seen)", times.action_path_ms),
         row("  of which send_observation", times.send_ms),
         row("policy's own compute", times.compute_ms),
+        row("observation tick due -> sent", times.obs_after_tick_ms),
+        row("action seen -> its tick due (slack)", times.slack_ms),
         f"  policy ran on the loop's CPU in {times.same_cpu_fraction * 100:.0f} % of steps",
     ]

@@ -39,6 +39,7 @@ from _realtime_timing import (
     TIMED_POLICY,
     PolicyTimings,
     SendTimes,
+    Steal,
     StepTimes,
     current_cpu,
     describe,
@@ -103,7 +104,14 @@ class Episodes:
         assert got_priority, "the loop needs SCHED_FIFO (root or CAP_SYS_NICE) for this benchmark"
         assert record.end is EpisodeEnd.COMPLETED, (record.end, record.message)
         self.index += 1
-        times = step_times(record, self.timings.read(self.steps), self.sends, loop_cpu)
+        times = step_times(
+            record,
+            self.timings.read(self.steps),
+            self.sends,
+            loop_cpu,
+            paced,
+            self.task.obs_action_delay,
+        )
         return times, paced.overruns - overruns, paced.ticks - ticks, wall_s
 
     def close(self) -> None:
@@ -125,6 +133,8 @@ def merged(runs: list[StepTimes]) -> StepTimes:
         obs_path_ms=np.concatenate([r.obs_path_ms for r in runs]),
         action_path_ms=np.concatenate([r.action_path_ms for r in runs]),
         send_ms=np.concatenate([r.send_ms for r in runs]),
+        obs_after_tick_ms=np.concatenate([r.obs_after_tick_ms for r in runs]),
+        slack_ms=np.concatenate([r.slack_ms for r in runs]),
         same_cpu_fraction=float(np.mean([r.same_cpu_fraction for r in runs])),
     )
 
@@ -153,6 +163,7 @@ def main() -> int:
     overruns: dict[Candidate, list[int]] = defaultdict(list)
     walls: dict[Candidate, list[float]] = defaultdict(list)
     load = _common.MachineLoad()
+    steal = Steal()
     try:
         load.track(episodes.policy.process.pid)
         for _ in range(args.rounds):
@@ -163,6 +174,7 @@ def main() -> int:
                 walls[candidate].append(wall_s)
         child_peak = _common.proc_peak_rss_mib(episodes.policy.process.pid)
         load_text = load.report(load.sample_tracked())
+        steal_text = steal.report()
     finally:
         episodes.close()
 
@@ -190,6 +202,7 @@ def main() -> int:
             f"{wall_error * 100:+.3f} %"
         )
     print(load_text)
+    print(steal_text)
     print(f"policy process peak RSS (VmHWM): {child_peak:.1f} MiB")
     _common.print_footer()
     return 0
