@@ -6,7 +6,7 @@ import hashlib
 import hmac
 import secrets
 
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session, joinedload
 
 from .models import ApiToken, Robot, Role, User
@@ -38,13 +38,17 @@ def issue_robot_token(session: Session, robot: Robot, pepper: str) -> str:
     return token
 
 
+#: the token's user or robot in the same query (every caller reads it); built once, as
+#: building a select() costs more CPU than running it (every request runs this one)
+_TOKEN_BY_HASH = (
+    select(ApiToken)
+    .options(joinedload(ApiToken.user), joinedload(ApiToken.robot))
+    .where(ApiToken.token_hash == bindparam("token_hash"))
+)
+
+
 def lookup_token(session: Session, token: str, pepper: str) -> ApiToken | None:
-    # the token's user or robot in the same query (every caller reads it)
-    row = session.scalar(
-        select(ApiToken)
-        .options(joinedload(ApiToken.user), joinedload(ApiToken.robot))
-        .where(ApiToken.token_hash == hash_token(token, pepper))
-    )
+    row = session.scalar(_TOKEN_BY_HASH, {"token_hash": hash_token(token, pepper)})
     if row is None or row.revoked_at is not None:
         return None
     return row

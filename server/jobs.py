@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import bindparam, func, select
 from sqlalchemy.orm import Session, joinedload, object_session
 
 from trifinger_cluster.policy_interface.protocol.names import API_PREFIX, JobStatus
@@ -98,10 +98,13 @@ def enforce_quota(session: Session, user: User, settings: ServerSettings) -> Non
         )
 
 
+_JOB_WITH_OWNER_AND_ROBOT = (joinedload(Job.user), joinedload(Job.robot))
+
+
 def get_job(session: Session, user: User, job_id: int) -> Job:
     """The job, if ``user`` may see it; another researcher's job is 404, not 403."""
     # owner and robot in the same query (job_public reads both): 1 query instead of 3
-    job = session.get(Job, job_id, options=[joinedload(Job.user), joinedload(Job.robot)])
+    job = session.get(Job, job_id, options=_JOB_WITH_OWNER_AND_ROBOT)
     if job is None or (job.user_id != user.id and not may_see_all_jobs(user)):
         raise NotFound(f"job {job_id} not found")
     return job
@@ -192,6 +195,21 @@ def _release_robot(session: Session, job: Job) -> None:
     job.dispatched_at = None
 
 
+#: built once (see _STATE_EVENTS below)
+_QUEUED_PER_USER = (
+    select(Job.user_id, func.count(), User.last_served_at)
+    .join(User, Job.user_id == User.id)
+    .where(Job.state == JobStatus.QUEUED, Job.robot_id.is_(None))
+    .group_by(Job.user_id, User.last_served_at)
+)
+_QUEUED_BEFORE = select(func.count()).where(
+    Job.user_id == bindparam("user_id"),
+    Job.state == JobStatus.QUEUED,
+    Job.robot_id.is_(None),
+    Job.id < bindparam("job_id"),
+)
+
+
 class QueueSnapshot:
     """Estimates where a queued job stands, as the fair-share dispatcher serves them:
     one job per user in turn, least recently served user first. Costs one grouped query
@@ -207,12 +225,7 @@ class QueueSnapshot:
 
     def _load(self) -> None:
         self._loaded = True
-        rows = self.session.execute(
-            select(Job.user_id, func.count(), User.last_served_at)
-            .join(User, Job.user_id == User.id)
-            .where(Job.state == JobStatus.QUEUED, Job.robot_id.is_(None))
-            .group_by(Job.user_id, User.last_served_at)
-        ).all()
+        rows = self.session.execute(_QUEUED_PER_USER).all()
         self.queued = {user_id: int(n) for user_id, n, _ in rows}
         served = {u: (t.timestamp() if t is not None else 0.0) for u, _, t in rows}
         self.rotation = sorted(self.queued, key=lambda u: (served[u], u))
@@ -224,17 +237,7 @@ class QueueSnapshot:
             return 0  # dispatched: waiting for its robot to pick it up
         if not self._loaded:
             self._load()
-        rank = (
-            self.session.scalar(
-                select(func.count()).where(
-                    Job.user_id == job.user_id,
-                    Job.state == JobStatus.QUEUED,
-                    Job.robot_id.is_(None),
-                    Job.id < job.id,
-                )
-            )
-            or 0
-        )
+        rank = self.session.scalar(_QUEUED_BEFORE, {"user_id": job.user_id, "job_id": job.id}) or 0
         if job.user_id not in self.queued:
             return 1
         turn = self.rotation.index(job.user_id)
@@ -376,15 +379,20 @@ def attempt_history(events: Iterable[JobEvent]) -> list[AttemptPublic]:
     return [a.public() for a in attempts]
 
 
+# The hot GET's statements, built once: building a select() (coercing each clause) costs
+# more CPU than SQLite takes to run it; SQLAlchemy caches only the compiled form.
+_STATE_EVENTS = (
+    select(JobEvent)
+    .where(JobEvent.job_id.in_(bindparam("job_ids", expanding=True)), JobEvent.kind == "state")
+    .order_by(JobEvent.id)
+)
+
+
 def _state_events(session: Session, job_ids: Sequence[int]) -> dict[int, list[JobEvent]]:
     found: dict[int, list[JobEvent]] = {job_id: [] for job_id in job_ids}
     if not job_ids:
         return found
-    rows = session.scalars(
-        select(JobEvent)
-        .where(JobEvent.job_id.in_(list(job_ids)), JobEvent.kind == "state")
-        .order_by(JobEvent.id)
-    ).all()
+    rows = session.scalars(_STATE_EVENTS, {"job_ids": list(job_ids)}).all()
     for event in rows:
         found[event.job_id].append(event)
     return found
