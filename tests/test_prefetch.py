@@ -8,6 +8,9 @@ build is real (file:// repository, sandboxed pip install)."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -17,8 +20,9 @@ from server_fixtures import API, Cluster, Worker
 
 from trifinger_cluster.client.robot_client import RobotClient
 from trifinger_cluster.policy_interface.protocol.robot_api import ExpectedJobs
-from trifinger_cluster.worker.build import PIP_FLAGS
+from trifinger_cluster.worker.build import PIP_FLAGS, background_cpus, in_background
 from trifinger_cluster.worker.build_cache import build_key
+from trifinger_cluster.worker.cpu_affinity import shared_cpu
 from trifinger_cluster.worker.fetch import resolve_commit
 from trifinger_cluster.worker.prefetch import Prefetcher
 from trifinger_cluster.worker.runtime import PolicyRuntime
@@ -118,7 +122,8 @@ def test_prefetch_builds_the_expected_job_and_skips_one_claimed_elsewhere(
         assert [a.job_id for a in cluster.dispatch()] == [b1]
         assert r2.claim(b1).status_code == 200
 
-    settings = settings_for(tmp_path / "work")
+    # at normal priority: at idle priority a build waits while the test machine is busy
+    settings = settings_for(tmp_path / "work", prefetch_priority="normal")
     client = _RacingClient(
         "http://testserver",
         r1.token,
@@ -144,3 +149,20 @@ def test_prefetch_is_off_with_the_setting(tmp_path: Path) -> None:
     prefetcher = Prefetcher(RobotClient("http://127.0.0.1:9", "t"), settings, lambda: "r1")
     prefetcher.kick(current_job=1)
     assert prefetcher._thread is None
+
+
+def test_a_background_build_runs_at_idle_priority_off_the_loops_cpu() -> None:
+    probe = "import os; print(os.sched_getscheduler(0), sorted(os.sched_getaffinity(0)))"
+    done = subprocess.run(
+        [sys.executable, "-c", probe],
+        preexec_fn=in_background(),
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    policy, cpus = done.stdout.split(" ", 1)
+    assert int(policy) == os.SCHED_IDLE
+    assert cpus.strip() == str(sorted(background_cpus()))
+    loop_cpu = shared_cpu()
+    if loop_cpu is not None:
+        assert loop_cpu not in background_cpus()

@@ -13,6 +13,13 @@ alters the entry or another job's copy. (A read-only bind would save the copy, a
 ms for a policy repository, but a policy that writes next to its code would then fail
 only on a cache hit.) Copying also charges the files to the job's workspace caps.
 
+Sharing between users: an entry of a commit serves every job of that commit, whoever
+submitted it. What a build produces is a function of the commit's code and the runtime
+alone: the checkout and the venv are made by the worker, nothing of the submitting
+job runs before or beside the build (its processes are killed when the build ends, and
+the entry is kept before the policy starts), and the build is sandboxed and offline.
+So a job gets what a build of its own would have given it.
+
 Integrity: an entry is written under a temporary name and renamed into place when
 complete; its manifest (``entry.json``, written last) records the files and bytes, and
 a restore whose copy does not match it drops the entry and reports a miss. A folder

@@ -3,7 +3,7 @@ next, so that they start from the build cache (build_cache.py) when they come.
 
 ::
 
-    job N's first episode starts      -> Prefetcher.kick()
+    job N's first episode starts      -> Prefetcher.kick()   (prefetch: a worker setting)
       GET /internal/robots/NAME/next  -> the jobs the scheduler would give this robot next
       for each: commit (git ls-remote) already in the cache?  -> skip
                 still expected (asked again)?                 -> else skip: claimed elsewhere
@@ -26,6 +26,7 @@ import contextlib
 import json
 import logging
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -37,7 +38,10 @@ from trifinger_cluster.client.http import ApiError
 from trifinger_cluster.client.robot_client import RobotClient
 from trifinger_cluster.policy_interface.protocol.robot_api import ExpectedJob
 
-from .build import in_background
+from .build import PIP_FLAGS, in_background
+from .build_cache import build_key
+from .fetch import FetchError, resolve_commit
+from .runtime import PolicyRuntime
 from .settings import WorkerSettings
 
 log = logging.getLogger(__name__)
@@ -64,6 +68,9 @@ class Prefetcher:
         self._done = threading.Condition(self._lock)
         #: what each prefetch came to, by job id (tests and logs)
         self.results: dict[int, str] = {}
+        # now, before any job: reading the runtime's metadata is ~0.1 s of Python that
+        # would contend for the GIL with a running control loop
+        self._runtime = PolicyRuntime.current().identity() if self.enabled else ""
 
     @property
     def enabled(self) -> bool:
@@ -107,9 +114,22 @@ class Prefetcher:
             log.info("event=prefetch_skipped reason=api error=%r", str(error))
             return []
 
+    def _cached(self, job: ExpectedJob) -> bool:
+        """Whether the build cache holds the commit ``job``'s ref names now."""
+        cache = self.settings.build_cache()
+        try:
+            commit = resolve_commit(job.repository, job.ref, self.settings.repository_policy())
+        except FetchError:
+            return False  # the build's fetch says what is wrong
+        key = None if commit is None else build_key(commit, self._runtime, PIP_FLAGS, False)
+        return cache is not None and key is not None and cache.contains(key)
+
     def _round(self, current_job: int | None) -> None:
         for job in self._expected():
             if job.id == current_job:
+                continue
+            if self._cached(job):
+                self.results[job.id] = "already"
                 continue
             # asked again right before the build: a job claimed meanwhile is not built
             if job.id not in {j.id for j in self._expected()}:
@@ -120,6 +140,7 @@ class Prefetcher:
 
     def _build(self, job: ExpectedJob) -> str:
         job_dir = self.settings.work_dir / f"prefetch-{job.id}"
+        shutil.rmtree(job_dir, ignore_errors=True)  # left by a worker that died
         order = {
             "settings": json.loads(self.settings.model_dump_json(exclude={"robot_token"})),
             "repository": job.repository,
@@ -135,7 +156,7 @@ class Prefetcher:
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.DEVNULL,
-                preexec_fn=in_background(),
+                preexec_fn=in_background() if self.settings.prefetch_priority == "idle" else None,
             )
         try:
             out, _ = self._process.communicate(json.dumps(order).encode())

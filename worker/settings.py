@@ -123,6 +123,10 @@ class WorkerSettings(BaseSettings):
     #: While a job runs, fetch and build the job the scheduler expects next for this
     #: robot, at idle priority (prefetch.py), so that it starts from the build cache.
     prefetch: bool = True
+    #: "idle": the prefetch build runs at SCHED_IDLE (nice 19 where refused) off the
+    #: control loop's CPU, so it never delays a job, and waits while the PC is busy.
+    #: "normal": at the worker's own priority (a PC whose spare CPUs serve builds; tests)
+    prefetch_priority: Literal["idle", "normal"] = "idle"
     #: "sim" (PyBullet TriFingerPro) or "kinematic" (no physics, no self-test: for
     #: scale tests of the queue only; its results mean nothing about a policy)
     robot_backend: Literal["sim", "kinematic"] = "sim"
