@@ -71,29 +71,55 @@ def _log_time(line: str) -> float | None:
     return datetime.strptime(match.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
 
 
-def robot_timeline(log_text: str) -> list[tuple[int, float | None, float | None]]:
-    """(job, first progress, report.json uploaded) of each job in the order it ran."""
-    jobs: dict[int, list[float | None]] = {}
+#: the worker's log events of one job's start, in order, and what the gap's parts are
+MARKS = (
+    ("claimed", "event=claimed "),
+    ("running", "state=running"),
+    ("first_progress", "event=job_first_progress"),
+)
+PARTS = (
+    ("report.json -> claimed (dispatch, delivery, claim)", "uploaded", "claimed"),
+    ("claimed -> running (fetch/build or cache, policy process ready)", "claimed", "running"),
+    ("running -> first progress (warm-up, reset, first 50 steps)", "running", "first_progress"),
+)
+
+
+def robot_timeline(log_text: str) -> list[dict[str, float]]:
+    """Per job, in the order the robot ran them: when each mark happened (epoch s), and
+    ``hit`` 1.0 when the job started from the build cache."""
+    jobs: dict[int, dict[str, float]] = {}
     order: list[int] = []
     for line in log_text.splitlines():
         job_match = _JOB.search(line)
-        if job_match is None:
+        stamp = _log_time(line)
+        if job_match is None or stamp is None:
             continue
         job = int(job_match.group(1))
+        marks = jobs.setdefault(job, {"job": float(job)})
         if "event=job_first_progress" in line:
-            t = float(line.rsplit("t=", 1)[1].split()[0])
-            jobs.setdefault(job, [None, None])[0] = t
+            stamp = float(line.rsplit("t=", 1)[1].split()[0])  # to the ms, not the log's
             order.append(job)
-        elif "event=artifact_uploaded" in line and "name=report.json" in line:
-            jobs.setdefault(job, [None, None])[1] = _log_time(line)
-    return [(job, jobs[job][0], jobs[job][1]) for job in order]
+        if "event=artifact_uploaded" in line and "name=report.json" in line:
+            marks["uploaded"] = stamp
+        for name, needle in MARKS:
+            if needle in line:
+                marks.setdefault(name, stamp)
+    return [jobs[job] for job in order]
 
 
-def gaps(timeline: list[tuple[int, float | None, float | None]]) -> list[float]:
+def cache_hits(log_text: str) -> int:
+    return log_text.count("event=build_cache_hit")
+
+
+def gaps(timeline: list[dict[str, float]]) -> list[dict[str, float]]:
+    """Per pair of jobs in a row: the gap and its parts (seconds)."""
     found = []
-    for (_, _, uploaded), (_, first, _) in itertools.pairwise(timeline):
-        if uploaded is not None and first is not None:
-            found.append(first - uploaded)
+    for previous, following in itertools.pairwise(timeline):
+        marks = {**following, "uploaded": previous.get("uploaded", float("nan"))}
+        gap = {"gap": marks["first_progress"] - marks["uploaded"]}
+        for label, start, end in PARTS:
+            gap[label] = marks.get(end, float("nan")) - marks.get(start, float("nan"))
+        found.append(gap)
     return found
 
 
@@ -126,7 +152,9 @@ def run_mode(
             cluster.wait_state(job, {"succeeded"}, timeout=900, user=ADMIN)["state"] for job in jobs
         ]
         workers_cpu = load.sample_tracked()
-        per_robot = {robot: robot_timeline(cluster.worker_log_text(robot)) for robot in ROBOTS}
+        texts = {robot: cluster.worker_log_text(robot) for robot in ROBOTS}
+        per_robot = {robot: robot_timeline(text) for robot, text in texts.items()}
+        hits = sum(cache_hits(text) for text in texts.values())
     wall = time.perf_counter() - started
     all_gaps = [g for timeline in per_robot.values() for g in gaps(timeline)]
     return {
@@ -134,23 +162,31 @@ def run_mode(
         "per_robot": per_robot,
         "gaps": all_gaps,
         "wall_s": wall,
+        "hits": hits,
         "load": load.report(workers_cpu),
     }
 
 
 def _describe(name: str, result: dict[str, object]) -> None:
-    gaps_s = result["gaps"]
-    assert isinstance(gaps_s, list)
-    print(f"{name}: {len(gaps_s)} gaps, whole run {result['wall_s']:.1f} s")
-    if gaps_s:
+    found = result["gaps"]
+    assert isinstance(found, list)
+    print(
+        f"{name}: {len(found)} gaps, whole run {result['wall_s']:.1f} s, "
+        f"{result['hits']} jobs started from the build cache"
+    )
+    if found:
+        values = [g["gap"] for g in found]
         print(
-            f"  idle gap report.json -> next first action: p50 {statistics.median(gaps_s):.2f} s,"
-            f" max {max(gaps_s):.2f} s  (each: {', '.join(f'{g:.2f}' for g in gaps_s)})"
+            f"  idle gap report.json -> next first action: p50 {statistics.median(values):.2f} s,"
+            f" max {max(values):.2f} s  (each: {', '.join(f'{g:.2f}' for g in values)})"
         )
+        for label, _, _ in PARTS:
+            part = [g[label] for g in found]
+            print(f"    {label}: p50 {statistics.median(part):.2f} s, max {max(part):.2f} s")
     per_robot = result["per_robot"]
     assert isinstance(per_robot, dict)
     for robot, timeline in per_robot.items():
-        print(f"  {robot} ran jobs {[job for job, _, _ in timeline]}")
+        print(f"  {robot} ran jobs {[int(marks['job']) for marks in timeline]}")
     print(f"  {result['load']}")
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 import shutil
 import subprocess
 from collections.abc import Callable
@@ -60,6 +61,8 @@ from .kinematic_backend import KinematicRobot
 from .runtime import PolicyRuntime, create_job_venv, job_venv_python
 from .sandbox import Sandbox, SandboxSpec, SandboxUnavailable
 from .settings import WorkerSettings
+
+log = logging.getLogger(__name__)
 
 #: Fetch failures that are ours to retry elsewhere, not the user's to fix.
 _HOST_FETCH_REASONS = frozenset({"timeout", "git_failed"})
@@ -127,6 +130,7 @@ class RepositoryPreparer:
         if cached is None:
             return None
         self._cached_build = cached
+        log.info("event=build_cache_hit key=%s commit=%s", self.cache_key[:16], commit)
         return {"repository": url, "ref": ref, "commit": commit, **cached.info}
 
     def _limit_hit(self) -> str | None:
