@@ -22,6 +22,7 @@ from trifinger_cluster.worker.runtime import PolicyRuntime
 from trifinger_cluster.worker.sandbox import Sandbox, SandboxUnavailable
 
 COMMIT = "a" * 40
+URL = "https://github.com/someone/policy"
 
 
 def _built_workspace(sandbox_dir: Path, payload: bytes = b"x" * 1000) -> Path:
@@ -43,15 +44,17 @@ def _store(cache: BuildCache, key: str, folder: Path, payload: bytes = b"x" * 10
 
 
 def test_the_key_changes_with_everything_the_build_depends_on() -> None:
-    base = build_key(COMMIT, "runtime-1", PIP_FLAGS, False)
-    assert base == build_key(COMMIT.upper(), "runtime-1", PIP_FLAGS, False)
+    base = build_key(URL, COMMIT, "runtime-1", PIP_FLAGS, False)
+    assert base == build_key(URL, COMMIT.upper(), "runtime-1", PIP_FLAGS, False)
     assert len({
         base,
-        build_key("b" * 40, "runtime-1", PIP_FLAGS, False),
-        build_key(COMMIT, "runtime-2", PIP_FLAGS, False),
-        build_key(COMMIT, "runtime-1", (*PIP_FLAGS, "--editable"), False),
-        build_key(COMMIT, "runtime-1", PIP_FLAGS, True),
-    }) == 5  # fmt: skip
+        build_key(URL, "b" * 40, "runtime-1", PIP_FLAGS, False),
+        build_key(URL, COMMIT, "runtime-2", PIP_FLAGS, False),
+        build_key(URL, COMMIT, "runtime-1", (*PIP_FLAGS, "--editable"), False),
+        build_key(URL, COMMIT, "runtime-1", PIP_FLAGS, True),
+        # the same commit id named in another repository never reaches this build
+        build_key("https://github.com/other/fork", COMMIT, "runtime-1", PIP_FLAGS, False),
+    }) == 6  # fmt: skip
 
 
 def test_the_runtime_identity_is_stable_and_names_the_python_version() -> None:
@@ -62,7 +65,7 @@ def test_the_runtime_identity_is_stable_and_names_the_python_version() -> None:
 
 def test_miss_then_hit_restores_a_copy_pointing_at_the_new_folder(tmp_path: Path) -> None:
     cache = BuildCache(tmp_path / "cache", max_bytes=10**6)
-    key = build_key(COMMIT, "rt", PIP_FLAGS, False)
+    key = build_key(URL, COMMIT, "rt", PIP_FLAGS, False)
     target = tmp_path / "job-2" / "sandbox"
     target.mkdir(parents=True)
     assert cache.restore(key, target) is None  # miss
@@ -86,7 +89,7 @@ def test_miss_then_hit_restores_a_copy_pointing_at_the_new_folder(tmp_path: Path
 
 def test_least_recently_used_entries_are_evicted_beyond_the_size(tmp_path: Path) -> None:
     cache = BuildCache(tmp_path / "cache", max_bytes=2500)
-    keys = [build_key(c * 40, "rt", PIP_FLAGS, False) for c in "abc"]
+    keys = [build_key(URL, c * 40, "rt", PIP_FLAGS, False) for c in "abc"]
     _store(cache, keys[0], tmp_path / "j0")
     _store(cache, keys[1], tmp_path / "j1")
     # a hit makes the first the most recently used one
@@ -103,7 +106,7 @@ def test_least_recently_used_entries_are_evicted_beyond_the_size(tmp_path: Path)
 
 def test_a_corrupt_entry_is_never_used_and_is_dropped(tmp_path: Path) -> None:
     cache = BuildCache(tmp_path / "cache", max_bytes=10**6)
-    key = build_key(COMMIT, "rt", PIP_FLAGS, False)
+    key = build_key(URL, COMMIT, "rt", PIP_FLAGS, False)
     _store(cache, key, tmp_path / "job-1")
     (cache.root / key / "repo" / "model.bin").write_bytes(b"trunc")  # bytes differ
     target = tmp_path / "job-2" / "sandbox"
@@ -115,7 +118,7 @@ def test_a_corrupt_entry_is_never_used_and_is_dropped(tmp_path: Path) -> None:
 
 def test_a_partial_entry_without_manifest_is_a_miss(tmp_path: Path) -> None:
     cache = BuildCache(tmp_path / "cache", max_bytes=10**6)
-    key = build_key(COMMIT, "rt", PIP_FLAGS, False)
+    key = build_key(URL, COMMIT, "rt", PIP_FLAGS, False)
     # what an interrupted store leaves, even under the final name
     (cache.root / key / "repo").mkdir(parents=True)
     target = tmp_path / "job" / "sandbox"

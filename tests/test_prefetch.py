@@ -20,6 +20,7 @@ from server_fixtures import API, Cluster, Worker
 
 from trifinger_cluster.client.robot_client import RobotClient
 from trifinger_cluster.policy_interface.protocol.robot_api import ExpectedJobs
+from trifinger_cluster.policy_interface.repository_url import check_repository_url
 from trifinger_cluster.worker.build import PIP_FLAGS, background_cpus, in_background
 from trifinger_cluster.worker.build_cache import build_key
 from trifinger_cluster.worker.cpu_affinity import shared_cpu
@@ -138,7 +139,8 @@ def test_prefetch_builds_the_expected_job_and_skips_one_claimed_elsewhere(
     assert commit is not None
     cache = settings.build_cache()
     assert cache is not None
-    key = build_key(commit, PolicyRuntime.current().identity(), PIP_FLAGS, False)
+    checked = check_repository_url(url, settings.repository_policy())
+    key = build_key(checked, commit, PolicyRuntime.current().identity(), PIP_FLAGS, False)
     assert cache.contains(key)
     # the prefetch's workspace is gone with it
     assert not (settings.work_dir / f"prefetch-{a2}").exists()

@@ -2,7 +2,7 @@
 
 An entry is what a job's preparation left in its workspace after a successful build:
 the checkout (``repo/``), the job venv (``venv/``) and the build's output. It is keyed
-by everything the build's result depends on (:func:`build_key`): the commit, the
+by everything the build's result depends on (:func:`build_key`): the repository and commit, the
 runtime's identity (interpreter, version, installed distributions), the build's flags
 and whether submodules were fetched.
 
@@ -57,11 +57,17 @@ _STALE_S = 3600.0
 
 
 def build_key(
-    commit: str, runtime_identity: str, build_flags: tuple[str, ...], submodules: bool
+    url: str,
+    commit: str,
+    runtime_identity: str,
+    build_flags: tuple[str, ...],
+    submodules: bool,
 ) -> str:
-    """The cache key of a build: a hex digest of everything its result depends on."""
+    """The cache key of a build: a hex digest of everything its result depends on, and
+    the repository's URL: a job names a commit of *its* repository, so a commit id
+    alone never reaches a build fetched from another one."""
     text = json.dumps(
-        [CACHE_FORMAT, commit.lower(), runtime_identity, list(build_flags), submodules]
+        [CACHE_FORMAT, url, commit.lower(), runtime_identity, list(build_flags), submodules]
     )
     return hashlib.sha256(text.encode()).hexdigest()
 

@@ -562,8 +562,9 @@ def resolve_commit(
     policy: RepositoryPolicy,
     limits: FetchLimits = FetchLimits(),
 ) -> str | None:
-    """The commit (40 hex) ``ref`` names in ``url`` now, from ``git ls-remote`` alone:
-    nothing is downloaded. None when that needs the objects (a short commit id) or the
+    """The commit (40 hex) ``ref`` names in ``url`` now, from ``git ls-remote`` alone
+    (which also checks that the repository is still there and public): nothing is
+    downloaded. None when that needs the objects (a short commit id) or the
     ref is not advertised; :func:`fetch_repository` then says what is wrong. The build
     cache uses it to skip the clone of a commit it already holds."""
     try:
@@ -571,11 +572,13 @@ def resolve_commit(
         checked_ref = check_ref(ref)
     except RepositoryUrlError as err:
         raise FetchError(err.reason, str(err)) from err
-    if is_full_sha(checked_ref):
-        return str(checked_ref).lower()
     with tempfile.TemporaryDirectory(prefix="trifinger-git-home-") as home:
         # dest is only the cwd of ls-remote here; nothing is written to it
         refs = _ls_remote(_Runner(checked_url, Path(home), Path(home), policy, limits), checked_url)
+    # asked even for a full commit id: a repository gone private or deleted answers
+    # nothing from a cache either
+    if is_full_sha(checked_ref):
+        return str(checked_ref).lower()
     name = _remote_ref_name(checked_ref, refs)
     if name is None:
         return None

@@ -37,6 +37,10 @@ from pathlib import Path
 from trifinger_cluster.client.http import ApiError
 from trifinger_cluster.client.robot_client import RobotClient
 from trifinger_cluster.policy_interface.protocol.robot_api import ExpectedJob
+from trifinger_cluster.policy_interface.repository_url import (
+    RepositoryUrlError,
+    check_repository_url,
+)
 
 from .build import PIP_FLAGS, in_background
 from .build_cache import build_key
@@ -117,11 +121,13 @@ class Prefetcher:
     def _cached(self, job: ExpectedJob) -> bool:
         """Whether the build cache holds the commit ``job``'s ref names now."""
         cache = self.settings.build_cache()
+        policy = self.settings.repository_policy()
         try:
-            commit = resolve_commit(job.repository, job.ref, self.settings.repository_policy())
-        except FetchError:
+            url = check_repository_url(job.repository, policy)
+            commit = resolve_commit(url, job.ref, policy)
+        except (FetchError, RepositoryUrlError):
             return False  # the build's fetch says what is wrong
-        key = None if commit is None else build_key(commit, self._runtime, PIP_FLAGS, False)
+        key = None if commit is None else build_key(url, commit, self._runtime, PIP_FLAGS, False)
         return cache is not None and key is not None and cache.contains(key)
 
     def _round(self, current_job: int | None) -> None:

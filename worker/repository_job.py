@@ -114,8 +114,9 @@ class RepositoryPreparer:
         self.cache_key: str | None = None
         self._cached_build: CachedBuild | None = None
 
-    def _key(self, commit: str) -> str:
-        return build_key(commit, self.runtime.identity(), PIP_FLAGS, self.request.submodules)
+    def _key(self, url: str, commit: str) -> str:
+        identity = self.runtime.identity()
+        return build_key(url, commit, identity, PIP_FLAGS, self.request.submodules)
 
     def _from_cache(self, cache: BuildCache, url: str, ref: str) -> dict[str, Any] | None:
         """The job's info when its build came from the cache (files restored), else None."""
@@ -125,7 +126,7 @@ class RepositoryPreparer:
             return None  # the fetch says what is wrong
         if commit is None:
             return None
-        self.cache_key = self._key(commit)
+        self.cache_key = self._key(url, commit)
         cached = cache.restore(self.cache_key, self.sandbox_dir)
         if cached is None:
             return None
@@ -178,7 +179,7 @@ class RepositoryPreparer:
             "repository_files": fetched.n_files,
             **request.extra_info,
         }
-        self.cache_key = self._key(fetched.commit)
+        self.cache_key = self._key(url, fetched.commit)
         return self._prepare(info)
 
     def _copy_local(self, source: Path) -> dict[str, Any]:
