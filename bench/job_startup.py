@@ -291,7 +291,8 @@ def _realtime(steps: int) -> list[str]:
         str(steps),
     ]
     done = subprocess.run(command, capture_output=True, text=True, check=False)
-    wanted = ("(product)", "steps on time", "loop-added", "machine load")
+    # each clock's header ("NAME (product|baseline...): goals ..."), on-time, latency
+    wanted = ("goals ", "steps on time", "loop-added", "machine load")
     lines = [line for line in done.stdout.splitlines() if any(w in line for w in wanted)]
     if done.returncode != 0:
         lines.append(f"realtime_episode.py exited {done.returncode}: {done.stderr[-400:]}")
