@@ -38,17 +38,24 @@ _APPLIED_TORQUE = "_SimFinger__applied_torque"
 
 
 class _Command:
-    """An :class:`Action` as ``SimFinger._set_desired_action`` sees it, converted once.
+    """An :class:`Action` as ``SimFinger._set_desired_action`` sees it, converted once,
+    as ``SimFinger.Action`` converts it (no torque: zeros; no position: no PD control).
 
     Our actions carry no gains, so the PD controller runs on the finger's defaults
     (what ``set_gains`` makes of all-NaN gains)."""
 
     __slots__ = ("position", "position_control", "torque")
 
-    def __init__(self, sim_action: Any) -> None:
-        self.torque: np.ndarray = sim_action.torque
-        self.position: np.ndarray = sim_action.position
-        self.position_control = not bool(np.isnan(sim_action.position).all())
+    def __init__(self, action: Action) -> None:
+        self.torque: np.ndarray = (
+            np.zeros(N_JOINTS) if action.torque is None else np.asarray(action.torque)
+        )
+        self.position: np.ndarray | None = (
+            None if action.position is None else np.asarray(action.position)
+        )
+        self.position_control = self.position is not None and not bool(
+            np.isnan(self.position).all()
+        )
 
 
 class _TinyRendererCameras:
@@ -192,11 +199,13 @@ class SimRobot:
         # The loop repeats one Action for many ticks; convert it once.
         if action is not self._last_action:
             self._last_action = action
-            self._last_sim_action = self._platform.Action(
-                torque=action.torque, position=action.position
-            )
-            self._command = _Command(self._last_sim_action)
+            self._command = _Command(action)
+            self._last_sim_action = None
         if self._platform is not self._own_platform:
+            if self._last_sim_action is None:
+                self._last_sim_action = self._platform.Action(
+                    torque=action.torque, position=action.position
+                )
             return self._eager_step(self._last_sim_action)
         assert self._command is not None
         return self._tick(self._command)
@@ -230,6 +239,7 @@ class SimRobot:
         velocity = np.array([state[1] for state in states])
         torque = command.torque.copy()
         if command.position_control:
+            assert command.position is not None
             # SimFinger.__compute_pd_control_torques, operation for operation
             position = np.array([state[0] for state in states])
             feedback = finger.position_gains * (command.position - position)
