@@ -19,8 +19,9 @@ import asyncio
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from types import TracebackType
+from typing import Any, TypeVar
 
 from sqlalchemy import func, select
 
@@ -33,6 +34,7 @@ log = logging.getLogger(__name__)
 #: how often the hub looks for events nobody announced (committed by a process the
 #: wake-up transport does not reach, or announced by a lost message)
 POLL_S = 0.25
+_Read = TypeVar("_Read")
 
 
 class Subscription:
@@ -77,8 +79,30 @@ class JobEventHub:
         self._poller: threading.Thread | None = None
         self._has_streams = threading.Condition(self._lock)
         self._wakeups = wakeups
+        #: job id -> how many times it was woken (a read keyed by it is fresh enough)
+        self._generation: dict[int, int] = {}
+        #: reads in flight, by (loop, job, after id, generation)
+        self._reads: dict[tuple[int, int, int, int], asyncio.Future[Any]] = {}
         #: listening to the wake-ups while any stream is open
         self._unsubscribe: Callable[[], None] | None = None
+
+    async def read_shared(
+        self, job_id: int, after_id: int, read: Callable[[], Awaitable[_Read]]
+    ) -> _Read:
+        """``await read()``, or the result of the same read another stream of this loop
+        has in flight: the streams of one job, woken together, read the database once.
+        Shared only among reads started since the job's latest wake-up, so a stream never
+        gets a read older than the news that woke it."""
+        with self._lock:
+            generation = self._generation.get(job_id, 0)
+        key = (id(asyncio.get_running_loop()), job_id, after_id, generation)
+        future = self._reads.get(key)
+        if future is None:
+            future = asyncio.ensure_future(read())
+            self._reads[key] = future
+            future.add_done_callback(lambda _done: self._reads.pop(key, None))
+        result: _Read = await asyncio.shield(future)
+        return result
 
     def subscribe(self, job_id: int) -> Subscription:
         """``with hub.subscribe(job_id) as subscription:`` (inside the stream's loop);
@@ -104,6 +128,7 @@ class JobEventHub:
                 streams.discard(subscription)
                 if not streams:
                     del self._by_job[subscription.job_id]
+                    self._generation.pop(subscription.job_id, None)
             if not self._by_job and self._unsubscribe is not None:
                 self._unsubscribe()
                 self._unsubscribe = None
@@ -114,6 +139,8 @@ class JobEventHub:
 
     def wake(self, job_ids: list[int]) -> None:
         with self._lock:
+            for job_id in job_ids:
+                self._generation[job_id] = self._generation.get(job_id, 0) + 1
             woken = [s for j in job_ids for s in self._by_job.get(j, ())]
         for subscription in woken:
             try:

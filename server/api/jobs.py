@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from collections.abc import AsyncIterator
 from typing import Annotated
@@ -17,7 +18,7 @@ from .. import jobs as job_service
 from ..errors import refusals
 from ..event_hub import JobEventHub
 from ..job_states import FINAL_STATES
-from ..models import User
+from ..models import JobEvent, User
 from ..schemas import (
     ArtifactPublic,
     ArtifactsPublic,
@@ -143,7 +144,18 @@ async def job_events(
         nonlocal last_id
         with hub.subscribe(job_id) as news:  # before the first read: no event slips by
             while True:
-                payloads, state = await run_in_threadpool(read, last_id)
+                events, state = await hub.read_shared(
+                    job_id, last_id, functools.partial(run_in_threadpool, read, last_id)
+                )
+                payloads = [
+                    EventPublic(
+                        id=e.id,
+                        kind=e.kind,
+                        created_at=e.created_at,
+                        data=attempts.label(e.kind, e.data),
+                    )
+                    for e in events
+                ]
                 for event in payloads:
                     last_id = event.id
                     data = event.model_dump_json()
@@ -159,20 +171,14 @@ async def job_events(
                 if not await news.wait(_EVENT_KEEPALIVE_S):
                     yield ": keep-alive\n\n"
 
-    def read(after_id: int) -> tuple[list[EventPublic], JobStatus]:
+    def read(after_id: int) -> tuple[list[JobEvent], JobStatus]:
+        # shared by the streams of this job that read from the same id (read_shared):
+        # the rows are detached and each stream labels them with its own attempt count
         with db.read() as session:
             events = job_service.events_after(session, job_id, after_id, _EVENTS_PER_POLL)
             job = job_service.get_job(session, user, job_id)
-            payloads = [
-                EventPublic(
-                    id=e.id,
-                    kind=e.kind,
-                    created_at=e.created_at,
-                    data=attempts.label(e.kind, e.data),
-                )
-                for e in events
-            ]
-            return payloads, job.state
+            session.expunge_all()
+            return events, job.state
 
     return StreamingResponse(
         stream(),
