@@ -14,7 +14,7 @@ bandwidth) with its capped tmpfs workspace, from a job venv, and the loop looks 
 job's stop predicate (``_job_containment.py``, as ``worker/repository_job.py``).
 
     python bench/fast_clock_episode.py [--reps 3] [--profile cprofile|pyinstrument]
-        [--no-floor] [--job-limits]
+        [--no-floor] [--job-limits] [--eager]
 """
 
 from __future__ import annotations
@@ -98,8 +98,14 @@ def _never() -> bool:
     return False
 
 
-def run_ours(policy: PolicyProcess, profiler=None, should_stop=_never):  # type: ignore[no-untyped-def]
+def run_ours(policy: PolicyProcess, profiler=None, should_stop=_never, eager=False):  # type: ignore[no-untyped-def]
     robot = SimRobot(1)
+    world = None
+    if eager:
+        # "before": SimRobot ticking a world it did not create takes the simulator's own
+        # per-tick path (SimFinger.append_desired_action: observation read every tick)
+        world = SimRobot(1)
+        robot.platform = world.platform
     try:
         loop = ControlLoop(PUSH, robot, policy, FastClock(True), should_stop=should_stop)
         previous = move_fingers_to_initial(robot)
@@ -121,6 +127,9 @@ def run_ours(policy: PolicyProcess, profiler=None, should_stop=_never):  # type:
         assert len(record.rewards) == STEPS
         return elapsed, ticks, physics_s, record
     finally:
+        if world is not None:
+            robot.platform = robot._own_platform
+            world.shutdown()
         robot.shutdown()
 
 
@@ -212,6 +221,12 @@ def main() -> int:
     )
     parser.add_argument("--no-floor", action="store_true")
     parser.add_argument(
+        "--eager",
+        action="store_true",
+        help="also run ours on the simulator's own tick (the observation read every "
+        "tick, as before the deferred step): before/after in one run",
+    )
+    parser.add_argument(
         "--job-limits",
         action="store_true",
         help="run our policy process as a job's: sandboxed as a leased uid, inside the "
@@ -225,8 +240,8 @@ def main() -> int:
     policies = _common.import_policies(root)
     # as the worker on the fast clock: loop and policy share one CPU
     cpu = shared_cpu()
-    ours, ref_flat, ref_dict = [], [], []
-    rest: dict[str, list[float]] = {"ours": [], "flat": [], "dict": []}
+    ours, ref_flat, ref_dict, eager = [], [], [], []
+    rest: dict[str, list[float]] = {"ours": [], "flat": [], "dict": [], "eager": []}
 
     def show(rep: int, name: str, s: float, ticks: int, physics: float) -> None:
         print(
@@ -254,6 +269,11 @@ def main() -> int:
                 f" us, sum {latency_us.sum() / 1e6:.3f} s",
                 flush=True,
             )
+            if args.eager:
+                s, ticks, physics, _ = run_ours(policy, should_stop=should_stop, eager=True)
+                eager.append(s)
+                rest["eager"].append(s - physics)
+                show(rep, "ours, eager tick", s, ticks, physics)
             s, ticks, physics = run_reference(policies.ZeroPolicy, flatten=True)
             ref_flat.append(s)
             rest["flat"].append(s - physics)
@@ -283,6 +303,12 @@ def main() -> int:
     m_dict = statistics.median(ref_dict)
     print()
     print(f"median ours            : {m_ours:.3f} s  ({m_ours / TICKS * 1e6:.1f} us/tick)")
+    if eager:
+        m_eager = statistics.median(eager)
+        print(
+            f"median ours, eager tick: {m_eager:.3f} s  (before the deferred step; "
+            f"outside stepSimulation {statistics.median(rest['eager']):.3f} s)"
+        )
     print(
         f"median reference+flat  : {m_flat:.3f} s  (policy gets gym.spaces.flatten(obs), "
         "as a flatten_obs policy needs)"

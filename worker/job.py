@@ -3,7 +3,8 @@
 Order (``docs/design.md``, "A job on one robot"): for each episode,
 fingers to the start pose, the deterministic goal of (robot, episode), the episode, the
 cube moved off the barrier -- after *every* episode, the last one and a broken-off one
-included; then the self-test, then the cube re-centred. So the self-test never starts
+included; then the self-test, then the cube re-centred (for the next job: not on a
+simulated robot, whose world ends with the job). So the self-test never starts
 with the cube where the policy left it. ``report.json`` is written last: its presence
 means the job's outputs are complete; its disk space is reserved before the episodes, so
 a full disk still yields one.
@@ -358,13 +359,16 @@ class JobRunner:
 
         The cube was moved off the barrier after the last episode (step 3); if the
         episodes broke off before that, it happens here, so the self-test never starts
-        with the cube where the policy left it.
+        with the cube where the policy left it. Step 6 readies the robot for the next
+        job; a simulated robot's world ends with this job (``robot.shutdown()`` in
+        ``_run_on_robot``), so it is skipped there: 9,350 ticks nobody would see.
         """
         if self._cube_needs_reset:
             self._reset_cube(robot)
         self.observer.on_status(JobStatus.SELF_TEST, "self-test")
         self.self_test = run_self_test(robot)
-        self._reset_cube(robot)
+        if not isinstance(robot, SimRobot):
+            self._reset_cube(robot)
         if self.self_test.passed:
             return status, message
         summary = self.self_test.summary()
