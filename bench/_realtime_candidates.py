@@ -4,6 +4,7 @@ compares, episode by episode in turn, on one policy process and one simulator.
 
 ``sleep-poll`` is the clock as it was: non-blocking looks at the pipe with
 ``time.sleep(0.0001)`` between them. The product clock is ``RealtimeClock`` itself.
+Without ``anticipate`` the policy host waits for observations blocked, as it did.
 """
 
 from __future__ import annotations
@@ -66,6 +67,9 @@ class Candidate:
     policy_fifo: bool = False
     #: the policy process at nice -20 (SCHED_OTHER)
     policy_nice: bool = False
+    #: the policy host looks for each observation without pause around its expected
+    #: arrival (the product's policy_host.ObservationPace); off: it waits blocked
+    anticipate: bool = False
 
     @property
     def name(self) -> str:
@@ -73,6 +77,7 @@ class Candidate:
             (", pinned" if self.pinned else "")
             + (", policy FIFO" if self.policy_fifo else "")
             + (", policy nice -20" if self.policy_nice else "")
+            + (", host anticipates" if self.anticipate else "")
         )
         return self.clock + extra
 
@@ -90,6 +95,9 @@ CANDIDATES = [
     Candidate("select+spin", policy_fifo=True),
     Candidate("busy-poll", policy_fifo=True),
     Candidate("select+spin", pinned=True, policy_fifo=True),
+    Candidate("sleep-poll", anticipate=True),
+    Candidate("select+spin", policy_fifo=True, anticipate=True),
+    Candidate("busy-poll", policy_fifo=True, anticipate=True),
 ]
 
 

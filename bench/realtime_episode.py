@@ -12,10 +12,14 @@ Loop-added latency of a step: the loop's recorded latency (just before sending t
 observation -> the action seen by the loop) minus the policy's compute (get_action
 entry -> return, timed inside the policy process; see ``_realtime_timing.py``).
 
-The product clock runs beside the baseline, the clock as it was before (``sleep-poll``:
-``time.sleep(0.0001)`` between non-blocking looks), episode by episode in turn, in one
-run. ``--candidates`` runs every candidate of ``_realtime_candidates.py`` in turn
-instead (wait strategies, CPU pinning, policy priority).
+The product runs beside the baseline, the code as it was before, episode by episode in
+turn, in one run. Product: the loop blocks on the pipe until 0.3 ms before each tick,
+then looks without pause; the policy host's main thread runs SCHED_FIFO just below the
+loop; the host looks for each observation without pause around its expected arrival.
+Baseline (``sleep-poll``): ``time.sleep(0.0001)`` between non-blocking looks, the
+policy at normal priority, the host blocked in read. ``--candidates`` runs every
+candidate of ``_realtime_candidates.py`` in turn instead (each change alone and
+together, CPU pinning, nice -20, busy polling), for the effect of each.
 
     python bench/realtime_episode.py [--task push|lift] [--busy-ms 5] [--steps N]
         [--rounds 1] [--candidates]
@@ -56,42 +60,63 @@ from trifinger_cluster.worker.records import EpisodeEnd
 from trifinger_cluster.worker.resets import move_fingers_to_initial
 from trifinger_cluster.worker.sim_backend import SimRobot
 
-PRODUCT = Candidate("select+spin", policy_fifo=True)
+PRODUCT = Candidate("select+spin", policy_fifo=True, anticipate=True)
 BASELINE = Candidate("sleep-poll")
 
 
-class Episodes:
-    """One policy process and one simulator; runs an episode per candidate asked."""
+class BlockingPolicyProcess(PolicyProcess):
+    """The policy host as it was: it waits for each observation blocked."""
 
-    def __init__(self, task: Task, steps: int, busy_s: float) -> None:
-        self.task = task
-        self.steps = steps
+    @staticmethod
+    def host_options(cpu: int | None) -> list[str]:
+        return ["--no-anticipation"]
+
+
+class _Policy:
+    """A policy process with its timing file and send timestamps."""
+
+    def __init__(self, task: Task, steps: int, busy_s: float, anticipate: bool) -> None:
         self.timings = PolicyTimings(steps)
-        self.policy = PolicyProcess.start(
+        kind = PolicyProcess if anticipate else BlockingPolicyProcess
+        self.process = kind.start(
             task,
             TIMED_POLICY,
             steps,
             python_path=[self.timings.root],
             env=self.timings.env(busy_s),
         )
-        self.sends = SendTimes(self.policy)
+        self.sends = SendTimes(self.process)
+
+
+class Episodes:
+    """The policy processes (host anticipating observations or not) and one simulator;
+    runs an episode per candidate asked."""
+
+    def __init__(self, task: Task, steps: int, busy_s: float, anticipations: set[bool]) -> None:
+        self.task = task
+        self.steps = steps
+        self.policies = {a: _Policy(task, steps, busy_s, a) for a in sorted(anticipations)}
         self.sim = SimRobot(1)
         self.index = 0
 
+    def pids(self) -> list[int]:
+        return [p.process.process.pid for p in self.policies.values()]
+
     def run(self, candidate: Candidate) -> tuple[StepTimes, int, int, float]:
         """The step times, overruns, ticks and wall seconds of one episode."""
+        policy = self.policies[candidate.anticipate]
         paced = PacedRobot(self.sim)
         clock = CLOCKS[candidate.clock](paced)
-        loop = ControlLoop(self.task, paced, self.policy, clock, episode_length=self.steps)
+        loop = ControlLoop(self.task, paced, policy.process, clock, episode_length=self.steps)
         previous = move_fingers_to_initial(paced)
-        self.policy.reset(self.index)
-        self.timings.clear()
-        self.sends.clear()
+        policy.process.reset(self.index)
+        policy.timings.clear()
+        policy.sends.clear()
         paced.restart_clock()
         overruns, ticks = paced.overruns, paced.ticks
         start = time.perf_counter()
         # as the job runner does on the realtime clock
-        pid = self.policy.process.pid
+        pid = policy.process.process.pid
         with (
             placed(candidate, pid),
             realtime_priority(policy_pid=pid if candidate.policy_fifo else None) as got_priority,
@@ -109,8 +134,8 @@ class Episodes:
         self.index += 1
         times = step_times(
             record,
-            self.timings.read(self.steps),
-            self.sends,
+            policy.timings.read(self.steps),
+            policy.sends,
             loop_cpu,
             paced,
             self.task.obs_action_delay,
@@ -118,7 +143,8 @@ class Episodes:
         return times, paced.overruns - overruns, paced.ticks - ticks, wall_s
 
     def close(self) -> None:
-        self.policy.shutdown()
+        for policy in self.policies.values():
+            policy.process.shutdown()
         self.sim.shutdown()
 
 
@@ -161,21 +187,22 @@ def main() -> int:
     candidates = CANDIDATES if args.candidates else [PRODUCT, BASELINE]
     goal = 0.999 if task.name.value == "push" else 0.995
 
-    episodes = Episodes(task, steps, busy_ms / 1000)
+    episodes = Episodes(task, steps, busy_ms / 1000, {c.anticipate for c in candidates})
     results: dict[Candidate, list[StepTimes]] = defaultdict(list)
     overruns: dict[Candidate, list[int]] = defaultdict(list)
     walls: dict[Candidate, list[float]] = defaultdict(list)
     load = _common.MachineLoad()
     steal = Steal()
     try:
-        load.track(episodes.policy.process.pid)
+        for pid in episodes.pids():
+            load.track(pid)
         for _ in range(args.rounds):
             for candidate in candidates:
                 times, overrun, _ticks, wall_s = episodes.run(candidate)
                 results[candidate].append(times)
                 overruns[candidate].append(overrun)
                 walls[candidate].append(wall_s)
-        child_peak = _common.proc_peak_rss_mib(episodes.policy.process.pid)
+        child_peak = max(_common.proc_peak_rss_mib(pid) for pid in episodes.pids())
         load_text = load.report(load.sample_tracked())
         steal_text = steal.report()
     finally:

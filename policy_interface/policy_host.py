@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import os
 import sys
+import time
 import traceback
 from typing import Any
 
@@ -37,6 +39,54 @@ STAGE_RESET = "reset"
 STAGE_GET_ACTION = "get_action"
 #: get_action returned something that is not 9 torques (the worker calls it invalid_action)
 STAGE_INVALID_ACTION = "invalid_action"
+
+
+#: The host looks for the next observation without pause from this long before it is
+#: expected until this long after (then it blocks): woken by the loop's write instead,
+#: the policy's CPU would first have to wake from idle, which cost the observation's
+#: way ~0.07 ms more on a VM (bench/realtime_episode.py). At most ~1 ms of spinning
+#: per step.
+_ANTICIPATE_LEAD_S = 0.0005
+_ANTICIPATE_LAG_S = 0.0005
+#: Observations this far apart come at a steady pace worth anticipating (the realtime
+#: clock: one per 20 ms); others are waited for blocked.
+_STEADY_INTERVAL_S = (0.005, 0.2)
+
+
+class ObservationPace:
+    """When the next observation is due, from the last two arrivals.
+
+    Off where the policy may share the loop's CPU (``--no-anticipation``: the fast
+    clock pins both to one; or a single CPU allowed at all), as spinning there would
+    take that CPU from the simulator."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled and len(os.sched_getaffinity(0)) > 1
+        self._last_s: float | None = None
+        self.expected_s: float | None = None
+
+    def arrived(self, when_s: float) -> None:
+        if self._last_s is not None:
+            interval = when_s - self._last_s
+            steady = _STEADY_INTERVAL_S[0] <= interval <= _STEADY_INTERVAL_S[1]
+            self.expected_s = when_s + interval if steady and self.enabled else None
+        self._last_s = when_s
+
+    def forget(self) -> None:
+        """After a reset: the next episode's first observation keeps no pace."""
+        self._last_s = self.expected_s = None
+
+    def await_frame(self, channel: Channel) -> None:
+        """Return around the expected arrival, having looked without pause near it."""
+        if self.expected_s is None:
+            return
+        wait = self.expected_s - _ANTICIPATE_LEAD_S - time.perf_counter()
+        if wait > 0 and channel.poll(wait):
+            return
+        until = self.expected_s + _ANTICIPATE_LAG_S
+        while time.perf_counter() < until:
+            if channel.poll(0.0):
+                return
 
 
 class PolicyStageError(Exception):
@@ -95,13 +145,14 @@ def action_to_wire(action: Any) -> np.ndarray:
 
 
 class PolicyHost:
-    def __init__(self, channel: Channel) -> None:
+    def __init__(self, channel: Channel, anticipate: bool = False) -> None:
         self.channel = channel
         self.policy: Any = None
         self.flatten_obs = True
         self.image_obs = False
         self.codec: ObservationCodec | None = None
         self.images: np.ndarray | None = None
+        self.pace = ObservationPace(anticipate)
 
     def start(self, hello: dict[str, Any]) -> None:
         task = get_task(hello["task"])
@@ -152,7 +203,12 @@ class PolicyHost:
 
     def serve(self) -> None:
         while True:
+            self.pace.await_frame(self.channel)
             frame = self.channel.recv()
+            if frame.kind is FrameKind.OBSERVATION and not frame.flags & FLAG_WARM_UP:
+                self.pace.arrived(time.perf_counter())
+            else:
+                self.pace.forget()
             if frame.kind is FrameKind.SHUTDOWN:
                 return
             if frame.kind is FrameKind.RESET:
@@ -196,9 +252,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--read-fd", type=int, required=True)
     parser.add_argument("--write-fd", type=int, required=True)
+    parser.add_argument(
+        "--no-anticipation",
+        action="store_true",
+        help="wait for observations blocked only (where the control loop shares this CPU)",
+    )
     args = parser.parse_args(argv)
     channel = Channel(args.read_fd, args.write_fd)
-    host = PolicyHost(channel)
+    host = PolicyHost(channel, anticipate=not args.no_anticipation)
     step = 0
     try:
         hello = channel.recv().json()

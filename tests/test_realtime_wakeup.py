@@ -1,6 +1,7 @@
-"""The realtime clock's waits: the policy runs just below the loop's real-time
+"""The realtime clock's wake-ups: the policy runs just below the loop's real-time
 priority inside ``realtime_priority``, found also behind a sandbox wrapper, and gets
-its old priority back after; the clock sees an action that is there at once."""
+its old priority back after; the policy host expects observations that come at a
+steady pace and looks for them around then."""
 
 from __future__ import annotations
 
@@ -15,6 +16,8 @@ from pathlib import Path
 
 import pytest
 
+from trifinger_cluster.policy_interface.policy_host import ObservationPace
+from trifinger_cluster.policy_interface.wire import Channel
 from trifinger_cluster.worker.realtime_priority import (
     LOOP_PRIORITY,
     policy_host_pid,
@@ -99,3 +102,59 @@ def test_a_policy_gone_inside_the_block_is_no_error(wrapped_host):
         os.kill(host, signal.SIGKILL)
         wrapper.wait()
     assert os.sched_getscheduler(0) != os.SCHED_FIFO
+
+
+def _pace(enabled: bool = True) -> ObservationPace:
+    pace = ObservationPace(enabled)
+    pace.enabled = enabled  # whatever CPUs this test may use
+    return pace
+
+
+def test_observations_at_a_steady_pace_are_expected_one_interval_on():
+    pace = _pace()
+    pace.arrived(10.0)
+    assert pace.expected_s is None  # one arrival sets no pace
+    pace.arrived(10.02)
+    assert pace.expected_s == pytest.approx(10.04)
+
+
+@pytest.mark.parametrize("interval_s", [0.001, 1.0])
+def test_no_pace_from_back_to_back_or_rare_observations(interval_s):
+    pace = _pace()
+    pace.arrived(10.0)
+    pace.arrived(10.0 + interval_s)
+    assert pace.expected_s is None
+
+
+def test_a_reset_forgets_the_pace_and_disabled_sets_none():
+    pace = _pace()
+    pace.arrived(10.0)
+    pace.arrived(10.02)
+    pace.forget()
+    pace.arrived(10.04)
+    assert pace.expected_s is None
+    off = _pace(enabled=False)
+    off.arrived(10.0)
+    off.arrived(10.02)
+    assert off.expected_s is None
+
+
+def test_awaiting_returns_at_once_when_the_frame_is_there_and_after_the_window_if_not():
+    read_fd, write_fd = os.pipe()
+    reply_r, reply_w = os.pipe()
+    channel = Channel(read_fd, reply_w)
+    try:
+        pace = _pace()
+        pace.expected_s = time.perf_counter() + 30.0
+        os.write(write_fd, b"x")
+        started = time.perf_counter()
+        pace.await_frame(channel)  # data there: no wait for the expected time
+        assert time.perf_counter() - started < 10.0
+        os.read(read_fd, 1)
+        pace.expected_s = time.perf_counter() + 0.002
+        pace.await_frame(channel)  # nothing comes: back once the window is over
+        assert time.perf_counter() >= pace.expected_s
+    finally:
+        channel.close()
+        os.close(write_fd)
+        os.close(reply_r)

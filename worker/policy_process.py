@@ -175,7 +175,10 @@ class PolicyProcess:
         """Spawn the policy process and wait until the policy is constructed.
 
         ``should_stop`` (cancel, wall time) is looked at during every wait on the policy,
-        here and later; once true the wait raises :class:`PolicyStopped`."""
+        here and later; once true the wait raises :class:`PolicyStopped`.
+
+        ``cpu`` pins the process to the CPU the loop shares with it (the fast clock);
+        see :meth:`host_options`."""
         to_policy_r, to_policy_w = os.pipe()
         from_policy_r, from_policy_w = os.pipe()
         child_env = dict(os.environ if env is None else env)
@@ -192,6 +195,7 @@ class PolicyProcess:
             "--write-fd",
             str(from_policy_w),
         ]
+        command += cls.host_options(cpu)
         preexec_fn: Callable[[], None] | None = None
         if wrap_command is not None:
             command, preexec_fn = wrap_command(command)
@@ -223,6 +227,13 @@ class PolicyProcess:
             policy.kill()
             raise
         return policy
+
+    @staticmethod
+    def host_options(cpu: int | None) -> list[str]:
+        """Options of the policy host. Unpinned, it looks for each observation without
+        pause around its expected arrival (policy_host.ObservationPace: no wake-up from
+        idle); pinned to the loop's CPU it waits blocked, leaving that CPU to the loop."""
+        return [] if cpu is None else ["--no-anticipation"]
 
     def _handshake(self, task: Task, class_path: str, episode_length: int) -> None:
         hello = {
