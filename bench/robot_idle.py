@@ -155,6 +155,8 @@ def run_mode(
         texts = {robot: cluster.worker_log_text(robot) for robot in ROBOTS}
         per_robot = {robot: robot_timeline(text) for robot, text in texts.items()}
         hits = sum(cache_hits(text) for text in texts.values())
+        prefetched = sum(text.count("event=prefetched") for text in texts.values())
+        awaited = sum(text.count("event=prefetch_awaited") for text in texts.values())
     wall = time.perf_counter() - started
     all_gaps = [g for timeline in per_robot.values() for g in gaps(timeline)]
     return {
@@ -163,6 +165,8 @@ def run_mode(
         "gaps": all_gaps,
         "wall_s": wall,
         "hits": hits,
+        "prefetched": prefetched,
+        "awaited": awaited,
         "load": load.report(workers_cpu),
     }
 
@@ -172,7 +176,8 @@ def _describe(name: str, result: dict[str, object]) -> None:
     assert isinstance(found, list)
     print(
         f"{name}: {len(found)} gaps, whole run {result['wall_s']:.1f} s, "
-        f"{result['hits']} jobs started from the build cache"
+        f"{result['hits']} jobs started from the build cache; {result['prefetched']} prefetch "
+        f"builds ended, {result['awaited']} awaited by their robot"
     )
     if found:
         values = [g["gap"] for g in found]
