@@ -179,21 +179,33 @@ async def _measure(server: ApiServer, world: World, args: argparse.Namespace, la
     answered: dict[int, float] = {}
     expected = 0
     headers = {"Authorization": f"Bearer {world.robot_token}"}
-    async with httpx.AsyncClient(base_url=server.base_url, headers=headers) as client:
-        cpu0, t0 = _common.process_cpu_s(server.pid), time.monotonic()
-        n = int(args.rate * args.seconds)
-        for step in range(1, n + 1):
-            at = t0 + step / args.rate
-            await asyncio.sleep(max(0.0, at - time.monotonic()))
-            job_id = job_ids[step % len(job_ids)]
-            sent[step] = time.monotonic()
+    post_errors = 0
+
+    async def post(client: httpx.AsyncClient, step: int, job_id: int) -> None:
+        nonlocal post_errors
+        sent[step] = time.monotonic()
+        try:
             response = await client.post(
                 f"{API_PREFIX}/internal/jobs/{job_id}/progress",
                 json={"episode": 1, "step": step, "episode_length": 1000},
             )
             response.raise_for_status()
-            answered[step] = time.monotonic()
+        except httpx.HTTPError:
+            post_errors += 1
+            return
+        answered[step] = time.monotonic()
+
+    async with httpx.AsyncClient(base_url=server.base_url, headers=headers, timeout=60.0) as client:
+        cpu0, t0 = _common.process_cpu_s(server.pid), time.monotonic()
+        n = int(args.rate * args.seconds)
+        posts = []
+        for step in range(1, n + 1):
+            # open loop: a slow server does not slow the reports down
+            await asyncio.sleep(max(0.0, t0 + step / args.rate - time.monotonic()))
+            job_id = job_ids[step % len(job_ids)]
+            posts.append(asyncio.create_task(post(client, step, job_id)))
             expected += streams_of.get(job_id, 0)
+        await asyncio.gather(*posts)
         await asyncio.sleep(1.0)  # the last events arrive
         cores = (_common.process_cpu_s(server.pid) - cpu0) / (time.monotonic() - t0)
     rss = _common.proc_peak_rss_mib(server.pid)
@@ -204,6 +216,8 @@ async def _measure(server: ApiServer, world: World, args: argparse.Namespace, la
     after_answer = [
         t - answered[s] for s, ts in receipts.times.items() if s in answered for t in ts
     ]
+    if post_errors:
+        print(f"  {label}: {post_errors} progress reports failed (timeout or error)")
     return Run(
         label,
         args.streams,
