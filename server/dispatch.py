@@ -45,6 +45,30 @@ def _fresh(robot: Robot, now: datetime, settings: ServerSettings) -> bool:
     return seen is not None and now - seen <= timedelta(seconds=settings.heartbeat_timeout_s)
 
 
+def may_run(job: Job, robot: Robot) -> bool:
+    """Whether ``robot`` may run ``job``: not pinned to another robot, not excluded."""
+    if job.requested_robot_id is not None and job.requested_robot_id != robot.id:
+        return False
+    return robot.id not in (job.excluded_robot_ids or [])
+
+
+#: A user's jobs that count against the running-jobs limit: active ones, and queued ones
+#: already given to a robot.
+COUNTS_AS_RUNNING = Job.state.in_(list(ACTIVE_STATES)) | (
+    (Job.state == JobStatus.QUEUED) & Job.robot_id.is_not(None)
+)
+#: Fair share: least recently served first (never served before anyone), ties by id.
+FAIR_SHARE_ORDER = (User.last_served_at.asc().nulls_first(), User.id)
+
+
+def running_counts(session: Session, user_ids: list[int] | None = None) -> dict[int, int]:
+    """user id -> jobs counted against the running-jobs limit (all users, or these)."""
+    query = select(Job.user_id, func.count()).where(COUNTS_AS_RUNNING)
+    if user_ids is not None:
+        query = query.where(Job.user_id.in_(user_ids))
+    return {user_id: count for user_id, count in session.execute(query.group_by(Job.user_id))}
+
+
 def assign(
     session: Session, settings: ServerSettings, max_assignments: int | None = None
 ) -> list[Assignment]:
@@ -66,23 +90,14 @@ def assign(
     idle = [r for r in idle if r.id not in pending]
     if not idle:
         return []
-    running = dict(
-        session.execute(
-            select(Job.user_id, func.count())
-            .where(
-                Job.state.in_(list(ACTIVE_STATES))
-                | ((Job.state == JobStatus.QUEUED) & Job.robot_id.is_not(None))
-            )
-            .group_by(Job.user_id)
-        ).all()
-    )
+    running = running_counts(session)
     waiting_users: list[User] = list(
         session.execute(
             select(User)
             .join(Job, Job.user_id == User.id)
             .where(Job.state == JobStatus.QUEUED, Job.robot_id.is_(None))
             .group_by(User.id)
-            .order_by(User.last_served_at.asc().nulls_first(), User.id)
+            .order_by(*FAIR_SHARE_ORDER)
         )
         .scalars()
         .all()
@@ -147,9 +162,7 @@ def _next_job_for(
         jobs = cache[user.id]
         for job in jobs:
             for robot in idle:
-                if job.requested_robot_id is not None and job.requested_robot_id != robot.id:
-                    continue
-                if robot.id in (job.excluded_robot_ids or []):
+                if not may_run(job, robot):
                     continue
                 jobs.remove(job)
                 return job, robot

@@ -1,8 +1,9 @@
 """Which queued jobs a busy robot will most likely run next, so that its worker can fetch
 and build them while its current job runs (the worker's prefetch).
 
-Read-only and advisory: nothing is reserved, and the scheduler (``dispatch.assign``)
-still decides. The guess follows the scheduler's rules as they would apply when this
+Read-only and advisory: nothing is reserved, and the scheduler (``dispatch.assign``,
+whose rules ``may_run``, ``running_counts`` and ``FAIR_SHARE_ORDER`` are shared here) still
+decides. The guess follows those rules as they would apply when this
 robot becomes idle: first a job already dispatched to it but not yet claimed, then the
 users in fair-share order (least recently served first, each user's jobs in submission
 order, one job per user per round), skipping jobs pinned to another robot or excluded
@@ -15,23 +16,17 @@ from __future__ import annotations
 
 from collections import defaultdict
 
-from sqlalchemy import func, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 
-from .job_states import ACTIVE_STATES
+from .dispatch import FAIR_SHARE_ORDER, may_run, running_counts
 from .models import Job, Robot, User
 from .settings import ServerSettings
 
 #: queued jobs looked at per question; beyond them a guess is worth nothing anyway
 _SCAN = 200
-
-
-def _may_run(job: Job, robot: Robot) -> bool:
-    if job.requested_robot_id is not None and job.requested_robot_id != robot.id:
-        return False
-    return robot.id not in (job.excluded_robot_ids or [])
 
 
 def expected_jobs(
@@ -56,29 +51,17 @@ def expected_jobs(
     ).all()
     by_user: dict[int, list[Job]] = defaultdict(list)
     for job in queued:
-        if _may_run(job, robot):
+        if may_run(job, robot):
             by_user[job.user_id].append(job)
     if not by_user:
         return mine
-    running = dict(
-        session.execute(
-            select(Job.user_id, func.count())
-            .where(
-                Job.user_id.in_(list(by_user)),
-                Job.state.in_(list(ACTIVE_STATES))
-                | ((Job.state == JobStatus.QUEUED) & Job.robot_id.is_not(None)),
-            )
-            .group_by(Job.user_id)
-        ).all()
-    )
+    running = running_counts(session, list(by_user))
     if robot.current_job_id is not None:
         current = session.get(Job, robot.current_job_id)
         if current is not None and current.user_id in running:
             running[current.user_id] -= 1
     users = session.execute(
-        select(User.id)
-        .where(User.id.in_(list(by_user)))
-        .order_by(User.last_served_at.asc().nulls_first(), User.id)
+        select(User.id).where(User.id.in_(list(by_user))).order_by(*FAIR_SHARE_ORDER)
     ).scalars()
     order = list(users)
     expected = list(mine)
