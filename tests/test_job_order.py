@@ -1,7 +1,8 @@
 """The job order of the seed with policies that really move the cube.
 
 After every episode, the last one included, the cube is moved off the barrier; only
-then the self-test runs, then the cube is re-centred. A healthy robot passes its
+then the self-test runs, then the cube is re-centred (on a real robot; a simulated
+robot's world ends with the job). A healthy robot passes its
 self-test whatever the policy did: the bundled scripted Push policy (pushes the cube to
 the goal) and a random-torque policy (knocks it about), on every robot id 1-8.
 """

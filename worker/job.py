@@ -445,7 +445,13 @@ class JobRunner:
                 if paced is not None:
                     paced.restart_clock()
                 robot.set_camera_images(True)
-                priority = realtime_priority() if paced is not None else contextlib.nullcontext()
+                # the policy's answer is awaited on the wall clock: its host runs just
+                # below the loop, so a busy machine cannot make it late
+                priority = (
+                    realtime_priority(policy_pid=policy.process.pid)
+                    if paced is not None
+                    else contextlib.nullcontext()
+                )
                 with priority, pinned(self.cpu):
                     record = loop.run_episode(index, goal, holding)
                 robot.set_camera_images(False)

@@ -24,8 +24,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 from rich.console import Console
 from rich.table import Table
 
@@ -158,6 +156,10 @@ def plot_rewards(path: Path, records: list[EpisodeRecord], task: Task) -> None:
 
     A star marks the last step of a successful episode, a cross that of a failed one.
     """
+    # matplotlib costs seconds to import: only the plot needs it, not the worker's start
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     # Figure + Agg canvas instead of pyplot: no global backend state, nothing to close,
     # and safe on a headless robot PC without ``matplotlib.use``.
     fig = Figure(figsize=(10, 5), dpi=100)
