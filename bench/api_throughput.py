@@ -409,7 +409,10 @@ async def _get_open_loop(
     server_pid: int,
     warmup_s: float,
     connections: int,
+    path: str | None = None,
 ) -> LoadResult:
+    """GET each owner's jobs at ``rate``; with ``path``, that route instead (unauthenticated,
+    the framework's floor: uvicorn, routing, the thread hop, JSON, no database)."""
     rng = random.Random(seed)
     users = sorted(fixture.jobs)
     # Few connections: httpx's pool costs CPU per open connection (1.5 ms of client CPU per
@@ -429,9 +432,14 @@ async def _get_open_loop(
             # request waiting in it, which starves the server once a backlog builds up
             async with gate:
                 sent = loop.time()
-                response = await client.get(f"/api/v1/jobs/{job_id}", headers=headers)
+                if path is not None:
+                    response = await client.get(path)
+                else:
+                    response = await client.get(f"/api/v1/jobs/{job_id}", headers=headers)
             done = loop.time()
-            ok = response.status_code == 200 and response.json()["id"] == job_id
+            ok = response.status_code == 200 and (
+                path is not None or response.json()["id"] == job_id
+            )
             error = None if ok else f"HTTP {response.status_code}"
         except httpx.HTTPError as exc:
             done = sent = loop.time()
@@ -698,6 +706,19 @@ def run_size(backend: Backend, n_jobs: int, args: argparse.Namespace, plans: boo
                 args.connections,
             )
         )
+        floor = asyncio.run(
+            _get_open_loop(
+                server.base_url,
+                fixture,
+                args.rate,
+                args.seconds,
+                args.seed,
+                server.pid,
+                args.warmup,
+                args.connections,
+                path="/healthz",
+            )
+        )
         post = asyncio.run(
             _post_closed_loop(
                 server.base_url, fixture, args.post_clients, args.post_per_client, server.pid
@@ -706,6 +727,7 @@ def run_size(backend: Backend, n_jobs: int, args: argparse.Namespace, plans: boo
     finally:
         rss, server_cpu = server.stop()
     report_size(n_jobs, get, post, args, rss)
+    report_floor(get, floor, args)
     if baseline is not None:
         report_baseline(get, baseline, args)
     if plans:
@@ -757,6 +779,18 @@ def report_size(
         f"{1000 * post.server_cpu_s / max(1, post.sent):.2f} ms per request"
     )
     print(f"  server peak RSS (VmHWM of the uvicorn process): {rss:.1f} MiB")
+
+
+def report_floor(get: LoadResult, floor: LoadResult, args: argparse.Namespace) -> None:
+    bare = _ms(floor.latency)
+    get_cpu_ms = get.server_cpu_s / max(get.ok, 1) * 1000
+    floor_cpu_ms = floor.server_cpu_s / max(floor.ok, 1) * 1000
+    print(
+        f"framework floor, GET /healthz at {args.rate:.0f} req/s on the same server (no token, "
+        f"no database): p50 {bare['p50']:.2f} ms, p99 {bare['p99']:.2f} ms, server CPU "
+        f"{floor_cpu_ms:.2f} ms per request; GET /jobs/{{id}} costs "
+        f"{get_cpu_ms - floor_cpu_ms:.2f} ms CPU above it"
+    )
 
 
 def report_baseline(get: LoadResult, baseline: LoadResult, args: argparse.Namespace) -> None:

@@ -249,6 +249,9 @@ class PlatformBackend:
         tips, tip_velocities = self.platform.forward_kinematics(position, velocity)
         return np.asarray(tips), np.asarray(tip_velocities)
 
+    def finish_tick(self) -> None:
+        pass  # the reference platform steps within each tick
+
     def get_error(self) -> str | None:
         return None
 

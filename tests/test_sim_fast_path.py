@@ -78,13 +78,23 @@ def pair() -> Any:
     other.shutdown()
 
 
-def drive(robots: tuple[SimRobot, SimulatorTicks], action: Action, ticks: int, read_every: int):
+def drive(
+    robots: tuple[SimRobot, SimulatorTicks],
+    action: Action,
+    ticks: int,
+    read_every: int,
+    finish_ticks: bool = False,
+):
     """Both robots get ``action`` for ``ticks``; every ``read_every``-th tick both are
-    asked for their observations, which must agree. Returns how many were compared."""
+    asked for their observations, which must agree. With ``finish_ticks`` each tick's
+    physics is taken right after the tick, as the realtime pacing does between slots
+    (and the observation read after it). Returns how many were compared."""
     compared = 0
     for i in range(ticks):
         t_fast, t_ref = (robot.append_desired_action(action) for robot in robots)
         assert t_fast == t_ref
+        if finish_ticks:
+            robots[0].finish_tick()
         if read_every and i % read_every == read_every - 1:
             where = f"tick {t_fast}"
             fast_obs, ref_obs = (robot.get_robot_observation(t_fast) for robot in robots)
@@ -130,6 +140,10 @@ def test_every_observation_and_the_world_match_the_simulators_own_tick(pair) -> 
         fast.get_robot_observation(t + 1), reference.get_robot_observation(t + 1), "at t + 1"
     )
     drive(pair, home, 400, read_every=50)
+    # the realtime pacing finishes every tick between slots: still the same answers
+    for read_every in (1, 20):
+        torque = rng.uniform(-0.397, 0.397, size=9)
+        drive(pair, Action(torque=torque), 120, read_every, finish_ticks=True)
     assert_same_world(fast, reference, "at the end")
     # the comparison has teeth: the cube and the fingers really moved
     assert np.linalg.norm(np.asarray(fast.platform.cube.get_state()[0])[:2]) > 0.01

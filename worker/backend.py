@@ -85,6 +85,13 @@ class RobotBackend(Protocol):
         robot's cameras always run and it ignores this."""
         ...
 
+    def finish_tick(self) -> None:
+        """Finish the last tick's work now. The simulator defers a tick's physics step
+        until it is needed; the realtime pacing calls this in the slack before the next
+        tick's slot, so that the step is not taken inside the slot, where the next
+        observation waits for it. A real robot ticks by itself and ignores this."""
+        ...
+
     def get_error(self) -> str | None:
         """A driver error message, or None while the robot is healthy."""
         ...

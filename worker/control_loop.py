@@ -135,6 +135,8 @@ class RealtimeClock:
     ) -> ActionArrival:
         # For the first action the robot holds too: the loop re-anchors the episode.
         while True:
+            # the last tick's physics first, so that it is not in the next tick's slot
+            self.robot.finish_tick()
             next_due = self.robot.due_time(self.robot.get_current_timeindex() + 1)
             if self._look_until(policy, next_due):
                 values = policy.receive_action(step, should_stop)

@@ -75,6 +75,9 @@ class KinematicRobot:
     def set_camera_images(self, enabled: bool) -> None:
         pass
 
+    def finish_tick(self) -> None:
+        pass
+
     def get_error(self) -> str | None:
         return None
 

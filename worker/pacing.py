@@ -44,6 +44,9 @@ class PacedRobot:
         self._origin_s = None
 
     def append_desired_action(self, action: Action) -> int:
+        # The previous tick's physics runs in the slack before this slot, not inside it,
+        # where the observation of this tick would wait for it.
+        self.robot.finish_tick()
         next_tick = self._current_or_zero() + 1
         if self._origin_s is None:
             self._origin_s = time.perf_counter()
@@ -82,6 +85,9 @@ class PacedRobot:
 
     def set_camera_images(self, enabled: bool) -> None:
         self.robot.set_camera_images(enabled)
+
+    def finish_tick(self) -> None:
+        self.robot.finish_tick()
 
     def get_error(self) -> str | None:
         return self.robot.get_error()

@@ -330,6 +330,10 @@ class SimRobot:
         tips, tip_velocities = self._platform.forward_kinematics(position, velocity)
         return np.asarray(tips), np.asarray(tip_velocities)
 
+    def finish_tick(self) -> None:
+        # the observation of the last tick is read first, as any reader of the world does
+        self._settle()
+
     def set_camera_images(self, enabled: bool) -> None:
         self._platform.enable_cameras = enabled and self.render_cameras
 
