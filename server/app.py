@@ -120,6 +120,8 @@ def create_app(settings: ServerSettings | None = None, db: Database | None = Non
             liveness.stop()
             if notifier is not None:
                 notifier.stop()
+            if wakeups is not None:
+                wakeups.close()
 
     app = FastAPI(
         title="trifinger-cluster",

@@ -165,6 +165,7 @@ class Dispatcher:
         queued, a robot free; server/wakeup.py) when ``settings.wakeups`` is on."""
         woken = threading.Event()
         unsubscribe = None
+        wakeups = None
         if self.settings.wakeups:
             wakeups = wakeup.wakeups_for(self.settings)
             wakeup.attach(self.db, wakeups)
@@ -180,3 +181,5 @@ class Dispatcher:
         finally:
             if unsubscribe is not None:
                 unsubscribe()
+            if wakeups is not None:
+                wakeups.close()

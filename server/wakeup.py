@@ -52,6 +52,9 @@ JOB_EVENTS = "job-events"
 #: state events after which a dispatch round may assign something
 _FREES_OR_QUEUES = frozenset({JobStatus.QUEUED.value, *(s.value for s in ATTEMPT_OVER_STATES)})
 _IDLE = RobotState.IDLE.value
+#: how long the last unsubscribe waits for the listener's connection to close (each
+#: transport's listener looks at its stop at least every second)
+_LISTENER_JOIN_S = 5.0
 #: a listener thread that lost its transport tries again after this long
 _RECONNECT_S = 1.0
 _CHANNEL = "trifinger_wakeup"
@@ -62,6 +65,9 @@ Deliver = Callable[[str, str], None]
 
 class Transport(Protocol):
     def send(self, topic: str, message: str) -> None: ...
+    def close(self) -> None:
+        """Drop what is kept open for sending (the next send opens it again)."""
+
     def listen(self, deliver: Deliver, stop: threading.Event) -> None:
         """Blocks, calling ``deliver(topic, message)`` per message, until ``stop``."""
 
@@ -75,8 +81,9 @@ class Wakeups:
         self.origin = secrets.token_hex(6)
         self._subscribers: dict[str, list[Callback]] = {}
         self._lock = threading.Lock()
-        #: the running listener's stop
+        #: the running listener's stop, and its thread
         self._listener: threading.Event | None = None
+        self._listener_thread: threading.Thread | None = None
 
     def publish(self, topic: str, message: str = "") -> None:
         """Never raises: a wake-up that cannot be sent only leaves it to the polling."""
@@ -97,19 +104,35 @@ class Wakeups:
             if self.transport is not None and self._listener is None:
                 stop = threading.Event()
                 self._listener = stop
-                threading.Thread(
+                self._listener_thread = threading.Thread(
                     target=self._listen, args=(stop,), name="wakeup-listener", daemon=True
-                ).start()
+                )
+                self._listener_thread.start()
 
         def unsubscribe() -> None:
+            ended: threading.Thread | None = None
             with self._lock:
                 with contextlib.suppress(ValueError):
                     self._subscribers.get(topic, []).remove(callback)
                 if self._listener is not None and not any(self._subscribers.values()):
                     self._listener.set()
                     self._listener = None
+                    ended, self._listener_thread = self._listener_thread, None
+            if ended is not None:
+                # the listener's connection is closed when this returns (a database
+                # restore refuses to run while any session is connected)
+                ended.join(_LISTENER_JOIN_S)
 
         return unsubscribe
+
+    def close(self) -> None:
+        """Close the connection kept for sending; a later publish opens it again. Called
+        when a server process (or its dispatcher) shuts down."""
+        if self.transport is not None:
+            try:
+                self.transport.close()
+            except Exception as error:
+                log.debug("event=wakeup_close_failed error=%r", error)
 
     def _deliver(self, topic: str, message: str) -> None:
         with self._lock:
@@ -152,6 +175,9 @@ class RedisTransport:
     def send(self, topic: str, message: str) -> None:
         self._redis.publish(f"{_CHANNEL}:{topic}", message)
 
+    def close(self) -> None:
+        self._redis.close()
+
     def listen(self, deliver: Deliver, stop: threading.Event) -> None:
         import redis
 
@@ -191,6 +217,12 @@ class PostgresTransport:
                 self._sender = None
                 raise
 
+    def close(self) -> None:
+        with self._lock:
+            if self._sender is not None:
+                self._sender.close()
+            self._sender = None
+
     def listen(self, deliver: Deliver, stop: threading.Event) -> None:
         import psycopg
 
@@ -226,6 +258,9 @@ class SocketTransport:
                     os.unlink(entry.path)  # its process is gone
             except OSError:
                 pass  # a full queue: that listener is awake anyway
+
+    def close(self) -> None:
+        pass  # an unbound datagram socket holds nothing anybody waits for
 
     def listen(self, deliver: Deliver, stop: threading.Event) -> None:
         self.folder.mkdir(mode=0o700, exist_ok=True)

@@ -221,6 +221,10 @@ def test_writes_outside_the_job_folder_change_nothing(tmp_path: Path) -> None:
     other_file.write_text('{"status": "succeeded"}\n')
     job_dir = work / "job"
     job_dir.mkdir()  # so that its parent's listing is the same before and after
+    # the worker keeps the build for the next job of this commit: its own write, checked
+    # on its own below
+    build_cache = work / ".build-cache"
+    build_cache.mkdir(mode=0o700)
     runtime_dir = Path(PolicyRuntime.current().site_packages)
     extra = "\n".join(
         f"{key} = {str(value)!r}"
@@ -234,10 +238,10 @@ def test_writes_outside_the_job_folder_change_nothing(tmp_path: Path) -> None:
         }.items()
     )
     repo = policy_repo(tmp_path / "repo", init=WRITE_PROBE, extra=extra)
-    before = tree_snapshot(tmp_path, exclude=(job_dir,))
+    before = tree_snapshot(tmp_path, exclude=(job_dir, build_cache))
     runtime_before = sorted(os.listdir(runtime_dir))
     try:
-        outcome = run_repo(repo.url, job_dir)
+        outcome = run_repo(repo.url, job_dir, build_cache_dir=build_cache)
         assert not host_home_marker.exists()
         assert not host_tmp_marker.exists()
     finally:
@@ -263,7 +267,12 @@ def test_writes_outside_the_job_folder_change_nothing(tmp_path: Path) -> None:
     ):
         assert found[key] != "done", (key, found[key])
     # nothing outside the job folder changed: the other job, the repository, the runtime
-    assert tree_snapshot(tmp_path, exclude=(job_dir,)) == before
+    assert tree_snapshot(tmp_path, exclude=(job_dir, build_cache)) == before
+    # the build cache got the build, every file of it the worker's (root's), none the
+    # sandboxed policy's
+    cached = list(build_cache.rglob("*"))
+    assert cached, "the build was not kept"
+    assert {path.lstat().st_uid for path in cached} == {os.getuid()}
     assert other_file.read_text() == '{"status": "succeeded"}\n'
     assert sorted(os.listdir(runtime_dir)) == runtime_before
     # the job's own outputs are the runner's, not the policy's

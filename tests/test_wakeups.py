@@ -181,6 +181,12 @@ def test_each_transport_carries_a_wakeup_to_another_listener(
                 assert time.monotonic() < deadline, "no wake-up arrived"
                 publisher.publish(wakeup.JOB_EVENTS, "7,9")
             assert wakeup.parse_job_ids(heard[0]) == [7, 9]
+            # a publisher that closed its connection (a server shutting down) opens it again
+            publisher.close()
+            got.clear()
+            publisher.publish(wakeup.JOB_EVENTS, "11")
+            assert got.wait(PROMPT_S), "no wake-up after close()"
+            assert wakeup.parse_job_ids(heard[-1]) == [11]
         finally:
             unsubscribe()
     finally:
