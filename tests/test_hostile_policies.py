@@ -46,6 +46,7 @@ from hostile_repos import (
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import LIFT
+from trifinger_cluster.worker.build_cache import DEFAULT_DIR_NAME
 from trifinger_cluster.worker.job import JobOutcome, sha256_of
 from trifinger_cluster.worker.output_capture import CappedCapture
 from trifinger_cluster.worker.sandbox import Sandbox, SandboxUnavailable
@@ -223,7 +224,7 @@ def test_writes_outside_the_job_folder_change_nothing(tmp_path: Path) -> None:
     job_dir.mkdir()  # so that its parent's listing is the same before and after
     # the worker keeps the build for the next job of this commit: its own write, checked
     # on its own below
-    build_cache = work / ".build-cache"
+    build_cache = work / DEFAULT_DIR_NAME
     build_cache.mkdir(mode=0o700)
     runtime_dir = Path(PolicyRuntime.current().site_packages)
     extra = "\n".join(

@@ -27,6 +27,7 @@ from hostile_repos import (
 from policies import cube_travel_m, scripted_push_repo
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
+from trifinger_cluster.worker.build_cache import DEFAULT_DIR_NAME
 from trifinger_cluster.worker.hdf5_log import read_episodes
 from trifinger_cluster.worker.sandbox import Sandbox, SandboxUnavailable
 
@@ -138,8 +139,10 @@ def test_run_job_cli_runs_the_torchscript_example_from_a_file_url(tmp_path: Path
         data = (out / name).read_bytes()
         assert entry["sha256"] == hashlib.sha256(data).hexdigest(), name
         assert entry["size"] == len(data), name
-    # the job folder was made in TRIFINGER_WORKER_WORK_DIR; its sandbox is gone
-    (job_dir,) = work_dir.iterdir()
+    # the job folder was made in TRIFINGER_WORKER_WORK_DIR beside the build cache; its
+    # sandbox is gone
+    (job_dir,) = (path for path in work_dir.iterdir() if path.name != DEFAULT_DIR_NAME)
+    assert (work_dir / DEFAULT_DIR_NAME).is_dir()
     assert (job_dir / "output" / "report.json").is_file()
     assert not (job_dir / "sandbox").exists()
 

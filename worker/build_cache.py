@@ -48,6 +48,8 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
+#: the cache's folder inside the worker's work dir, unless configured elsewhere
+DEFAULT_DIR_NAME = ".build-cache"
 #: bump when the layout of an entry changes: old entries are then simply never hit
 CACHE_FORMAT = 1
 MANIFEST = "entry.json"

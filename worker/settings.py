@@ -16,7 +16,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from trifinger_cluster.policy_interface.repository_url import RepositoryPolicy
 
-from .build_cache import BuildCache
+from .build_cache import DEFAULT_DIR_NAME, BuildCache
 from .fetch import FetchLimits
 from .job_limits import JobLimitConfig
 from .output_capture import DEFAULT_CAP_BYTES
@@ -183,7 +183,7 @@ class WorkerSettings(BaseSettings):
     def build_cache(self) -> BuildCache | None:
         if self.build_cache_bytes == 0:
             return None
-        root = self.build_cache_dir or self.work_dir / ".build-cache"
+        root = self.build_cache_dir or self.work_dir / DEFAULT_DIR_NAME
         return BuildCache(root, self.build_cache_bytes)
 
     def repository_policy(self) -> RepositoryPolicy:
