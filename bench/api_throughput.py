@@ -669,6 +669,22 @@ def run_size(backend: Backend, n_jobs: int, args: argparse.Namespace, plans: boo
         f"{N_USERS} users): filled in {fixture.fill_s:.1f} s (tables: {fixture.schema}; bulk "
         "INSERT ... VALUES, no job_events rows)"
     )
+
+    def open_loop(api: ApiServer, path: str | None = None) -> LoadResult:
+        return asyncio.run(
+            _get_open_loop(
+                api.base_url,
+                fixture,
+                args.rate,
+                args.seconds,
+                args.seed,
+                api.pid,
+                args.warmup,
+                args.connections,
+                path=path,
+            )
+        )
+
     baseline = None
     if args.baseline_commit != "none":
         # the same GET load on the same database, served by the older code first
@@ -678,47 +694,13 @@ def run_size(backend: Backend, n_jobs: int, args: argparse.Namespace, plans: boo
             _sse_old_code.pythonpath(args.baseline_commit),
         )
         try:
-            baseline = asyncio.run(
-                _get_open_loop(
-                    old.base_url,
-                    fixture,
-                    args.rate,
-                    args.seconds,
-                    args.seed,
-                    old.pid,
-                    args.warmup,
-                    args.connections,
-                )
-            )
+            baseline = open_loop(old)
         finally:
             old.stop()
     server = ApiServer(url, backend.tmp / f"server_{n_jobs}")
     try:
-        get = asyncio.run(
-            _get_open_loop(
-                server.base_url,
-                fixture,
-                args.rate,
-                args.seconds,
-                args.seed,
-                server.pid,
-                args.warmup,
-                args.connections,
-            )
-        )
-        floor = asyncio.run(
-            _get_open_loop(
-                server.base_url,
-                fixture,
-                args.rate,
-                args.seconds,
-                args.seed,
-                server.pid,
-                args.warmup,
-                args.connections,
-                path="/healthz",
-            )
-        )
+        get = open_loop(server)
+        floor = open_loop(server, path="/healthz")
         post = asyncio.run(
             _post_closed_loop(
                 server.base_url, fixture, args.post_clients, args.post_per_client, server.pid
