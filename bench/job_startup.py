@@ -171,17 +171,22 @@ def start_once(
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
-        try:
-            times["policy_ready"] = time.perf_counter() - t
-            t = time.perf_counter()
-            policy.reset(0)
-            policy.send_observation(0, np.zeros(flat_size(PUSH)), None)
-            policy.receive_action(0)
-            times["first_action"] = time.perf_counter() - t
-        finally:
-            policy.shutdown()
+        time_first_action(policy, t, times)
         times["total"] = time.perf_counter() - t0
     return times
+
+
+def time_first_action(policy: PolicyProcess, started: float, times: dict) -> None:
+    """Record ``policy_ready`` (since ``started``) and ``first_action``; shut it down."""
+    try:
+        times["policy_ready"] = time.perf_counter() - started
+        t = time.perf_counter()
+        policy.reset(0)
+        policy.send_observation(0, np.zeros(flat_size(PUSH)), None)
+        policy.receive_action(0)
+        times["first_action"] = time.perf_counter() - t
+    finally:
+        policy.shutdown()
 
 
 def worker_settings(root: Path, cache_dir: Path) -> WorkerSettings:
@@ -224,15 +229,7 @@ def start_prepared(url: str, job_dir: Path, settings: WorkerSettings) -> dict[st
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
-        try:
-            times["policy_ready"] = time.perf_counter() - t
-            t = time.perf_counter()
-            policy.reset(0)
-            policy.send_observation(0, np.zeros(flat_size(PUSH)), None)
-            policy.receive_action(0)
-            times["first_action"] = time.perf_counter() - t
-        finally:
-            policy.shutdown()
+        time_first_action(policy, t, times)
         times["total"] = time.perf_counter() - t0
     finally:
         limits.close()
