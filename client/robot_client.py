@@ -10,6 +10,7 @@ the contract's own classes (:mod:`~trifinger_cluster.policy_interface.protocol.r
     robot.ack_command(command_id, result)
     robot.expected_jobs(name)                   -> ExpectedJobs (the next jobs, a guess)
     robot.claim_job(job_id)                     -> JobClaimed   (409: ApiError)
+    robot.claim_next(name)                      -> NextJobClaimed (the job after this one)
     robot.report_state(job_id, JobStatus.RUNNING)
     robot.report_progress(job_id, episode, step, episode_length, episode_return, summary)
     robot.report_logs(job_id, ["line", ...])
@@ -43,6 +44,7 @@ from trifinger_cluster.policy_interface.protocol.robot_api import (
     HeartbeatAnswer,
     JobClaimed,
     LogReport,
+    NextJobClaimed,
     ProgressReport,
     RobotRegister,
     SelfTestReportIn,
@@ -181,6 +183,13 @@ class RobotClient:
         After a lost answer a repeat gets 409 although the first try may have claimed
         it; the caller decides (``worker/claims.py``)."""
         return JobClaimed.model_validate(self._post(f"/internal/jobs/{job_id}/claim").json())
+
+    def claim_next(self, robot_name: str) -> NextJobClaimed:
+        """Claim the job this busy robot runs after its current one (queued ->
+        preparing), to prepare it while the current job ends; asking again answers the
+        same job. ``job`` is None when there is none to claim (``reason`` says why)."""
+        response = self._post(f"/internal/robots/{robot_name}/claim-next")
+        return NextJobClaimed.model_validate(response.json())
 
     def report_state(
         self,

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 
-from sqlalchemy import func, select
+from sqlalchemy import func, select, text
 from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
@@ -22,12 +22,13 @@ from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from .job_states import ACTIVE_STATES, transition
 from .jobs import robot_wait
 from .models import Job, Robot, RobotState, User, utcnow
-from .robot_states import UNAVAILABLE
-from .robots import set_robot_state
+from .robot_states import UNAVAILABLE, set_state
 from .settings import ServerSettings
 
 #: A dispatched job not claimed within this time is sent again.
 RESEND_AFTER_S = 30.0
+#: the PostgreSQL advisory lock that one dispatch round holds ("tfdisp")
+_ROUND_LOCK = 0x7466_6469_7370
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,34 @@ _NEVER = datetime.min.replace(tzinfo=UTC)
 def _fresh(robot: Robot, now: datetime, settings: ServerSettings) -> bool:
     seen = robot.last_heartbeat_at
     return seen is not None and now - seen <= timedelta(seconds=settings.heartbeat_timeout_s)
+
+
+def lock_round(session: Session) -> None:
+    """One scheduling decision at a time, until the caller's commit: two dispatch rounds
+    (or a round and a robot's claim ahead) that both see a job queued would both give it
+    away. SQLite's write lock (BEGIN IMMEDIATE) serialises them already; on PostgreSQL
+    this advisory transaction lock does."""
+    if session.get_bind().dialect.name == "postgresql":
+        session.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": _ROUND_LOCK})
+
+
+def idle_robots(session: Session, settings: ServerSettings) -> list[Robot]:
+    """Robots that can take a job now: idle, heard from recently, and not dispatched a
+    job they have yet to claim."""
+    now = utcnow()
+    idle = [
+        r
+        for r in session.scalars(
+            select(Robot).where(Robot.state == RobotState.IDLE, Robot.current_job_id.is_(None))
+        ).all()
+        if _fresh(r, now, settings)
+    ]
+    pending = set(
+        session.scalars(
+            select(Job.robot_id).where(Job.state == JobStatus.QUEUED, Job.robot_id.is_not(None))
+        ).all()
+    )
+    return [r for r in idle if r.id not in pending]
 
 
 def may_run(job: Job, robot: Robot) -> bool:
@@ -74,20 +103,7 @@ def assign(
 ) -> list[Assignment]:
     """Give queued jobs to idle robots, fairly. Takes the caller's session; no commit."""
     now = utcnow()
-    idle = [
-        r
-        for r in session.scalars(
-            select(Robot).where(Robot.state == RobotState.IDLE, Robot.current_job_id.is_(None))
-        ).all()
-        if _fresh(r, now, settings)
-    ]
-    # A robot dispatched a job but not yet claimed is not idle.
-    pending = set(
-        session.scalars(
-            select(Job.robot_id).where(Job.state == JobStatus.QUEUED, Job.robot_id.is_not(None))
-        ).all()
-    )
-    idle = [r for r in idle if r.id not in pending]
+    idle = idle_robots(session, settings)
     if not idle:
         return []
     running = running_counts(session)
@@ -121,7 +137,7 @@ def assign(
             job.robot_id = robot.id
             job.dispatched_at = now
             robot.current_job_id = None  # set when the worker claims it
-            set_robot_state(robot, RobotState.BUSY, f"job {job.id} dispatched", "dispatcher")
+            set_state(robot, RobotState.BUSY, reason=f"job {job.id} dispatched", by="dispatcher")
             user.last_served_at = now
             running[user.id] = running.get(user.id, 0) + 1
             idle.remove(robot)

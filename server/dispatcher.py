@@ -14,13 +14,19 @@ from collections.abc import Callable
 from typing import Any
 
 from celery import Celery
-from sqlalchemy import text
 
 from trifinger_cluster.policy_interface.protocol.names import RUN_JOB_TASK, robot_queue
 
 from . import wakeup
 from .db import Database
-from .dispatch import RESEND_AFTER_S, Assignment, assign, expire_robot_waits, unclaimed
+from .dispatch import (
+    RESEND_AFTER_S,
+    Assignment,
+    assign,
+    expire_robot_waits,
+    lock_round,
+    unclaimed,
+)
 from .robots import reap
 from .settings import ServerSettings
 
@@ -35,8 +41,6 @@ RETRY_UNSENT_S = 1.0
 #: A broker that does not answer (a network partition, no "connection refused") must not
 #: hang a dispatch round, whose reaper and assignments need no broker.
 BROKER_SOCKET_TIMEOUT_S = 5.0
-#: the PostgreSQL advisory lock that one dispatch round holds ("tfdisp")
-_ROUND_LOCK = 0x7466_6469_7370
 
 
 def _transport_options(broker_url: str) -> dict[str, Any]:
@@ -136,11 +140,7 @@ class Dispatcher:
 
     def run_once(self) -> list[Assignment]:
         with self.db.write() as session:
-            # One round at a time: two rounds that both see a robot idle would both give
-            # it a job. SQLite's write lock (BEGIN IMMEDIATE) serialises them already; on
-            # PostgreSQL this lock does, until the round's commit.
-            if session.get_bind().dialect.name == "postgresql":
-                session.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": _ROUND_LOCK})
+            lock_round(session)
             for robot in reap(session, self.settings):
                 log.warning("event=robot_offline robot=%s", robot.name)
             for job in expire_robot_waits(session, self.settings):

@@ -6,6 +6,8 @@ a job's state.
     queued -> preparing -> running -> self_test -> succeeded | failed | cancelled | timed_out
        |          \\___________\\___________\\-> failed | host_error | cancelled | timed_out
        \\-> cancelled                           host_error -> queued (retry) | failed
+              preparing -> queued: claimed ahead, handed back before it reached the robot
+                           (claim_ahead.py)
 
 ``failed`` is the user's (build error, crash, bad action); ``host_error`` is ours
 (robot, self-test, sandbox, worker lost) and is retried on another robot.
@@ -24,7 +26,8 @@ from .models import Job, JobEvent, utcnow
 S = JobStatus
 ALLOWED_TRANSITIONS: dict[JobStatus, frozenset[JobStatus]] = {
     S.QUEUED: frozenset({S.PREPARING, S.CANCELLED}),
-    S.PREPARING: frozenset({S.RUNNING, S.FAILED, S.HOST_ERROR, S.CANCELLED, S.TIMED_OUT}),
+    # preparing -> queued: a job claimed ahead handed back before it reached its robot
+    S.PREPARING: frozenset({S.QUEUED, S.RUNNING, S.FAILED, S.HOST_ERROR, S.CANCELLED, S.TIMED_OUT}),
     S.RUNNING: frozenset(
         {S.SELF_TEST, S.SUCCEEDED, S.FAILED, S.HOST_ERROR, S.CANCELLED, S.TIMED_OUT}
     ),

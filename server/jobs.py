@@ -23,8 +23,7 @@ from .auth import may_see_all_jobs
 from .errors import Conflict, Invalid, NotFound, QuotaExceeded
 from .job_states import ACTIVE_STATES, transition
 from .models import Job, JobEvent, Robot, RobotState, User
-from .robot_states import UNAVAILABLE
-from .robots import set_robot_state
+from .robot_states import UNAVAILABLE, set_state
 from .schemas import AttemptPublic, JobCreate, JobPublic, Progress
 from .settings import ServerSettings
 
@@ -190,7 +189,7 @@ def _release_robot(session: Session, job: Job) -> None:
     if robot is not None and robot.current_job_id in (None, job.id):
         robot.current_job_id = None
         if robot.state is RobotState.BUSY:
-            set_robot_state(robot, RobotState.IDLE, f"job {job.id} cancelled", "dispatcher")
+            set_state(robot, RobotState.IDLE, reason=f"job {job.id} cancelled", by="dispatcher")
     job.robot_id = None
     job.dispatched_at = None
 

@@ -126,6 +126,11 @@ class Robot(Base):
     current_job_id: Mapped[int | None] = mapped_column(
         ForeignKey("jobs.id", use_alter=True, name="fk_robot_current_job")
     )
+    #: the job claimed ahead while the current one ends (``claim_ahead.py``); it runs
+    #: on this robot right after the current job, or goes back to the queue
+    next_job_id: Mapped[int | None] = mapped_column(
+        ForeignKey("jobs.id", use_alter=True, name="fk_robot_next_job")
+    )
 
 
 class Evaluation(Base):

@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 
-from . import alerts, api_liveness
+from . import alerts, api_liveness, claim_ahead
 from .errors import Conflict, Invalid, NotFound
 from .job_states import ACTIVE_STATES, FINAL_STATES, transition
 from .models import (
@@ -78,7 +78,7 @@ def claim(session: Session, robot: Robot, job_id: int) -> Job:
         raise Conflict(f"job {job_id} is {job.state.value}, not queued; not starting it again")
     if job.cancel_requested:
         transition(session, job, JobStatus.CANCELLED, reason="cancelled before it started")
-        free_robot(robot, job)
+        free_robot(session, robot, job)
         raise Conflict(f"job {job_id} was cancelled")
     transition(session, job, JobStatus.PREPARING, data={"robot": robot.name})
     job.progress_episode = 0
@@ -89,9 +89,16 @@ def claim(session: Session, robot: Robot, job_id: int) -> Job:
     return job
 
 
-def free_robot(robot: Robot, job: Job) -> None:
+def free_robot(session: Session, robot: Robot, job: Job) -> None:
+    """``job`` has ended (or never started) on ``robot``: the robot goes on with the job
+    it claimed ahead (``claim_ahead.py``), or becomes idle."""
+    if robot.next_job_id == job.id:
+        robot.next_job_id = None  # the next job ended first: the current one goes on
+        return
     if robot.current_job_id == job.id:
         robot.current_job_id = None
+        if claim_ahead.end_of_current(session, robot):
+            return
     if robot.state is RobotState.BUSY:
         set_robot_state(robot, RobotState.IDLE, None, "worker")
 
@@ -108,7 +115,7 @@ def record_host_error(
         # waits for the robot to be back in service; any other job avoids it.
         if job.requested_robot_id != robot.id:
             job.excluded_robot_ids = sorted({*job.excluded_robot_ids, robot.id})
-        free_robot(robot, job)
+        free_robot(session, robot, job)
     if job.host_errors >= settings.max_host_errors:
         transition(
             session,
@@ -148,7 +155,7 @@ def report_state(
         return job
     transition(session, job, state, reason=message)
     if state in FINAL_STATES:
-        free_robot(robot, job)
+        free_robot(session, robot, job)
     return job
 
 
@@ -393,10 +400,12 @@ def reap(session: Session, settings: ServerSettings) -> list[Robot]:
             silent_s = (utcnow() - robot.last_heartbeat_at).total_seconds()
             alerts.robot_offline(session, robot, robot.current_job_id, silent_s, settings)
         if job is not None and job.state in ACTIVE_STATES:
+            # offline by now: its job claimed ahead goes back to the queue
             record_host_error(
                 session, job, robot, f"robot {robot.name} stopped sending heartbeats", settings
             )
         robot.current_job_id = None
+        claim_ahead.end_of_current(session, robot)
         for queued in dispatched:
             # sent to the robot's queue but never claimed: give it to another robot
             queued.robot_id = None

@@ -25,7 +25,7 @@ from trifinger_cluster.server.models import Base, Job, Robot, Role, User
 
 # The session-scoped server and a fresh database per test (see tests/pg.py).
 
-HEAD = "0004_api_instances"
+HEAD = "0005_robot_next_job"
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])

@@ -87,6 +87,12 @@ class CommandHandler:
                 )
                 self._thread.start()
 
+    @property
+    def pending(self) -> bool:
+        """Whether a command waits or runs (an operator's self-test wants the robot
+        between two jobs: the worker claims no job ahead meanwhile)."""
+        return self._queue.unfinished_tasks > 0
+
     def wait_idle(self, timeout_s: float = 60.0) -> bool:
         """Tests: True once every queued command ran."""
         deadline = time.monotonic() + timeout_s

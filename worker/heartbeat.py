@@ -124,10 +124,14 @@ class Heartbeat:
     def _record(self, answer: HeartbeatAnswer) -> None:
         with self._lock:
             self._last = answer
-            if answer.job_id is not None and answer.cancel_requested:
-                if answer.job_id not in self._cancelled:
-                    log.info("event=cancel_requested job=%s robot=%s", answer.job_id, answer.robot)
-                self._cancelled.add(answer.job_id)
+            for job_id, cancelled in (
+                (answer.job_id, answer.cancel_requested),
+                (answer.next_job_id, answer.next_cancel_requested),
+            ):
+                if job_id is not None and cancelled:
+                    if job_id not in self._cancelled:
+                        log.info("event=cancel_requested job=%s robot=%s", job_id, answer.robot)
+                    self._cancelled.add(job_id)
         if answer.commands and self.on_commands is not None:
             try:
                 self.on_commands(list(answer.commands))

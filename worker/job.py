@@ -175,6 +175,7 @@ class JobRunner:
         robot_factory: RobotFactory | None = None,
         prepare: Preparer | None = None,
         output_cap_bytes: int = DEFAULT_CAP_BYTES,
+        await_robot: Callable[[], bool] | None = None,
     ) -> None:
         if prepare is None and not isinstance(spec, JobSpec):
             raise TypeError("a JobOrder needs prepare= to name its policy class")
@@ -188,6 +189,9 @@ class JobRunner:
         #: fast clock: loop and policy share one CPU (see cpu_affinity)
         self.cpu = shared_cpu() if spec.clock is ClockMode.FAST else None
         self.output_cap_bytes = output_cap_bytes
+        #: a job claimed ahead: blocks once its policy is ready until the robot's current
+        #: job has ended; False: the robot was not handed over (claim-ahead, robot_worker.py)
+        self.await_robot = await_robot
         self.records: list[EpisodeRecord] = []
         self.summaries: list[dict[str, Any]] = []
         self.self_test: SelfTestReport | None = None
@@ -324,9 +328,28 @@ class JobRunner:
                 assert policy.info is not None
                 if policy.info.image_obs and spec.clock is ClockMode.REALTIME:
                     return JobStatus.FAILED, IMAGE_OBS_REALTIME_MESSAGE
+                refused = self._wait_for_robot()
+                if refused is not None:
+                    return refused
                 return self._run_on_robot(spec, policy)
             finally:
                 policy.shutdown()
+
+    def _wait_for_robot(self) -> tuple[JobStatus, str] | None:
+        """A job claimed ahead waits, its policy ready, for the robot's current job to
+        end; that wait is the robot's, not counted in this job's wall time. None: the
+        robot is this job's now."""
+        if self.await_robot is None:
+            return None
+        started = time.monotonic()
+        handed_over = self.await_robot()
+        if self._deadline is not None:
+            self._deadline += time.monotonic() - started
+        if handed_over:
+            return None
+        if self.should_stop():
+            return JobStatus.CANCELLED, "cancelled while waiting for the robot"
+        return JobStatus.CANCELLED, "the robot was not handed over to this job"
 
     def _run_on_robot(self, spec: JobSpec, policy: PolicyProcess) -> tuple[JobStatus, str]:
         assert policy.info is not None

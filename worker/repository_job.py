@@ -328,8 +328,10 @@ def run_repository_job(
     observer: JobObserver | None = None,
     should_stop: Callable[[], bool] = lambda: False,
     keep_sandbox_dir: bool = False,
+    await_robot: Callable[[], bool] | None = None,
 ) -> JobOutcome:
-    """Run one submitted job; outputs land in ``job_dir/output``."""
+    """Run one submitted job; outputs land in ``job_dir/output``. ``await_robot``: a job
+    claimed ahead, prepared while the robot's current job ends (``JobRunner``)."""
     job_dir.mkdir(parents=True, exist_ok=True)
     output_dir = job_dir / "output"
     runtime = PolicyRuntime.current()
@@ -391,6 +393,7 @@ def run_repository_job(
         prepare=preparer,
         output_cap_bytes=settings.output_cap_bytes,
         robot_factory=robot_factory,
+        await_robot=await_robot,
     )
     try:
         return runner.run()

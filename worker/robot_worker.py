@@ -43,6 +43,7 @@ from trifinger_cluster.policy_interface.protocol.names import ClockMode, JobStat
 from trifinger_cluster.policy_interface.protocol.robot_api import HeartbeatAnswer, JobClaimed
 from trifinger_cluster.policy_interface.tasks import get_task
 
+from .claim_ahead import JobAhead, claims_at_last_episode_start
 from .claims import claim_job
 from .commands import CommandHandler
 from .control_loop import StepProgress
@@ -62,26 +63,39 @@ log = logging.getLogger(__name__)
 
 class _RobotTimeObserver:
     """Forwards to the job's observer; logs when the job's robot time starts (its first
-    progress) and starts the prefetch once the first episode runs (the job's own
-    start-up, which needs the CPU, is over by then)."""
+    progress), starts the prefetch once the first episode runs (the job's own start-up,
+    which needs the CPU, is over by then) and the claim of the next job when the job
+    nears its end (``claim_ahead.claims_at_last_episode_start``)."""
 
     def __init__(
-        self, inner: JobObserver, context: str, on_first_episode: Callable[[], None]
+        self,
+        inner: JobObserver,
+        context: str,
+        on_first_episode: Callable[[], None],
+        on_nearing_end: Callable[[], None],
+        claim_at_last_episode_start: bool,
     ) -> None:
         self.inner = inner
         self.context = context
         self.on_first_episode = on_first_episode
+        self.on_nearing_end = on_nearing_end
+        self.claim_at_last_episode_start = claim_at_last_episode_start
         self.episode_started = False
         self.progressed = False
+        self.n_episodes = 0
+        self.episodes_ended = 0
 
     def on_status(self, status: JobStatus, message: str) -> None:
         self.inner.on_status(status, message)
 
     def on_episode_start(self, episode_index: int, n_episodes: int) -> None:
         self.inner.on_episode_start(episode_index, n_episodes)
+        self.n_episodes = n_episodes
         if not self.episode_started:
             self.episode_started = True
             self.on_first_episode()
+        if self.claim_at_last_episode_start and episode_index == n_episodes - 1:
+            self.on_nearing_end()
 
     def on_step(self, progress: StepProgress) -> None:
         if not self.progressed:
@@ -96,6 +110,9 @@ class _RobotTimeObserver:
 
     def on_episode_end(self, summary: dict[str, Any]) -> None:
         self.inner.on_episode_end(summary)
+        self.episodes_ended += 1
+        if not self.claim_at_last_episode_start and self.episodes_ended == self.n_episodes:
+            self.on_nearing_end()
 
 
 class RobotWorker:
@@ -105,7 +122,13 @@ class RobotWorker:
     def __init__(self, client: RobotClient, settings: WorkerSettings) -> None:
         self.client = client
         self.settings = settings
-        self.current_job_id: int | None = None
+        #: the jobs this process runs now: the robot's, and the one claimed ahead
+        self.running_jobs: set[int] = set()
+        #: the job claimed ahead of the running one (claim_ahead.py), and its claim
+        self._ahead: JobAhead | None = None
+        self._ahead_claim: threading.Thread | None = None
+        #: a claim ahead whose answer was lost: the server may count a job as ours
+        self._ahead_unsure = False
         #: held while a job or an operator's self-test uses the robot
         self.robot_lock = threading.Lock()
         self.commands = CommandHandler(client, settings, self.robot_lock)
@@ -150,13 +173,17 @@ class RobotWorker:
         left by an earlier worker process (crash, kill -9, power loss): it is ours to
         end, as a host error, so that it is retried elsewhere at once -- unless it ran
         to its end here and only the server had not heard it all yet."""
-        stale = answer.job_id
-        if stale is None or stale == self.current_job_id:
-            return
+        for stale in (answer.job_id, answer.next_job_id):
+            if stale is not None and stale not in self.running_jobs:
+                self._end_stale(stale, answer.robot)
+
+    def _end_stale(self, stale: int, robot: str) -> None:
+        """``stale``: a job the server counts as this robot's that this process does not
+        run: ended, or sent again when its end was kept on this PC."""
         pending = find_pending(self.settings.work_dir, stale)
         if pending is not None:
             job_dir, report = pending
-            log.warning("event=final_report_resumed job=%s robot=%s", stale, answer.robot)
+            log.warning("event=final_report_resumed job=%s robot=%s", stale, robot)
             threading.Thread(
                 target=self.job_end.send,
                 args=(report, job_dir),
@@ -164,20 +191,20 @@ class RobotWorker:
                 daemon=True,
             ).start()
             return
-        log.warning("event=stale_job job=%s robot=%s", stale, answer.robot)
+        log.warning("event=stale_job job=%s robot=%s", stale, robot)
         result = deliver(
             "state_host_error",
             functools.partial(
                 self.client.report_state,
                 stale,
                 JobStatus.HOST_ERROR,
-                f"the worker of robot {answer.robot} restarted during the job",
+                f"the worker of robot {robot} restarted during the job",
             ),
             self.settings.control_report_patience_s,
-            f"job={stale} robot={answer.robot}",
+            f"job={stale} robot={robot}",
         )
         if not isinstance(result, ApiError):
-            log.info("event=stale_job_handed_back job=%s robot=%s", stale, answer.robot)
+            log.info("event=stale_job_handed_back job=%s robot=%s", stale, robot)
 
     # -- one job ---------------------------------------------------------------------
     def run_claimed_job(self, job_id: int) -> JobStatus | None:
@@ -196,12 +223,97 @@ class RobotWorker:
             return None
         # a prefetch building this very job finishes first: the job then starts from it
         self.prefetcher.wait_for(job_id, self.settings.build_timeout_s)
-        self.current_job_id = job_id
+        with self.robot_lock:  # an operator's self-test in progress ends first
+            status = self._run(claim)
+            # the jobs claimed ahead, each handed the robot once the one before has ended
+            while (ahead := self._take_ahead()) is not None:
+                ahead.hand_over(self._robot_is_for(ahead.claim.id))
+                ahead.join()
+        return status
+
+    # -- claim ahead (claim_ahead.py) ------------------------------------------------
+    def _claim_ahead_soon(self, current: JobClaimed) -> None:
+        """The current job nears its end: claim the next one, in a thread (the episode
+        goes on meanwhile)."""
+        if not self.settings.claim_ahead or self._ahead_claim is not None:
+            return
+        self._ahead_claim = threading.Thread(
+            target=self._claim_ahead,
+            args=(current,),
+            name=f"trifinger-claim-after-{current.id}",
+            daemon=True,
+        )
+        self._ahead_claim.start()
+
+    def _claim_ahead(self, current: JobClaimed) -> None:
+        context = f"job={current.id} robot={self.robot}"
+        if self.commands.pending or self.heartbeat.cancel_requested(current.id):
+            return  # an operator's self-test waits for the robot; a cancelled job ends
+        result = deliver(
+            "claim_next",
+            functools.partial(self.client.claim_next, self.robot),
+            self.settings.claim_patience_s,
+            context,
+        )
+        if isinstance(result, ApiError):
+            log.warning("event=claim_ahead_failed %s error=%r", context, str(result))
+            self._ahead_unsure = True
+            return
+        if result.job is None:
+            log.info("event=claim_ahead_none %s reason=%r", context, result.reason)
+            return
+        log.info(
+            "event=claimed_ahead job=%s after=%s robot=%s", result.job.id, current.id, self.robot
+        )
+        ahead = JobAhead(
+            result.job,
+            self._run_ahead,
+            functools.partial(self.heartbeat.cancel_requested, result.job.id),
+        )
+        self.running_jobs.add(result.job.id)
+        self._ahead = ahead
+        ahead.start()
+
+    def _run_ahead(self, ahead: JobAhead) -> None:
         try:
-            with self.robot_lock:  # an operator's self-test in progress ends first
-                return self._run(claim)
-        finally:
-            self.current_job_id = None
+            self.prefetcher.wait_for(ahead.claim.id, self.settings.build_timeout_s)
+            self._run(ahead.claim, ahead)
+        except Exception:  # _run ends every job; this thread must not die silently
+            log.exception("event=job_ahead_crashed job=%s robot=%s", ahead.claim.id, self.robot)
+
+    def _take_ahead(self) -> JobAhead | None:
+        """After a job's end: the job claimed ahead of it, once its claim is answered."""
+        claiming, self._ahead_claim = self._ahead_claim, None
+        if claiming is not None:
+            claiming.join()
+        ahead, self._ahead = self._ahead, None
+        if ahead is None and self._ahead_unsure:
+            self._ahead_unsure = False
+            answer = self.heartbeat.beat()
+            if answer is not None:  # a claim whose answer was lost: ended as stale
+                self._on_registered(answer)
+        return ahead
+
+    def _robot_is_for(self, job_id: int) -> bool:
+        """Whether the server now counts ``job_id`` as this robot's current job: it does
+        unless the robot went out of service (drained, deactivated) or the job was
+        cancelled. Asked until answered, within the claim's patience."""
+        deadline = time.monotonic() + self.settings.claim_patience_s
+        while True:
+            answer = self.heartbeat.beat()
+            if answer is not None and answer.job_id == job_id:
+                return not answer.cancel_requested
+            if answer is not None:
+                if answer.next_job_id == job_id:
+                    # still next to a job this worker has ended without the server
+                    # hearing it (a job lost to the server): ended, so it is not stranded
+                    self._end_stale(job_id, self.robot)
+                return False
+            if time.monotonic() > deadline:
+                log.warning("event=handover_unconfirmed job=%s robot=%s", job_id, self.robot)
+                self._end_stale(job_id, self.robot)
+                return False
+            time.sleep(1.0)
 
     def _server_job(self) -> int | None:
         """The job the server counts as this robot's, from a heartbeat now."""
@@ -224,7 +336,16 @@ class RobotWorker:
             info={"job_id": claim.id, "attempt": claim.attempt},
         )
 
-    def _run(self, claim: JobClaimed) -> JobStatus:
+    def _run(self, claim: JobClaimed, ahead: JobAhead | None = None) -> JobStatus:
+        """Run one claimed job to its end, sent; ``ahead``: a job claimed ahead, which
+        waits for the robot once its policy is ready."""
+        self.running_jobs.add(claim.id)
+        try:
+            return self._run_job(claim, ahead)
+        finally:
+            self.running_jobs.discard(claim.id)
+
+    def _run_job(self, claim: JobClaimed, ahead: JobAhead | None) -> JobStatus:
         context = f"job={claim.id} robot={self.robot}"
         job_dir = self.job_dir(claim)
         reporter = JobReporter(
@@ -246,6 +367,8 @@ class RobotWorker:
                 ApiObserver(reporter, order.episode_length or order.task.episode_length),
                 context,
                 functools.partial(self.prefetcher.kick, claim.id),
+                functools.partial(self._claim_ahead_soon, claim),
+                claims_at_last_episode_start(order.clock),
             )
             outcome = run_repository_job(
                 RepositoryJobRequest(claim.repository, claim.ref, order),
@@ -253,6 +376,7 @@ class RobotWorker:
                 self.settings,
                 observer=observer,
                 should_stop=lambda: self.heartbeat.cancel_requested(claim.id) or reporter.lost,
+                await_robot=None if ahead is None else ahead.await_robot,
             )
             status, message = outcome.status, outcome.message
         except Exception as error:
@@ -267,6 +391,18 @@ class RobotWorker:
             time.monotonic() - started,
             message,
         )
+        handed_back = (
+            ahead is not None
+            and ahead.decided
+            and not ahead.handed_over
+            and not self.heartbeat.cancel_requested(claim.id)
+        )
+        if handed_back:
+            # back in the queue by the server's decision: a new attempt, not ours to end
+            log.info("event=job_handed_back %s", context)
+            reporter.close()
+            shutil.rmtree(job_dir, ignore_errors=True)
+            return status
         # Kept on this PC before anything of the job's end is sent (the reports still
         # queued may wait for the server): a worker restarted from here on sends it again.
         job_end = self.job_end

@@ -127,6 +127,10 @@ class WorkerSettings(BaseSettings):
     #: control loop's CPU, so it never delays a job, and waits while the PC is busy.
     #: "normal": at the worker's own priority (a PC whose spare CPUs serve builds; tests)
     prefetch_priority: Literal["idle", "normal"] = "idle"
+    #: Claim the next job during the current job's last episode, prepare it and start
+    #: its policy, and run it right after the current job's end (claim_ahead.py), so
+    #: that the robot does not wait between jobs for a fetch, a build or a policy start.
+    claim_ahead: bool = True
     #: "sim" (PyBullet TriFingerPro) or "kinematic" (no physics, no self-test: for
     #: scale tests of the queue only; its results mean nothing about a policy)
     robot_backend: Literal["sim", "kinematic"] = "sim"

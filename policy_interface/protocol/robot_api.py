@@ -106,6 +106,10 @@ class HeartbeatAnswer(_Answer):
     job_id: int | None
     #: the robot's current job was cancelled by its user: stop it safely
     cancel_requested: bool
+    #: the job this robot claimed ahead, to run once ``job_id`` has ended
+    next_job_id: int | None = None
+    #: that next job was cancelled by its user: do not start it
+    next_cancel_requested: bool = False
     #: operator commands not yet acknowledged, oldest first, repeated until acknowledged:
     #: ``{"id": 7, "kind": "selftest", "robot_id": 3}``, ``{"id": 8, "kind":
     #: "inject_fault", "fault": "stuck_joint:4", ...}``, ``{"id": 9, "kind": "clear_faults"}``
@@ -144,6 +148,14 @@ class ExpectedJob(_Answer):
     task: TaskName
     repository: str
     ref: str
+
+
+class NextJobClaimed(_Answer):
+    """``POST /internal/robots/{name}/claim-next``: the job this busy robot runs after its
+    current one, claimed now so that its worker can prepare it; or none, and why."""
+
+    job: JobClaimed | None
+    reason: str
 
 
 class ExpectedJobs(_Answer):

@@ -13,13 +13,17 @@ from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.exc import DBAPIError
 
 from trifinger_cluster.policy_interface.protocol.names import ClockMode, TaskName
-from trifinger_cluster.policy_interface.protocol.robot_api import ExpectedJob, ExpectedJobs
+from trifinger_cluster.policy_interface.protocol.robot_api import (
+    ExpectedJob,
+    ExpectedJobs,
+    NextJobClaimed,
+)
 
-from .. import prefetch
+from .. import claim_ahead, prefetch
 from .. import robots as robot_service
 from ..artifacts import check_artifact_name, database_full_error, record_artifact, storage_full
 from ..errors import Forbidden, Invalid, refusals
-from ..models import Robot, RobotState
+from ..models import Job, Robot, RobotState
 from ..schemas import (
     ArtifactStored,
     CommandAck,
@@ -61,25 +65,25 @@ def _robot_in(session: WriteSessionDep, robot: Robot) -> Robot:
 def register(body: RobotRegister, session: WriteSessionDep, robot: CurrentRobot) -> HeartbeatAnswer:
     row = _robot_in(session, robot)
     row.backend = body.backend
-    job = robot_service.heartbeat(session, row)
-    return HeartbeatAnswer(
-        robot=row.name,
-        state=row.state.value,
-        job_id=None if job is None else job.id,
-        cancel_requested=bool(job and job.cancel_requested),
-        commands=robot_service.pending_commands(session, row),
-    )
+    return _heartbeat_answer(session, row)
 
 
 @router.post("/robots/heartbeat", response_model=HeartbeatAnswer, operation_id="robot_heartbeat")
 def heartbeat(session: WriteSessionDep, robot: CurrentRobot) -> HeartbeatAnswer:
-    row = _robot_in(session, robot)
+    return _heartbeat_answer(session, _robot_in(session, robot))
+
+
+def _heartbeat_answer(session: WriteSessionDep, row: Robot) -> HeartbeatAnswer:
+    """A sign of life recorded; the robot's current and next job, and its commands."""
     job = robot_service.heartbeat(session, row)
+    follower = None if row.next_job_id is None else session.get(Job, row.next_job_id)
     return HeartbeatAnswer(
         robot=row.name,
         state=row.state.value,
         job_id=None if job is None else job.id,
         cancel_requested=bool(job is not None and job.cancel_requested),
+        next_job_id=None if follower is None else follower.id,
+        next_cancel_requested=bool(follower is not None and follower.cancel_requested),
         commands=robot_service.pending_commands(session, row),
     )
 
@@ -133,7 +137,33 @@ def ack_command(
 )
 def claim(job_id: Id, session: WriteSessionDep, robot: CurrentRobot) -> JobClaimed:
     row = _robot_in(session, robot)
-    job = robot_service.claim(session, row, job_id)
+    return _claimed(robot_service.claim(session, row, job_id), row)
+
+
+@router.post(
+    "/robots/{name}/claim-next",
+    response_model=NextJobClaimed,
+    operation_id="claim_next_job",
+    responses=refusals(403, 422),
+)
+def claim_next(
+    name: Annotated[str, PathParam(max_length=64)],
+    session: WriteSessionDep,
+    settings: SettingsDep,
+    robot: CurrentRobot,
+) -> NextJobClaimed:
+    """The job this busy robot runs after its current one, claimed now (queued ->
+    preparing), so that its worker prepares it while the current job ends; asking again
+    returns the same job. None while nothing is queued for it that an idle robot could
+    not start now, or when the robot is not busy."""
+    if name != robot.name:
+        raise Forbidden("a robot may claim only its own next job")
+    row = _robot_in(session, robot)
+    job, reason = claim_ahead.claim_next(session, settings, row)
+    return NextJobClaimed(job=None if job is None else _claimed(job, row), reason=reason)
+
+
+def _claimed(job: Job, robot: Robot) -> JobClaimed:
     return JobClaimed(
         id=job.id,
         task=TaskName(job.task),
@@ -144,7 +174,7 @@ def claim(job_id: Id, session: WriteSessionDep, robot: CurrentRobot) -> JobClaim
         clock=ClockMode(job.clock),
         attempt=job.attempt,
         wall_time_s=job.wall_time_s,
-        robot_id=row.id,
+        robot_id=robot.id,
     )
 
 
