@@ -83,10 +83,11 @@ def _take_out_of_service(cluster: Cluster, robot: Worker, current: int, how: str
 
 
 def _assert_handed_back(cluster: Cluster, job_id: int) -> None:
-    """Back in the queue as a new attempt, without a host error and for any robot."""
+    """Back in the queue as if never claimed: the same attempt (it has not run), no host
+    error, for any robot."""
     job = cluster.job_row(job_id)
     assert job.state is JobStatus.QUEUED
-    assert job.attempt == 2
+    assert job.attempt == 1
     assert job.robot_id is None and job.dispatched_at is None
     assert job.host_errors == 0
     assert job.excluded_robot_ids == []
@@ -128,6 +129,11 @@ def test_a_busy_robot_claims_its_next_job_once(cluster: Cluster) -> None:
     assert (beat.job_id, beat.next_job_id) == (current, following)
     assert not beat.cancel_requested and not beat.next_cancel_requested
     assert cluster.get_job(alice, following)["robot"] == "r1"
+    # claimed: a robot coming online is not given it, nor can claim it
+    r2 = cluster.robot("r2")
+    assert cluster.dispatch() == []
+    assert r2.claim(following).status_code == 409
+    assert r1.claim(following).status_code == 409  # not started a second time either
 
     # asking again (a lost answer) returns the same job, and claims nothing more
     another = cluster.submit_ok(alice)
@@ -250,10 +256,16 @@ def test_the_next_job_becomes_current_when_the_current_one_ends(cluster: Cluster
     waiting = cluster.submit_ok(alice)
     assert cluster.dispatch() == []  # r1 is busy with it
 
+    # the promoted job claims its own follower in turn
+    assert _next_id(r1) == waiting
+    assert _robot(cluster, r1) == (RobotState.BUSY, following, waiting)
+
     r1.finish(following, JobStatus.SUCCEEDED)
     assert cluster.job_row(following).state is JobStatus.SUCCEEDED
+    assert _robot(cluster, r1) == (RobotState.BUSY, waiting, None)
+    r1.finish(waiting, JobStatus.SUCCEEDED)
     assert _robot(cluster, r1) == (RobotState.IDLE, None, None)
-    assert cluster.dispatch() == [Assignment(waiting, "r1")]
+    assert cluster.dispatch() == []
 
 
 def _next_id_after_submit(cluster: Cluster, robot: Worker, user: UserHandle) -> int:
@@ -276,6 +288,34 @@ def test_a_host_error_of_the_current_job_promotes_the_next(cluster: Cluster) -> 
     assert _heartbeat(r1).job_id == following
 
 
+def test_a_host_error_of_the_next_job_leaves_the_current_one(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    current = _start(cluster, r1, alice)
+    following = _next_id_after_submit(cluster, r1, alice)
+    assert r1.report(following, "host_error", message="sandbox lost").status_code == 204
+    retried = cluster.job_row(following)
+    assert retried.state is JobStatus.QUEUED and retried.robot_id is None
+    assert (retried.attempt, retried.host_errors, retried.excluded_robot_ids) == (2, 1, [r1.id])
+    assert _robot(cluster, r1) == (RobotState.BUSY, current, None)
+    assert cluster.job_row(current).state is JobStatus.RUNNING
+    r1.finish(current, JobStatus.SUCCEEDED)
+    assert _robot(cluster, r1) == (RobotState.IDLE, None, None)
+
+
+@pytest.mark.parametrize("how", ["drain", "deactivate"])
+def test_a_robot_out_of_service_claims_nothing(cluster: Cluster, how: str) -> None:
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    current = _start(cluster, r1, alice)
+    _operator_action(cluster, r1, how)
+    queued = cluster.submit_ok(alice, robot="r1")
+    answer = _claimed_next(r1)
+    assert answer.job is None and "without a job to follow" in answer.reason
+    assert cluster.job_row(queued).state is JobStatus.QUEUED
+    assert _robot(cluster, r1)[1:] == (current, None)
+
+
 @pytest.mark.parametrize("how", ["self_test", "drain", "deactivate"])
 def test_out_of_service_at_the_current_jobs_end_hands_the_next_back(
     cluster: Cluster, how: str
@@ -292,35 +332,59 @@ def test_out_of_service_at_the_current_jobs_end_hands_the_next_back(
     out = RobotState.DRAINING if how == "drain" else RobotState.DEACTIVATED
     assert _robot(cluster, r1) == (out, None, None)
     assert _heartbeat(r1).next_job_id is None
-    # the worker's reports and uploads of the handed-back attempt are refused
+    # what the worker might still send of it is refused: the job is not the robot's
     assert r1.report(following, "running").status_code == 404
-    assert r1.upload(following, "log.txt", b"old attempt", attempt=1).status_code == 404
+    assert r1.upload(following, "log.txt", b"from r1", attempt=1).status_code == 404
     assert cluster.job_row(following).state is JobStatus.QUEUED
-    # another robot runs it, as attempt 2; the old attempt's upload stays refused
+    # another robot runs it; r1's uploads stay refused
     r2 = cluster.robot("r2")
     assert cluster.dispatch() == [Assignment(following, "r2")]
-    assert r2.claim(following).json()["attempt"] == 2
-    assert r1.upload(following, "log.txt", b"old attempt", attempt=1).status_code == 404
-    assert r2.upload(following, "log.txt", b"new attempt", attempt=2).status_code == 200
+    assert r2.claim(following).json()["attempt"] == 1
+    assert r1.upload(following, "log.txt", b"from r1", attempt=1).status_code == 404
+    assert r2.upload(following, "log.txt", b"from r2", attempt=1).status_code == 200
+
+
+def _handed_back_job(cluster: Cluster, user: UserHandle) -> tuple[Worker, int]:
+    """r1 claimed a job ahead, was drained, and its current job ended: the job is back."""
+    r1 = cluster.robot("r1")
+    current = _start(cluster, r1, user)
+    following = _next_id_after_submit(cluster, r1, user)
+    _operator_action(cluster, r1, "drain")
+    r1.finish(current, JobStatus.SUCCEEDED)
+    return r1, following
+
+
+def test_a_hand_back_leaves_no_attempt_in_the_jobs_history(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    _, following = _handed_back_job(cluster, alice)
+    public = cluster.get_job(alice, following)
+    assert public["state"] == "queued" and public["attempt"] == 1
+    assert public["attempts"] == [
+        {
+            "attempt": 1,
+            "robot": None,
+            "state": "queued",
+            "error": None,
+            "started_at": None,
+            "ended_at": None,
+        }
+    ]
+    r2 = cluster.robot("r2")
+    assert cluster.dispatch() == [Assignment(following, "r2")]
+    r2.run_to(following)
+    (attempt,) = cluster.get_job(alice, following)["attempts"]
+    assert (attempt["attempt"], attempt["robot"], attempt["state"]) == (1, "r2", "succeeded")
 
 
 @pytest.mark.xfail(
     strict=True,
-    reason="jobs.starts_attempt counts only host_error -> queued as a new attempt, not a "
-    "hand-back (preparing -> queued): the public attempts miss the handed-back one",
+    reason="claim_ahead.hand_back leaves Job.started_at (set at the claim ahead): the "
+    "public view of a job back in the queue, which never ran, shows a start",
 )
-def test_a_hand_back_is_an_attempt_in_the_jobs_history(cluster: Cluster) -> None:
+def test_a_handed_back_job_shows_no_start(cluster: Cluster) -> None:
     alice = cluster.user("alice")
-    r1 = cluster.robot("r1")
-    current = _start(cluster, r1, alice)
-    following = _next_id_after_submit(cluster, r1, alice)
-    _operator_action(cluster, r1, "drain")
-    r1.finish(current, JobStatus.SUCCEEDED)
-    public = cluster.get_job(alice, following)
-    assert public["attempt"] == 2
-    assert [a["attempt"] for a in public["attempts"]] == [1, 2]
-    assert public["attempts"][0]["robot"] == "r1"
-    assert public["attempts"][1]["state"] == "queued"
+    _, following = _handed_back_job(cluster, alice)
+    assert cluster.get_job(alice, following)["started_at"] is None
 
 
 # -- the next job ends first, or is cancelled ------------------------------------------
