@@ -24,7 +24,7 @@ from trifinger_cluster.policy_interface.protocol.robot_api import (
 )
 from trifinger_cluster.server.claim_ahead import claim_next
 from trifinger_cluster.server.dispatch import Assignment
-from trifinger_cluster.server.models import Robot, RobotEvent, RobotState, Role, utcnow
+from trifinger_cluster.server.models import Job, Robot, RobotEvent, RobotState, Role, utcnow
 
 # -- helpers ---------------------------------------------------------------------------
 
@@ -497,3 +497,23 @@ def test_two_claims_at_once_claim_one_job(cluster: Cluster, request: Any) -> Non
     states = {cluster.job_row(j).state for j in (first_job, second_job)}
     assert states == {JobStatus.PREPARING, JobStatus.QUEUED}
     assert _robot(cluster, r1)[2] == ids[0]
+
+
+def test_a_claim_racing_the_current_jobs_end_claims_nothing(cluster: Cluster) -> None:
+    """The claim read the robot and its current job, then waited for the round lock
+    (a dispatch round held it) while the current job's end was reported: the robot is
+    idle by then, and a job it may run is left to the dispatcher."""
+    if cluster.db.engine.dialect.name != "postgresql":
+        pytest.skip("SQLite's write lock (BEGIN IMMEDIATE) serialises the claim and the end")
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    current = _start(cluster, r1, alice)
+    queued = cluster.submit_ok(alice, robot="r1")
+    with cluster.db.write() as session:
+        robot = session.get(Robot, r1.id)
+        assert robot is not None and session.get(Job, current) is not None
+        r1.finish(current, JobStatus.SUCCEEDED)  # its own request, committed
+        claimed, _ = claim_next(session, cluster.settings, robot)
+    assert claimed is None
+    assert _robot(cluster, r1) == (RobotState.IDLE, None, None)
+    assert cluster.job_row(queued).state is JobStatus.QUEUED
