@@ -12,8 +12,8 @@ fetch, a build or a policy start (docs/architecture.md, "Claim ahead").
     job N ends (its final state)   -> robots.free_robot -> end_of_current:
       robot still in service       -> N+1 is the robot's current job; the robot stays busy
       draining, deactivated (a failed self-test), offline
-                                   -> N+1 handed back: preparing -> queued, attempt + 1;
-                                      no host error counted (it never touched the robot)
+                                   -> N+1 handed back: preparing -> queued, the same
+                                      attempt, no host error (it never touched the robot)
     N+1 ends while N runs          -> next_job_id cleared (a failed build, a cancel)
 
 The worker asks (a heartbeat) whether N+1 is its current job before it moves the robot
@@ -27,7 +27,7 @@ from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES, JobStatus
 
-from .dispatch import idle_robots, lock_round, may_run
+from .dispatch import idle_robots, lock_round, may_run, running_counts
 from .job_states import transition
 from .models import Job, Robot, RobotState, User, utcnow
 from .prefetch import expected_jobs
@@ -41,6 +41,15 @@ _LOOK_AHEAD = 5
 def claim_next(session: Session, settings: ServerSettings, robot: Robot) -> tuple[Job | None, str]:
     """The job ``robot`` runs after its current one, claimed now; or None and why not.
     Asking again returns the same job (a retry after a lost answer)."""
+    lock_round(session)
+    # read again under the lock: a claim answered meanwhile (a retry racing the first
+    # try) has set next_job_id
+    robot = session.scalars(
+        select(Robot)
+        .where(Robot.id == robot.id)
+        .with_for_update()
+        .execution_options(populate_existing=True)
+    ).one()
     if robot.next_job_id is not None:
         claimed = session.get(Job, robot.next_job_id)
         if claimed is not None and claimed.state in ACTIVE_STATES:
@@ -50,10 +59,15 @@ def claim_next(session: Session, settings: ServerSettings, robot: Robot) -> tupl
     current = session.get(Job, robot.current_job_id)
     if current is None or current.state not in ACTIVE_STATES:
         return None, f"robot {robot.name}'s current job has ended"
-    lock_round(session)
     idle = idle_robots(session, settings)
+    running = running_counts(session)
     for candidate in expected_jobs(session, settings, robot, _LOOK_AHEAD):
-        if candidate.robot_id is None and any(may_run(candidate, r) for r in idle):
+        startable_now = running.get(candidate.user_id, 0) < settings.max_running_jobs_per_user
+        if (
+            startable_now
+            and candidate.robot_id is None
+            and any(may_run(candidate, r) for r in idle)
+        ):
             continue  # it can start now elsewhere; the dispatcher gives it there
         job = session.scalars(
             select(Job)
@@ -108,10 +122,10 @@ def end_of_current(session: Session, robot: Robot) -> bool:
 
 
 def hand_back(session: Session, job: Job, reason: str) -> None:
-    """A job claimed ahead that never reached its robot goes back to the queue: a new
-    attempt (the worker's reports and uploads of the old one are refused), no host error
-    counted, any robot may take it."""
+    """A job claimed ahead that never reached its robot goes back to the queue, as if
+    never claimed: the same attempt (it has not run), no host error counted, any robot
+    may take it. Its worker sends nothing more of it (``worker/claim_ahead.py``)."""
     transition(session, job, JobStatus.QUEUED, reason=f"handed back: {reason}")
-    job.attempt += 1
     job.robot_id = None
+    job.started_at = None
     job.dispatched_at = None

@@ -367,6 +367,9 @@ def attempt_history(events: Iterable[JobEvent]) -> list[AttemptPublic]:
         if data.get("from") == JobStatus.HOST_ERROR.value:
             continue  # host_error -> failed is the job's end, not the attempt's
         current = attempts[-1]
+        if data.get("to") == JobStatus.QUEUED.value:
+            # a job claimed ahead, handed back before it reached its robot: not started
+            current.robot, current.started_at = None, None
         current.state = JobStatus(data["to"])
         if current.state is JobStatus.PREPARING:
             current.robot = data.get("robot", current.robot)

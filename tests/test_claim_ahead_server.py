@@ -9,7 +9,6 @@ no episodes."""
 from __future__ import annotations
 
 from datetime import timedelta
-from typing import Any
 
 import pytest
 from httpx import Response
@@ -376,11 +375,6 @@ def test_a_hand_back_leaves_no_attempt_in_the_jobs_history(cluster: Cluster) -> 
     assert (attempt["attempt"], attempt["robot"], attempt["state"]) == (1, "r2", "succeeded")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="claim_ahead.hand_back leaves Job.started_at (set at the claim ahead): the "
-    "public view of a job back in the queue, which never ran, shows a start",
-)
 def test_a_handed_back_job_shows_no_start(cluster: Cluster) -> None:
     alice = cluster.user("alice")
     _, following = _handed_back_job(cluster, alice)
@@ -468,17 +462,10 @@ def test_a_silent_robots_current_job_is_a_host_error_its_next_handed_back(
 # -- two claims at once ----------------------------------------------------------------
 
 
-def test_two_claims_at_once_claim_one_job(cluster: Cluster, request: Any) -> None:
+def test_two_claims_at_once_claim_one_job(cluster: Cluster) -> None:
     """A retry while the first claim waits for the round lock (its answer is late)."""
     if cluster.db.engine.dialect.name != "postgresql":
         pytest.skip("SQLite's write lock (BEGIN IMMEDIATE) serialises the two sessions")
-    request.applymarker(
-        pytest.mark.xfail(
-            strict=True,
-            reason="claim_ahead.claim_next checks robot.next_job_id as read before "
-            "lock_round: a second claim that read the robot earlier claims another job",
-        )
-    )
     alice, bob = cluster.user("alice"), cluster.user("bob")
     r1 = cluster.robot("r1")
     _start(cluster, r1, alice)

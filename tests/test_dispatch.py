@@ -301,6 +301,8 @@ def test_cancel_running_goes_through_the_worker(cluster: Cluster) -> None:
         "state": "busy",
         "job_id": job_id,
         "cancel_requested": False,
+        "next_job_id": None,
+        "next_cancel_requested": False,
         "commands": [],
     }
     response = cluster.cancel(alice, job_id)
@@ -318,6 +320,8 @@ def test_cancel_running_goes_through_the_worker(cluster: Cluster) -> None:
         "state": "idle",
         "job_id": None,
         "cancel_requested": False,
+        "next_job_id": None,
+        "next_cancel_requested": False,
         "commands": [],
     }
     assert r1.report(job_id, "running").status_code == 409  # no more reports

@@ -121,10 +121,11 @@ def test_orm_round_trip_and_circular_foreign_key(database_url: str, engine: Engi
         assert session.get(Robot, robot.id) is not None
         assert job.excluded_robot_ids == []
     fks = inspect(engine).get_foreign_keys("robots")
-    assert [(fk["constrained_columns"], fk["referred_table"]) for fk in fks] == [
-        (["current_job_id"], "jobs")
-    ]
-    assert fks[0]["name"] == "fk_robot_current_job"
+    by_column = {tuple(fk["constrained_columns"]): fk for fk in fks}
+    assert sorted(by_column) == [("current_job_id",), ("next_job_id",)]
+    assert {fk["referred_table"] for fk in fks} == {"jobs"}
+    assert by_column[("current_job_id",)]["name"] == "fk_robot_current_job"
+    assert by_column[("next_job_id",)]["name"] == "fk_robot_next_job"
     with Session(engine) as session, pytest.raises(IntegrityError):
         session.add(Robot(name="roboch2", current_job_id=10_000))
         session.commit()

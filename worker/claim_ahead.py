@@ -5,8 +5,9 @@ job's end to the next job's first action without waiting (the server's side:
 
 ::
 
-    job N's last episode starts (fast clock), or its episodes end (realtime clock:
-    nothing else runs in the loop's process during a realtime episode)
+    job N's last episode starts (fast clock), and its episodes end (both clocks; on the
+    realtime clock only then: nothing else runs in the loop's process during a
+    realtime episode), unless a job is ahead already
       -> POST /internal/robots/NAME/claim-next      -> job N+1 (preparing), or none
       -> JobAhead(N+1): a thread runs it like any job: fetch, build (the build cache),
          policy started in its sandbox; then it waits (await_robot)

@@ -111,7 +111,8 @@ class _RobotTimeObserver:
     def on_episode_end(self, summary: dict[str, Any]) -> None:
         self.inner.on_episode_end(summary)
         self.episodes_ended += 1
-        if not self.claim_at_last_episode_start and self.episodes_ended == self.n_episodes:
+        if self.episodes_ended == self.n_episodes:
+            # again on the fast clock: a job queued during the last episode
             self.on_nearing_end()
 
 
@@ -235,7 +236,12 @@ class RobotWorker:
     def _claim_ahead_soon(self, current: JobClaimed) -> None:
         """The current job nears its end: claim the next one, in a thread (the episode
         goes on meanwhile)."""
-        if not self.settings.claim_ahead or self._ahead_claim is not None:
+        claiming = self._ahead_claim
+        if (
+            not self.settings.claim_ahead
+            or self._ahead is not None
+            or (claiming is not None and claiming.is_alive())
+        ):
             return
         self._ahead_claim = threading.Thread(
             target=self._claim_ahead,
