@@ -8,7 +8,9 @@ The gap, per robot, between one job and the next it runs: from the previous job'
 ``report.json`` uploaded (``event=artifact_uploaded name=report.json`` in the worker's
 log) to the next job's first progress report (``event=job_first_progress``, logged at
 the first episode's step 50 at the latest: an upper bound of its first action). Printed
-as p50 and max with prefetch off (the baseline) and on, in one run.
+as p50 and max in one run for three modes: prefetch and claim ahead off (the baseline),
+prefetch only, and both (the default: the next job claimed during the last episode,
+its policy started before the robot is handed over).
 
     python bench/robot_idle.py [--jobs 10] [--episode-length 300]
 """
@@ -74,14 +76,23 @@ def _log_time(line: str) -> float | None:
 #: the worker's log events of one job's start, in order, and what the gap's parts are
 MARKS = (
     ("claimed", "event=claimed "),
+    ("claimed", "event=claimed_ahead "),
+    ("handed_over", "event=robot_handed_over "),
     ("running", "state=running"),
     ("first_progress", "event=job_first_progress"),
 )
 PARTS = (
-    ("report.json -> claimed (dispatch, delivery, claim)", "uploaded", "claimed"),
+    ("report.json -> claimed (dispatch, delivery, claim; < 0: ahead)", "uploaded", "claimed"),
     ("claimed -> running (fetch/build or cache, policy process ready)", "claimed", "running"),
+    ("report.json -> robot handed over (claim ahead only)", "uploaded", "handed_over"),
     ("running -> first progress (warm-up, reset, first 50 steps)", "running", "first_progress"),
 )
+#: name -> worker settings of each mode, in the order they run
+MODES = {
+    "baseline: prefetch and claim ahead off": {"PREFETCH": "false", "CLAIM_AHEAD": "false"},
+    "prefetch only": {"PREFETCH": "true", "CLAIM_AHEAD": "false"},
+    "prefetch and claim ahead (default)": {"PREFETCH": "true", "CLAIM_AHEAD": "true"},
+}
 
 
 def robot_timeline(log_text: str) -> list[dict[str, float]]:
@@ -124,10 +135,10 @@ def gaps(timeline: list[dict[str, float]]) -> list[dict[str, float]]:
 
 
 def run_mode(
-    folder: Path, repo: Path, prefetch: bool, n_jobs: int, episode_length: int
+    folder: Path, repo: Path, tag: str, settings: dict[str, str], n_jobs: int, episode_length: int
 ) -> dict[str, object]:
-    refs = branch_per_job(repo, n_jobs, "prefetch" if prefetch else "baseline")
-    env = {"TRIFINGER_WORKER_PREFETCH": "true" if prefetch else "false"}
+    refs = branch_per_job(repo, n_jobs, tag)
+    env = {f"TRIFINGER_WORKER_{name}": value for name, value in settings.items()}
     load = _common.MachineLoad()
     started = time.perf_counter()
     with (
@@ -155,6 +166,7 @@ def run_mode(
         texts = {robot: cluster.worker_log_text(robot) for robot in ROBOTS}
         per_robot = {robot: robot_timeline(text) for robot, text in texts.items()}
         hits = sum(cache_hits(text) for text in texts.values())
+        ahead = sum(text.count("event=robot_handed_over") for text in texts.values())
         prefetched = sum(text.count("event=prefetched") for text in texts.values())
         awaited = sum(text.count("event=prefetch_awaited") for text in texts.values())
     wall = time.perf_counter() - started
@@ -167,6 +179,7 @@ def run_mode(
         "hits": hits,
         "prefetched": prefetched,
         "awaited": awaited,
+        "ahead": ahead,
         "load": load.report(workers_cpu),
     }
 
@@ -177,7 +190,8 @@ def _describe(name: str, result: dict[str, object]) -> None:
     print(
         f"{name}: {len(found)} gaps, whole run {result['wall_s']:.1f} s, "
         f"{result['hits']} jobs started from the build cache; {result['prefetched']} prefetch "
-        f"builds ended, {result['awaited']} awaited by their robot"
+        f"builds ended, {result['awaited']} awaited by their robot; {result['ahead']} "
+        "claimed ahead and handed over"
     )
     if found:
         values = [g["gap"] for g in found]
@@ -186,8 +200,9 @@ def _describe(name: str, result: dict[str, object]) -> None:
             f" max {max(values):.2f} s  (each: {', '.join(f'{g:.2f}' for g in values)})"
         )
         for label, _, _ in PARTS:
-            part = [g[label] for g in found]
-            print(f"    {label}: p50 {statistics.median(part):.2f} s, max {max(part):.2f} s")
+            part = [g[label] for g in found if g[label] == g[label]]  # not NaN
+            if part:
+                print(f"    {label}: p50 {statistics.median(part):.2f} s, max {max(part):.2f} s")
     per_robot = result["per_robot"]
     assert isinstance(per_robot, dict)
     for robot, timeline in per_robot.items():
@@ -208,13 +223,10 @@ def main() -> int:
             f"({model_bytes / 1e6:.2f} MB model), 1 episode of {args.episode_length} steps, "
             "fast clock, self-test on; each job its own commit"
         )
-        results = {}
-        for prefetch in (False, True):
-            name = "prefetch on" if prefetch else "prefetch off (baseline)"
-            results[name] = run_mode(
-                root / ("on" if prefetch else "off"), repo, prefetch, args.jobs, args.episode_length
-            )
-            _describe(name, results[name])
+        for index, (name, settings) in enumerate(MODES.items()):
+            tag = f"mode{index}"
+            result = run_mode(root / tag, repo, tag, settings, args.jobs, args.episode_length)
+            _describe(name, result)
     _common.print_footer()
     return 0
 

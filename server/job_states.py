@@ -6,11 +6,11 @@ a job's state.
     queued -> preparing -> running -> self_test -> succeeded | failed | cancelled | timed_out
        |          \\___________\\___________\\-> failed | host_error | cancelled | timed_out
        \\-> cancelled                           host_error -> queued (retry) | failed
-              preparing -> queued: claimed ahead, handed back before it reached the robot
-                           (claim_ahead.py)
+              preparing -> queued: claimed ahead, handed back before it reached its robot
 
 ``failed`` is the user's (build error, crash, bad action); ``host_error`` is ours
-(robot, self-test, sandbox, worker lost) and is retried on another robot.
+(robot, self-test, sandbox, worker lost) and is retried on another robot. A job
+claimed ahead goes back to ``queued`` when its robot left service first (claim_ahead.py).
 """
 
 from __future__ import annotations
