@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -205,6 +206,17 @@ def _describe(name: str, result: dict[str, object]) -> None:
                 print(f"    {label}: p50 {statistics.median(part):.2f} s, max {max(part):.2f} s")
     per_robot = result["per_robot"]
     assert isinstance(per_robot, dict)
+    runs = [
+        marks["uploaded"] - marks["first_progress"]
+        for timeline in per_robot.values()
+        for marks in timeline
+        if "uploaded" in marks
+    ]
+    if runs:
+        print(
+            f"  each job's own run, first progress -> report.json uploaded: p50 "
+            f"{statistics.median(runs):.2f} s, max {max(runs):.2f} s"
+        )
     for robot, timeline in per_robot.items():
         print(f"  {robot} ran jobs {[int(marks['job']) for marks in timeline]}")
     print(f"  {result['load']}")
@@ -214,6 +226,14 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--jobs", type=int, default=10)
     parser.add_argument("--episode-length", type=int, default=300)
+    parser.add_argument(
+        "--modes",
+        type=int,
+        nargs="*",
+        default=list(range(len(MODES))),
+        help="which modes to run, by index (default: all, in order)",
+    )
+    parser.add_argument("--keep", type=Path, help="copy the workers' logs into this folder")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="bench-idle-") as tmp:
         root = Path(tmp)
@@ -224,9 +244,15 @@ def main() -> int:
             "fast clock, self-test on; each job its own commit"
         )
         for index, (name, settings) in enumerate(MODES.items()):
+            if index not in args.modes:
+                continue
             tag = f"mode{index}"
             result = run_mode(root / tag, repo, tag, settings, args.jobs, args.episode_length)
             _describe(name, result)
+            if args.keep is not None:
+                args.keep.mkdir(parents=True, exist_ok=True)
+                for log_file in (root / tag).rglob("worker-*.log"):
+                    shutil.copy(log_file, args.keep / f"{tag}-{log_file.name}")
     _common.print_footer()
     return 0
 

@@ -4,7 +4,7 @@ fetch, a build or a policy start (docs/architecture.md, "Claim ahead").
 
 ::
 
-    job N's last episode starts    -> POST /internal/robots/NAME/claim-next  (claim_next)
+    job N's last episode runs      -> POST /internal/robots/NAME/claim-next  (claim_next)
       the scheduler's pick for this robot (prefetch.expected_jobs: dispatch's rules),
       skipping a job that an idle robot could start now
       -> job N+1: queued -> preparing, robot.next_job_id = N+1; the worker prepares it

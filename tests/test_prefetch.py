@@ -21,9 +21,9 @@ from server_fixtures import API, Cluster, Worker
 from trifinger_cluster.client.robot_client import RobotClient
 from trifinger_cluster.policy_interface.protocol.robot_api import ExpectedJobs
 from trifinger_cluster.policy_interface.repository_url import check_repository_url
-from trifinger_cluster.worker.build import PIP_FLAGS, background_cpus, in_background
+from trifinger_cluster.worker.build import PIP_FLAGS, in_background
 from trifinger_cluster.worker.build_cache import build_key
-from trifinger_cluster.worker.cpu_affinity import shared_cpu
+from trifinger_cluster.worker.cpu_affinity import background_cpus, shared_cpu
 from trifinger_cluster.worker.fetch import resolve_commit
 from trifinger_cluster.worker.prefetch import Prefetcher
 from trifinger_cluster.worker.runtime import PolicyRuntime

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from .cpu_affinity import shared_cpu
+from .cpu_affinity import background_cpus
 from .output_capture import DEFAULT_CAP_BYTES, CappedCapture
 from .process_tree import left_behind
 from .sandbox import Sandbox, SandboxSpec
@@ -84,15 +84,6 @@ def _wait_for_build(process: subprocess.Popen[bytes], deadline: float, watch: bo
                     "(see build_output.txt)"
                 )
             return None
-
-
-def background_cpus() -> set[int]:
-    """The CPUs a background build may use: all allowed but the one the control loop
-    and its policy share on the fast clock (:func:`.cpu_affinity.shared_cpu`); all of
-    them on a one-CPU machine, where idle priority alone keeps it out of the way."""
-    allowed = os.sched_getaffinity(0)
-    loop_cpu = shared_cpu()
-    return allowed - {loop_cpu} if loop_cpu is not None else allowed
 
 
 def in_background(then: Callable[[], None] | None = None) -> Callable[[], None]:

@@ -5,12 +5,13 @@ job's end to the next job's first action without waiting (the server's side:
 
 ::
 
-    job N's last episode starts (fast clock), and its episodes end (both clocks; on the
-    realtime clock only then: nothing else runs in the loop's process during a
-    realtime episode), unless a job is ahead already
+    job N's last episode makes its first progress report (fast clock), and its episodes
+    end (both clocks; on the realtime clock only then: nothing else runs in the loop's
+    process during a realtime episode), unless a job is ahead already
       -> POST /internal/robots/NAME/claim-next      -> job N+1 (preparing), or none
-      -> JobAhead(N+1): a thread runs it like any job: fetch, build (the build cache),
-         policy started in its sandbox; then it waits (await_robot)
+      -> JobAhead(N+1): a thread runs it like any job: fetch, build (the build cache;
+         in the background, like a prefetch), policy started in its sandbox; then it
+         waits (await_robot)
     job N's end sent (report.json included)
       -> heartbeat: does the server count N+1 as this robot's job now?
          yes: N+1 goes on with the robot: episodes, self-test, its own end
@@ -30,17 +31,20 @@ from collections.abc import Callable
 from trifinger_cluster.policy_interface.protocol.names import ClockMode
 from trifinger_cluster.policy_interface.protocol.robot_api import JobClaimed
 
+from .process_tree import thread_children, to_foreground
+
 log = logging.getLogger(__name__)
 
 #: how often a job waiting for the robot looks for its cancel
 _WAIT_POLL_S = 0.05
 
 
-def claims_at_last_episode_start(clock: ClockMode) -> bool:
-    """When a job claims its follower: at its last episode's start on the fast clock;
-    on the realtime clock only once its episodes are over, so that the follower's
-    preparation (Python threads of the loop's process) never contends with a realtime
-    episode for the interpreter."""
+def claims_during_last_episode(clock: ClockMode) -> bool:
+    """When a job claims its follower: at its last episode's first progress report on
+    the fast clock (after the first steps, so that the follower's preparation does not
+    contend with the episode's start), and again once its episodes are over; on the
+    realtime clock only then, so that the follower's preparation (Python threads of the
+    loop's process) never contends with a realtime episode for the interpreter."""
     return clock is ClockMode.FAST
 
 
@@ -59,9 +63,14 @@ class JobAhead:
         self._run = run
         self._decided = threading.Event()
         self._handed_over = False
+        self._tid: int | None = None
         self._thread = threading.Thread(
-            target=self._run, args=(self,), name=f"trifinger-job-{claim.id}", daemon=True
+            target=self._main, name=f"trifinger-job-{claim.id}", daemon=True
         )
+
+    def _main(self) -> None:
+        self._tid = threading.get_native_id()
+        self._run(self)
 
     @property
     def decided(self) -> bool:
@@ -83,7 +92,12 @@ class JobAhead:
         return self._handed_over
 
     def hand_over(self, handed_over: bool) -> None:
-        """From the thread that ran the robot's previous job, once its end was sent."""
+        """From the thread that ran the robot's previous job, once its end was sent. A
+        build of this job still under way in the background goes on at normal priority:
+        the robot waits for it now."""
+        if handed_over and self._tid is not None:
+            for child in thread_children(self._tid):
+                to_foreground(child)
         self._handed_over = handed_over
         self._decided.set()
         log.info(

@@ -15,6 +15,8 @@ import contextlib
 import os
 from collections.abc import Callable, Iterator
 
+from .process_tree import descendants
+
 
 def shared_cpu() -> int | None:
     """The CPU to share, or None when this process may only use one anyway."""
@@ -22,15 +24,35 @@ def shared_cpu() -> int | None:
     return allowed[-1] if len(allowed) > 1 else None
 
 
-def pin_in_child(cpu: int, then: Callable[[], None] | None = None) -> Callable[[], None]:
-    """A preexec_fn pinning the child (and all it starts) to ``cpu``, then ``then``."""
+def background_cpus() -> set[int]:
+    """The CPUs a background build may use: all allowed but the one the control loop
+    and its policy share on the fast clock (:func:`shared_cpu`); all of
+    them on a one-CPU machine, where idle priority alone keeps it out of the way."""
+    allowed = os.sched_getaffinity(0)
+    loop_cpu = shared_cpu()
+    return allowed - {loop_cpu} if loop_cpu is not None else allowed
+
+
+def pin_in_child(cpu: int | set[int], then: Callable[[], None] | None = None) -> Callable[[], None]:
+    """A preexec_fn pinning the child (and all it starts) to ``cpu`` (or to these CPUs),
+    then ``then``."""
+    cpus = {cpu} if isinstance(cpu, int) else set(cpu)
 
     def preexec() -> None:
-        os.sched_setaffinity(0, {cpu})
+        os.sched_setaffinity(0, cpus)
         if then is not None:
             then()
 
     return preexec
+
+
+def pin_process_tree(pid: int, cpu: int) -> None:
+    """Move ``pid`` and every process below it to ``cpu`` (a job claimed ahead whose
+    policy started off the loop's CPU, once the robot is its). Best effort: a process
+    that just ended is no error."""
+    for process in descendants(pid):
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(process, {cpu})
 
 
 @contextlib.contextmanager

@@ -45,7 +45,7 @@ from .control_loop import (
     FastClock,
     RealtimeClock,
 )
-from .cpu_affinity import pinned, shared_cpu
+from .cpu_affinity import background_cpus, pin_process_tree, pinned, shared_cpu
 from .disk_reserve import RESERVE_FILE, DiskReserve, disk_is_full
 from .faults import Fault
 from .goals import goal_for
@@ -300,6 +300,12 @@ class JobRunner:
                     env=self.launch.env,
                     wrap_command=self.launch.wrap_command,
                     cpu=self.cpu,
+                    # a job claimed ahead starts off the CPU of the episode still running
+                    start_on=(
+                        background_cpus()
+                        if self.await_robot is not None and self.cpu is not None
+                        else None
+                    ),
                     cwd=self.launch.cwd,
                     stdout=stdout.write_fd,
                     stderr=stderr.write_fd,
@@ -331,6 +337,8 @@ class JobRunner:
                 refused = self._wait_for_robot()
                 if refused is not None:
                     return refused
+                if self.await_robot is not None and self.cpu is not None:
+                    pin_process_tree(policy.process.pid, self.cpu)
                 return self._run_on_robot(spec, policy)
             finally:
                 policy.shutdown()

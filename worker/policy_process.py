@@ -167,6 +167,7 @@ class PolicyProcess:
         wrap_command: Callable[[list[str]], tuple[list[str], Callable[[], None] | None]]
         | None = None,
         cpu: int | None = None,
+        start_on: set[int] | None = None,
         startup_timeout_s: float = DEFAULT_STARTUP_TIMEOUT_S,
         step_timeout_s: float = DEFAULT_STEP_TIMEOUT_S,
         first_action_timeout_s: float = DEFAULT_FIRST_ACTION_TIMEOUT_S,
@@ -178,7 +179,9 @@ class PolicyProcess:
         here and later; once true the wait raises :class:`PolicyStopped`.
 
         ``cpu`` pins the process to the CPU the loop shares with it (the fast clock);
-        see :meth:`host_options`."""
+        see :meth:`host_options`. ``start_on``: the CPUs it starts on instead (a job
+        claimed ahead, off the CPU of the episode still running; moved to ``cpu`` by
+        :func:`~.cpu_affinity.pin_process_tree` once the robot is its)."""
         to_policy_r, to_policy_w = os.pipe()
         from_policy_r, from_policy_w = os.pipe()
         child_env = dict(os.environ if env is None else env)
@@ -199,8 +202,9 @@ class PolicyProcess:
         preexec_fn: Callable[[], None] | None = None
         if wrap_command is not None:
             command, preexec_fn = wrap_command(command)
-        if cpu is not None:
-            preexec_fn = pin_in_child(cpu, preexec_fn)
+        placement = start_on if start_on is not None else cpu
+        if placement is not None:
+            preexec_fn = pin_in_child(placement, preexec_fn)
         try:
             process = subprocess.Popen(
                 command,

@@ -22,7 +22,6 @@ starts (git, pip, setup.py) inherits its idle priority and CPUs.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
@@ -45,6 +44,7 @@ from trifinger_cluster.policy_interface.repository_url import (
 from .build import PIP_FLAGS, in_background
 from .build_cache import build_key
 from .fetch import FetchError, resolve_commit
+from .process_tree import to_foreground
 from .runtime import PolicyRuntime
 from .settings import WorkerSettings
 
@@ -99,7 +99,7 @@ class Prefetcher:
         with self._done:
             if self._building == job_id and self._process is not None:
                 log.info("event=prefetch_awaited job=%s", job_id)
-                _to_foreground(self._process.pid)
+                to_foreground(self._process.pid)
             while self._building == job_id and time.monotonic() < deadline:
                 self._done.wait(timeout=max(0.0, deadline - time.monotonic()))
 
@@ -180,27 +180,6 @@ class Prefetcher:
             time.monotonic() - started,
         )
         return result
-
-
-def _descendants(pid: int) -> list[int]:
-    """``pid`` and every process below it (``/proc/PID/task/TID/children``)."""
-    found, todo = [], [pid]
-    while todo:
-        current = todo.pop()
-        found.append(current)
-        for children in Path(f"/proc/{current}/task").glob("*/children"):
-            with contextlib.suppress(OSError, ValueError):
-                todo.extend(int(child) for child in children.read_text().split())
-    return found
-
-
-def _to_foreground(pid: int) -> None:
-    """Normal priority for a background build the robot now waits for (best effort: a
-    process that just ended or a kernel that refuses is no error)."""
-    for process in _descendants(pid):
-        with contextlib.suppress(OSError):
-            os.sched_setscheduler(process, os.SCHED_OTHER, os.sched_param(0))
-            os.setpriority(os.PRIO_PROCESS, process, 0)
 
 
 def _prebuild_main() -> int:

@@ -14,6 +14,7 @@ import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 
 @dataclass(frozen=True)
@@ -83,3 +84,33 @@ def kill_until_gone(find: Callable[[], list[int]], timeout_s: float, pause_s: fl
                 os.kill(pid, signal.SIGKILL)
                 killed += 1
         time.sleep(pause_s)
+
+
+def descendants(pid: int) -> list[int]:
+    """``pid`` and every process below it (``/proc/PID/task/TID/children``)."""
+    found, todo = [], [pid]
+    while todo:
+        current = todo.pop()
+        found.append(current)
+        for children in Path(f"/proc/{current}/task").glob("*/children"):
+            with contextlib.suppress(OSError, ValueError):
+                todo.extend(int(child) for child in children.read_text().split())
+    return found
+
+
+def thread_children(tid: int) -> list[int]:
+    """The processes that thread ``tid`` of this process started and that still run."""
+    with contextlib.suppress(OSError, ValueError):
+        text = Path(f"/proc/self/task/{tid}/children").read_text()
+        return [int(child) for child in text.split()]
+    return []
+
+
+def to_foreground(pid: int) -> None:
+    """Normal priority for ``pid`` and all below it: a background build (or a job's
+    preparation) the robot now waits for. Best effort: a process that just ended or a
+    kernel that refuses is no error."""
+    for process in descendants(pid):
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(process, os.SCHED_OTHER, os.sched_param(0))
+            os.setpriority(os.PRIO_PROCESS, process, 0)

@@ -331,7 +331,8 @@ def run_repository_job(
     await_robot: Callable[[], bool] | None = None,
 ) -> JobOutcome:
     """Run one submitted job; outputs land in ``job_dir/output``. ``await_robot``: a job
-    claimed ahead, prepared while the robot's current job ends (``JobRunner``)."""
+    claimed ahead, prepared while the robot's current job ends (``JobRunner``); its build
+    runs in the background (idle priority, off the loop's CPU) like a prefetch's."""
     job_dir.mkdir(parents=True, exist_ok=True)
     output_dir = job_dir / "output"
     runtime = PolicyRuntime.current()
@@ -368,7 +369,7 @@ def run_repository_job(
             **identity,
         )
         preparer: Callable[[], Prepared] = RepositoryPreparer(
-            request, job_dir, settings, sandbox, runtime, limits
+            request, job_dir, settings, sandbox, runtime, limits, background=await_robot is not None
         )
     except SandboxUnavailable as error:
         refusal = f"this worker refuses to run jobs: {error}"

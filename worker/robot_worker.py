@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
+import os
 import shutil
 import threading
 import time
@@ -43,7 +44,7 @@ from trifinger_cluster.policy_interface.protocol.names import ClockMode, JobStat
 from trifinger_cluster.policy_interface.protocol.robot_api import HeartbeatAnswer, JobClaimed
 from trifinger_cluster.policy_interface.tasks import get_task
 
-from .claim_ahead import JobAhead, claims_at_last_episode_start
+from .claim_ahead import JobAhead, claims_during_last_episode
 from .claims import claim_job
 from .commands import CommandHandler
 from .control_loop import StepProgress
@@ -65,7 +66,7 @@ class _RobotTimeObserver:
     """Forwards to the job's observer; logs when the job's robot time starts (its first
     progress), starts the prefetch once the first episode runs (the job's own start-up,
     which needs the CPU, is over by then) and the claim of the next job when the job
-    nears its end (``claim_ahead.claims_at_last_episode_start``)."""
+    nears its end (``claim_ahead.claims_during_last_episode``)."""
 
     def __init__(
         self,
@@ -73,17 +74,19 @@ class _RobotTimeObserver:
         context: str,
         on_first_episode: Callable[[], None],
         on_nearing_end: Callable[[], None],
-        claim_at_last_episode_start: bool,
+        claim_during_last_episode: bool,
     ) -> None:
         self.inner = inner
         self.context = context
         self.on_first_episode = on_first_episode
         self.on_nearing_end = on_nearing_end
-        self.claim_at_last_episode_start = claim_at_last_episode_start
+        self.claim_during_last_episode = claim_during_last_episode
         self.episode_started = False
         self.progressed = False
         self.n_episodes = 0
         self.episodes_ended = 0
+        self.in_last_episode = False
+        self.claimed_in_last_episode = False
 
     def on_status(self, status: JobStatus, message: str) -> None:
         self.inner.on_status(status, message)
@@ -94,8 +97,7 @@ class _RobotTimeObserver:
         if not self.episode_started:
             self.episode_started = True
             self.on_first_episode()
-        if self.claim_at_last_episode_start and episode_index == n_episodes - 1:
-            self.on_nearing_end()
+        self.in_last_episode = episode_index == n_episodes - 1
 
     def on_step(self, progress: StepProgress) -> None:
         if not self.progressed:
@@ -107,6 +109,14 @@ class _RobotTimeObserver:
                 time.time(),
             )
         self.inner.on_step(progress)
+        if (
+            self.claim_during_last_episode
+            and self.in_last_episode
+            and not self.claimed_in_last_episode
+        ):
+            # past the episode's first steps: the policy's warm-up has had the CPU
+            self.claimed_in_last_episode = True
+            self.on_nearing_end()
 
     def on_episode_end(self, summary: dict[str, Any]) -> None:
         self.inner.on_episode_end(summary)
@@ -130,6 +140,8 @@ class RobotWorker:
         self._ahead_claim: threading.Thread | None = None
         #: a claim ahead whose answer was lost: the server may count a job as ours
         self._ahead_unsure = False
+        #: the CPUs this worker may use, read before any episode pinned a thread
+        self._cpus = os.sched_getaffinity(0)
         #: held while a job or an operator's self-test uses the robot
         self.robot_lock = threading.Lock()
         self.commands = CommandHandler(client, settings, self.robot_lock)
@@ -252,6 +264,9 @@ class RobotWorker:
         self._ahead_claim.start()
 
     def _claim_ahead(self, current: JobClaimed) -> None:
+        # started from an episode's thread, pinned to the fast clock's shared CPU
+        # (cpu_affinity.py): this thread, the next job's and all they start get every CPU
+        os.sched_setaffinity(0, self._cpus)
         context = f"job={current.id} robot={self.robot}"
         if self.commands.pending or self.heartbeat.cancel_requested(current.id):
             return  # an operator's self-test waits for the robot; a cancelled job ends
@@ -374,7 +389,7 @@ class RobotWorker:
                 context,
                 functools.partial(self.prefetcher.kick, claim.id),
                 functools.partial(self._claim_ahead_soon, claim),
-                claims_at_last_episode_start(order.clock),
+                claims_during_last_episode(order.clock),
             )
             outcome = run_repository_job(
                 RepositoryJobRequest(claim.repository, claim.ref, order),
