@@ -94,7 +94,8 @@ def dispatcher_log() -> Iterator[_Records]:
 
 
 def _claims(cluster: Cluster, job_id: int) -> int:
-    return len(re.findall(rf"event=claimed job={job_id} ", cluster.worker_log_text()))
+    """How often a worker claimed the job: from its message, or ahead of a running job."""
+    return len(re.findall(rf"event=claimed(_ahead)? job={job_id} ", cluster.worker_log_text()))
 
 
 def _running(cluster: Cluster, job_id: int) -> bool:
@@ -302,7 +303,9 @@ def test_redis_down_two_minutes_while_jobs_queue_and_one_runs(
     acknowledge its message; the dispatcher gives B the next job but cannot send it);
     three jobs wait in the database when Redis stops and two more are submitted while it
     is down. Redis comes back on the same port after 120 s: in both clusters every job
-    succeeds, each claimed once, attempt 1, without a host error; no robot went offline."""
+    succeeds, each claimed once, attempt 1, without a host error; no robot went offline.
+    The workers claim no job ahead (which goes over HTTP, without the broker), so the
+    queued jobs wait for the dispatcher and its messages."""
     repo = make_policy_repo(tmp_path / "repo", SLOW)
     short = make_policy_repo(tmp_path / "short")
     with contextlib.ExitStack() as stack:
@@ -320,7 +323,9 @@ def test_redis_down_two_minutes_while_jobs_queue_and_one_runs(
                     database_url=database_url,
                     robots=list(robots),
                     users=["anna", "bert"],
-                    worker_env=KINEMATIC,
+                    # jobs that wait in the database for a robot, to be sent through
+                    # the broker: no robot claims them ahead (over HTTP, no broker)
+                    worker_env={**KINEMATIC, "TRIFINGER_WORKER_CLAIM_AHEAD": "false"},
                 )
             )
             scenarios.append(_Scenario(label, cluster, robots, repo, short))

@@ -41,7 +41,8 @@ def redis(tmp_path: Path) -> Iterator[RedisServer]:
 
 
 def _claims(cluster: Cluster, job_id: int) -> int:
-    return len(re.findall(rf"event=claimed job={job_id} ", cluster.worker_log_text()))
+    """How often a worker claimed the job: from its message, or ahead of a running job."""
+    return len(re.findall(rf"event=claimed(_ahead)? job={job_id} ", cluster.worker_log_text()))
 
 
 # -- fair share ------------------------------------------------------------------------------
