@@ -22,6 +22,8 @@ for it, so that a hand-back is never run by mistake.
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -37,6 +39,8 @@ from .settings import ServerSettings
 #: queued jobs looked at per claim: the first expected ones an idle robot cannot take
 _LOOK_AHEAD = 5
 
+_Row = TypeVar("_Row", Job, Robot)
+
 
 def claim_next(session: Session, settings: ServerSettings, robot: Robot) -> tuple[Job | None, str]:
     """The job ``robot`` runs after its current one, claimed now; or None and why not.
@@ -44,12 +48,7 @@ def claim_next(session: Session, settings: ServerSettings, robot: Robot) -> tupl
     lock_round(session)
     # read again under the lock: a claim answered meanwhile (a retry racing the first
     # try) has set next_job_id
-    robot = session.scalars(
-        select(Robot)
-        .where(Robot.id == robot.id)
-        .with_for_update()
-        .execution_options(populate_existing=True)
-    ).one()
+    robot = _locked(session, Robot, robot.id)
     if robot.next_job_id is not None:
         claimed = session.get(Job, robot.next_job_id)
         if claimed is not None and claimed.state in ACTIVE_STATES:
@@ -69,12 +68,7 @@ def claim_next(session: Session, settings: ServerSettings, robot: Robot) -> tupl
             and any(may_run(candidate, r) for r in idle)
         ):
             continue  # it can start now elsewhere; the dispatcher gives it there
-        job = session.scalars(
-            select(Job)
-            .where(Job.id == candidate.id)
-            .with_for_update()
-            .execution_options(populate_existing=True)
-        ).one()
+        job = _locked(session, Job, candidate.id)
         if (
             job.state is not JobStatus.QUEUED
             or job.robot_id not in (None, robot.id)
@@ -98,6 +92,16 @@ def claim_next(session: Session, settings: ServerSettings, robot: Robot) -> tupl
         )
         return job, "claimed"
     return None, "no queued job for this robot that an idle robot could not start now"
+
+
+def _locked(session: Session, model: type[_Row], row_id: int) -> _Row:
+    """The row as the database has it now, locked until the commit (PostgreSQL)."""
+    return session.scalars(
+        select(model)
+        .where(model.id == row_id)
+        .with_for_update()
+        .execution_options(populate_existing=True)
+    ).one()
 
 
 def end_of_current(session: Session, robot: Robot) -> bool:

@@ -50,6 +50,10 @@ router = APIRouter(
 )
 
 
+#: a robot's name in a route's path
+RobotName = Annotated[str, PathParam(max_length=64)]
+
+
 def _robot_in(session: WriteSessionDep, robot: Robot) -> Robot:
     merged = session.get(Robot, robot.id)
     assert merged is not None
@@ -95,7 +99,7 @@ def _heartbeat_answer(session: WriteSessionDep, row: Robot) -> HeartbeatAnswer:
     responses=refusals(403, 422),
 )
 def expected_jobs(
-    name: Annotated[str, PathParam(max_length=64)],
+    name: RobotName,
     session: SessionDep,
     settings: SettingsDep,
     robot: CurrentRobot,
@@ -147,7 +151,7 @@ def claim(job_id: Id, session: WriteSessionDep, robot: CurrentRobot) -> JobClaim
     responses=refusals(403, 422),
 )
 def claim_next(
-    name: Annotated[str, PathParam(max_length=64)],
+    name: RobotName,
     session: WriteSessionDep,
     settings: SettingsDep,
     robot: CurrentRobot,
