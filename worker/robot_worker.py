@@ -61,6 +61,9 @@ from .settings import WorkerSettings
 
 log = logging.getLogger(__name__)
 
+#: why a job claimed ahead ended when the server never confirmed its hand-over
+_NOT_HANDED_OVER = "the worker could not confirm that the robot was handed over to the job"
+
 
 class _RobotTimeObserver:
     """Forwards to the job's observer; logs when the job's robot time starts (its first
@@ -190,9 +193,10 @@ class RobotWorker:
             if stale is not None and stale not in self.running_jobs:
                 self._end_stale(stale, answer.robot)
 
-    def _end_stale(self, stale: int, robot: str) -> None:
+    def _end_stale(self, stale: int, robot: str, reason: str | None = None) -> None:
         """``stale``: a job the server counts as this robot's that this process does not
-        run: ended, or sent again when its end was kept on this PC."""
+        run: ended (a host error: ``reason``, by default a restarted worker), or sent
+        again when its end was kept on this PC."""
         pending = find_pending(self.settings.work_dir, stale)
         if pending is not None:
             job_dir, report = pending
@@ -211,7 +215,7 @@ class RobotWorker:
                 self.client.report_state,
                 stale,
                 JobStatus.HOST_ERROR,
-                f"the worker of robot {robot} restarted during the job",
+                reason or f"the worker of robot {robot} restarted during the job",
             ),
             self.settings.control_report_patience_s,
             f"job={stale} robot={robot}",
@@ -328,11 +332,11 @@ class RobotWorker:
                 if answer.next_job_id == job_id:
                     # still next to a job this worker has ended without the server
                     # hearing it (a job lost to the server): ended, so it is not stranded
-                    self._end_stale(job_id, self.robot)
+                    self._end_stale(job_id, self.robot, _NOT_HANDED_OVER)
                 return False
             if time.monotonic() > deadline:
                 log.warning("event=handover_unconfirmed job=%s robot=%s", job_id, self.robot)
-                self._end_stale(job_id, self.robot)
+                self._end_stale(job_id, self.robot, _NOT_HANDED_OVER)
                 return False
             time.sleep(1.0)
 
