@@ -37,22 +37,24 @@ def _spec(wall_time_s: float | None = None) -> JobSpec:
     )
 
 
-def _policy_cpus() -> set[int]:
-    """The CPUs of the policy process this thread started (the runner's thread)."""
-    (policy,) = thread_children(threading.get_native_id())
+def _policy_cpus(before: set[int]) -> set[int]:
+    """The CPUs of the policy process the runner (in this thread) started: this thread's
+    one child not in ``before`` (what earlier tests of this process left running)."""
+    (policy,) = set(thread_children(threading.get_native_id())) - before
     return os.sched_getaffinity(policy)
 
 
 def test_the_policy_waits_off_the_loop_cpu_and_joins_it_when_handed_over(tmp_path: Path) -> None:
     seen: dict[str, set[int]] = {}
     make_robot = sim_robot_factory()
+    before = set(thread_children(threading.get_native_id()))
 
     def await_robot() -> bool:
-        seen["waiting"] = _policy_cpus()
+        seen["waiting"] = _policy_cpus(before)
         return True
 
     def robot_factory(robot_id: int, render_cameras: bool) -> RobotBackend:
-        seen["handed_over"] = _policy_cpus()
+        seen["handed_over"] = _policy_cpus(before)
         return make_robot(robot_id, render_cameras)
 
     runner = JobRunner(
