@@ -133,6 +133,58 @@ class Robot(Base):
     )
 
 
+class Campaign(Base):
+    """A benchmark entry: one algorithm trained on one dataset, one evaluation per seed,
+    every seed on the same robots (``campaigns.py``)."""
+
+    __tablename__ = "campaigns"
+    __table_args__ = (Index("ix_campaigns_board", "task", "dataset", "robot_set"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(64), unique=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id"), index=True)
+    task: Mapped[str] = mapped_column(String(16))
+    dataset: Mapped[str] = mapped_column(String(64))
+    algorithm: Mapped[str] = mapped_column(String(64))
+    #: the named robot set it runs on, or ``STANDARD_ROBOT_SET``
+    robot_set: Mapped[str] = mapped_column(String(64))
+    #: the robots' names, fixed at creation: a trial never moves to another robot
+    robots: Mapped[list[str]] = mapped_column(JSON)
+    episode_length: Mapped[int | None] = mapped_column(Integer)
+    clock: Mapped[str] = mapped_column(String(16))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    #: set by cancel, cleared by resume
+    cancelled_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+
+    user: Mapped[User] = relationship()
+
+
+class RobotSet(Base):
+    """An operator's named set of robots, e.g. the benchmark's hold-out robot."""
+
+    __tablename__ = "robot_sets"
+
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)
+    robots: Mapped[list[str]] = mapped_column(JSON)
+    description: Mapped[str] = mapped_column(Text, default="")
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+
+class DatasetReference(Base):
+    """A dataset's own mean success rate and return (the leaderboard's 'data' column),
+    as an operator entered it (``dataset_references.py``)."""
+
+    __tablename__ = "dataset_references"
+
+    task: Mapped[str] = mapped_column(String(16), primary_key=True)
+    dataset: Mapped[str] = mapped_column(String(64), primary_key=True)
+    #: metric -> value
+    values: Mapped[dict[str, float]] = mapped_column(JSON)
+    source: Mapped[str] = mapped_column(String(128))
+    note: Mapped[str] = mapped_column(Text, default="")
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+
 class Evaluation(Base):
     """One submission fanned out to K robots with the seed's fixed goals."""
 
@@ -145,6 +197,9 @@ class Evaluation(Base):
     ref: Mapped[str] = mapped_column(String(256))
     n_robots: Mapped[int] = mapped_column(Integer)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    #: the campaign it is a seed of, and which seed (0, 1, ...)
+    campaign_id: Mapped[int | None] = mapped_column(ForeignKey("campaigns.id"), index=True)
+    seed: Mapped[int | None] = mapped_column(Integer)
 
 
 class Job(Base):
