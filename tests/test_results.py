@@ -14,6 +14,7 @@ from rich.table import Table
 from trifinger_cluster.policy_interface.tasks import LIFT, PUSH
 from trifinger_cluster.worker.records import EpisodeEnd, EpisodeRecord, Goal
 from trifinger_cluster.worker.results import (
+    CURVE_BIN_STEPS,
     METRICS,
     aggregate,
     episode_summary,
@@ -156,6 +157,24 @@ def test_aggregate_mean_std() -> None:
     assert agg["success"]["mean"] == pytest.approx(1 / 3)
     assert agg["return"]["mean"] == pytest.approx(8 / 3)
     assert agg["mean_momentary_success"]["mean"] == pytest.approx(0.5)
+
+
+def test_momentary_success_curve_bins_and_pools_episodes() -> None:
+    """Bins of CURVE_BIN_STEPS steps; a shorter episode's missing bins count as 0."""
+    bin_ = CURVE_BIN_STEPS
+    # 2.5 bins: not achieved, then achieved from step 1.5 bins on
+    first = [False] * bin_ + [False] * (bin_ // 2) + [True] * (bin_ // 2) + [True] * (bin_ // 2)
+    second = [True] * bin_  # one bin, then the episode ended (a policy error)
+    summaries = [
+        episode_summary(make_record(first)),
+        episode_summary(make_record(second, index=1, end=EpisodeEnd.POLICY_ERROR)),
+    ]
+    assert summaries[0]["momentary_success_bins"] == [0.0, 0.5, 1.0]
+    assert summaries[1]["momentary_success_bins"] == [1.0]
+    agg = aggregate(summaries)
+    assert agg["curve_bin_steps"] == bin_
+    assert agg["momentary_success_curve"] == pytest.approx([0.5, 0.25, 0.5])
+    assert aggregate([])["momentary_success_curve"] == []
 
 
 def test_aggregate_of_nothing() -> None:

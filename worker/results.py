@@ -8,6 +8,12 @@ Metric names and definitions are the seed's (``trifinger_rl_datasets.Evaluation`
 - ``return``: sum of rewards; ``max_reward``: largest reward (0.0 for an empty episode, as
   the seed starts its maximum at 0).
 
+Each episode also keeps its momentary success over time, in bins of ``CURVE_BIN_STEPS``
+steps (the fraction of the bin's steps at which the goal is achieved); the aggregate's
+``momentary_success_curve`` averages them over the episodes, a step an episode did not run
+counting as not achieved. The leaderboard pools these curves into the paper's
+"momentary success over time" figure.
+
 An episode that did not complete keeps its metrics over the steps it ran, but never counts
 as a success. Every value is a plain Python type, so ``json.dumps`` always works;
 non-finite floats become ``None`` because strict JSON has no NaN.
@@ -34,6 +40,8 @@ from .records import EpisodeEnd, EpisodeRecord
 #: Metrics that are averaged over the episodes of a job.
 METRICS = ("success", "transient_success", "mean_momentary_success", "return", "max_reward")
 STEP_SECONDS = TICKS_PER_STEP / TICKS_PER_SECOND
+#: steps per bin of the momentary-success curve: 0.2 s, 75 bins for a Push episode
+CURVE_BIN_STEPS = 10
 
 Summary = dict[str, Any]
 
@@ -52,6 +60,28 @@ def json_safe(value: Any) -> Any:
 def _json_float(x: float | np.floating[Any]) -> float | None:
     value = float(x)
     return value if math.isfinite(value) else None
+
+
+def momentary_success_bins(achieved: np.ndarray) -> list[float]:
+    """The fraction of each ``CURVE_BIN_STEPS`` steps at which the goal is achieved (the
+    last bin may be shorter)."""
+    return [
+        float(achieved[start : start + CURVE_BIN_STEPS].mean())
+        for start in range(0, achieved.size, CURVE_BIN_STEPS)
+    ]
+
+
+def momentary_success_curve(summaries: list[Summary]) -> list[float]:
+    """The episodes' curves averaged bin by bin; a bin an episode lacks (it ended early)
+    counts as 0, not achieved."""
+    curves = [s.get("momentary_success_bins") or [] for s in summaries]
+    n_bins = max((len(c) for c in curves), default=0)
+    if not curves or n_bins == 0:
+        return []
+    padded = np.zeros((len(curves), n_bins))
+    for row, curve in zip(padded, curves, strict=True):
+        row[: len(curve)] = curve
+    return [float(v) for v in padded.mean(axis=0)]
 
 
 def episode_summary(record: EpisodeRecord) -> Summary:
@@ -88,6 +118,7 @@ def episode_summary(record: EpisodeRecord) -> Summary:
         "end": record.end.value,
         "message": str(record.message),
         "duration_s": _json_float(record.duration_s),
+        "momentary_success_bins": momentary_success_bins(achieved),
     }
 
 
@@ -102,6 +133,8 @@ def aggregate(summaries: list[Summary]) -> dict[str, Any]:
         "n_episodes": len(summaries),
         "n_completed": sum(1 for s in summaries if s["end"] == EpisodeEnd.COMPLETED.value),
         "late_steps": int(sum(int(s["late_steps"]) for s in summaries)),
+        "curve_bin_steps": CURVE_BIN_STEPS,
+        "momentary_success_curve": momentary_success_curve(summaries),
     }
     for name in METRICS:
         values = np.array([s[name] for s in summaries if s[name] is not None], dtype=np.float64)
