@@ -55,6 +55,13 @@ MISSING_LATEX = "--"
 #: the first row of a leaderboard, the last of a task table
 DATA_LABEL = "data"
 NORMALISED_LABEL = "normalised"
+#: the LaTeX export's first line, before the note
+LATEX_CAPTION_COMMENT = "% caption: "
+
+
+def _one_line(text: str) -> str:
+    """A note on one line: CSV's comment and LaTeX's end at a line break."""
+    return " ".join(text.split())
 
 
 def method_note(ddof: int, comparison: Comparison) -> str:
@@ -111,7 +118,7 @@ _MARKDOWN_SPECIAL = re.compile(r"([\\`*_\[\]<>|#])")
 
 def escape_markdown(text: str) -> str:
     """``text`` shown literally in a GitHub table cell (no emphasis, no column break)."""
-    return _MARKDOWN_SPECIAL.sub(r"\\\1", text)
+    return _MARKDOWN_SPECIAL.sub(r"\\\1", _one_line(text))
 
 
 def markdown_cell(cell: LeaderboardCell | None, decimals: int) -> str:
@@ -132,7 +139,7 @@ def _markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]], note: 
         "|" + "|".join([":---"] + [":---:"] * (len(header) - 1)) + "|",
     ]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines) + "\n\n" + note + "\n"
+    return "\n".join(lines) + "\n\n" + _one_line(note) + "\n"
 
 
 # -- LaTeX ----------------------------------------------------------------------------
@@ -154,7 +161,8 @@ _LATEX_SPECIAL_PATTERN = re.compile("|".join(re.escape(char) for char in _LATEX_
 
 def escape_latex(text: str) -> str:
     """``text`` typeset literally in LaTeX's text mode."""
-    return _LATEX_SPECIAL_PATTERN.sub(lambda match: _LATEX_SPECIAL[match.group()], text)
+    # a blank line would end the paragraph inside the tabular
+    return _LATEX_SPECIAL_PATTERN.sub(lambda match: _LATEX_SPECIAL[match.group()], _one_line(text))
 
 
 def latex_cell(cell: LeaderboardCell | None, decimals: int) -> str:
@@ -178,14 +186,16 @@ def _latex_tabular(
     note: str,
     final_rows: Sequence[Sequence[str]] = (),
 ) -> str:
-    """A booktabs tabular; ``final_rows`` (the normalised row) below a rule of their own,
-    ``note`` in a full-width line under the table."""
+    """A booktabs tabular; ``final_rows`` (the normalised row) below a rule of their own.
+    ``note`` comes first, as a comment to paste into the caption: a line of its length
+    under the table would widen it past the page."""
     n_columns = len(header)
 
     def line(cells: Sequence[str]) -> str:
         return " & ".join(cells) + r" \\"
 
     lines = [
+        f"{LATEX_CAPTION_COMMENT}{_one_line(note)}",
         rf"\begin{{tabular}}{{l{'c' * (n_columns - 1)}}}",
         r"\toprule",
         line(header),
@@ -195,11 +205,7 @@ def _latex_tabular(
     if final_rows:
         lines.append(r"\midrule")
         lines += [line(row) for row in final_rows]
-    lines += [
-        r"\bottomrule",
-        line([rf"\multicolumn{{{n_columns}}}{{l}}{{\footnotesize {note}}}"]),
-        r"\end{tabular}",
-    ]
+    lines += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(lines) + "\n"
 
 
@@ -237,7 +243,7 @@ def _cell_fields(cell: LeaderboardCell | None) -> list[str]:
 
 def _csv_text(comment: str, header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     buffer = io.StringIO()
-    buffer.write(f"# {comment}\n")
+    buffer.write(f"# {_one_line(comment)}\n")
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(header)
     writer.writerows(rows)
@@ -349,8 +355,8 @@ def leaderboard_latex(board: LeaderboardPublic) -> str:
 def _task_table_note(table: TaskTablePublic) -> str:
     return (
         f"{table.task} on robot set {table.robot_set}: data is each dataset's own mean; "
-        f"normalised is the mean over datasets of mean / data "
-        f"(with the number of datasets where not all have it)"
+        f"normalised is the mean over datasets of mean / data, "
+        f"(k/n) where only k of the n datasets have both"
     )
 
 

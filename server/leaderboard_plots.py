@@ -21,6 +21,8 @@ from trifinger_cluster.policy_interface.protocol.benchmark_api import (
     TaskTablePublic,
 )
 
+from .leaderboard_export import NORMALISED_DECIMALS
+
 #: every figure's size: FIGURE_SIZE_IN * DPI pixels
 FIGURE_SIZE_IN = (6.4, 4.0)
 DPI = 100
@@ -72,6 +74,7 @@ def momentary_success_png(board: LeaderboardPublic) -> bytes:
     for row in curves:
         times = [(index + 0.5) * board.curve_bin_s for index in range(len(row.momentary_success))]
         axes.plot(times, row.momentary_success, label=row.algorithm)
+    axes.set_xlim(left=0.0)
     axes.set_xlabel("time in episode (s)")
     axes.set_ylabel("fraction of episodes at the goal")
     axes.set_ylim(0.0, 1.0)
@@ -124,9 +127,12 @@ def normalised_png(table: TaskTablePublic) -> bytes:
         _no_data(axes)
         return _png(figure)
     names = [name for name, _ in present]
-    axes.bar(range(len(present)), [value for _, value in present], width=GROUP_WIDTH)
+    bars = axes.bar(range(len(present)), [value for _, value in present], width=GROUP_WIDTH)
+    axes.bar_label(bars, fmt=f"%.{NORMALISED_DECIMALS}f")
     axes.set_xticks(range(len(present)), names)
-    axes.axhline(1.0, color="grey", linestyle="--", linewidth=1, label="data")
-    axes.set_ylabel("mean over datasets of mean / data")
-    axes.legend(loc="best")
+    axes.axhline(1.0, color="grey", linestyle="--", linewidth=1)
+    # the line's name just right of the axes, at its height
+    axes.text(1.0, 1.0, " data", transform=axes.get_yaxis_transform(), color="grey", va="center")
+    axes.margins(y=0.1)
+    axes.set_ylabel("mean / data, averaged over datasets")
     return _png(figure)
