@@ -164,6 +164,7 @@ def episodes_table(job: Job, document: dict[str, Any] | None) -> Table:
 _TRIAL_STYLE = {
     TrialStatus.SUCCEEDED: "green",
     TrialStatus.FAILED: "red",
+    TrialStatus.CANCELLED: "yellow",
     TrialStatus.MISSING: "red",
     TrialStatus.WAITING: "yellow",
 }

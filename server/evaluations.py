@@ -35,14 +35,21 @@ from .settings import ServerSettings
 METRICS = ("success", "transient_success", "mean_momentary_success", "return")
 
 
+#: robot states that count as in service: a campaign or evaluation on "every robot"
+#: includes them (an offline robot's trials wait for it, as a drained one's would)
+IN_SERVICE = (RobotState.IDLE, RobotState.BUSY, RobotState.OFFLINE)
+
+
+def robots_in_service(session: Session) -> list[Robot]:
+    return list(
+        session.scalars(select(Robot).where(Robot.state.in_(IN_SERVICE)).order_by(Robot.name)).all()
+    )
+
+
 def create_evaluation(
     session: Session, user: User, request: EvaluationCreate, settings: ServerSettings
 ) -> Evaluation:
-    robots = session.scalars(
-        select(Robot)
-        .where(Robot.state.in_([RobotState.IDLE, RobotState.BUSY, RobotState.OFFLINE]))
-        .order_by(Robot.name)
-    ).all()
+    robots = robots_in_service(session)
     if len(robots) < request.n_robots:
         raise Invalid(
             f"an evaluation on {request.n_robots} robots needs {request.n_robots} robots in "
@@ -63,23 +70,38 @@ def create_evaluation(
     )
     session.add(evaluation)
     session.flush()
+    job = JobCreate(
+        repository=request.repository,
+        ref=request.ref,
+        task=request.task,
+        episode_length=request.episode_length,
+        clock=request.clock,
+    )
     for robot in robots[: request.n_robots]:
-        submit_job(
-            session,
-            user,
-            JobCreate(
-                repository=request.repository,
-                ref=request.ref,
-                task=request.task,
-                episode_length=request.episode_length,
-                clock=request.clock,
-            ),
-            settings,
-            evaluation_id=evaluation.id,
-            robot=robot,
-            check_quota=False,
-        )
+        submit_trial(session, user, evaluation, job, robot, settings)
     return evaluation
+
+
+def submit_trial(
+    session: Session,
+    user: User,
+    evaluation: Evaluation,
+    request: JobCreate,
+    robot: Robot,
+    settings: ServerSettings,
+) -> Job:
+    """One robot's trial of ``evaluation``: a job that runs only on ``robot`` (its goals
+    are the robot's) and is retried there after a host error. The quota was checked once
+    for the whole evaluation."""
+    return submit_job(
+        session,
+        user,
+        request,
+        settings,
+        evaluation_id=evaluation.id,
+        robot=robot,
+        check_quota=False,
+    )
 
 
 def get_evaluation(session: Session, user: User, evaluation_id: int) -> Evaluation:
@@ -95,6 +117,8 @@ def trial_status(job: Job) -> TrialStatus:
         return TrialStatus.MISSING
     if job.state is JobStatus.SUCCEEDED:
         return TrialStatus.SUCCEEDED
+    if job.state is JobStatus.CANCELLED:
+        return TrialStatus.CANCELLED
     if job.state in FINAL_STATES:
         return TrialStatus.FAILED
     if job.state is JobStatus.QUEUED:

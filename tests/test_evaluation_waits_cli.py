@@ -115,7 +115,7 @@ def test_timeout_bounds_the_whole_command_and_the_waits_are_shown(
     assert elapsed < cancel_after + timeout - 1, f"took {elapsed:.1f} s"
     # the table printed on the way out: where each trial stands
     assert "waiting for sim-b, out of service (offline)" in result.stdout
-    assert "over 0 of 2 robots; 1 failed (sim-a), 0 missing" in result.stdout
+    assert "over 0 of 2 robots; 0 failed, 1 cancelled (sim-a), 0 missing" in result.stdout
 
     evaluation_id = alice.get("/api/v1/jobs").json()["data"][0]["evaluation_id"]
     waiting = max(j["id"] for j in alice.get("/api/v1/jobs").json()["data"])

@@ -194,8 +194,10 @@ class TrialStatus(enum.StrEnum):
     RUNNING = "running"
     #: the job succeeded: the trial is in the aggregate
     SUCCEEDED = "succeeded"
-    #: the job ended failed, timed_out or cancelled: shown, not in the aggregate
+    #: the job ended failed or timed_out: shown, not in the aggregate
     FAILED = "failed"
+    #: its owner cancelled the job: no result (a campaign's resume runs it again)
+    CANCELLED = "cancelled"
     #: its robot stayed out of service past ``evaluation_robot_wait_s``: no result
     MISSING = "missing"
 
@@ -246,8 +248,10 @@ class EvaluationPublic(_Answer):
     def aggregate_scope(self) -> str:
         """What the aggregate is over: "over 5 of 6 robots; 1 failed (sim-3), 0 missing"."""
         apart = []
-        for status in (TrialStatus.FAILED, TrialStatus.MISSING):
+        for status in (TrialStatus.FAILED, TrialStatus.CANCELLED, TrialStatus.MISSING):
             robots = self.robots_with(status)
+            if status is TrialStatus.CANCELLED and not robots:
+                continue  # named only when it happened: cancelling is the owner's choice
             named = f" ({', '.join(robots)})" if robots else ""
             apart.append(f"{len(robots)} {status}{named}")
         return f"over {self.n_counted} of {self.n_robots} robots; {', '.join(apart)}"

@@ -11,11 +11,24 @@ from fastapi import APIRouter
 
 from trifinger_cluster.policy_interface.protocol.names import API_PREFIX
 
-from . import dashboard, evaluations, internal, jobs, operators, robots
+from . import (
+    benchmark_setup,
+    campaigns,
+    dashboard,
+    evaluations,
+    internal,
+    jobs,
+    leaderboards,
+    operators,
+    robots,
+)
 
 api = APIRouter(prefix=API_PREFIX)
 api.include_router(jobs.router)
 api.include_router(evaluations.router)
+api.include_router(campaigns.router)
+api.include_router(leaderboards.router)
+api.include_router(benchmark_setup.router)
 api.include_router(robots.router)
 api.include_router(internal.router)
 api.include_router(operators.router)

@@ -42,6 +42,10 @@ Id = Annotated[int, Path(ge=1, le=MAX_ID, description=f"The id, {_ID_TEXT}")]
 IdQuery = Annotated[int, Query(ge=1, le=MAX_ID, description=_ID_TEXT)]
 #: An optional id in a query string (``?job_id=7``).
 OptionalIdQuery = Annotated[int | None, Query(ge=1, le=MAX_ID, description=_ID_TEXT)]
+#: A campaign, dataset or robot-set name in a path (``benchmark_api.Label``'s rule).
+LabelPath = Annotated[
+    str, Path(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
+]
 #: A count of rows to skip, or an id to start after: 0 or more, at most ``MAX_ID``.
 Offset = Annotated[int, Query(ge=0, le=MAX_ID)]
 
