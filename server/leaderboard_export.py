@@ -64,26 +64,56 @@ def _one_line(text: str) -> str:
     return " ".join(text.split())
 
 
-def method_note(ddof: int, comparison: Comparison) -> str:
-    """How the numbers were made, in plain text (CSV's comment line)."""
+def _method_note(
+    ddof: int,
+    comparison: Comparison,
+    *,
+    plus_minus: str,
+    stars: Callable[[int], str],
+    p_below: Callable[[float], str],
+    t_test: str,
+) -> str:
+    """The note in one wording, its symbols in each format's markup."""
     return (
-        f"mean ± std over seeds (ddof={ddof}); * p < {ONE_STAR_P:g}, ** p < {TWO_STARS_P:g}, "
-        f"Welch's t-test against {COMPARED_WITH[comparison]}"
+        f"mean {plus_minus} std over seeds (ddof={ddof}); "
+        f"{stars(1)} {p_below(ONE_STAR_P)}, {stars(2)} {p_below(TWO_STARS_P)}, "
+        f"Welch's {t_test} against {COMPARED_WITH[comparison]}"
+    )
+
+
+def method_note(ddof: int, comparison: Comparison) -> str:
+    """How the numbers were made, in plain text (CSV's comment line), e.g. "mean ± std
+    over seeds (ddof=1); * p < 0.05, ** p < 0.01, Welch's t-test against the second
+    best"."""
+    return _method_note(
+        ddof,
+        comparison,
+        plus_minus="±",
+        stars=lambda n: "*" * n,
+        p_below=lambda p: f"p < {p:g}",
+        t_test="t-test",
     )
 
 
 def _method_note_markdown(ddof: int, comparison: Comparison) -> str:
-    return (
-        f"mean ± std over seeds (ddof={ddof}); \\* p < {ONE_STAR_P:g}, "
-        f"\\*\\* p < {TWO_STARS_P:g}, Welch's t-test against {COMPARED_WITH[comparison]}"
+    return _method_note(
+        ddof,
+        comparison,
+        plus_minus="±",
+        stars=lambda n: "\\*" * n,
+        p_below=lambda p: f"p < {p:g}",
+        t_test="t-test",
     )
 
 
 def _method_note_latex(ddof: int, comparison: Comparison) -> str:
-    return (
-        f"mean \\( \\pm \\) std over seeds (ddof={ddof}); "
-        f"$^{{*}}$ \\( p < {ONE_STAR_P:g} \\), $^{{**}}$ \\( p < {TWO_STARS_P:g} \\), "
-        f"Welch's \\( t \\)-test against {COMPARED_WITH[comparison]}"
+    return _method_note(
+        ddof,
+        comparison,
+        plus_minus=r"\( \pm \)",
+        stars=_latex_stars,
+        p_below=lambda p: rf"\( p < {p:g} \)",
+        t_test=r"\( t \)-test",
     )
 
 
@@ -165,6 +195,10 @@ def escape_latex(text: str) -> str:
     return _LATEX_SPECIAL_PATTERN.sub(lambda match: _LATEX_SPECIAL[match.group()], _one_line(text))
 
 
+def _latex_stars(stars: int) -> str:
+    return f"$^{{{'*' * stars}}}$" if stars else ""
+
+
 def latex_cell(cell: LeaderboardCell | None, decimals: int) -> str:
     """``\\( 0.84 \\pm 0.06 \\)$^{*}$``, bold as ``\\( \\mathbf{0.84 \\pm 0.06} \\)``."""
     text = None if cell is None else _mean_pm_std(cell, decimals, r"\pm")
@@ -172,8 +206,7 @@ def latex_cell(cell: LeaderboardCell | None, decimals: int) -> str:
         return MISSING_LATEX
     if cell.bold:
         text = rf"\mathbf{{{text}}}"
-    stars = f"$^{{{'*' * cell.stars}}}$" if cell.stars else ""
-    return rf"\( {text} \){stars}"
+    return rf"\( {text} \){_latex_stars(cell.stars)}"
 
 
 def _latex_number(value: float | None, decimals: int) -> str:
