@@ -10,6 +10,7 @@ import re
 import subprocess
 import sys
 import textwrap
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 from matplotlib import image
@@ -502,3 +503,12 @@ def test_plots_leave_pyplot_alone() -> None:
         [sys.executable, "-c", script], cwd=tests_dir, capture_output=True, text=True, timeout=120
     )
     assert done.returncode == 0, done.stderr
+
+
+def test_plots_drawn_from_threads_at_once_are_the_same() -> None:
+    """The server draws from its worker threads: figures drawn at once are the figures
+    drawn one by one."""
+    boards = [robot_board(scale) for scale in (1.0, 0.8, 0.6, 0.4)]
+    expected = [success_per_robot_png(b) for b in boards]
+    with ThreadPoolExecutor(max_workers=len(boards)) as pool:
+        assert list(pool.map(success_per_robot_png, boards)) == expected

@@ -122,6 +122,8 @@ def test_a_star_against_the_second_best_but_none_against_all_others() -> None:
 def test_a_tie_for_the_best_is_all_bold_without_a_test() -> None:
     # the same mean in a different seed order (0.9+0.8+0.85 = 2.55 either way)
     group = {"one": [0.9, 0.8, 0.85], "other": [0.85, 0.9, 0.8], "worse": [0.1, 0.2, 0.15]}
+    # ... up to the last bit of the floats: a tie all the same
+    assert sum(group["one"]) != sum(group["other"])
     for comparison in Comparison:
         cells = score_group(group, comparison)
         assert cells["one"].bold and cells["other"].bold and not cells["worse"].bold
