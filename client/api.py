@@ -36,9 +36,22 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import httpx
 
+from trifinger_cluster.policy_interface.protocol.benchmark_api import (
+    CampaignPublic as Campaign,
+)
+from trifinger_cluster.policy_interface.protocol.benchmark_api import (
+    CampaignSummary,
+    Comparison,
+    LeaderboardIndexEntry,
+    LeaderboardMetric,
+    LeaderboardPublic,
+    SeedSubmission,
+    TaskTablePublic,
+)
 from trifinger_cluster.policy_interface.protocol.names import (
     ACTIVE_STATES,
     API_PREFIX,
@@ -81,8 +94,11 @@ __all__ = [
     "ApiError",
     "Artifact",
     "Attempt",
+    "Campaign",
+    "CampaignSummary",
     "ChecksumMismatch",
     "ClockMode",
+    "Comparison",
     "DownloadResult",
     "Evaluation",
     "EvaluationState",
@@ -91,11 +107,14 @@ __all__ = [
     "JobList",
     "JobStatus",
     "JobSubmitted",
+    "LeaderboardMetric",
+    "LeaderboardPublic",
     "MetricSummary",
     "Progress",
     "Robot",
     "ServerUnreachable",
     "TaskName",
+    "TaskTablePublic",
     "Trial",
     "TrialStatus",
     "TrifingerClient",
@@ -551,6 +570,128 @@ class TrifingerClient:
             except WaitTimeout:
                 raise WaitTimeout(job.id, timeout or 0.0) from None
         return self.get_evaluation(evaluation_id)
+
+    # -- benchmark campaigns and leaderboards ---------------------------------------------
+    def create_campaign(
+        self,
+        name: str,
+        task: TaskName,
+        dataset: str,
+        algorithm: str,
+        seeds: list[tuple[str, str]],
+        *,
+        robots: list[str] | None = None,
+        robot_set: str | None = None,
+        episode_length: int | None = None,
+        clock: ClockMode = ClockMode.REALTIME,
+    ) -> Campaign:
+        """Evaluate each seed's policy, given as (repository, ref), on the same robots:
+        ``robots``, an operator's named ``robot_set``, or every robot in service (sent
+        once)."""
+        body: dict[str, Any] = {
+            "name": name,
+            "task": task,
+            "dataset": dataset,
+            "algorithm": algorithm,
+            "seeds": [SeedSubmission(repository=r, ref=ref).model_dump() for r, ref in seeds],
+            "clock": clock,
+        }
+        if robots is not None:
+            body["robots"] = robots
+        if robot_set is not None:
+            body["robot_set"] = robot_set
+        if episode_length is not None:
+            body["episode_length"] = episode_length
+        response = self.http.request("POST", "/campaigns", json=body)
+        return Campaign.model_validate(response.json())
+
+    def list_campaigns(self) -> list[CampaignSummary]:
+        document = self.http.request("GET", "/campaigns").json()
+        return [CampaignSummary.model_validate(c) for c in document]
+
+    def get_campaign(self, name: str) -> Campaign:
+        response = self.http.request("GET", f"/campaigns/{quote(name, safe='')}")
+        return Campaign.model_validate(response.json())
+
+    def cancel_campaign(self, name: str) -> Campaign:
+        response = self.http.request("POST", f"/campaigns/{quote(name, safe='')}/cancel")
+        return Campaign.model_validate(response.json())
+
+    def resume_campaign(self, name: str) -> Campaign:
+        response = self.http.request("POST", f"/campaigns/{quote(name, safe='')}/resume")
+        return Campaign.model_validate(response.json())
+
+    def list_leaderboards(self) -> list[LeaderboardIndexEntry]:
+        document = self.http.request("GET", "/leaderboards").json()
+        return [LeaderboardIndexEntry.model_validate(b) for b in document]
+
+    @staticmethod
+    def _board_query(
+        robot_set: str | None,
+        metric: LeaderboardMetric | str,
+        comparison: Comparison | str | None,
+        fmt: str | None = None,
+    ) -> dict[str, str]:
+        params = {"metric": str(metric)}
+        if robot_set is not None:
+            params["robot_set"] = robot_set
+        if comparison is not None:
+            params["comparison"] = str(comparison)
+        if fmt is not None:
+            params["format"] = fmt
+        return params
+
+    def leaderboard(
+        self,
+        task: TaskName,
+        dataset: str,
+        *,
+        robot_set: str | None = None,
+        metric: LeaderboardMetric | str = LeaderboardMetric.SUCCESS,
+        comparison: Comparison | str | None = None,
+    ) -> LeaderboardPublic:
+        """The algorithms on one dataset; ``comparison`` None is the paper's for the task."""
+        response = self.http.request(
+            "GET",
+            f"/leaderboards/{task}/{quote(dataset, safe='')}",
+            params=self._board_query(robot_set, metric, comparison),
+        )
+        return LeaderboardPublic.model_validate(response.json())
+
+    def task_table(
+        self,
+        task: TaskName,
+        *,
+        robot_set: str | None = None,
+        metric: LeaderboardMetric | str = LeaderboardMetric.SUCCESS,
+        comparison: Comparison | str | None = None,
+    ) -> TaskTablePublic:
+        """The paper's table of a task: a row per dataset, a column per algorithm."""
+        response = self.http.request(
+            "GET",
+            f"/leaderboards/{task}",
+            params=self._board_query(robot_set, metric, comparison),
+        )
+        return TaskTablePublic.model_validate(response.json())
+
+    def leaderboard_export(
+        self,
+        task: TaskName,
+        dataset: str | None,
+        fmt: str,
+        *,
+        robot_set: str | None = None,
+        metric: LeaderboardMetric | str = LeaderboardMetric.SUCCESS,
+        comparison: Comparison | str | None = None,
+    ) -> str:
+        """A board (``dataset``) or the task table (None) as csv, markdown or latex."""
+        path = f"/leaderboards/{task}"
+        if dataset is not None:
+            path += f"/{quote(dataset, safe='')}"
+        response = self.http.request(
+            "GET", path, params=self._board_query(robot_set, metric, comparison, fmt)
+        )
+        return response.text
 
     # -- the cluster --------------------------------------------------------------------
     def list_robots(self) -> list[Robot]:

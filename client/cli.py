@@ -4,6 +4,9 @@
     trifinger-submit submit --wait            # from the policy's git checkout
     trifinger-submit results 42
     trifinger-submit download 42 --only episodes.hdf5
+    trifinger-submit campaign create crr --task push --dataset real-expert --algorithm CRR \\
+        --seed-repo https://github.com/me/crr@3f2a9c1 --seed-repo ...
+    trifinger-submit leaderboard push --format latex
 
 Every command takes ``--json`` (one JSON document on stdout; ``watch`` and ``logs -f``
 write one JSON object per line) and ``--url``/``--token`` (else ``TRIFINGER_URL`` /
@@ -22,7 +25,15 @@ from typing import Any
 
 import typer
 
-from . import cli_download, cli_jobs, cli_login, cli_submit, cli_validate
+from . import (
+    cli_campaign,
+    cli_download,
+    cli_jobs,
+    cli_leaderboard,
+    cli_login,
+    cli_submit,
+    cli_validate,
+)
 from .cli_common import command_line_app, examples
 from .exit_codes import EXIT_CODE_EPILOG
 
@@ -59,6 +70,8 @@ _register(cli_jobs.results, _example("results 42", "results e7      # an evaluat
 _register(cli_download.download, cli_download.EXAMPLES)
 _register(cli_jobs.cancel, _example("cancel 42"))
 _register(cli_validate.validate, cli_validate.EXAMPLES)
+_register(cli_leaderboard.leaderboard, cli_leaderboard.EXAMPLES)
+app.add_typer(cli_campaign.app, name="campaign", epilog=EXIT_CODE_EPILOG)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -27,7 +27,7 @@ from server_fixtures import API, Cluster
 from trifinger_cluster.client import api as client_api
 from trifinger_cluster.client.api import TrifingerClient
 from trifinger_cluster.client.robot_client import RobotClient
-from trifinger_cluster.policy_interface.protocol import robot_api
+from trifinger_cluster.policy_interface.protocol import benchmark_api, robot_api
 from trifinger_cluster.policy_interface.protocol.names import (
     API_PREFIX,
     ClockMode,
@@ -53,6 +53,12 @@ ANSWERS: dict[tuple[str, str], Callable[..., Any]] = {
     ("post", "/evaluations"): TrifingerClient.submit_evaluation,
     ("get", "/evaluations/{evaluation_id}"): TrifingerClient.get_evaluation,
     ("get", "/robots"): TrifingerClient.list_robots,
+    ("post", "/campaigns"): TrifingerClient.create_campaign,
+    ("get", "/campaigns/{name}"): TrifingerClient.get_campaign,
+    ("post", "/campaigns/{name}/cancel"): TrifingerClient.cancel_campaign,
+    ("post", "/campaigns/{name}/resume"): TrifingerClient.resume_campaign,
+    ("get", "/leaderboards/{task}"): TrifingerClient.task_table,
+    ("get", "/leaderboards/{task}/{dataset}"): TrifingerClient.leaderboard,
     ("post", "/internal/robots/register"): RobotClient.register,
     ("post", "/internal/robots/heartbeat"): RobotClient.heartbeat,
     ("post", "/internal/jobs/{job_id}/claim"): RobotClient.claim_job,
@@ -63,6 +69,9 @@ ANSWERS: dict[tuple[str, str], Callable[..., Any]] = {
 REQUESTS: dict[tuple[str, str], type[BaseModel]] = {
     ("post", "/jobs"): JobCreate,
     ("post", "/evaluations"): EvaluationCreate,
+    ("post", "/campaigns"): benchmark_api.CampaignCreate,
+    ("put", "/robot-sets/{name}"): benchmark_api.RobotSetDefine,
+    ("put", "/datasets/{task}/{dataset}/reference"): benchmark_api.DatasetReferenceSet,
     ("post", "/internal/robots/register"): robot_api.RobotRegister,
     ("post", "/internal/robots/commands/{command_id}/ack"): robot_api.CommandAck,
     ("post", "/internal/jobs/{job_id}/state"): robot_api.StateReport,
@@ -200,13 +209,33 @@ def test_every_request_body_the_server_reads_is_the_contracts(
     assert not found, f"{method.upper()} {route} vs {model.__name__}: " + "; ".join(found)
 
 
+#: routes whose answer is a bare JSON array of the model (not a page): the client method
+UNPAGED_LISTS: dict[tuple[str, str], Callable[..., Any]] = {
+    ("get", "/campaigns"): TrifingerClient.list_campaigns,
+    ("get", "/leaderboards"): TrifingerClient.list_leaderboards,
+}
+
+
+@pytest.mark.parametrize(("method", "route"), sorted(UNPAGED_LISTS))
+def test_every_list_a_client_parses_is_the_served_schema(
+    openapi: Schema, method: str, route: str
+) -> None:
+    answer = typing.get_type_hints(UNPAGED_LISTS[method, route])["return"]
+    assert typing.get_origin(answer) is list
+    (item,) = typing.get_args(answer)
+    served = served_answer(openapi, method, route)
+    assert served["type"] == "array"
+    found = differences(served["items"], model_schema(item, "serialization"))
+    assert not found, f"{method.upper()} {route} vs list[{item.__name__}]: " + "; ".join(found)
+
+
 def test_every_client_route_is_served(openapi: Schema) -> None:
     served = {
         (method, path.removeprefix(API_PREFIX))
         for path, item in openapi["paths"].items()
         for method in item
     }
-    assert set(ANSWERS) | set(REQUESTS) <= served
+    assert set(ANSWERS) | set(REQUESTS) | set(UNPAGED_LISTS) <= served
 
 
 def test_the_comparison_sees_a_field_on_one_side_only(openapi: Schema) -> None:
