@@ -6,6 +6,7 @@ served by ``pages``:
 - ``GET /dashboard``: the fleet view (robots, queue per user, running jobs, recent
   failures, open alerts, operator actions);
 - ``GET /dashboard/jobs/{id}``: a researcher's job page;
+- ``GET /dashboard/leaderboard``: the benchmark's leaderboards (anyone signed in);
 - ``GET /dashboard/static/{file}``: their scripts and style sheet.
 
 The pages themselves carry no data and need no login; every datum comes from the API
@@ -135,6 +136,12 @@ def job_page(job_id: int) -> FileResponse:
     # The page reads the id from its own URL; an int here refuses nonsense paths early.
     del job_id
     return _page("job.html")
+
+
+@pages.get("/dashboard/leaderboard", include_in_schema=False)
+def leaderboard_page() -> FileResponse:
+    # the board, its options and its robot set are the page's own query string
+    return _page("leaderboard.html")
 
 
 def _static_files() -> dict[str, Path]:
