@@ -52,21 +52,34 @@ def welch_p_value(best: Sequence[float], other: Sequence[float]) -> float | None
     or scipy's NaN (both sides constant and equal). Two constant sides with different
     means are perfectly separated: scipy says p = 0.
     """
-    if len(best) < MIN_VALUES_FOR_TEST or len(other) < MIN_VALUES_FOR_TEST:
-        return None
-    # scipy warns of "precision loss" whenever a side is constant (every seed succeeding
-    # is common), and its answer is still right; the warning would only fill the server's
-    # log. catch_warnings is process-wide: a concurrent caller may at worst keep this
-    # filter, which hides RuntimeWarnings only.
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        result = stats.ttest_ind(
-            np.asarray(best, dtype=float), np.asarray(other, dtype=float), equal_var=False
-        )
-    p_value = float(result.pvalue)
-    if math.isnan(p_value):
-        return None
-    return p_value
+    return welch_p_values(best, [other])[0]
+
+
+def welch_p_values(best: Sequence[float], others: Sequence[Sequence[float]]) -> list[float | None]:
+    """``welch_p_value`` of ``best`` against each of ``others``, in their order.
+
+    The others with the same number of values go to scipy as one 2-D array (a call per
+    pair costs 15 times as much; the leaderboard makes a group per dataset and robot)."""
+    p_values: list[float | None] = [None] * len(others)
+    if len(best) < MIN_VALUES_FOR_TEST:
+        return p_values
+    by_length: dict[int, list[int]] = {}
+    for index, other in enumerate(others):
+        if len(other) >= MIN_VALUES_FOR_TEST:
+            by_length.setdefault(len(other), []).append(index)
+    best_row = np.asarray(best, dtype=float)[np.newaxis, :]
+    for indices in by_length.values():
+        batch = np.asarray([others[index] for index in indices], dtype=float)
+        # scipy warns of "precision loss" whenever a side is constant (every seed
+        # succeeding is common), and its answer is still right; the warning would only
+        # fill the server's log. catch_warnings is process-wide: a concurrent caller may
+        # at worst keep this filter, which hides RuntimeWarnings only.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            result = stats.ttest_ind(best_row, batch, axis=1, equal_var=False)
+        for index, p_value in zip(indices, np.atleast_1d(result.pvalue), strict=True):
+            p_values[index] = None if math.isnan(p_value) else float(p_value)
+    return p_values
 
 
 def _is_tie(a: float, b: float) -> bool:
@@ -159,13 +172,10 @@ def _largest_p(
 ) -> float | None:
     if not compared:
         return None
-    largest = -math.inf
-    for name in compared:
-        p_value = welch_p_value(per_seed[best], per_seed[name])
-        if p_value is None:
-            return None
-        largest = max(largest, p_value)
-    return largest
+    p_values = welch_p_values(per_seed[best], [per_seed[name] for name in compared])
+    if any(p_value is None for p_value in p_values):
+        return None
+    return max(p for p in p_values if p is not None)
 
 
 # -- the normalised view -------------------------------------------------------------

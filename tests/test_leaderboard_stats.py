@@ -20,6 +20,7 @@ from trifinger_cluster.server.leaderboard_stats import (
     score_group,
     stars_for,
     welch_p_value,
+    welch_p_values,
 )
 
 # Five algorithms, five seeds each: per-seed success rates.
@@ -188,6 +189,27 @@ def test_welch_p_value_needs_two_values_a_side() -> None:
     assert welch_p_value([0.5, 0.6], [0.1, 0.2]) == pytest.approx(
         stats.ttest_ind([0.5, 0.6], [0.1, 0.2], equal_var=False).pvalue
     )
+
+
+def test_welch_p_values_batched_equal_scipys_pairs() -> None:
+    """Others of different lengths, batched by length: each p as scipy gives it for
+    the pair alone, None for a single value."""
+    others = [B, [0.1, 0.3, 0.2], C, [0.5], [0.6, 0.65, 0.9]]
+    p_values = welch_p_values(A, others)
+    for other, p_value in zip(others, p_values, strict=True):
+        if len(other) < 2:
+            assert p_value is None
+        else:
+            assert p_value == stats.ttest_ind(A, other, equal_var=False).pvalue
+    assert welch_p_values([0.5], others) == [None] * len(others)
+    assert welch_p_values(A, []) == []
+
+
+def test_all_others_of_different_lengths() -> None:
+    group = {"best": A, "three": [0.5, 0.7, 0.6], "five": B}
+    cells = score_group(group, Comparison.ALL_OTHERS)
+    expected = max(stats.ttest_ind(A, group[n], equal_var=False).pvalue for n in ("three", "five"))
+    assert cells["best"].p_value == expected
 
 
 def test_no_other_algorithm_no_test() -> None:
