@@ -154,8 +154,8 @@ def score_group(
 
     cells: dict[str, LeaderboardCell] = {}
     for name, (mean, std) in summaries.items():
-        is_test_owner = name in bold and len(bold) == 1
-        cell_p = p_value if is_test_owner else None
+        # p_value is set only when one cell is bold
+        cell_p = p_value if name in bold else None
         cells[name] = LeaderboardCell(
             values=per_seed[name],
             mean=mean,
