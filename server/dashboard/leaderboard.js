@@ -59,10 +59,24 @@ function failed(error, what) {
 
 // -- numbers --------------------------------------------------------------------------
 
-/** As the exports' format_number: a fixed number of decimals, no sign on a zero. */
+/**
+ * As the exports' format_number (Python's f"{value:.{decimals}f}"): a fixed number of
+ * decimals, no sign on a zero. Both round the exact binary value; they differ on an
+ * exact tie only (0.125 to 2 decimals), which toFixed rounds up and Python to even.
+ */
 function formatNumber(value, decimals) {
-  const text = value.toFixed(decimals);
-  return text.startsWith("-") && Number(text) === 0 ? text.slice(1) : text;
+  const sign = value < 0 ? "-" : "";
+  const magnitude = Math.abs(value);
+  let text = magnitude.toFixed(decimals);
+  // 25 more digits tell a tie from a near one for any value of a leaderboard
+  const long = magnitude.toFixed(decimals + 25);
+  const cut = long.length - 25;
+  if (/^50*$/.test(long.slice(cut))) {
+    const down = long.slice(0, decimals ? cut : cut - 1); // without a bare "."
+    const lastDigit = Number(down[down.length - 1]);
+    text = lastDigit % 2 === 0 ? down : (Number(down) + 10 ** -decimals).toFixed(decimals);
+  }
+  return sign && Number(text) !== 0 ? sign + text : text;
 }
 
 function optional(value, decimals) {
