@@ -75,6 +75,20 @@ def _summary(success: float, return_: float) -> dict[str, Any]:
     }
 
 
+def test_the_page_is_served_under_the_dashboard_policy(live: Live) -> None:  # noqa: F811
+    """Its CSP allows no inline script or style: the page builds its DOM from text."""
+    page = live.http.get("/dashboard/leaderboard")
+    assert page.status_code == 200
+    assert page.headers["content-type"].startswith("text/html")
+    assert "script-src 'self'" in page.headers["content-security-policy"]
+    assert "/dashboard/static/leaderboard.js" in page.text
+    assert "<script>" not in page.text and "style=" not in page.text
+    script = live.http.get("/dashboard/static/leaderboard.js")
+    assert script.headers["content-type"].startswith("text/javascript")
+    for unsafe in ("innerHTML", "insertAdjacentHTML", "eval(", "document.write"):
+        assert unsafe not in script.text, unsafe
+
+
 def _run_campaign(
     server: Live,
     owner: str,
@@ -226,6 +240,18 @@ def test_leaderboard_page_for_a_researcher(live: Live, browser: Browser, tmp_pat
             headers={"Authorization": f"Bearer {operator}"},
         )
         assert response.status_code == 200, response.text
+    page = browser.new_page(viewport={"width": 1400, "height": 1000}, accept_downloads=True)
+    page.set_default_timeout(TIMEOUT_MS)
+    errors: list[str] = []
+    page.on("pageerror", lambda error: errors.append(str(error)))
+    page.on("console", lambda msg: errors.append(msg.text) if msg.type == "error" else None)
+    page.goto(f"{live.base}/dashboard/leaderboard")
+    expect(page.locator("#login-form")).to_be_visible()
+    page.fill("#token-input", carol)
+    page.click("#login-button")
+    expect(page.locator("#who")).to_contain_text("carol (researcher)")
+    expect(page.locator("#no-boards")).to_contain_text("campaign create")  # none yet
+
     _run_campaign(live, alice, robots, "crr-expert", "real-expert", "CRR", EXPERT_CRR)
     _run_campaign(live, bob, robots, "bc-expert", "real-expert", "BC", EXPERT_BC)
     _run_campaign(live, alice, robots, "crr-mixed", "real-mixed", "CRR", MIXED_CRR)
@@ -241,16 +267,10 @@ def test_leaderboard_page_for_a_researcher(live: Live, browser: Browser, tmp_pat
     assert best["mean"] == statistics.mean(crr)
     assert abs(best["std"] - statistics.stdev(crr)) < 1e-12
 
-    page = browser.new_page(viewport={"width": 1400, "height": 1000}, accept_downloads=True)
-    page.set_default_timeout(TIMEOUT_MS)
-    errors: list[str] = []
-    page.on("pageerror", lambda error: errors.append(str(error)))
-    page.on("console", lambda msg: errors.append(msg.text) if msg.type == "error" else None)
-    page.goto(f"{live.base}/dashboard/leaderboard")
-    expect(page.locator("#login-form")).to_be_visible()
-    page.fill("#token-input", carol)
-    page.click("#login-button")
-    expect(page.locator("#who")).to_contain_text("carol (researcher)")
+    # the campaigns have ended: a refresh shows their boards
+    expect(page.locator("#board-section")).to_be_hidden()
+    page.click("#refresh")
+    expect(page.locator("#no-boards")).to_be_hidden()
 
     # the first board, the task's default comparison (none in the query)
     expect(page.locator("#boards-count")).to_have_text("(2 boards)")
