@@ -582,6 +582,7 @@ class TrifingerClient:
         *,
         robots: list[str] | None = None,
         robot_set: str | None = None,
+        n_episodes: int | None = None,
         episode_length: int | None = None,
         clock: ClockMode = ClockMode.REALTIME,
     ) -> Campaign:
@@ -600,6 +601,8 @@ class TrifingerClient:
             body["robots"] = robots
         if robot_set is not None:
             body["robot_set"] = robot_set
+        if n_episodes is not None:
+            body["n_episodes"] = n_episodes
         if episode_length is not None:
             body["episode_length"] = episode_length
         response = self.http.request("POST", "/campaigns", json=body)

@@ -149,6 +149,12 @@ def create(
         str | None,
         typer.Option("--robot-set", help="Run on an operator's named set, e.g. holdout."),
     ] = None,
+    episodes: Annotated[
+        int | None,
+        typer.Option(
+            "--episodes", min=1, help="Episodes per trial (default: 8 for push, 6 for lift)."
+        ),
+    ] = None,
     episode_length: Annotated[
         int | None,
         typer.Option("--episode-length", min=1, help="Steps per episode (short drills)."),
@@ -171,6 +177,7 @@ def create(
             seeds,
             robots=_robot_names(robots),
             robot_set=robot_set,
+            n_episodes=episodes,
             episode_length=episode_length,
             clock=clock,
         )

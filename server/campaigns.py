@@ -118,6 +118,7 @@ def create_campaign(
         algorithm=request.algorithm,
         robot_set=label,
         robots=[r.name for r in robots],
+        n_episodes=request.n_episodes or task.default_episodes_per_job,
         episode_length=request.episode_length,
         clock=request.clock.value,
     )
@@ -147,6 +148,7 @@ def _job_request(campaign: Campaign, evaluation: Evaluation) -> JobCreate:
         repository=evaluation.repository,
         ref=evaluation.ref,
         task=campaign.task,
+        n_episodes=campaign.n_episodes,
         episode_length=campaign.episode_length,
         clock=campaign.clock,
     )
@@ -313,6 +315,7 @@ def campaign_public(
         **summary.model_dump(),
         robots=list(campaign.robots),
         clock=campaign.clock,
+        n_episodes=campaign.n_episodes,
         episode_length=campaign.episode_length,
         cancelled_at=campaign.cancelled_at,
         seeds=[seeds[k] for k in sorted(seeds)],

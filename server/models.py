@@ -150,6 +150,8 @@ class Campaign(Base):
     robot_set: Mapped[str] = mapped_column(String(64))
     #: the robots' names, fixed at creation: a trial never moves to another robot
     robots: Mapped[list[str]] = mapped_column(JSON)
+    #: episodes per trial (the robot's first goals)
+    n_episodes: Mapped[int] = mapped_column(Integer)
     episode_length: Mapped[int | None] = mapped_column(Integer)
     clock: Mapped[str] = mapped_column(String(16))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)

@@ -68,6 +68,9 @@ class CampaignCreate(_Request):
     robots: list[Label] | None = Field(default=None, min_length=1, max_length=32)
     #: run on an operator's named robot set (e.g. the hold-out robot)
     robot_set: Label | None = None
+    #: episodes per trial, each with the next of the robot's goals; None is the task's
+    #: (the paper's 8 for Push, 6 for Lift)
+    n_episodes: int | None = Field(default=None, ge=1, le=100)
     #: steps per episode (short drills); None is the task's
     episode_length: int | None = Field(default=None, ge=1, le=1500)
     clock: ClockMode = ClockMode.REALTIME
@@ -133,6 +136,7 @@ class CampaignPublic(_Answer):
     robot_set: str
     robots: list[str]
     clock: ClockMode
+    n_episodes: int
     episode_length: int | None
     state: CampaignState
     created_at: datetime

@@ -34,6 +34,7 @@ def upgrade() -> None:
         sa.Column("algorithm", sa.String(64), nullable=False),
         sa.Column("robot_set", sa.String(64), nullable=False),
         sa.Column("robots", sa.JSON(), nullable=False),
+        sa.Column("n_episodes", sa.Integer(), nullable=False),
         sa.Column("episode_length", sa.Integer(), nullable=True),
         sa.Column("clock", sa.String(16), nullable=False),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
