@@ -54,9 +54,13 @@ EXPERT_BC: Trials = [
     [(0.375, -100.0), (0.25, -110.0)],
     [(0.5, -98.0), (0.5, -98.0)],
 ]
-# real-mixed: BC 0.75, 0.875 beats CRR 0.5, 0.625 but not significantly (p = 0.106)
+# real-mixed: BC 0.75, 0.875 beats CRR 0.5, 0.625 but not significantly (p = 0.106);
+# one of BC's trials fails (its seed's value is its other trial's)
 MIXED_CRR: Trials = [[(0.5, -150.0), (0.5, -150.0)], [(0.625, -140.0), (0.625, -140.0)]]
 MIXED_BC: Trials = [[(0.75, -130.0), (0.75, -130.0)], [(0.875, -120.0), (0.875, -120.0)]]
+# the hold-out robot (sim-2 alone): one algorithm, so bold and no test
+HOLD_OUT = "hold-out"
+HOLD_OUT_CRR: Trials = [[(0.625, -130.0)], [(0.75, -125.0)]]
 REFERENCES = {"real-expert": (0.6, -130.0), "real-mixed": (0.5, -150.0)}
 
 
@@ -97,9 +101,13 @@ def _run_campaign(
     dataset: str,
     algorithm: str,
     trials: Trials,
+    robot_set: str | None = None,
+    failing: tuple[int, str] | None = None,
 ) -> None:
-    """Create the campaign and report each of its trials to the end with its results,
-    as the robots' workers would."""
+    """Create the campaign (on ROBOTS, or on a named robot set) and report each of its
+    trials to the end with its results, as the robots' workers would; the ``failing``
+    (seed, robot) trial's policy fails instead."""
+    on: dict[str, Any] = {"robots": list(ROBOTS)} if robot_set is None else {"robot_set": robot_set}
     created = server.post(
         f"{API}/campaigns",
         owner,
@@ -111,14 +119,15 @@ def _run_campaign(
             "seeds": [
                 {"repository": sf.REPOSITORY, "ref": f"seed-{i}"} for i in range(len(trials))
             ],
-            "robots": list(ROBOTS),
+            **on,
             "clock": "fast",
             "episode_length": 10,
         },
     )
     assert created.status_code == 202, created.text
+    campaign_robots = created.json()["robots"]
     of_job = {t["job_id"]: (t["seed"], t["robot"]) for t in created.json()["trials"]}
-    assert len(of_job) == len(trials) * len(ROBOTS)
+    assert len(of_job) == len(trials) * len(campaign_robots)
     dispatcher = Dispatcher(server.db, server.settings, server.sent.append)
     done: set[int] = set()
     for _ in range(len(of_job) + 2):  # a round per trial at most: two robots, one job each
@@ -127,9 +136,14 @@ def _run_campaign(
             assert robot == assignment.robot_name  # a trial runs on its own robot
             token, job = robots[robot], assignment.job_id
             server.internal(token, f"/jobs/{job}/claim")
-            for state in ("running", "self_test"):
-                server.internal(token, f"/jobs/{job}/state", json={"state": state})
-            results = _summary(*trials[seed][ROBOTS.index(robot)])
+            server.internal(token, f"/jobs/{job}/state", json={"state": "running"})
+            if (seed, robot) == failing:
+                failed = {"state": "failed", "message": "the policy raised"}
+                server.internal(token, f"/jobs/{job}/state", json=failed)
+                done.add(job)
+                continue
+            server.internal(token, f"/jobs/{job}/state", json={"state": "self_test"})
+            results = _summary(*trials[seed][campaign_robots.index(robot)])
             server.internal(
                 token, f"/jobs/{job}/state", json={"state": "succeeded", "results": results}
             )
@@ -148,7 +162,9 @@ def _api(server: Live, token: str, path: str, **params: str) -> Any:
 
 
 def _cell_text(cell: dict[str, Any], decimals: int) -> str:
-    return f"{format_number(cell['mean'], decimals)} ± {format_number(cell['std'], decimals)}"
+    """As the exports write it: no ± without a std (one seed, ddof=1)."""
+    text = format_number(cell["mean"], decimals)
+    return text if cell["std"] is None else f"{text} ± {format_number(cell['std'], decimals)}"
 
 
 def _check_cell(page: Page, selector: str, cell: dict[str, Any] | None, decimals: int) -> None:
@@ -159,7 +175,8 @@ def _check_cell(page: Page, selector: str, cell: dict[str, Any] | None, decimals
         return
     expect(td.locator(".value")).to_have_text(_cell_text(cell, decimals))
     assert float(td.get_attribute("data-mean") or "nan") == cell["mean"]
-    assert float(td.get_attribute("data-std") or "nan") == cell["std"]
+    std = td.get_attribute("data-std")
+    assert std == "" if cell["std"] is None else float(std or "nan") == cell["std"]
     expect(td.locator("strong")).to_have_count(1 if cell["bold"] else 0)
     if cell["stars"]:
         expect(td.locator(".stars")).to_have_text("*" * cell["stars"])
@@ -255,7 +272,14 @@ def test_leaderboard_page_for_a_researcher(live: Live, browser: Browser, tmp_pat
     _run_campaign(live, alice, robots, "crr-expert", "real-expert", "CRR", EXPERT_CRR)
     _run_campaign(live, bob, robots, "bc-expert", "real-expert", "BC", EXPERT_BC)
     _run_campaign(live, alice, robots, "crr-mixed", "real-mixed", "CRR", MIXED_CRR)
-    _run_campaign(live, bob, robots, "bc-mixed", "real-mixed", "BC", MIXED_BC)
+    _run_campaign(live, bob, robots, "bc-mixed", "real-mixed", "BC", MIXED_BC, failing=(1, "sim-2"))
+    defined = live.http.put(
+        f"{API}/robot-sets/{HOLD_OUT}",
+        json={"robots": ["sim-2"], "description": "not used for data collection"},
+        headers={"Authorization": f"Bearer {operator}"},
+    )
+    assert defined.status_code == 200, defined.text
+    _run_campaign(live, alice, robots, "crr-hold-out", "real-expert", "CRR", HOLD_OUT_CRR, HOLD_OUT)
 
     # the stars, by hand: CRR's success ** on real-expert, BC's return * there
     crr, bc = _seed_values(EXPERT_CRR, 0), _seed_values(EXPERT_BC, 0)
@@ -273,7 +297,7 @@ def test_leaderboard_page_for_a_researcher(live: Live, browser: Browser, tmp_pat
     expect(page.locator("#no-boards")).to_be_hidden()
 
     # the first board, the task's default comparison (none in the query)
-    expect(page.locator("#boards-count")).to_have_text("(2 boards)")
+    expect(page.locator("#boards-count")).to_have_text("(3 boards)")
     expect(page.locator("#task")).to_have_value("push")
     expect(page.locator("#dataset")).to_have_value("real-expert")
     expect(page.locator("#robot-set")).to_have_value("standard")
@@ -325,8 +349,32 @@ def test_leaderboard_page_for_a_researcher(live: Live, browser: Browser, tmp_pat
         live, carol, "/leaderboards/push/real-mixed", comparison=Comparison.SECOND_BEST.value
     )
     assert [r["cell"]["stars"] for r in mixed["rows"]] == [0, 0]  # p = 0.106
+    assert [(r["n_counted"], r["n_failed"]) for r in mixed["rows"]] == [(3, 1), (4, 0)]
     _check_board(page, mixed)
     assert "comparison=second-best" in page.url and "dataset=real-mixed" in page.url
+
+    # the hold-out robot's board: its own robot set, its one robot
+    page.select_option("#dataset", "real-expert")
+    page.select_option("#robot-set", HOLD_OUT)
+    expect(page.locator("#board-title")).to_contain_text(f"on robot set {HOLD_OUT}")
+    hold_out = _api(
+        live,
+        carol,
+        "/leaderboards/push/real-expert",
+        robot_set=HOLD_OUT,
+        comparison=Comparison.SECOND_BEST.value,
+    )
+    assert hold_out["robots"] == ["sim-2"] and hold_out["rows"][0]["cell"]["p_value"] is None
+    _check_board(page, hold_out)
+    expect(page.locator("#per-robot thead th")).to_have_text(["Algorithm", "sim-2"])
+    _check_task_table(
+        page,
+        _api(live, carol, "/leaderboards/push", robot_set=HOLD_OUT, comparison="second-best"),
+    )
+    assert f"robot_set={HOLD_OUT}" in page.url
+    page.select_option("#robot-set", "standard")
+    page.select_option("#dataset", "real-mixed")
+    _check_board(page, mixed)
 
     # the URL opens the same board again
     page.reload()

@@ -20,6 +20,9 @@ const COMPARED_WITH = { "all-others": "all other algorithms", "second-best": "th
 const ONE_STAR_P = 0.05;
 const TWO_STARS_P = 0.01;
 const MISSING = "–";
+// A campaign's robots when it names no robot set (benchmark_api.STANDARD_ROBOT_SET): the
+// board shown first, before a hold-out set.
+const STANDARD_ROBOT_SET = "standard";
 const EXPORTS = [
   { format: "csv", label: "CSV" },
   { format: "markdown", label: "Markdown" },
@@ -134,12 +137,13 @@ function unique(values) {
   return [...new Set(values)];
 }
 
-function options(select, values, wanted) {
+function options(select, values, wanted, preferred) {
   fill(
     select,
     values.map((value) => h("option", { value }, value)),
   );
-  select.value = values.includes(wanted) ? wanted : values[0] || "";
+  const fallback = values.includes(preferred) ? preferred : values[0] || "";
+  select.value = values.includes(wanted) ? wanted : fallback;
 }
 
 /** Fill the selects from the index, keeping what is asked for where it exists. */
@@ -149,7 +153,7 @@ function choose(wanted) {
   const ofTask = page.index.filter((e) => e.task === $("task").value);
   options($("dataset"), unique(ofTask.map((e) => e.dataset)), wanted.dataset);
   const ofDataset = ofTask.filter((e) => e.dataset === $("dataset").value);
-  options($("robot-set"), unique(ofDataset.map((e) => e.robot_set)), wanted.robot_set);
+  options($("robot-set"), unique(ofDataset.map((e) => e.robot_set)), wanted.robot_set, STANDARD_ROBOT_SET);
   if (wanted.metric in DECIMALS) $("metric").value = wanted.metric;
   $("comparison").value = wanted.comparison in COMPARED_WITH ? wanted.comparison : "";
 }
@@ -281,11 +285,12 @@ function renderBoard(board, choice) {
     ),
     h("td", { colspan: 6, class: "muted" }, board.data_source ? `the dataset's own mean (${board.data_source})` : "no reference value for this dataset"),
   );
+  // the server ranks them: the best mean first, algorithms without results last (unranked)
   const rows = board.rows.map((row, i) =>
     h(
       "tr",
       { class: row.cell.bold ? "best-row" : "", dataset: { algorithm: row.algorithm, rank: String(i + 1) } },
-      h("td", { class: "num" }, String(i + 1)),
+      h("td", { class: "num" }, typeof row.cell.mean === "number" ? String(i + 1) : MISSING),
       h("td", { class: "algorithm" }, row.algorithm),
       cellNode(row.cell, decimals, board.comparison, { "data-column": "metric" }),
       h(
