@@ -15,6 +15,7 @@ from collections.abc import Mapping
 from datetime import timedelta
 from typing import Any
 
+import pytest
 import server_fixtures as sf
 from httpx import Response
 from server_fixtures import API, Cluster, UserHandle, Worker
@@ -583,3 +584,87 @@ def test_campaign_trials_share_the_queue_fairly(cluster: Cluster) -> None:
     assert {job: key for key, job in jobs.items()}[alices][1] == both[alices]
     progress = get_campaign(cluster, alice, "big")["progress"]
     assert (progress["succeeded"], progress["queued"]) == (3, 5)
+
+
+def test_a_robot_set_redefined_later_does_not_move_a_campaign(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    olga = cluster.user("olga", Role.OPERATOR)
+    for name in ("r1", "r2"):
+        cluster.robot(name)
+    assert define_robot_set(cluster, olga, "holdout", ["r2"]).status_code == 200
+    create_ok(cluster, alice, "crr-holdout", n_seeds=1, robot_set="holdout")
+    assert define_robot_set(cluster, olga, "holdout", ["r1"]).status_code == 200
+    campaign = get_campaign(cluster, alice, "crr-holdout")
+    assert campaign["robots"] == ["r2"] and sorted(trial_jobs(campaign)) == [(0, "r2")]
+    assert [a.robot_name for a in cluster.dispatch()] == ["r2"]
+
+
+# -- found wanting ------------------------------------------------------------------------
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="campaigns.create_campaign checks each seed's repository and names the seed, "
+    "but its ref is checked only in jobs.submit_job, whose message does not say which seed",
+)
+def test_a_bad_ref_names_its_seed(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    cluster.robot("r1")
+    bad_seeds = [
+        {"repository": sf.REPOSITORY, "ref": "v1"},
+        {"repository": sf.REPOSITORY, "ref": "-upload-pack=evil"},
+    ]
+    response = create(cluster, alice, "bad-ref", seeds=bad_seeds)
+    assert response.status_code == 422, response.text
+    assert cluster.client.get(f"{API}/campaigns", headers=alice.headers).json() == []
+    assert detail(response).startswith("seed 1: ")
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="resume leaves a stopping trial's cancel_requested set: the worker still stops "
+    "it, and the resumed campaign ends 'finished' with a cancelled trial that never ran",
+)
+def test_resume_while_a_trial_is_still_stopping_runs_it(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    workers = {"r1": cluster.robot("r1")}
+    campaign = create_ok(cluster, alice, "crr-push", n_seeds=1, robots=["r1"])
+    (job_id,) = trial_jobs(campaign).values()
+    assert [a.job_id for a in cluster.dispatch()] == [job_id]
+    assert workers["r1"].claim(job_id).status_code == 200
+    assert workers["r1"].report(job_id, JobStatus.RUNNING).status_code == 204
+    assert action(cluster, alice, "crr-push", "cancel").status_code == 200
+    # the owner changes their mind before the worker's next heartbeat
+    assert action(cluster, alice, "crr-push", "resume").status_code == 200
+    # the worker does what its heartbeat says, and runs whatever it is sent
+    if workers["r1"].heartbeat()["cancel_requested"]:
+        assert workers["r1"].report(job_id, JobStatus.CANCELLED).status_code == 204
+    else:
+        workers["r1"].finish(job_id, results=results(1.0))
+    for assignment in cluster.dispatch():
+        workers["r1"].run_to(assignment.job_id, results=results(1.0))
+    finished = get_campaign(cluster, alice, "crr-push")
+    assert finished["state"] == "finished"
+    assert statuses(finished) == {(0, "r1"): "succeeded"}
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="dispatch._next_job_for looks only at a user's 50 oldest queued jobs: 50 trials "
+    "waiting for robots out of service hide the user's later trials from an idle robot",
+)
+def test_trials_waiting_for_their_robots_do_not_hold_up_the_owners_other_trials(
+    make_cluster: sf.ClusterFactory,
+) -> None:
+    cluster = make_cluster(max_queued_jobs_per_user=100)
+    alice = cluster.user("alice")
+    olga = cluster.user("olga", Role.OPERATOR)
+    for name in ("r1", "r2", "r3", "r4"):
+        cluster.robot(name)
+    # 17 seeds on three robots that are out of service: 51 trials wait (an hour each)
+    create_ok(cluster, alice, "waits", n_seeds=17, robots=["r1", "r2", "r3"])
+    for name in ("r1", "r2", "r3"):
+        operator_robot_action(cluster, olga, name, "drain")
+    later = create_ok(cluster, alice, "holdout-run", n_seeds=1, robots=["r4"])
+    (job_id,) = trial_jobs(later).values()
+    assert [(a.job_id, a.robot_name) for a in cluster.dispatch()] == [(job_id, "r4")]
