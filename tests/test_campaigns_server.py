@@ -11,6 +11,8 @@ database, never waited for.
 
 from __future__ import annotations
 
+import threading
+import time
 from collections.abc import Mapping
 from datetime import timedelta
 from typing import Any
@@ -19,10 +21,11 @@ import pytest
 import server_fixtures as sf
 from httpx import Response
 from server_fixtures import API, Cluster, UserHandle, Worker
+from sqlalchemy import text
 
 from trifinger_cluster.policy_interface.protocol.benchmark_api import STANDARD_ROBOT_SET
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
-from trifinger_cluster.server.models import Job, Robot, RobotState, Role
+from trifinger_cluster.server.models import Campaign, Job, Robot, RobotState, Role
 
 #: an evaluation's wait for its robot in these tests (time is moved, not waited for)
 WAIT_S = 60.0
@@ -668,3 +671,61 @@ def test_trials_waiting_for_their_robots_do_not_hold_up_the_owners_other_trials(
     later = create_ok(cluster, alice, "holdout-run", n_seeds=1, robots=["r4"])
     (job_id,) = trial_jobs(later).values()
     assert [(a.job_id, a.robot_name) for a in cluster.dispatch()] == [(job_id, "r4")]
+
+
+def test_two_creations_of_one_name_at_once_refuse_the_second(
+    cluster: Cluster, request: pytest.FixtureRequest
+) -> None:
+    if cluster.db.engine.dialect.name != "postgresql":
+        pytest.skip("SQLite's write lock makes one creation wait for the other's commit")
+    request.applymarker(
+        pytest.mark.xfail(
+            strict=True,
+            reason="create_campaign checks the name, then inserts: on PostgreSQL a second "
+            "creation that checked before the first committed fails on the unique index, a 500",
+        )
+    )
+    alice = cluster.user("alice")
+    cluster.robot("r1")
+    outcome: list[object] = []
+
+    def second_creation() -> None:
+        try:
+            outcome.append(create(cluster, alice, "same", n_seeds=1).status_code)
+        except Exception as error:  # the test client raises the server's error
+            outcome.append(repr(error))
+
+    thread = threading.Thread(target=second_creation)
+    with cluster.db.write() as session:  # the first creation, committed at the end
+        session.add(
+            Campaign(
+                name="same",
+                user_id=alice.id,
+                task="push",
+                dataset="real-expert",
+                algorithm="CRR",
+                robot_set=STANDARD_ROBOT_SET,
+                robots=["r1"],
+                n_episodes=8,
+                episode_length=None,
+                clock="fast",
+            )
+        )
+        session.flush()
+        thread.start()
+        with cluster.db.engine.connect() as probe:
+            for _ in range(200):  # until the second creation waits on the unique index
+                waiting = probe.execute(
+                    text(
+                        "SELECT count(*) FROM pg_stat_activity WHERE "
+                        "datname = current_database() AND wait_event_type = 'Lock'"
+                    )
+                ).scalar()
+                probe.rollback()
+                if waiting:
+                    break
+                time.sleep(0.02)
+            else:
+                pytest.fail(f"the second creation never waited: {outcome}")
+    thread.join(timeout=30)
+    assert outcome == [409]
