@@ -42,7 +42,7 @@ def results(
     """A trial's results summary as the worker reports it."""
     summary: dict[str, Any] = {
         "success": {"mean": success, "std": 0.0},
-        "return": {"mean": -100.0 * (1 - success) if ret is None else ret, "std": 0.0},
+        "return": {"mean": 100.0 + 400.0 * success if ret is None else ret, "std": 0.0},
         "n_episodes": n_episodes,
     }
     if curve is not None:
@@ -185,6 +185,7 @@ def test_default_robots_are_those_in_service(cluster: Cluster) -> None:
         (1, "seed-1", None),
     ]
     assert len({s["evaluation_id"] for s in campaign["seeds"]}) == 2
+    assert campaign["n_episodes"] == 8  # push's protocol: 8 goals per robot
     jobs = trial_jobs(campaign)
     assert sorted(jobs) == [(s, r) for s in (0, 1) for r in ("r1", "r2", "r5")]
     assert len(set(jobs.values())) == 6
@@ -220,6 +221,10 @@ def test_explicit_robots_and_their_refusals(cluster: Cluster) -> None:
     assert campaign["robots"] == ["r1", "r3"]
     assert campaign["robot_set"] == STANDARD_ROBOT_SET
     assert sorted(trial_jobs(campaign)) == [(0, "r1"), (0, "r3")]
+    drill = create_ok(cluster, alice, "drill", n_seeds=1, robots=["r2"], n_episodes=2)
+    assert drill["n_episodes"] == 2
+    (drill_job,) = trial_jobs(drill).values()
+    assert cluster.get_job(alice, drill_job)["n_episodes"] == 2
 
     unknown = create(cluster, alice, "unknown", robots=["r1", "r9"])
     assert unknown.status_code == 422 and "'r9'" in detail(unknown)
@@ -236,7 +241,7 @@ def test_explicit_robots_and_their_refusals(cluster: Cluster) -> None:
     names = [
         c["name"] for c in cluster.client.get(f"{API}/campaigns", headers=alice.headers).json()
     ]
-    assert names == ["named"]
+    assert names == ["drill", "named"]
 
 
 def test_named_robot_set_is_an_operators_and_runs_exactly_its_robots(cluster: Cluster) -> None:
@@ -357,8 +362,9 @@ def test_a_host_error_reruns_the_trial_on_its_own_robot(cluster: Cluster) -> Non
     assert statuses(finished) == {(0, "r1"): "succeeded", (0, "r2"): "succeeded"}
     trials = {t["robot"]: t for t in finished["trials"]}
     assert trials["r2"]["success"] == 0.5 and trials["r2"]["n_episodes"] == 8
-    assert trials["r2"]["return"] == -50.0
+    assert trials["r2"]["return"] == 300.0
     assert finished["progress"]["succeeded"] == 2
+    assert finished["seeds"][0]["commit"] == "c0ffee" * 6 + "c0ff"  # the seed's job ran it
 
 
 def test_two_host_errors_fail_the_trial_and_resume_does_not_rerun_it(cluster: Cluster) -> None:
@@ -602,14 +608,9 @@ def test_a_robot_set_redefined_later_does_not_move_a_campaign(cluster: Cluster) 
     assert [a.robot_name for a in cluster.dispatch()] == ["r2"]
 
 
-# -- found wanting ------------------------------------------------------------------------
+# -- races and corners ----------------------------------------------------------------
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="campaigns.create_campaign checks each seed's repository and names the seed, "
-    "but its ref is checked only in jobs.submit_job, whose message does not say which seed",
-)
 def test_a_bad_ref_names_its_seed(cluster: Cluster) -> None:
     alice = cluster.user("alice")
     cluster.robot("r1")
@@ -623,11 +624,6 @@ def test_a_bad_ref_names_its_seed(cluster: Cluster) -> None:
     assert detail(response).startswith("seed 1: ")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="resume leaves a stopping trial's cancel_requested set: the worker still stops "
-    "it, and the resumed campaign ends 'finished' with a cancelled trial that never ran",
-)
 def test_resume_while_a_trial_is_still_stopping_runs_it(cluster: Cluster) -> None:
     alice = cluster.user("alice")
     workers = {"r1": cluster.robot("r1")}
@@ -651,11 +647,6 @@ def test_resume_while_a_trial_is_still_stopping_runs_it(cluster: Cluster) -> Non
     assert statuses(finished) == {(0, "r1"): "succeeded"}
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="dispatch._next_job_for looks only at a user's 50 oldest queued jobs: 50 trials "
-    "waiting for robots out of service hide the user's later trials from an idle robot",
-)
 def test_trials_waiting_for_their_robots_do_not_hold_up_the_owners_other_trials(
     make_cluster: sf.ClusterFactory,
 ) -> None:

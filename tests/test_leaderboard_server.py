@@ -75,9 +75,9 @@ IQL_TRIALS: Outcome = {
 CRR_SEEDS = [0.75, 0.8125, 0.875]
 BC_SEEDS = [0.5, 0.5625, 0.625]
 IQL_SEEDS = [0.0, 0.75, 0.125]
-#: results() makes the return -100 * (1 - success), so a seed's return follows
+#: results() makes the return 100 + 400 * success, so a seed's return follows
 RETURNS = {
-    name: [-100.0 * (1 - v) for v in values]
+    name: [100.0 + 400.0 * v for v in values]
     for name, values in {"CRR": CRR_SEEDS, "BC": BC_SEEDS, "IQL": IQL_SEEDS}.items()
 }
 # by hand: CRR mean 2.4375 / 3 = 0.8125, deviations -0.0625, 0, 0.0625, sum of squares
@@ -212,7 +212,7 @@ def test_the_board_by_hand(cluster: Cluster) -> None:
     for name, values in RETURNS.items():
         assert by_return[name]["cell"]["values"] == pytest.approx(values, abs=1e-9)
         assert by_return[name]["cell"]["std"] == pytest.approx(np.std(values, ddof=1), abs=1e-9)
-    assert by_return["CRR"]["cell"]["values"] == pytest.approx([-25.0, -18.75, -12.5])
+    assert by_return["CRR"]["cell"]["values"] == pytest.approx([400.0, 425.0, 450.0])
     assert by_return["CRR"]["cell"]["bold"] and not by_return["BC"]["cell"]["bold"]
 
     # the per-robot view: each robot's trials alone, a failed trial left out
@@ -256,13 +256,13 @@ def test_the_dataset_reference_fills_data_and_normalised(cluster: Cluster) -> No
     assert set_reference(cluster, dave, "real-expert", success=0.9).status_code == 403
     assert set_reference(cluster, olga, "real-expert").status_code == 422  # no value
     assert set_reference(cluster, olga, "real-expert", success=1.5).status_code == 422
-    stored = set_reference(cluster, olga, "real-expert", success=0.9, **{"return": -20.0})
+    stored = set_reference(cluster, olga, "real-expert", success=0.9, **{"return": 500.0})
     assert stored.status_code == 200, stored.text
-    assert stored.json()["values"] == {"success": 0.9, "return": -20.0}
+    assert stored.json()["values"] == {"success": 0.9, "return": 500.0}
     assert stored.json()["source"] == "operator: olga"
     read = get_json(cluster, dave, reference)
     assert (read["values"], read["note"]) == (
-        {"success": 0.9, "return": -20.0},
+        {"success": 0.9, "return": 500.0},
         "the dataset's paper, table 1",
     )
 
@@ -272,7 +272,7 @@ def test_the_dataset_reference_fills_data_and_normalised(cluster: Cluster) -> No
     assert rows["CRR"]["normalised"] == pytest.approx(0.8125 / 0.9, abs=1e-12)
     assert rows["IQL"]["normalised"] == pytest.approx(IQL_MEAN / 0.9, abs=1e-12)
     returns = rows_by_algorithm(get_json(cluster, dave, BOARD, metric="return"))
-    assert returns["BC"]["normalised"] == pytest.approx(np.mean(RETURNS["BC"]) / -20.0)
+    assert returns["BC"]["normalised"] == pytest.approx(np.mean(RETURNS["BC"]) / 500.0)
 
     # an operator's second entry replaces the first
     set_reference(cluster, olga, "real-expert", success=0.8)
@@ -333,7 +333,7 @@ def test_exports_and_plots(cluster: Cluster) -> None:
     assert "BC & \\( 0.56 \\pm 0.06 \\) & " in text
     assert "ddof=1" in text.splitlines()[0]
     returns = get(cluster, dave, BOARD, format="latex", metric="return").text
-    assert "\\( \\mathbf{-19 \\pm 6} \\)" in returns  # returns with no decimals
+    assert "\\( \\mathbf{425 \\pm 25} \\)" in returns  # returns with no decimals
     assert get(cluster, dave, BOARD, format="pdf").status_code == 422
 
     for plot in ("momentary-success", "success-per-robot"):
@@ -382,18 +382,16 @@ def test_failed_and_missing_trials_are_counted_beside_the_values(
     assert row["cell"]["values"] == [0.5, 0.25]
     assert row["cell"]["mean"] == pytest.approx(0.375)
     assert row["cell"]["std"] == pytest.approx(np.std([0.5, 0.25], ddof=1))
-    assert (row["n_seeds"], row["n_counted"], row["n_failed"], row["n_missing"]) == (2, 2, 1, 3)
+    # the campaign's three seeds, two of them with a value
+    assert (row["n_seeds"], row["n_counted"], row["n_failed"], row["n_missing"]) == (3, 2, 1, 3)
     assert row["per_robot"]["r2"]["values"] == [] and row["per_robot"]["r2"]["mean"] is None
     assert row["per_robot"]["r1"]["values"] == [0.5, 0.25]
+    markdown = get(cluster, alice, BOARD, format="markdown").text.splitlines()
+    assert markdown[3] == "| CRR | **0.38 ± 0.18** | – | 2/3 | 2 | 1 | 3 |"
     # one algorithm: bold, nothing to test against
     assert row["cell"]["bold"] and row["cell"]["p_value"] is None and row["cell"]["stars"] == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="leaderboard.py sets LeaderboardRow.n_seeds to the seeds with values, so the "
-    "CSV's campaign_seeds column (documented as the campaign's seeds) repeats n_seeds",
-)
 def test_the_csv_counts_a_campaigns_seeds_beside_the_seeds_with_values(
     cluster: Cluster,
 ) -> None:
@@ -429,7 +427,7 @@ def test_the_newest_campaign_not_cancelled_is_the_row(cluster: Cluster) -> None:
     create_ok(cluster, alice, "crr-v2", n_seeds=2, robots=["r1"])
     rows = rows_by_algorithm(get_json(cluster, bob, BOARD))
     assert rows["CRR"]["campaign"] == "crr-v2"
-    assert rows["CRR"]["cell"]["mean"] is None and rows["CRR"]["n_seeds"] == 0
+    assert rows["CRR"]["cell"]["mean"] is None and rows["CRR"]["n_seeds"] == 2
     assert [row["algorithm"] for row in get_json(cluster, bob, BOARD)["rows"]] == ["BC", "CRR"]
     assert rows["BC"]["cell"]["bold"] and rows["BC"]["cell"]["p_value"] is None
     # cancelled, it steps aside for the older one
