@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from datetime import timedelta
 from typing import Any
 
@@ -25,7 +25,16 @@ from sqlalchemy import text
 
 from trifinger_cluster.policy_interface.protocol.benchmark_api import STANDARD_ROBOT_SET
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
-from trifinger_cluster.server.models import Campaign, Job, Robot, RobotState, Role
+from trifinger_cluster.server.models import (
+    Base,
+    Campaign,
+    DatasetReference,
+    Job,
+    Robot,
+    RobotSet,
+    RobotState,
+    Role,
+)
 
 #: an evaluation's wait for its robot in these tests (time is moved, not waited for)
 WAIT_S = 60.0
@@ -664,59 +673,115 @@ def test_trials_waiting_for_their_robots_do_not_hold_up_the_owners_other_trials(
     assert [(a.job_id, a.robot_name) for a in cluster.dispatch()] == [(job_id, "r4")]
 
 
-def test_two_creations_of_one_name_at_once_refuse_the_second(
-    cluster: Cluster, request: pytest.FixtureRequest
-) -> None:
-    if cluster.db.engine.dialect.name != "postgresql":
-        pytest.skip("SQLite's write lock makes one creation wait for the other's commit")
-    request.applymarker(
-        pytest.mark.xfail(
-            strict=True,
-            reason="create_campaign checks the name, then inserts: on PostgreSQL a second "
-            "creation that checked before the first committed fails on the unique index, a 500",
-        )
-    )
-    alice = cluster.user("alice")
-    cluster.robot("r1")
+def second_while_first_uncommitted(
+    cluster: Cluster, first: Base, second: Callable[[], Response]
+) -> list[object]:
+    """``second`` (an HTTP request) while another transaction has inserted ``first`` and
+    not yet committed; returns what the request ended in: its status or the server's
+    error. Waits until the request's transaction waits on the first's row lock."""
     outcome: list[object] = []
 
-    def second_creation() -> None:
+    def run_second() -> None:
         try:
-            outcome.append(create(cluster, alice, "same", n_seeds=1).status_code)
+            outcome.append(second().status_code)
         except Exception as error:  # the test client raises the server's error
             outcome.append(repr(error))
 
-    thread = threading.Thread(target=second_creation)
-    with cluster.db.write() as session:  # the first creation, committed at the end
-        session.add(
-            Campaign(
-                name="same",
-                user_id=alice.id,
-                task="push",
-                dataset="real-expert",
-                algorithm="CRR",
-                robot_set=STANDARD_ROBOT_SET,
-                robots=["r1"],
-                n_episodes=8,
-                episode_length=None,
-                clock="fast",
-            )
-        )
+    thread = threading.Thread(target=run_second)
+    with cluster.db.write() as session:  # committed when the block ends
+        session.add(first)
         session.flush()
         thread.start()
         with cluster.db.engine.connect() as probe:
-            for _ in range(200):  # until the second creation waits on the unique index
+            for _ in range(500):
                 waiting = probe.execute(
                     text(
                         "SELECT count(*) FROM pg_stat_activity WHERE "
-                        "datname = current_database() AND wait_event_type = 'Lock'"
+                        "datname = current_database() AND wait_event = 'transactionid'"
                     )
                 ).scalar()
                 probe.rollback()
-                if waiting:
+                if waiting or not thread.is_alive():
                     break
                 time.sleep(0.02)
-            else:
-                pytest.fail(f"the second creation never waited: {outcome}")
     thread.join(timeout=30)
+    return outcome
+
+
+def only_on_postgresql(cluster: Cluster, request: pytest.FixtureRequest, reason: str) -> None:
+    if cluster.db.engine.dialect.name != "postgresql":
+        pytest.skip("SQLite's write lock makes the second wait for the first's commit")
+    request.applymarker(pytest.mark.xfail(strict=True, reason=reason))
+
+
+def test_two_creations_of_one_name_at_once_refuse_the_second(
+    cluster: Cluster, request: pytest.FixtureRequest
+) -> None:
+    only_on_postgresql(
+        cluster,
+        request,
+        "create_campaign checks the name, then inserts: on PostgreSQL a second creation "
+        "that checked before the first committed fails on the unique index, a 500",
+    )
+    alice = cluster.user("alice")
+    cluster.robot("r1")
+    first = Campaign(
+        name="same",
+        user_id=alice.id,
+        task="push",
+        dataset="real-expert",
+        algorithm="CRR",
+        robot_set=STANDARD_ROBOT_SET,
+        robots=["r1"],
+        n_episodes=8,
+        episode_length=None,
+        clock="fast",
+    )
+    outcome = second_while_first_uncommitted(
+        cluster, first, lambda: create(cluster, alice, "same", n_seeds=1)
+    )
     assert outcome == [409]
+
+
+def test_two_definitions_of_a_new_robot_set_at_once_both_succeed(
+    cluster: Cluster, request: pytest.FixtureRequest
+) -> None:
+    only_on_postgresql(
+        cluster,
+        request,
+        "define_robot_set reads the set, then inserts it: on PostgreSQL a second PUT of a "
+        "new name that read before the first committed fails on the primary key, a 500",
+    )
+    olga = cluster.user("olga", Role.OPERATOR)
+    cluster.robot("r1")
+    first = RobotSet(name="holdout", robots=["r1"], description="")
+    outcome = second_while_first_uncommitted(
+        cluster, first, lambda: define_robot_set(cluster, olga, "holdout", ["r1"])
+    )
+    assert outcome == [200]
+
+
+def test_two_first_references_of_a_dataset_at_once_both_succeed(
+    cluster: Cluster, request: pytest.FixtureRequest
+) -> None:
+    only_on_postgresql(
+        cluster,
+        request,
+        "set_reference reads the row, then inserts it: on PostgreSQL a second PUT of a "
+        "dataset's first value that read before the first committed fails on the "
+        "primary key, a 500",
+    )
+    olga = cluster.user("olga", Role.OPERATOR)
+    first = DatasetReference(
+        task="push", dataset="real-expert", values={"success": 0.5}, source="operator: olga"
+    )
+    outcome = second_while_first_uncommitted(
+        cluster,
+        first,
+        lambda: cluster.client.put(
+            f"{API}/datasets/push/real-expert/reference",
+            json={"success": 0.9},
+            headers=olga.headers,
+        ),
+    )
+    assert outcome == [200]
