@@ -288,7 +288,8 @@ def results(
         elif row.cell.mean is not None:
             cli.out.print(
                 f"success over seeds: {row.cell.mean:.3f} ± {fmt(row.cell.std)} "
-                f"(ddof={board.ddof}, {row.n_seeds} seeds, {row.n_counted} trials counted, "
+                f"(ddof={board.ddof}, {len(row.cell.values)} of {row.n_seeds} seeds, "
+                f"{row.n_counted} trials counted, "
                 f"{row.n_failed} failed, {row.n_missing} missing)"
             )
 

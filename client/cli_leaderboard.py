@@ -97,7 +97,7 @@ def board_table(board: LeaderboardPublic, per_robot: bool) -> Group:
             escape(row.algorithm),
             cell_text(row.cell, digits),
             _optional(row.normalised),
-            str(row.n_seeds),
+            row.seeds_text,
             str(row.n_counted),
             str(row.n_failed),
             str(row.n_missing),

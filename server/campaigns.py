@@ -37,6 +37,7 @@ from trifinger_cluster.policy_interface.protocol.names import (
 )
 from trifinger_cluster.policy_interface.repository_url import (
     RepositoryUrlError,
+    check_ref,
     check_repository_url,
 )
 from trifinger_cluster.policy_interface.tasks import get_task
@@ -106,6 +107,7 @@ def create_campaign(
             repositories.append(
                 check_repository_url(submission.repository, settings.repository_policy())
             )
+            check_ref(submission.ref)
         except RepositoryUrlError as error:
             raise Invalid(f"seed {seed}: {error}") from None
     enforce_quota(session, user, settings)
@@ -341,14 +343,20 @@ def cancel_campaign(session: Session, user: User, name: str) -> Campaign:
     return campaign
 
 
+def _stopping(job: Job) -> bool:
+    """A trial cancelled while it ran: its worker is still stopping it."""
+    return job.cancel_requested and job.state in ACTIVE_STATES
+
+
 def resume_campaign(session: Session, user: User, name: str, settings: ServerSettings) -> Campaign:
-    """Queue a new job for every cancelled or missing trial, on the trial's own robot.
+    """Queue a new job for every cancelled or missing trial, on the trial's own robot
+    (also for a trial still stopping after the cancel: its new job runs after it).
 
     A failed trial is the policy's own result and is not run again; a robot still out of
     service makes its trial wait again, for another ``evaluation_robot_wait_s``."""
     campaign = get_campaign(session, user, name)
     trials = campaign_trials(session, [campaign]).get(campaign.id, [])
-    rerun = [t for t in trials if t.status in RERUN_ON_RESUME]
+    rerun = [t for t in trials if t.status in RERUN_ON_RESUME or _stopping(t.job)]
     if campaign.cancelled_at is None and not rerun:
         raise Conflict(f"campaign {name!r} has no cancelled or missing trial to run again")
     owner = session.get(User, campaign.user_id)

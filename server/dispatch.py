@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 
-from sqlalchemy import func, select, text
+from sqlalchemy import func, or_, select, text
 from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
@@ -158,9 +158,12 @@ def _next_job_for(
 
     ``candidates`` caches the user's 50 oldest unassigned jobs across calls; the jobs it
     returns are taken out of it. Without a match in a partly used cache it queries again,
-    so the answer is the same as querying on every call."""
+    so the answer is the same as querying on every call. Jobs pinned to a robot that is
+    not idle are left out of the query: 50 trials waiting for a robot out of service
+    would otherwise hide the user's later jobs from every idle robot."""
     cache: dict[int, list[Job]] = {} if candidates is None else candidates
     fresh = user.id not in cache or not cache[user.id]
+    idle_ids = [robot.id for robot in idle]
     while True:
         if fresh:
             cache[user.id] = list(
@@ -170,6 +173,10 @@ def _next_job_for(
                         Job.user_id == user.id,
                         Job.state == JobStatus.QUEUED,
                         Job.robot_id.is_(None),
+                        or_(
+                            Job.requested_robot_id.is_(None),
+                            Job.requested_robot_id.in_(idle_ids),
+                        ),
                     )
                     .order_by(Job.id)
                     .limit(50)

@@ -52,6 +52,8 @@ class AlgorithmResults:
     seed_values: list[float] = field(default_factory=list)
     #: robot -> one value per seed whose trial on that robot counted
     robot_values: dict[str, list[float]] = field(default_factory=dict)
+    #: the campaign's seeds, with values or not
+    n_seeds: int = 0
     n_counted: int = 0
     n_failed: int = 0
     n_missing: int = 0
@@ -90,6 +92,7 @@ def algorithm_results(campaign: Campaign, trials: list[Trial], metric: str) -> A
         if isinstance(curve, list) and curve:
             results.curves.append(([float(v) for v in curve], episodes))
             results.curve_bin_steps = results.curve_bin_steps or summary.get("curve_bin_steps")
+    results.n_seeds = len({trial.evaluation.seed for trial in trials})
     results.seed_values = [_weighted_mean(per_seed[s]) for s in sorted(per_seed)]
     results.robot_values = {
         robot: [values[s] for s in sorted(values)] for robot, values in sorted(per_robot.items())
@@ -155,7 +158,7 @@ def leaderboard(
             campaign=r.campaign.name,
             cell=cells[r.campaign.algorithm],
             normalised=normalise(cells[r.campaign.algorithm].mean, data),
-            n_seeds=len(r.seed_values),
+            n_seeds=r.n_seeds,
             n_counted=r.n_counted,
             n_failed=r.n_failed,
             n_missing=r.n_missing,

@@ -26,7 +26,7 @@ from test_dashboard_browser import (  # noqa: F401 (the fixtures browser, live)
     live,
 )
 
-from trifinger_cluster.policy_interface.protocol.benchmark_api import Comparison
+from trifinger_cluster.policy_interface.protocol.benchmark_api import Comparison, LeaderboardRow
 from trifinger_cluster.server.dispatcher import Dispatcher
 from trifinger_cluster.server.leaderboard_export import (
     METRIC_DECIMALS,
@@ -203,7 +203,7 @@ def _check_board(page: Page, board: dict[str, Any]) -> None:
         _check_cell(page, f'{tr} td[data-column="metric"]', row["cell"], decimals)
         expected = {
             "normalised": format_number(row["normalised"], NORMALISED_DECIMALS),
-            "seeds": str(row["n_seeds"]),
+            "seeds": LeaderboardRow.model_validate(row).seeds_text,
             "counted": str(row["n_counted"]),
             "failed": str(row["n_failed"]),
             "missing": str(row["n_missing"]),

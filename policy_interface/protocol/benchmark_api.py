@@ -194,7 +194,8 @@ class LeaderboardCell(_Answer):
     #: 0, 1 (``*``: p < 0.05) or 2 (``**``: p < 0.01); only the best cell has stars
     stars: int
     #: Welch's p-value behind the stars (the largest over the compared algorithms);
-    #: None where there is no test (not the best, fewer than 2 seeds on a side)
+    #: None where there is no test: not the best, the best tied, no other algorithm,
+    #: fewer than 2 seeds on a side, or scipy's NaN
     p_value: float | None
 
 
@@ -204,6 +205,7 @@ class LeaderboardRow(_Answer):
     cell: LeaderboardCell
     #: the mean divided by the dataset's reference value (None without one)
     normalised: float | None
+    #: the campaign's seeds; ``cell.values`` holds those with a counted trial
     n_seeds: int
     #: trials (seed x robot) in the values, and those left out
     n_counted: int
@@ -214,6 +216,12 @@ class LeaderboardRow(_Answer):
     #: fraction of the counted episodes whose goal is achieved, per time bin of
     #: ``LeaderboardPublic.curve_bin_s`` seconds (empty without such data)
     momentary_success: list[float]
+
+    @property
+    def seeds_text(self) -> str:
+        """The seeds the mean is over: "5", or "3/5" when only 3 of the 5 have results."""
+        with_values = len(self.cell.values)
+        return str(with_values) if with_values == self.n_seeds else f"{with_values}/{self.n_seeds}"
 
 
 class LeaderboardPublic(_Answer):

@@ -82,6 +82,13 @@ function formatNumber(value, decimals) {
   return sign && Number(text) !== 0 ? sign + text : text;
 }
 
+/** The seeds the mean is over: "5", or "3/5" when only 3 of the 5 have results
+ * (LeaderboardRow.seeds_text in benchmark_api.py). */
+function seedsText(row) {
+  const withValues = row.cell.values.length;
+  return withValues === row.n_seeds ? String(withValues) : `${withValues}/${row.n_seeds}`;
+}
+
 function optional(value, decimals) {
   return typeof value === "number" ? formatNumber(value, decimals) : MISSING;
 }
@@ -298,7 +305,7 @@ function renderBoard(board, choice) {
         { class: "num", dataset: { column: "normalised", value: row.normalised === null ? "" : String(row.normalised) } },
         optional(row.normalised, NORMALISED_DECIMALS),
       ),
-      h("td", { class: "num", dataset: { column: "seeds" } }, String(row.n_seeds)),
+      h("td", { class: "num", dataset: { column: "seeds" } }, seedsText(row)),
       h("td", { class: "num", dataset: { column: "counted" } }, String(row.n_counted)),
       h("td", { class: `num${row.n_failed ? " failed" : ""}`, dataset: { column: "failed" } }, String(row.n_failed)),
       h("td", { class: `num${row.n_missing ? " failed" : ""}`, dataset: { column: "missing" } }, String(row.n_missing)),
