@@ -18,6 +18,7 @@ from collections import defaultdict
 from dataclasses import dataclass
 
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, joinedload
 
 from trifinger_cluster.policy_interface.protocol.benchmark_api import (
@@ -124,8 +125,15 @@ def create_campaign(
         episode_length=request.episode_length,
         clock=request.clock.value,
     )
-    session.add(campaign)
-    session.flush()
+    try:
+        # a savepoint: a concurrent creation of the same name that committed first makes
+        # this insert fail on the unique index (PostgreSQL waits for it), a 409 not a 500
+        with session.begin_nested():
+            session.add(campaign)
+    except IntegrityError:
+        raise Conflict(
+            f"a campaign named {request.name!r} exists already; choose another name"
+        ) from None
     for seed, (submission, repository) in enumerate(zip(request.seeds, repositories, strict=True)):
         evaluation = Evaluation(
             user_id=user.id,

@@ -22,6 +22,7 @@ from trifinger_cluster.policy_interface.protocol.benchmark_api import (
 
 from .errors import Invalid, NotFound
 from .models import DatasetReference, utcnow
+from .upsert import upsert
 
 
 @dataclass(frozen=True)
@@ -64,16 +65,19 @@ def set_reference(
     }
     if not values:
         raise Invalid("give the dataset's success rate, its mean return, or both")
-    row = session.get(DatasetReference, (task, dataset))
-    if row is None:
-        row = DatasetReference(task=task, dataset=dataset)
-        session.add(row)
-    row.values = values
-    row.source = f"operator: {operator}"
-    row.note = request.note
-    row.updated_at = utcnow()
-    session.flush()
-    return row
+    upsert(
+        session,
+        DatasetReference,
+        {
+            "task": task,
+            "dataset": dataset,
+            "values": values,
+            "source": f"operator: {operator}",
+            "note": request.note,
+            "updated_at": utcnow(),
+        },
+    )
+    return get_reference(session, task, dataset)
 
 
 def get_reference(session: Session, task: str, dataset: str) -> DatasetReference:

@@ -16,6 +16,7 @@ from trifinger_cluster.policy_interface.protocol.names import API_PREFIX
 
 from .errors import Invalid, NotFound
 from .models import Robot, RobotSet, utcnow
+from .upsert import upsert
 
 
 def define_robot_set(session: Session, name: str, request: RobotSetDefine) -> RobotSet:
@@ -32,15 +33,17 @@ def define_robot_set(session: Session, name: str, request: RobotSetDefine) -> Ro
             f"robot {', '.join(map(repr, unknown))} does not exist; "
             f"GET {API_PREFIX}/robots lists them"
         )
-    robot_set = session.get(RobotSet, name)
-    if robot_set is None:
-        robot_set = RobotSet(name=name)
-        session.add(robot_set)
-    robot_set.robots = sorted(names)
-    robot_set.description = request.description
-    robot_set.updated_at = utcnow()
-    session.flush()
-    return robot_set
+    upsert(
+        session,
+        RobotSet,
+        {
+            "name": name,
+            "robots": sorted(names),
+            "description": request.description,
+            "updated_at": utcnow(),
+        },
+    )
+    return get_robot_set(session, name)
 
 
 def get_robot_set(session: Session, name: str) -> RobotSet:
