@@ -10,13 +10,14 @@ from __future__ import annotations
 
 from typing import Any
 
+from sqlalchemy import inspect
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import DeclarativeBase, Session
 
 
 def upsert(session: Session, model: type[DeclarativeBase], values: dict[str, Any]) -> None:
     """Insert ``values`` as a row of ``model``, or update the row with its primary key."""
-    keys = [column.name for column in model.__table__.primary_key.columns]
+    keys = [column.name for column in inspect(model).primary_key]
     dialect = session.get_bind().dialect.name
     insert = postgresql.insert if dialect == "postgresql" else sqlite.insert
     statement = insert(model).values(**values)
