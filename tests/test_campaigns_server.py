@@ -697,7 +697,7 @@ def second_while_first_uncommitted(
                 waiting = probe.execute(
                     text(
                         "SELECT count(*) FROM pg_stat_activity WHERE "
-                        "datname = current_database() AND wait_event = 'transactionid'"
+                        "datname = current_database() AND wait_event_type = 'Lock'"
                     )
                 ).scalar()
                 probe.rollback()
@@ -708,21 +708,13 @@ def second_while_first_uncommitted(
     return outcome
 
 
-def only_on_postgresql(cluster: Cluster, request: pytest.FixtureRequest, reason: str) -> None:
+def only_on_postgresql(cluster: Cluster) -> None:
     if cluster.db.engine.dialect.name != "postgresql":
         pytest.skip("SQLite's write lock makes the second wait for the first's commit")
-    request.applymarker(pytest.mark.xfail(strict=True, reason=reason))
 
 
-def test_two_creations_of_one_name_at_once_refuse_the_second(
-    cluster: Cluster, request: pytest.FixtureRequest
-) -> None:
-    only_on_postgresql(
-        cluster,
-        request,
-        "create_campaign checks the name, then inserts: on PostgreSQL a second creation "
-        "that checked before the first committed fails on the unique index, a 500",
-    )
+def test_two_creations_of_one_name_at_once_refuse_the_second(cluster: Cluster) -> None:
+    only_on_postgresql(cluster)
     alice = cluster.user("alice")
     cluster.robot("r1")
     first = Campaign(
@@ -743,34 +735,21 @@ def test_two_creations_of_one_name_at_once_refuse_the_second(
     assert outcome == [409]
 
 
-def test_two_definitions_of_a_new_robot_set_at_once_both_succeed(
-    cluster: Cluster, request: pytest.FixtureRequest
-) -> None:
-    only_on_postgresql(
-        cluster,
-        request,
-        "define_robot_set reads the set, then inserts it: on PostgreSQL a second PUT of a "
-        "new name that read before the first committed fails on the primary key, a 500",
-    )
+def test_two_definitions_of_a_new_robot_set_at_once_both_succeed(cluster: Cluster) -> None:
+    only_on_postgresql(cluster)
     olga = cluster.user("olga", Role.OPERATOR)
     cluster.robot("r1")
-    first = RobotSet(name="holdout", robots=["r1"], description="")
+    first = RobotSet(name="holdout", robots=["r1"], description="the first")
     outcome = second_while_first_uncommitted(
         cluster, first, lambda: define_robot_set(cluster, olga, "holdout", ["r1"])
     )
     assert outcome == [200]
+    defined = cluster.client.get(f"{API}/robot-sets/holdout", headers=olga.headers).json()
+    assert defined["description"] == "not used for data collection"  # the later one
 
 
-def test_two_first_references_of_a_dataset_at_once_both_succeed(
-    cluster: Cluster, request: pytest.FixtureRequest
-) -> None:
-    only_on_postgresql(
-        cluster,
-        request,
-        "set_reference reads the row, then inserts it: on PostgreSQL a second PUT of a "
-        "dataset's first value that read before the first committed fails on the "
-        "primary key, a 500",
-    )
+def test_two_first_references_of_a_dataset_at_once_both_succeed(cluster: Cluster) -> None:
+    only_on_postgresql(cluster)
     olga = cluster.user("olga", Role.OPERATOR)
     first = DatasetReference(
         task="push", dataset="real-expert", values={"success": 0.5}, source="operator: olga"
@@ -785,3 +764,7 @@ def test_two_first_references_of_a_dataset_at_once_both_succeed(
         ),
     )
     assert outcome == [200]
+    stored = cluster.client.get(
+        f"{API}/datasets/push/real-expert/reference", headers=olga.headers
+    ).json()
+    assert stored["values"] == {"success": 0.9}  # the later one
