@@ -376,23 +376,57 @@ def test_a_host_error_reruns_the_trial_on_its_own_robot(cluster: Cluster) -> Non
     assert finished["seeds"][0]["commit"] == "c0ffee" * 6 + "c0ff"  # the seed's job ran it
 
 
-def test_two_host_errors_fail_the_trial_and_resume_does_not_rerun_it(cluster: Cluster) -> None:
-    alice = cluster.user("alice")
-    r1 = cluster.robot("r1")
-    create_ok(cluster, alice, "flaky", n_seeds=1)
+def host_errors_until_the_end(cluster: Cluster, robot: Worker) -> int:
+    """The one trial's job reports a host error on ``robot`` until it ends; its id."""
+    job_ids: set[int] = set()
     for attempt in range(cluster.settings.max_host_errors):
         (assignment,) = cluster.dispatch()
-        assert assignment.robot_name == "r1"
-        assert r1.claim(assignment.job_id).status_code == 200
-        response = r1.report(assignment.job_id, JobStatus.HOST_ERROR, message=f"glitch {attempt}")
+        assert assignment.robot_name == robot.name
+        assert robot.claim(assignment.job_id).status_code == 200
+        response = robot.report(
+            assignment.job_id, JobStatus.HOST_ERROR, message=f"glitch {attempt}"
+        )
         assert response.status_code == 204, response.text
+        job_ids.add(assignment.job_id)
+    (job_id,) = job_ids
+    return job_id
+
+
+def test_host_errors_end_the_trial_after_the_last_retry(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    cluster.robot("r2")  # idle all along: never given the trial
+    create_ok(cluster, alice, "flaky", n_seeds=1, robots=["r1"])
+    job_id = host_errors_until_the_end(cluster, r1)
     finished = get_campaign(cluster, alice, "flaky")
     assert finished["state"] == "finished"
     (trial,) = finished["trials"]
-    assert trial["status"] == "failed" and "glitch 1" in trial["reason"]
-    assert finished["progress"]["failed"] == 1
-    refused = action(cluster, alice, "flaky", "resume")
-    assert refused.status_code == 409 and "no cancelled or missing trial" in detail(refused)
+    assert trial["job_id"] == job_id and trial["robot"] == "r1"
+    assert trial["reason"] == f"{cluster.settings.max_host_errors} host errors, the last: glitch 1"
+    assert cluster.get_job(alice, job_id)["attempt"] == cluster.settings.max_host_errors
+    assert cluster.dispatch() == []
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="a trial ended by host errors is 'failed' like a policy's crash: resume refuses "
+    "to run it again and the leaderboard counts it in n_failed, though nothing of the "
+    "policy's went wrong (campaigns.RERUN_ON_RESUME, evaluations.trial_status)",
+)
+def test_a_trial_ended_by_host_errors_is_not_the_policys_failure(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    create_ok(cluster, alice, "flaky", n_seeds=1, robots=["r1"])
+    old_job = host_errors_until_the_end(cluster, r1)
+    (row,) = cluster.client.get(
+        f"{API}/leaderboards/push/real-expert", headers=alice.headers
+    ).json()["rows"]
+    assert row["n_failed"] == 0
+    resumed = action(cluster, alice, "flaky", "resume")
+    assert resumed.status_code == 200, resumed.text
+    (trial,) = resumed.json()["trials"]
+    assert trial["job_id"] != old_job and trial["status"] == "queued"
+    assert cluster.get_job(alice, trial["job_id"])["requested_robot"] == "r1"
 
 
 def test_a_robot_out_of_service_too_long_makes_its_trial_missing(
