@@ -802,3 +802,35 @@ def test_two_first_references_of_a_dataset_at_once_both_succeed(cluster: Cluster
         f"{API}/datasets/push/real-expert/reference", headers=olga.headers
     ).json()
     assert stored["values"] == {"success": 0.9}  # the later one
+
+
+def test_claiming_ahead_never_takes_another_robots_trial(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    olga = cluster.user("olga", Role.OPERATOR)
+    r1 = cluster.robot("r1")
+    cluster.robot("r2")
+    campaign = create_ok(cluster, alice, "crr-push", n_seeds=2)
+    jobs = trial_jobs(campaign)
+    operator_robot_action(cluster, olga, "r2", "drain")  # r2's trials wait for it
+    assert [a.job_id for a in cluster.dispatch()] == [jobs[(0, "r1")]]
+    assert r1.claim(jobs[(0, "r1")]).status_code == 200
+    assert r1.report(jobs[(0, "r1")], JobStatus.RUNNING).status_code == 204
+
+    def claim_next() -> Any:
+        response = r1._post("/robots/r1/claim-next")
+        assert response.status_code == 200, response.text
+        return response.json()["job"]
+
+    following = claim_next()
+    assert following is not None and following["id"] == jobs[(1, "r1")]
+    r1.finish(jobs[(0, "r1")], results=results(1.0))
+    assert r1.report(jobs[(1, "r1")], JobStatus.RUNNING).status_code == 204
+    assert claim_next() is None  # only r2's trials are left
+    r1.finish(jobs[(1, "r1")], results=results(1.0))
+    assert cluster.dispatch() == []
+    assert statuses(get_campaign(cluster, alice, "crr-push")) == {
+        (0, "r1"): "succeeded",
+        (1, "r1"): "succeeded",
+        (0, "r2"): "waiting",
+        (1, "r2"): "waiting",
+    }
