@@ -76,6 +76,7 @@ def progress_text(campaign: CampaignSummary | CampaignPublic) -> str:
         (p.failed, "failed"),
         (p.missing, "missing"),
         (p.cancelled, "cancelled"),
+        (p.host_error, "ended by host errors"),
     ):
         if count:
             parts.append(f"{count} {word}")

@@ -165,6 +165,7 @@ _TRIAL_STYLE = {
     TrialStatus.SUCCEEDED: "green",
     TrialStatus.FAILED: "red",
     TrialStatus.CANCELLED: "yellow",
+    TrialStatus.HOST_ERROR: "red",
     TrialStatus.MISSING: "red",
     TrialStatus.WAITING: "yellow",
 }

@@ -52,11 +52,9 @@ from .schemas import JobCreate, TrialStatus
 from .settings import ServerSettings
 
 #: trial statuses that ``resume`` runs again: nothing was measured
-RERUN_ON_RESUME = frozenset({TrialStatus.CANCELLED, TrialStatus.MISSING})
+RERUN_ON_RESUME = frozenset({TrialStatus.CANCELLED, TrialStatus.MISSING, TrialStatus.HOST_ERROR})
 #: trial statuses that are over (a campaign whose trials all are is finished)
-ENDED = frozenset(
-    {TrialStatus.SUCCEEDED, TrialStatus.FAILED, TrialStatus.CANCELLED, TrialStatus.MISSING}
-)
+ENDED = RERUN_ON_RESUME | {TrialStatus.SUCCEEDED, TrialStatus.FAILED}
 
 
 # -- creating -----------------------------------------------------------------------
@@ -238,6 +236,7 @@ def _progress(trials: list[Trial]) -> CampaignProgress:
         failed=counts[TrialStatus.FAILED],
         missing=counts[TrialStatus.MISSING],
         cancelled=counts[TrialStatus.CANCELLED],
+        host_error=counts[TrialStatus.HOST_ERROR],
     )
 
 
@@ -357,8 +356,9 @@ def _stopping(job: Job) -> bool:
 
 
 def resume_campaign(session: Session, user: User, name: str, settings: ServerSettings) -> Campaign:
-    """Queue a new job for every cancelled or missing trial, on the trial's own robot
-    (also for a trial still stopping after the cancel: its new job runs after it).
+    """Queue a new job for every cancelled or missing trial, and every trial that host
+    errors ended, on the trial's own robot (also for a trial still stopping after the
+    cancel: its new job runs after it).
 
     A failed trial is the policy's own result and is not run again; a robot still out of
     service makes its trial wait again, for another ``evaluation_robot_wait_s``."""
@@ -366,7 +366,9 @@ def resume_campaign(session: Session, user: User, name: str, settings: ServerSet
     trials = campaign_trials(session, [campaign]).get(campaign.id, [])
     rerun = [t for t in trials if t.status in RERUN_ON_RESUME or _stopping(t.job)]
     if campaign.cancelled_at is None and not rerun:
-        raise Conflict(f"campaign {name!r} has no cancelled or missing trial to run again")
+        raise Conflict(
+            f"campaign {name!r} has no cancelled, missing or host-error trial to run again"
+        )
     owner = session.get(User, campaign.user_id)
     assert owner is not None
     robots = {

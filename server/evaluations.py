@@ -111,6 +111,12 @@ def get_evaluation(session: Session, user: User, evaluation_id: int) -> Evaluati
     return evaluation
 
 
+def ended_by_host_errors(job: Job) -> bool:
+    """Failed because every attempt ended in a host error: the last attempt is not
+    followed by another (``robots.record_host_error``), so attempts == host errors."""
+    return job.state is JobStatus.FAILED and job.host_errors >= job.attempt
+
+
 def trial_status(job: Job) -> TrialStatus:
     """One robot's trial, from its job: only a succeeded job counts in the aggregate."""
     if job.robot_wait_expired_at is not None:
@@ -119,6 +125,8 @@ def trial_status(job: Job) -> TrialStatus:
         return TrialStatus.SUCCEEDED
     if job.state is JobStatus.CANCELLED:
         return TrialStatus.CANCELLED
+    if ended_by_host_errors(job):
+        return TrialStatus.HOST_ERROR
     if job.state in FINAL_STATES:
         return TrialStatus.FAILED
     if job.state is JobStatus.QUEUED:
@@ -166,11 +174,14 @@ def _aggregate(jobs: list[Job]) -> tuple[dict[str, MetricSummary], int]:
 def evaluation_public(
     session: Session, evaluation: Evaluation, settings: ServerSettings | None = None
 ) -> EvaluationPublic:
-    jobs = list(
-        session.scalars(
-            select(Job).where(Job.evaluation_id == evaluation.id).order_by(Job.id)
-        ).all()
-    )
+    # one trial per robot: its newest job (a campaign's resume replaces a cancelled or
+    # missing trial's job with a new one on the same robot)
+    newest: dict[int | None, Job] = {}
+    for job in session.scalars(
+        select(Job).where(Job.evaluation_id == evaluation.id).order_by(Job.id)
+    ):
+        newest[job.requested_robot_id] = job
+    jobs = sorted(newest.values(), key=lambda j: j.id)
     done = [j for j in jobs if j.state in FINAL_STATES]
     state = EvaluationState.FINISHED if len(done) == len(jobs) else EvaluationState.RUNNING
     public = jobs_public(session, jobs, QueueSnapshot(session), settings)

@@ -1,6 +1,8 @@
 """Leaderboards: the campaigns of one task and dataset (on one robot set), compared.
 
-Each algorithm's row comes from its newest campaign that is not cancelled. A seed's value
+Each algorithm's row comes from its owner's newest campaign of it that is not cancelled;
+two researchers' campaigns of one algorithm label are two rows, "CRR (alice)" and
+"CRR (bob)", so that nobody replaces another's entry. A seed's value
 is the metric over the episodes of its counted trials (those whose job succeeded;
 failed and missing trials are counted beside, never as zeros); the row is mean ± std over
 seeds (``leaderboard_stats.score_group``). The per-robot view does the same with each
@@ -48,6 +50,8 @@ class AlgorithmResults:
     """One campaign's values, ready for the statistics."""
 
     campaign: Campaign
+    #: the row's name: the algorithm, with the owner when another owner has one too
+    label: str = ""
     #: one value per seed that has a counted trial, in seed order
     seed_values: list[float] = field(default_factory=list)
     #: robot -> one value per seed whose trial on that robot counted
@@ -76,7 +80,7 @@ def algorithm_results(campaign: Campaign, trials: list[Trial], metric: str) -> A
         status = trial.status
         if status is TrialStatus.FAILED:
             results.n_failed += 1
-        elif status is TrialStatus.MISSING:
+        elif status in (TrialStatus.MISSING, TrialStatus.HOST_ERROR):
             results.n_missing += 1
         value = trial_metric(trial.job, metric)
         if value is None:
@@ -103,7 +107,7 @@ def algorithm_results(campaign: Campaign, trials: list[Trial], metric: str) -> A
 def _entries(
     session: Session, task: TaskName, robot_set: str, dataset: str | None = None
 ) -> list[Campaign]:
-    """The newest campaign that is not cancelled of each (dataset, algorithm)."""
+    """The newest campaign that is not cancelled of each (dataset, algorithm, owner)."""
     query = (
         select(Campaign)
         .where(
@@ -116,9 +120,9 @@ def _entries(
     )
     if dataset is not None:
         query = query.where(Campaign.dataset == dataset)
-    newest: dict[tuple[str, str], Campaign] = {}
+    newest: dict[tuple[str, str, int], Campaign] = {}
     for campaign in session.scalars(query):
-        newest[(campaign.dataset, campaign.algorithm)] = campaign
+        newest[(campaign.dataset, campaign.algorithm, campaign.user_id)] = campaign
     return sorted(newest.values(), key=lambda c: (c.dataset, c.algorithm.lower()))
 
 
@@ -126,7 +130,16 @@ def _all_results(
     session: Session, campaigns: list[Campaign], metric: LeaderboardMetric
 ) -> list[AlgorithmResults]:
     trials = campaign_trials(session, campaigns)
-    return [algorithm_results(c, trials.get(c.id, []), metric.value) for c in campaigns]
+    results = [algorithm_results(c, trials.get(c.id, []), metric.value) for c in campaigns]
+    owners: dict[str, set[int]] = defaultdict(set)
+    for c in campaigns:
+        owners[c.algorithm].add(c.user_id)
+    for r in results:
+        shared = len(owners[r.campaign.algorithm]) > 1
+        r.label = (
+            f"{r.campaign.algorithm} ({r.campaign.user.name})" if shared else r.campaign.algorithm
+        )
+    return results
 
 
 def leaderboard(
@@ -140,11 +153,11 @@ def leaderboard(
 ) -> LeaderboardPublic:
     comparison = comparison or PAPER_COMPARISON[task]
     results = _all_results(session, _entries(session, task, robot_set, dataset), metric)
-    cells = score_group({r.campaign.algorithm: r.seed_values for r in results}, comparison, ddof)
+    cells = score_group({r.label: r.seed_values for r in results}, comparison, ddof)
     robots = sorted({robot for r in results for robot in r.campaign.robots})
     per_robot = {
         robot: score_group(
-            {r.campaign.algorithm: r.robot_values.get(robot, []) for r in results},
+            {r.label: r.robot_values.get(robot, []) for r in results},
             comparison,
             ddof,
         )
@@ -154,18 +167,16 @@ def leaderboard(
     data = None if reference is None else reference.values.get(metric.value)
     rows = [
         LeaderboardRow(
-            algorithm=r.campaign.algorithm,
+            algorithm=r.label,
             campaign=r.campaign.name,
-            cell=cells[r.campaign.algorithm],
-            normalised=normalise(cells[r.campaign.algorithm].mean, data),
+            cell=cells[r.label],
+            normalised=normalise(cells[r.label].mean, data),
             n_seeds=r.n_seeds,
             n_counted=r.n_counted,
             n_failed=r.n_failed,
             n_missing=r.n_missing,
             per_robot={
-                robot: per_robot[robot][r.campaign.algorithm]
-                for robot in robots
-                if robot in r.campaign.robots
+                robot: per_robot[robot][r.label] for robot in robots if robot in r.campaign.robots
             },
             momentary_success=pool_curves(r.curves),
         )
@@ -200,7 +211,7 @@ def task_table(
     """The paper's table of a task: a row per dataset, a column per algorithm."""
     comparison = comparison or PAPER_COMPARISON[task]
     results = _all_results(session, _entries(session, task, robot_set), metric)
-    algorithms = sorted({r.campaign.algorithm for r in results}, key=str.lower)
+    algorithms = sorted({r.label for r in results}, key=str.lower)
     by_dataset: dict[str, list[AlgorithmResults]] = defaultdict(list)
     for r in results:
         by_dataset[r.campaign.dataset].append(r)
@@ -208,7 +219,7 @@ def task_table(
     normalised: dict[str, dict[str, float | None]] = defaultdict(dict)
     for dataset, entries in sorted(by_dataset.items()):
         cells = score_group(
-            {r.campaign.algorithm: r.seed_values for r in entries}, comparison, ddof
+            {r.label: r.seed_values for r in entries}, comparison, ddof
         )
         reference = reference_for(session, task.value, dataset)
         data = None if reference is None else reference.values.get(metric.value)

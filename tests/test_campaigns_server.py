@@ -213,6 +213,7 @@ def test_default_robots_are_those_in_service(cluster: Cluster) -> None:
         "failed": 0,
         "missing": 0,
         "cancelled": 0,
+        "host_error": 0,
     }
     assert "waiting for r5" in campaign["waiting_reason"]
 
@@ -407,12 +408,6 @@ def test_host_errors_end_the_trial_after_the_last_retry(cluster: Cluster) -> Non
     assert cluster.dispatch() == []
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="a trial ended by host errors is 'failed' like a policy's crash: resume refuses "
-    "to run it again and the leaderboard counts it in n_failed, though nothing of the "
-    "policy's went wrong (campaigns.RERUN_ON_RESUME, evaluations.trial_status)",
-)
 def test_a_trial_ended_by_host_errors_is_not_the_policys_failure(cluster: Cluster) -> None:
     alice = cluster.user("alice")
     r1 = cluster.robot("r1")
@@ -504,6 +499,7 @@ def test_progress_from_queued_to_finished(cluster: Cluster) -> None:
         "failed": 1,
         "missing": 0,
         "cancelled": 0,
+        "host_error": 0,
     }
     failed = [t for t in finished["trials"] if t["status"] == "failed"]
     assert [(t["seed"], t["robot"], t["reason"]) for t in failed] == [(1, "r2", "policy crashed")]

@@ -547,3 +547,20 @@ def test_holdout_boards_the_task_table_and_the_index(cluster: Cluster) -> None:
     assert (lift["comparison"], lift["rows"]) == ("second-best", [])
     assert get_json(cluster, bob, f"{API}/leaderboards/lift")["comparison"] == "second-best"
     assert get(cluster, bob, f"{API}/leaderboards/stack/real-expert").status_code == 422
+
+
+def test_two_owners_of_one_algorithm_label_are_two_rows(cluster: Cluster) -> None:
+    """Nobody's campaign replaces another researcher's row: the label gets the owner."""
+    alice = cluster.user("alice")
+    bob = cluster.user("bob")
+    workers = {"r1": cluster.robot("r1")}
+    campaign(cluster, alice, "crr-a", workers, {(0, "r1"): results(0.5), (1, "r1"): results(0.7)})
+    rows = rows_by_algorithm(get_json(cluster, bob, BOARD))
+    assert list(rows) == ["CRR"]
+    campaign(cluster, bob, "crr-b", workers, {(0, "r1"): results(0.1), (1, "r1"): results(0.3)})
+    rows = rows_by_algorithm(get_json(cluster, bob, BOARD))
+    assert list(rows) == ["CRR (alice)", "CRR (bob)"]
+    assert rows["CRR (alice)"]["campaign"] == "crr-a" and rows["CRR (alice)"]["cell"]["bold"]
+    assert rows["CRR (bob)"]["cell"]["values"] == pytest.approx([0.1, 0.3])
+    table = get_json(cluster, bob, f"{API}/leaderboards/push")
+    assert table["algorithms"] == ["CRR (alice)", "CRR (bob)"]

@@ -120,10 +120,12 @@ class CampaignProgress(_Answer):
     failed: int
     missing: int
     cancelled: int
+    #: ended by host errors on every attempt (resume runs them again)
+    host_error: int
 
     @property
     def ended(self) -> int:
-        return self.succeeded + self.failed + self.missing + self.cancelled
+        return self.succeeded + self.failed + self.missing + self.cancelled + self.host_error
 
 
 class CampaignPublic(_Answer):
@@ -207,7 +209,9 @@ class LeaderboardRow(_Answer):
     normalised: float | None
     #: the campaign's seeds; ``cell.values`` holds those with a counted trial
     n_seeds: int
-    #: trials (seed x robot) in the values, and those left out
+    #: trials (seed x robot) in the values, and those left out: failed (the policy's
+    #: result) and missing (no result: the robot stayed out of service, or host errors
+    #: ended every attempt)
     n_counted: int
     n_failed: int
     n_missing: int

@@ -198,6 +198,9 @@ class TrialStatus(enum.StrEnum):
     FAILED = "failed"
     #: its owner cancelled the job: no result (a campaign's resume runs it again)
     CANCELLED = "cancelled"
+    #: the robot's side failed every attempt (``max_host_errors``): no result, nothing
+    #: of the policy's went wrong (a campaign's resume runs it again)
+    HOST_ERROR = "host_error"
     #: its robot stayed out of service past ``evaluation_robot_wait_s``: no result
     MISSING = "missing"
 
@@ -248,10 +251,15 @@ class EvaluationPublic(_Answer):
     def aggregate_scope(self) -> str:
         """What the aggregate is over: "over 5 of 6 robots; 1 failed (sim-3), 0 missing"."""
         apart = []
-        for status in (TrialStatus.FAILED, TrialStatus.CANCELLED, TrialStatus.MISSING):
+        for status in (
+            TrialStatus.FAILED,
+            TrialStatus.CANCELLED,
+            TrialStatus.HOST_ERROR,
+            TrialStatus.MISSING,
+        ):
             robots = self.robots_with(status)
-            if status is TrialStatus.CANCELLED and not robots:
-                continue  # named only when it happened: cancelling is the owner's choice
+            if status in (TrialStatus.CANCELLED, TrialStatus.HOST_ERROR) and not robots:
+                continue  # named only when it happened
             named = f" ({', '.join(robots)})" if robots else ""
             apart.append(f"{len(robots)} {status}{named}")
         return f"over {self.n_counted} of {self.n_robots} robots; {', '.join(apart)}"
