@@ -89,7 +89,11 @@ def self_test(worker: Worker, joint_error: float, job_id: int | None = None) -> 
 
 
 def test_pages_and_static_files_are_served(cluster: Cluster) -> None:
-    for path, script in (("/dashboard", "fleet.js"), ("/dashboard/jobs/7", "job.js")):
+    for path, script in (
+        ("/dashboard", "fleet.js"),
+        ("/dashboard/jobs/7", "job.js"),
+        ("/dashboard/leaderboard", "leaderboard.js"),
+    ):
         page = cluster.client.get(path)
         assert page.status_code == 200, path
         assert page.headers["content-type"].startswith("text/html")
@@ -99,6 +103,7 @@ def test_pages_and_static_files_are_served(cluster: Cluster) -> None:
     for name, kind in (
         ("fleet.js", "text/javascript"),
         ("job.js", "text/javascript"),
+        ("leaderboard.js", "text/javascript"),
         ("common.js", "text/javascript"),
         ("style.css", "text/css"),
     ):
@@ -114,10 +119,10 @@ def test_pages_and_static_files_are_served(cluster: Cluster) -> None:
 
 def test_pages_use_no_inline_script_and_no_inner_html(cluster: Cluster) -> None:
     """The pages rely on a strict CSP and on building the DOM from text only."""
-    for name in ("index.html", "job.html"):
+    for name in ("index.html", "job.html", "leaderboard.html"):
         text = (dashboard.STATIC_DIR / name).read_text()
         assert "<script>" not in text and "style=" not in text and "onclick" not in text
-    for name in ("fleet.js", "job.js", "common.js"):
+    for name in ("fleet.js", "job.js", "leaderboard.js", "common.js"):
         text = (dashboard.STATIC_DIR / name).read_text()
         assert "innerHTML" not in text and "insertAdjacentHTML" not in text, name
         assert "eval(" not in text, name
