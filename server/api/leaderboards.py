@@ -4,9 +4,10 @@ paper's table per task, their exports and plots (``leaderboard.py``)."""
 from __future__ import annotations
 
 import enum
+from dataclasses import dataclass
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Depends, Query, Response
 
 from trifinger_cluster.policy_interface.protocol.benchmark_api import (
     DEFAULT_DDOF,
@@ -64,15 +65,6 @@ FormatQuery = Annotated[
 ]
 
 
-def _text(text: str, fmt: ExportFormat, name: str) -> Response:
-    suffix = {ExportFormat.CSV: "csv", ExportFormat.MARKDOWN: "md", ExportFormat.LATEX: "tex"}
-    return Response(
-        text,
-        media_type=MEDIA_TYPES[fmt],
-        headers={"Content-Disposition": f'inline; filename="{name}.{suffix[fmt]}"'},
-    )
-
-
 def _png(data: bytes) -> Response:
     return Response(data, media_type="image/png", headers={"Cache-Control": "no-store"})
 
@@ -82,6 +74,38 @@ def list_leaderboards(session: SessionDep, user: CurrentUser) -> list[Leaderboar
     return service.leaderboard_index(session)
 
 
+@dataclass
+class BoardOptions:
+    """The query of a board or task table: which robot set and metric, and how."""
+
+    robot_set: RobotSetQuery = STANDARD_ROBOT_SET
+    metric: MetricQuery = LeaderboardMetric.SUCCESS
+    comparison: ComparisonQuery = None
+    ddof: DdofQuery = DEFAULT_DDOF
+    fmt: FormatQuery = None
+
+    def answer(
+        self, board: LeaderboardPublic | TaskTablePublic, name: str
+    ) -> LeaderboardPublic | TaskTablePublic | Response:
+        """The board as JSON, or its export in the format asked for."""
+        if self.fmt is None:
+            return board
+        fmt = self.fmt
+        suffix = {ExportFormat.CSV: "csv", ExportFormat.MARKDOWN: "md", ExportFormat.LATEX: "tex"}
+        return Response(
+            export(board, fmt),
+            media_type=MEDIA_TYPES[fmt],
+            headers={
+                "Content-Disposition": (
+                    f'inline; filename="{name}-{self.robot_set}-{self.metric.value}.{suffix[fmt]}"'
+                )
+            },
+        )
+
+
+BoardOptionsDep = Annotated[BoardOptions, Depends()]
+
+
 @router.get(
     "/{task}",
     response_model=TaskTablePublic,
@@ -89,19 +113,12 @@ def list_leaderboards(session: SessionDep, user: CurrentUser) -> list[Leaderboar
     responses={**refusals(422), **_TEXT_RESPONSES},
 )
 def get_task_table(
-    task: TaskName,
-    session: SessionDep,
-    user: CurrentUser,
-    robot_set: RobotSetQuery = STANDARD_ROBOT_SET,
-    metric: MetricQuery = LeaderboardMetric.SUCCESS,
-    comparison: ComparisonQuery = None,
-    ddof: DdofQuery = DEFAULT_DDOF,
-    fmt: FormatQuery = None,
+    task: TaskName, session: SessionDep, user: CurrentUser, options: BoardOptionsDep
 ) -> TaskTablePublic | Response:
-    table = service.task_table(session, task, robot_set, metric, comparison, ddof)
-    if fmt is None:
-        return table
-    return _text(export(table, fmt), fmt, f"{task.value}-{robot_set}-{metric.value}")
+    table = service.task_table(
+        session, task, options.robot_set, options.metric, options.comparison, options.ddof
+    )
+    return options.answer(table, task.value)
 
 
 @router.get(
@@ -131,16 +148,12 @@ def get_leaderboard(
     dataset: LabelPath,
     session: SessionDep,
     user: CurrentUser,
-    robot_set: RobotSetQuery = STANDARD_ROBOT_SET,
-    metric: MetricQuery = LeaderboardMetric.SUCCESS,
-    comparison: ComparisonQuery = None,
-    ddof: DdofQuery = DEFAULT_DDOF,
-    fmt: FormatQuery = None,
-) -> LeaderboardPublic | Response:
-    board = service.leaderboard(session, task, dataset, robot_set, metric, comparison, ddof)
-    if fmt is None:
-        return board
-    return _text(export(board, fmt), fmt, f"{task.value}-{dataset}-{robot_set}-{metric.value}")
+    options: BoardOptionsDep,
+) -> LeaderboardPublic | TaskTablePublic | Response:
+    board = service.leaderboard(
+        session, task, dataset, options.robot_set, options.metric, options.comparison, options.ddof
+    )
+    return options.answer(board, f"{task.value}-{dataset}")
 
 
 class BoardPlot(enum.StrEnum):
