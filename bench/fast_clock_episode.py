@@ -43,6 +43,7 @@ import trifinger_simulation
 from _job_containment import ContainedLaunch, contained_policy
 from trifinger_rl_datasets import SimTriFingerCubeEnv
 
+from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.tasks import (
     CUBE_WIDTH_M,
     INITIAL_FINGER_POSITION,
@@ -52,7 +53,6 @@ from trifinger_cluster.worker.control_loop import ControlLoop, FastClock
 from trifinger_cluster.worker.cpu_affinity import pinned, shared_cpu
 from trifinger_cluster.worker.goals import goal_for
 from trifinger_cluster.worker.policy_process import PolicyProcess
-from trifinger_cluster.worker.records import EpisodeEnd
 from trifinger_cluster.worker.resets import move_fingers_to_initial
 from trifinger_cluster.worker.sim_backend import SimRobot
 

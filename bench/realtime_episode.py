@@ -50,13 +50,13 @@ from _realtime_timing import (
     step_times,
 )
 
+from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.tasks import TICKS_PER_STEP, Task, get_task
 from trifinger_cluster.worker.control_loop import ControlLoop
 from trifinger_cluster.worker.goals import goal_for
 from trifinger_cluster.worker.pacing import PacedRobot
 from trifinger_cluster.worker.policy_process import PolicyProcess
 from trifinger_cluster.worker.realtime_priority import realtime_priority
-from trifinger_cluster.worker.records import EpisodeEnd
 from trifinger_cluster.worker.resets import move_fingers_to_initial
 from trifinger_cluster.worker.sim_backend import SimRobot
 

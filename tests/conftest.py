@@ -16,13 +16,13 @@ from pg import cluster_database_url, postgres_server, postgres_url  # noqa: F401
 from policies import PolicyDir
 from server_fixtures import cluster, database_url, make_cluster  # noqa: F401
 
+from trifinger_cluster.datasets.records import EpisodeRecord
 from trifinger_cluster.policy_interface.tasks import PUSH, Task
 from trifinger_cluster.worker.backend import Action
 from trifinger_cluster.worker.control_loop import ControlLoop, FastClock, RealtimeClock
 from trifinger_cluster.worker.goals import goal_for
 from trifinger_cluster.worker.pacing import PacedRobot
 from trifinger_cluster.worker.policy_process import PolicyProcess
-from trifinger_cluster.worker.records import EpisodeRecord
 from trifinger_cluster.worker.resets import hold_position, move_fingers_to_initial
 from trifinger_cluster.worker.sim_backend import SimRobot
 

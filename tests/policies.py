@@ -185,9 +185,9 @@ def cube_travel_m(episodes_hdf5: Path) -> list[float]:
     touches it."""
     import numpy as np
 
+    from trifinger_cluster.datasets.episode_log import read_episodes
     from trifinger_cluster.policy_interface.spaces import ObservationCodec
     from trifinger_cluster.policy_interface.tasks import PUSH
-    from trifinger_cluster.worker.hdf5_log import read_episodes
 
     log = read_episodes(episodes_hdf5)
     codec = ObservationCodec(PUSH)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from policies import ZERO_TORQUE, write_policy
 
-from trifinger_cluster.worker.hdf5_log import read_episodes
+from trifinger_cluster.datasets.episode_log import read_episodes
 from trifinger_cluster.worker.job import sha256_of
 
 CLI = Path(sys.executable).with_name("trifinger-worker")

@@ -28,6 +28,7 @@ from trifinger_rl_datasets import SimTriFingerCubeEnv
 from trifinger_rl_datasets import evaluate_sim as ref_evaluate_sim
 from trifinger_rl_datasets.utils import get_keypoints_from_pose
 
+from trifinger_cluster.datasets.records import Goal
 from trifinger_cluster.policy_interface import policy_base, spaces
 from trifinger_cluster.policy_interface.policy_host import PolicyHost, load_policy_class
 from trifinger_cluster.policy_interface.tasks import (
@@ -46,7 +47,6 @@ from trifinger_cluster.worker.backend import (
 )
 from trifinger_cluster.worker.goals import goal_for, goal_seed
 from trifinger_cluster.worker.observation import ObservationBuilder
-from trifinger_cluster.worker.records import Goal
 from trifinger_cluster.worker.sim_backend import SimRobot
 
 TASKS = [pytest.param(PUSH, id="push"), pytest.param(LIFT, id="lift")]

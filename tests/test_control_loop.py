@@ -17,6 +17,7 @@ import pybullet
 import pytest
 from policies import DETERMINISTIC, ZERO_TORQUE, write_policy
 
+from trifinger_cluster.datasets.records import EpisodeEnd, EpisodeRecord
 from trifinger_cluster.policy_interface.spaces import IMAGE_SHAPE, ObservationCodec
 from trifinger_cluster.policy_interface.tasks import (
     CUBE_WIDTH_M,
@@ -28,7 +29,6 @@ from trifinger_cluster.policy_interface.tasks import (
 from trifinger_cluster.worker.backend import Action
 from trifinger_cluster.worker.control_loop import ControlLoop, FastClock
 from trifinger_cluster.worker.goals import goal_for
-from trifinger_cluster.worker.records import EpisodeEnd, EpisodeRecord
 from trifinger_cluster.worker.resets import hold_position
 from trifinger_cluster.worker.sim_backend import SimRobot
 

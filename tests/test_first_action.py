@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 from policies import PolicyDir, write_policy
 
+from trifinger_cluster.datasets.episode_log import read_episodes
+from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH, TICKS_PER_STEP
 from trifinger_cluster.worker.control_loop import (
@@ -27,10 +29,8 @@ from trifinger_cluster.worker.control_loop import (
     RealtimeClock,
 )
 from trifinger_cluster.worker.goals import goal_for
-from trifinger_cluster.worker.hdf5_log import read_episodes
 from trifinger_cluster.worker.job import JobOutcome, JobSpec, PolicyLaunch, run_job
 from trifinger_cluster.worker.pacing import PacedRobot
-from trifinger_cluster.worker.records import EpisodeEnd
 
 #: sleeps 2 s on the first call of every episode, then answers at once
 SLOW_FIRST_CALL = """

@@ -13,14 +13,14 @@ import h5py
 import numpy as np
 import pytest
 
-from trifinger_cluster.policy_interface.tasks import LIFT, PUSH
-from trifinger_cluster.worker.hdf5_log import (
+from trifinger_cluster.datasets.episode_log import (
     FORMAT,
     LAYOUT_VERSION,
     EpisodeLogWriter,
     read_episodes,
 )
-from trifinger_cluster.worker.records import EpisodeEnd, EpisodeRecord, Goal
+from trifinger_cluster.datasets.records import EpisodeEnd, EpisodeRecord, Goal
+from trifinger_cluster.policy_interface.tasks import LIFT, PUSH
 
 OBS_SIZE = 97
 
@@ -213,8 +213,8 @@ def test_survives_sigkill_after_two_episodes(tmp_path: Path) -> None:
         sys.path.insert(0, {str(Path(__file__).parent)!r})
         from test_hdf5_log import make_record, OBS_SIZE
         from trifinger_cluster.policy_interface.tasks import PUSH
-        from trifinger_cluster.worker.hdf5_log import EpisodeLogWriter
-        from trifinger_cluster.worker.records import EpisodeEnd
+        from trifinger_cluster.datasets.episode_log import EpisodeLogWriter
+        from trifinger_cluster.datasets.records import EpisodeEnd
 
         w = EpisodeLogWriter(Path({str(path)!r}), PUSH, robot_id=3, obs_size=OBS_SIZE)
         w.write_episode(make_record(0, n=5))

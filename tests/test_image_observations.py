@@ -22,12 +22,12 @@ import pybullet
 import pytest
 from policies import write_policy
 
+from trifinger_cluster.datasets.episode_log import read_episodes
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.spaces import IMAGE_SHAPE
 from trifinger_cluster.policy_interface.tasks import PUSH
 from trifinger_cluster.worker.backend import CameraObservation
 from trifinger_cluster.worker.control_loop import DEFAULT_WARM_UP_CALLS, ClockMode
-from trifinger_cluster.worker.hdf5_log import read_episodes
 from trifinger_cluster.worker.job import JobSpec, PolicyLaunch, run_job
 from trifinger_cluster.worker.sim_backend import SimRobot
 

@@ -20,8 +20,18 @@ ROOT = Path(__file__).resolve().parents[1]
 LINT_IMPORTS = Path(sys.executable).parent / "lint-imports"
 
 PROJECT = "trifinger_cluster"
-PACKAGES = ("policy_interface", "client", "worker", "server")
-ROUTE_MODULES = ("dashboard", "evaluations", "internal", "jobs", "operators", "robots")
+PACKAGES = ("policy_interface", "client", "datasets", "worker", "server")
+ROUTE_MODULES = (
+    "benchmark_setup",
+    "campaigns",
+    "dashboard",
+    "evaluations",
+    "internal",
+    "jobs",
+    "leaderboards",
+    "operators",
+    "robots",
+)
 
 
 def config() -> dict[str, Any]:
@@ -67,8 +77,9 @@ def test_the_contracts_are_the_architecture_rules() -> None:
 
     assert set(config()["root_packages"]) == {name(p) for p in PACKAGES}
     rules = {
-        "policy_interface": {"client", "worker", "server"},
-        "client": {"worker", "server"},
+        "policy_interface": {"client", "datasets", "worker", "server"},
+        "client": {"datasets", "worker", "server"},
+        "datasets": {"client", "worker", "server"},
         "server": {"worker"},
         "worker": {"server"},
     }

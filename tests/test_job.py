@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 from policies import ZERO_TORQUE, PolicyDir, write_policy
 
+from trifinger_cluster.datasets.episode_log import read_episodes
+from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH, Task
 from trifinger_cluster.worker.control_loop import ClockMode
 from trifinger_cluster.worker.goals import goal_for
-from trifinger_cluster.worker.hdf5_log import read_episodes
 from trifinger_cluster.worker.job import (
     IMAGE_OBS_REALTIME_MESSAGE,
     JobOrder,
@@ -31,7 +32,6 @@ from trifinger_cluster.worker.job import (
     sha256_of,
     sim_robot_factory,
 )
-from trifinger_cluster.worker.records import EpisodeEnd
 
 
 class CountingFactory:

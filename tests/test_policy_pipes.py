@@ -32,6 +32,7 @@ from hostile_repos import (
 )
 from policies import RAW_WIRE, ZERO_TORQUE, PolicyDir, write_policy
 
+from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.spaces import flat_size
 from trifinger_cluster.policy_interface.tasks import PUSH
@@ -40,7 +41,6 @@ from trifinger_cluster.worker.control_loop import ClockMode, ControlLoop, Realti
 from trifinger_cluster.worker.goals import goal_for
 from trifinger_cluster.worker.job import JobOutcome, JobRunner, JobSpec, PolicyLaunch
 from trifinger_cluster.worker.pacing import PacedRobot
-from trifinger_cluster.worker.records import EpisodeEnd
 from trifinger_cluster.worker.sandbox import Sandbox, SandboxUnavailable
 
 #: how late after its deadline a timeout, cancel or wall time may act: the 1 s the

@@ -11,8 +11,8 @@ import pytest
 from matplotlib.image import imread
 from rich.table import Table
 
+from trifinger_cluster.datasets.records import EpisodeEnd, EpisodeRecord, Goal
 from trifinger_cluster.policy_interface.tasks import LIFT, PUSH
-from trifinger_cluster.worker.records import EpisodeEnd, EpisodeRecord, Goal
 from trifinger_cluster.worker.results import (
     CURVE_BIN_STEPS,
     METRICS,

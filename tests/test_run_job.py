@@ -26,9 +26,9 @@ from hostile_repos import (
 )
 from policies import cube_travel_m, scripted_push_repo
 
+from trifinger_cluster.datasets.episode_log import read_episodes
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.worker.build_cache import DEFAULT_DIR_NAME
-from trifinger_cluster.worker.hdf5_log import read_episodes
 from trifinger_cluster.worker.sandbox import Sandbox, SandboxUnavailable
 
 try:

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from policies import DETERMINISTIC, write_policy
 
+from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.tasks import INITIAL_FINGER_POSITION
 from trifinger_cluster.worker.backend import Action, CameraObservation, RobotObservation
-from trifinger_cluster.worker.records import EpisodeEnd
 from trifinger_cluster.worker.resets import load_cube_reset_trajectory, move_fingers_to_initial
 from trifinger_cluster.worker.sim_backend import SimRobot
 

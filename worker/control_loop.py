@@ -50,6 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from trifinger_cluster.datasets.records import EpisodeEnd, EpisodeRecord, Goal
 from trifinger_cluster.policy_interface.protocol.names import ClockMode
 from trifinger_cluster.policy_interface.spaces import ObservationCodec
 from trifinger_cluster.policy_interface.tasks import (
@@ -65,7 +66,6 @@ from .metrics import reward
 from .observation import ObservationBuilder
 from .pacing import PacedRobot
 from .policy_process import PolicyFailure, PolicyProcess, PolicyStopped, StopPredicate
-from .records import EpisodeEnd, EpisodeRecord, Goal
 
 __all__ = ["ClockMode"]  # re-exported: the loop's callers name the clock through it
 

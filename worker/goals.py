@@ -12,9 +12,8 @@ import threading
 import numpy as np
 import trifinger_simulation.tasks.move_cube as move_cube
 
+from trifinger_cluster.datasets.records import Goal
 from trifinger_cluster.policy_interface.tasks import Task
-
-from .records import Goal
 
 #: Changing this changes every robot's goals; it is part of the evaluation protocol.
 GOAL_SEED_SALT = 20230501

@@ -35,6 +35,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from trifinger_cluster.datasets.episode_log import EpisodeLogWriter
+from trifinger_cluster.datasets.records import EpisodeEnd, EpisodeRecord, Goal
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.spaces import flat_size
 
@@ -49,7 +51,6 @@ from .cpu_affinity import background_cpus, pin_process_tree, pinned, shared_cpu
 from .disk_reserve import RESERVE_FILE, DiskReserve, disk_is_full
 from .faults import Fault
 from .goals import goal_for
-from .hdf5_log import EpisodeLogWriter
 from .job_types import (
     BUILD_OUTPUT_FILE,
     EPISODES_FILE,
@@ -78,7 +79,6 @@ from .policy_process import (
     PolicyStopped,
 )
 from .realtime_priority import realtime_priority
-from .records import EpisodeEnd, EpisodeRecord, Goal
 from .resets import load_cube_reset_trajectory, move_fingers_to_initial, reset_cube
 from .results import episode_summary, plot_rewards, write_results
 from .self_test import SelfTestReport, run_self_test

@@ -11,12 +11,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from trifinger_cluster.datasets.records import Goal
 from trifinger_cluster.policy_interface.spaces import DictObservation, observation_space
 from trifinger_cluster.policy_interface.tasks import TICKS_PER_SECOND, Task
 
 from .backend import CameraObservation, RobotBackend
 from .metrics import has_achieved, keypoints
-from .records import Goal
 
 
 def _clip_in_place(observation: dict[str, Any], space: gym.spaces.Dict) -> None:

@@ -33,9 +33,8 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from trifinger_cluster.datasets.records import EpisodeEnd, EpisodeRecord
 from trifinger_cluster.policy_interface.tasks import TICKS_PER_SECOND, TICKS_PER_STEP, Task
-
-from .records import EpisodeEnd, EpisodeRecord
 
 #: Metrics that are averaged over the episodes of a job.
 METRICS = ("success", "transient_success", "mean_momentary_success", "return", "max_reward")

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from trifinger_cluster.datasets.episode_log import read_episodes
 from trifinger_cluster.policy_interface.experiment_config import (
     ExperimentConfigError,
     load_experiment_config,
@@ -24,7 +25,6 @@ from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import TICKS_PER_SECOND, Task
 
 from .control_loop import ClockMode
-from .hdf5_log import read_episodes
 from .job import EPISODES_FILE, USER_STDERR_FILE, JobOrder
 from .repository_job import RepositoryJobRequest, run_repository_job
 from .settings import WorkerSettings

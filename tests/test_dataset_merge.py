@@ -1,0 +1,170 @@
+"""Jobs' episode logs merged into one dataset that the field's own loader reads unchanged:
+``trifinger_rl_datasets``' ``TriFingerDatasetEnv.get_dataset(zarr_path=...)`` and
+``get_dataset_stats`` on the Zarr/LMDB store, h5py on the D4RL file; every array compared
+with the per-job ``episodes.hdf5`` it came from."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import pytest
+import trifinger_rl_datasets  # noqa: F401 (registers the dataset environments)
+import zarr
+
+from trifinger_cluster.datasets import merge as merge_module
+from trifinger_cluster.datasets.episode_log import EpisodeLogWriter, read_episodes
+from trifinger_cluster.datasets.merge import STEP_ARRAYS, EpisodeSource, merge
+from trifinger_cluster.datasets.records import EpisodeEnd, EpisodeRecord, Goal
+from trifinger_cluster.policy_interface.tasks import PUSH
+
+OBS_SIZE = 97
+STEPS = 40
+
+
+def record(index: int, rng: np.random.Generator, end: EpisodeEnd) -> EpisodeRecord:
+    n = STEPS if end is EpisodeEnd.COMPLETED else STEPS // 3
+    t_obs = np.arange(n, dtype=np.int64) * 20
+    return EpisodeRecord(
+        episode_index=index,
+        robot_id=2,
+        goal=Goal(position=rng.uniform(-0.1, 0.1, 3), orientation=np.array([0, 0, 0, 1.0])),
+        # inside the observation space, so that the loader's clipping changes nothing
+        observations=rng.uniform(-0.05, 0.05, size=(n, OBS_SIZE)).astype(np.float32),
+        actions=rng.uniform(-0.397, 0.397, size=(n, 9)),
+        rewards=rng.uniform(0, 1, size=n),
+        achieved=rng.uniform(size=n) > 0.7,
+        t_obs=t_obs,
+        t_action=t_obs + 10,
+        policy_latency_s=np.full(n, 0.002),
+        late_ticks=np.zeros(n, np.int32),
+        end=end,
+        message="",
+        duration_s=1.0,
+    )
+
+
+def job_log(path: Path, seed: int, ends: list[EpisodeEnd]) -> Path:
+    rng = np.random.default_rng(seed)
+    with EpisodeLogWriter(path, PUSH, robot_id=2, obs_size=OBS_SIZE) as writer:
+        for index, end in enumerate(ends):
+            writer.write_episode(record(index, rng, end))
+    return path
+
+
+@pytest.fixture
+def sources(tmp_path: Path) -> list[EpisodeSource]:
+    completed = EpisodeEnd.COMPLETED
+    plans = [
+        [completed, completed, completed],
+        [completed, EpisodeEnd.POLICY_ERROR, completed],
+        [completed, completed],
+    ]
+    return [
+        EpisodeSource(
+            job_log(tmp_path / f"job{j}.hdf5", j, ends),
+            job_id=100 + j,
+            robot=f"sim-{j}",
+            commit=f"{j:040x}",
+        )
+        for j, ends in enumerate(plans)
+    ]
+
+
+def expected(sources: list[EpisodeSource]) -> dict[str, Any]:
+    """The completed episodes of the job logs, concatenated: what the dataset must hold."""
+    parts: dict[str, list[np.ndarray]] = {name: [] for name in STEP_ARRAYS}
+    ends, jobs, goals = [], [], []
+    rows = 0
+    for source in sources:
+        log = read_episodes(source.path)
+        for i in range(log.n_episodes):
+            if log.end[i] is not EpisodeEnd.COMPLETED:
+                continue
+            steps = log.steps_of(i)
+            for name in STEP_ARRAYS:
+                parts[name].append(getattr(log, name)[steps])
+            rows += steps.stop - steps.start
+            ends.append(rows - 1)
+            jobs.append(source.job_id)
+            goals.append(log.goal_position[i])
+    arrays: dict[str, Any] = {name: np.concatenate(p) for name, p in parts.items()}
+    arrays["episode_ends"] = np.asarray(ends, np.int64)
+    arrays["job_id"] = np.asarray(jobs)
+    arrays["goal_position"] = np.asarray(goals)
+    return arrays
+
+
+def test_the_reference_loader_reads_the_merged_store_unchanged(
+    sources: list[EpisodeSource], tmp_path: Path
+) -> None:
+    out = tmp_path / "out"
+    stats = merge(sources, out, "push-sim-test")
+    want = expected(sources)
+    assert (stats.n_jobs, stats.n_episodes, stats.n_transitions) == (3, 7, 7 * STEPS)
+    assert stats.left_out == {"policy_error": 1}
+    assert sorted(p.name for p in out.iterdir()) == ["push-sim-test.hdf5", "push-sim-test.zarr"]
+    # compacted: the store's file holds its pages, not LMDB's whole address space
+    (store_file,) = (out / "push-sim-test.zarr").iterdir()
+    assert store_file.name == "data.mdb" and store_file.stat().st_size < 2**20
+
+    env = gym.make(
+        "trifinger-cube-push-sim-expert-v0", disable_env_checker=True, data_dir=tmp_path / "d"
+    ).unwrapped
+    zarr_path = out / "push-sim-test.zarr"
+    # the loader converts to its observation space's dtype (exact for float32 values);
+    # its clipping to the observation space is checked apart
+    dataset = env.get_dataset(zarr_path=zarr_path, clip=False)
+    for name in ("observations", "actions", "rewards"):
+        np.testing.assert_array_equal(dataset[name], want[name], err_msg=name)
+    clipped = env.get_dataset(zarr_path=zarr_path)["observations"]
+    space = env.observation_space
+    np.testing.assert_array_equal(clipped, np.clip(want["observations"], space.low, space.high))
+    store = zarr.LMDBStore(str(zarr_path), readonly=True)
+    try:
+        root = zarr.open(store=store, mode="r")
+        for name in (*STEP_ARRAYS, "episode_ends"):
+            assert root[name].dtype == want[name].dtype, name
+        np.testing.assert_array_equal(root["episode_ends"][:], want["episode_ends"])
+    finally:
+        store.close()
+    np.testing.assert_array_equal(dataset["timeouts"], want["timeouts"])
+    assert dataset["timeouts"].sum() == 7
+    stats_ref = env.get_dataset_stats(zarr_path=zarr_path)
+    assert stats_ref["n_timesteps"] == 7 * STEPS
+    assert (stats_ref["obs_size"], stats_ref["action_size"]) == (OBS_SIZE, 9)
+    # a range, as a training loop would load it in parts
+    part = env.get_dataset(zarr_path=zarr_path, rng=(STEPS, 3 * STEPS))
+    np.testing.assert_array_equal(part["actions"], want["actions"][STEPS : 3 * STEPS])
+
+    with h5py.File(out / "push-sim-test.hdf5") as d4rl:
+        for name in (*STEP_ARRAYS, "episode_ends"):
+            assert d4rl[name].dtype == want[name].dtype, name
+            np.testing.assert_array_equal(d4rl[name][:], want[name], err_msg=name)
+        assert d4rl["terminals"].shape == (7 * STEPS,) and not d4rl["terminals"][:].any()
+        np.testing.assert_array_equal(d4rl["episodes/job_id"][:], want["job_id"])
+        np.testing.assert_array_equal(d4rl["episodes/goal_position"][:], want["goal_position"])
+        assert list(d4rl["episodes/robot"].asstr()[:3]) == ["sim-0"] * 3
+
+
+def test_episodes_span_chunks(
+    sources: list[EpisodeSource], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Rows go out in whole chunks: with chunks smaller than an episode, episodes split
+    across chunks and the store is still the same data."""
+    monkeypatch.setattr(merge_module, "CHUNK_ROWS", 7)
+    merge(sources, tmp_path / "out", "small-chunks")
+    with h5py.File(tmp_path / "out" / "small-chunks.hdf5") as d4rl:
+        assert d4rl["observations"].chunks == (7, OBS_SIZE)
+        np.testing.assert_array_equal(d4rl["observations"][:], expected(sources)["observations"])
+
+
+def test_a_merge_that_fails_leaves_no_dataset(sources: list[EpisodeSource], tmp_path: Path) -> None:
+    broken = EpisodeSource(tmp_path / "missing.hdf5", job_id=9, robot="sim-9", commit="0" * 40)
+    out = tmp_path / "out"
+    with pytest.raises(FileNotFoundError):
+        merge([*sources, broken], out, "broken")
+    assert list(out.iterdir()) == []
