@@ -12,6 +12,9 @@ In the output folder, for a dataset ``NAME``:
 - ``NAME.hdf5``: the same arrays under their D4RL keys, plus ``terminals`` (all False,
   as D4RL leaves them) and the per-episode provenance (``episodes/job_id``, ``robot``,
   ``commit``, ``goal_position``, ``goal_orientation``).
+- ``card/``: the dataset card (``card.py``): ``README.md``, ``stats.json`` and figures.
+- ``minari/NAME-v0``: a Minari dataset (``minari_export.py``: ``minari.load_dataset``
+  with ``MINARI_DATASETS_PATH`` set to the ``minari`` folder).
 
 Only completed episodes are merged (a dataset's episodes all have the task's length);
 :class:`MergeStats` counts those left out. Memory is bounded whatever the size of the
@@ -25,7 +28,7 @@ from __future__ import annotations
 import os
 import shutil
 import warnings
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -35,7 +38,11 @@ import h5py
 import numpy as np
 import zarr
 
+from trifinger_cluster.policy_interface.tasks import get_task
+
+from .card import DatasetCard
 from .episode_log import EpisodesLog, read_episodes
+from .minari_export import episode_buffer, minari_id, write_minari
 from .records import EpisodeEnd
 
 #: rows per chunk of the step arrays: 16,384 Push steps are 6.4 MB of observations
@@ -215,33 +222,81 @@ def _h5_append(dataset: h5py.Dataset, values: np.ndarray) -> None:
     dataset[start:] = values
 
 
-def merge(sources: Iterable[EpisodeSource], out_dir: Path, name: str) -> MergeStats:
-    """Merge the completed episodes of ``sources`` (in that order) into ``NAME.zarr`` and
-    ``NAME.hdf5`` in ``out_dir``."""
+def merge(
+    sources: Iterable[EpisodeSource],
+    out_dir: Path,
+    name: str,
+    minari: bool = True,
+    description: str = "",
+    author: str = "trifinger-cluster",
+    code_permalink: str | None = None,
+) -> MergeStats:
+    """Merge the completed episodes of ``sources`` (in that order) into ``NAME.zarr``,
+    ``NAME.hdf5`` and (``minari``) the Minari dataset ``minari/NAME-v0`` in ``out_dir``.
+
+    One pass: each job's log is read once, and every episode goes to all outputs before
+    the next log is read."""
+    sources = list(sources)
+    if not sources:
+        raise ValueError("no episode log to merge")
+    out_dir = Path(out_dir)
+    first: EpisodesLog | None = read_episodes(sources[0].path)
+    assert first is not None
+    obs_size, n_actions = first.observations.shape[1], first.actions.shape[1]
+    card = DatasetCard(name, get_task(str(first.attrs["task"])))
     stats = MergeStats()
-    writer: DatasetWriter | None = None
-    try:
+    minari_tmp = out_dir / f"{_PARTIAL}minari"
+    shutil.rmtree(minari_tmp, ignore_errors=True)
+
+    def completed(writer: DatasetWriter) -> Iterator[tuple[EpisodesLog, int]]:
+        nonlocal first
         for source in sources:
-            log = read_episodes(source.path)
+            if first is not None:
+                log, first = first, None  # read already, for the sizes
+            else:
+                log = read_episodes(source.path)
             stats.n_jobs += 1
-            if writer is None:
-                writer = DatasetWriter(
-                    out_dir, name, log.observations.shape[1], log.actions.shape[1]
-                ).__enter__()
             for i in range(log.n_episodes):
                 if log.end[i] is not EpisodeEnd.COMPLETED:
                     end = log.end[i].value
                     stats.left_out[end] = stats.left_out.get(end, 0) + 1
                     continue
                 writer.add_episode(log, i, source)
+                card.add(log, i, source.job_id, source.robot, source.commit)
                 stats.n_episodes += 1
                 stats.n_transitions += int(log.n_steps[i])
-            del log
-        if writer is None:
-            raise ValueError("no episode log to merge")
-    except BaseException as error:
-        if writer is not None:
-            writer.__exit__(type(error), error, error.__traceback__)
+                yield log, i
+
+    try:
+        with DatasetWriter(out_dir, name, obs_size, n_actions) as writer:
+            episodes = completed(writer)
+            if minari:
+                write_minari(
+                    minari_tmp,
+                    name,
+                    obs_size,
+                    n_actions,
+                    (episode_buffer(log, i) for log, i in episodes),
+                    description,
+                    author,
+                    code_permalink,
+                )
+            else:
+                for _ in episodes:
+                    pass
+    except BaseException:
+        shutil.rmtree(minari_tmp, ignore_errors=True)
         raise
-    writer.__exit__(None, None, None)
+    card.left_out = dict(stats.left_out)
+    card_tmp = out_dir / f"{_PARTIAL}card"
+    shutil.rmtree(card_tmp, ignore_errors=True)
+    card.write(card_tmp)
+    shutil.rmtree(out_dir / "card", ignore_errors=True)
+    os.replace(card_tmp, out_dir / "card")
+    if minari:
+        final = out_dir / "minari"
+        shutil.rmtree(final / minari_id(name), ignore_errors=True)
+        final.mkdir(exist_ok=True)
+        os.replace(minari_tmp / minari_id(name), final / minari_id(name))
+        shutil.rmtree(minari_tmp, ignore_errors=True)
     return stats

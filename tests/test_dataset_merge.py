@@ -5,6 +5,7 @@ with the per-job ``episodes.hdf5`` it came from."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -106,7 +107,12 @@ def test_the_reference_loader_reads_the_merged_store_unchanged(
     want = expected(sources)
     assert (stats.n_jobs, stats.n_episodes, stats.n_transitions) == (3, 7, 7 * STEPS)
     assert stats.left_out == {"policy_error": 1}
-    assert sorted(p.name for p in out.iterdir()) == ["push-sim-test.hdf5", "push-sim-test.zarr"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "card",
+        "minari",
+        "push-sim-test.hdf5",
+        "push-sim-test.zarr",
+    ]
     # compacted: the store's file holds its pages, not LMDB's whole address space
     (store_file,) = (out / "push-sim-test.zarr").iterdir()
     assert store_file.name == "data.mdb" and store_file.stat().st_size < 2**20
@@ -168,3 +174,64 @@ def test_a_merge_that_fails_leaves_no_dataset(sources: list[EpisodeSource], tmp_
     with pytest.raises(FileNotFoundError):
         merge([*sources, broken], out, "broken")
     assert list(out.iterdir()) == []
+
+
+def test_minari_loads_and_iterates_the_episodes(
+    sources: list[EpisodeSource], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import minari
+
+    out = tmp_path / "out"
+    merge(sources, out, "push-sim-test", description="a test campaign")
+    want = expected(sources)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(out / "minari"))
+    dataset = minari.load_dataset("push-sim-test-v0")
+    assert dataset.total_episodes == 7
+    # N observations and N - 1 transitions per episode (minari_export.py)
+    assert dataset.total_steps == 7 * (STEPS - 1)
+    starts = np.concatenate([[0], want["episode_ends"][:-1] + 1])
+    for episode, start in zip(dataset.iterate_episodes(), starts, strict=True):
+        rows = slice(int(start), int(start) + STEPS)
+        np.testing.assert_array_equal(episode.observations, want["observations"][rows])
+        np.testing.assert_array_equal(episode.actions, want["actions"][rows][:-1])
+        np.testing.assert_allclose(episode.rewards, want["rewards"][rows][:-1])
+        assert episode.truncations[-1] and not episode.truncations[:-1].any()
+        assert not episode.terminations.any()
+
+
+def test_the_card_has_the_papers_row_per_robot_success_and_provenance(
+    sources: list[EpisodeSource], tmp_path: Path
+) -> None:
+    out = tmp_path / "out"
+    merge(sources, out, "push-sim-test", minari=False)
+    want = expected(sources)
+    card = json.loads((out / "card" / "stats.json").read_text())
+    successes, transients, returns = [], [], []
+    for source in sources:
+        log = read_episodes(source.path)
+        for i in range(log.n_episodes):
+            if log.end[i] is EpisodeEnd.COMPLETED:
+                achieved = log.achieved[log.steps_of(i)]
+                successes.append(bool(achieved[-1]))
+                transients.append(bool(achieved.any()))
+                returns.append(float(log.rewards[log.steps_of(i)].astype(np.float64).sum()))
+    assert card["n_episodes"] == 7 and card["n_transitions"] == 7 * STEPS
+    assert card["duration_h"] == pytest.approx(7 * STEPS * 0.02 / 3600)
+    assert card["success_rate"] == pytest.approx(np.mean(successes))
+    assert card["transient_success_rate"] == pytest.approx(np.mean(transients))
+    assert card["mean_return"] == pytest.approx(np.mean(returns))
+    assert card["left_out"] == {"policy_error": 1}
+    per_robot = card["success_rate_per_robot"]
+    assert {robot: v["n_episodes"] for robot, v in per_robot.items()} == {
+        "sim-0": 3,
+        "sim-1": 2,
+        "sim-2": 2,
+    }
+    # the test's episodes are short: the check says so
+    assert card["episode_length"] == {"expected": 750, "found": [STEPS], "ok": False}
+    assert [e["job_id"] for e in card["episodes"]] == list(want["job_id"])
+    assert card["episodes"][0]["commit"] == sources[0].commit
+    readme = (out / "card" / "README.md").read_text()
+    assert f"| 7 | {7 * STEPS} |" in readme and "transient success rate" in readme
+    for figure in ("success_per_robot.png", "cube_distance_after_reset.png"):
+        assert (out / "card" / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
