@@ -108,7 +108,11 @@ class DatasetWriter:
         with warnings.catch_warnings():
             # deprecated in zarr 2, gone in 3: but it is the store the reference loader opens
             warnings.filterwarnings("ignore", "The LMDBStore is deprecated", FutureWarning)
-            self.store = zarr.LMDBStore(str(self.tmp_zarr))
+            # writemap off: pages go out with write(), so the file grows with the data
+            # (not to LMDB's whole address space) and the merge's memory does not grow
+            # with the store (written pages would stay mapped into the process); lock
+            # off: nobody else opens the store before it is renamed
+            self.store = zarr.LMDBStore(str(self.tmp_zarr), writemap=False, lock=False)
         self.root = zarr.group(store=self.store, overwrite=True)
         self.h5 = h5py.File(self.tmp_hdf5, "w")
         shapes = {
@@ -192,25 +196,18 @@ class DatasetWriter:
         exc: BaseException | None,
         traceback: TracebackType | None,
     ) -> None:
-        compact = self.out_dir / f"{_PARTIAL}{self.name}.compact.zarr"
         try:
             if exc_type is None:
                 self._finish()
-                # the working store's file is as large as LMDB's address space (sparse);
-                # the copy holds only the pages in use, and is what a download sends
-                shutil.rmtree(compact, ignore_errors=True)
-                compact.mkdir()
                 self.store.flush()
-                self.store.db.copy(str(compact), compact=True)
         finally:
             self.h5.close()
             self.store.close()
-            shutil.rmtree(self.tmp_zarr, ignore_errors=True)
         if exc_type is not None:
-            shutil.rmtree(compact, ignore_errors=True)
+            shutil.rmtree(self.tmp_zarr, ignore_errors=True)
             self.tmp_hdf5.unlink(missing_ok=True)
             return
-        for tmp, final in ((compact, self.final_zarr), (self.tmp_hdf5, self.final_hdf5)):
+        for tmp, final in ((self.tmp_zarr, self.final_zarr), (self.tmp_hdf5, self.final_hdf5)):
             if final.is_dir():
                 shutil.rmtree(final)
             os.replace(tmp, final)

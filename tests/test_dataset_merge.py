@@ -113,7 +113,7 @@ def test_the_reference_loader_reads_the_merged_store_unchanged(
         "push-sim-test.hdf5",
         "push-sim-test.zarr",
     ]
-    # compacted: the store's file holds its pages, not LMDB's whole address space
+    # the store's file holds its pages, not LMDB's whole address space (no sparse file)
     (store_file,) = (out / "push-sim-test.zarr").iterdir()
     assert store_file.name == "data.mdb" and store_file.stat().st_size < 2**20
 
