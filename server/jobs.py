@@ -11,7 +11,8 @@ from typing import Any
 from sqlalchemy import bindparam, func, select
 from sqlalchemy.orm import Session, joinedload, object_session
 
-from trifinger_cluster.policy_interface.protocol.names import API_PREFIX, JobStatus
+from trifinger_cluster.policy_interface.protocol.job_options import ActionNoise
+from trifinger_cluster.policy_interface.protocol.names import API_PREFIX, ClockMode, JobStatus
 from trifinger_cluster.policy_interface.repository_url import (
     RepositoryUrlError,
     check_ref,
@@ -34,6 +35,10 @@ _ENDS_BADLY = frozenset(
 #: Characters of a robot's state reason quoted in a waiting reason (a self-test summary
 #: can be long).
 _ROBOT_REASON_CHARS = 200
+RECORD_IMAGES_NEEDS_FAST_CLOCK = (
+    "recording camera images needs the fast clock (clock: fast): rendering the three "
+    "cameras takes longer than a realtime step has"
+)
 
 
 def submit_job(
@@ -44,6 +49,7 @@ def submit_job(
     evaluation_id: int | None = None,
     robot: Robot | None = None,
     check_quota: bool = True,
+    collection_id: int | None = None,
 ) -> Job:
     try:
         repository = check_repository_url(request.repository, settings.repository_policy())
@@ -51,6 +57,8 @@ def submit_job(
     except RepositoryUrlError as error:
         raise Invalid(str(error)) from None
     task = get_task(request.task)
+    if request.record_images and request.clock is not ClockMode.FAST:
+        raise Invalid(RECORD_IMAGES_NEEDS_FAST_CLOCK)
     if check_quota:
         enforce_quota(session, user, settings)
     if robot is None and request.robot is not None:
@@ -72,6 +80,9 @@ def submit_job(
         evaluation_id=evaluation_id,
         wall_time_s=settings.job_wall_time_s,
         excluded_robot_ids=[],
+        action_noise=None if request.action_noise is None else request.action_noise.model_dump(),
+        record_images=request.record_images,
+        collection_id=collection_id,
     )
     session.add(job)
     session.flush()
@@ -479,4 +490,7 @@ def job_public(
         created_at=job.created_at,
         started_at=job.started_at,
         finished_at=job.finished_at,
+        action_noise=None if job.action_noise is None else ActionNoise(**job.action_noise),
+        record_images=job.record_images,
+        collection_id=job.collection_id,
     )

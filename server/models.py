@@ -20,6 +20,7 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
     UniqueConstraint,
+    false,
 )
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
@@ -161,6 +162,39 @@ class Campaign(Base):
     user: Mapped[User] = relationship()
 
 
+class Collection(Base):
+    """A data-collection campaign: one policy run on a set of robots until the target
+    number of episodes is recorded (``collections.py``), then merged into a dataset."""
+
+    __tablename__ = "collections"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(64), unique=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id"), index=True)
+    task: Mapped[str] = mapped_column(String(16))
+    repository: Mapped[str] = mapped_column(Text)
+    ref: Mapped[str] = mapped_column(String(256))
+    #: the target in episodes; a target in hours is converted at creation
+    target_episodes: Mapped[int] = mapped_column(Integer)
+    #: the target as asked in hours of robot time, or None when asked in episodes
+    target_hours: Mapped[float | None] = mapped_column(Float)
+    #: the robots' names, fixed at creation
+    robots: Mapped[list[str]] = mapped_column(JSON)
+    episodes_per_job: Mapped[int] = mapped_column(Integer)
+    episode_length: Mapped[int | None] = mapped_column(Integer)
+    clock: Mapped[str] = mapped_column(String(16))
+    #: ``ActionNoise`` fields, or None
+    action_noise: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    record_images: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    #: when the target was reached (the last counted job ended)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    #: set by cancel: no further jobs are submitted
+    cancelled_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+
+    user: Mapped[User] = relationship()
+
+
 class RobotSet(Base):
     """An operator's named set of robots, e.g. the benchmark's hold-out robot."""
 
@@ -250,6 +284,12 @@ class Job(Base):
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     state_changed_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     wall_time_s: Mapped[float] = mapped_column(Float, default=3600.0)
+    #: ``ActionNoise`` fields (std_nm, period_steps), or None
+    action_noise: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    # a server default: the migration adds the column to a table that has rows
+    record_images: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    #: the data-collection campaign it collects episodes for (``collections.py``)
+    collection_id: Mapped[int | None] = mapped_column(ForeignKey("collections.id"), index=True)
 
     user: Mapped[User] = relationship()
     robot: Mapped[Robot | None] = relationship(foreign_keys=[robot_id])

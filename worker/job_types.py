@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Protocol
 
+from trifinger_cluster.policy_interface.protocol.job_options import ActionNoise
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import Task
 
@@ -59,6 +60,11 @@ class JobOrder:
     #: self-test and cube re-centring after the episodes; off only for the local
     #: validator, whose simulated robot is discarded
     post_job_checks: bool = True
+    #: Gaussian noise added to the policy's actions before they are applied
+    #: (weak-policy datasets); the episode log keeps the policy's actions too
+    action_noise: ActionNoise | None = None
+    #: record the cameras' images in the episode log (fast clock only)
+    record_images: bool = False
     #: repository, commit, user, ... copied into info.json
     info: Mapping[str, Any] = field(default_factory=dict)
 

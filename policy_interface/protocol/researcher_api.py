@@ -16,6 +16,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from .job_options import ActionNoise
 from .names import ClockMode, JobStatus, RobotState, TaskName
 from .robot_api import StoredText
 
@@ -42,6 +43,11 @@ class JobCreate(_Request):
     #: steps per episode (short drills); None is the task's
     episode_length: int | None = Field(default=None, ge=1, le=1500)
     clock: ClockMode = ClockMode.REALTIME
+    #: Gaussian noise the robot's worker adds to the policy's actions (weak datasets)
+    action_noise: ActionNoise | None = None
+    #: record the three cameras' images in the episode log (fast clock only: rendering
+    #: them costs more than a realtime step has)
+    record_images: bool = False
 
 
 class EvaluationCreate(_Request):
@@ -114,6 +120,10 @@ class JobPublic(_Answer):
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
+    action_noise: ActionNoise | None = None
+    record_images: bool = False
+    #: the data-collection campaign it collects for
+    collection_id: int | None = None
 
     @property
     def is_finished(self) -> bool:

@@ -17,6 +17,7 @@ from typing import Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
+from .job_options import ActionNoise
 from .names import ClockMode, JobStatus, RobotState, TaskName
 
 #: The largest value of an INTEGER column: 32 bits on PostgreSQL (SQLite's are 64).
@@ -130,6 +131,10 @@ class JobClaimed(_Answer):
     attempt: int
     wall_time_s: float
     robot_id: int
+    #: added by the worker to the policy's actions; the log keeps both
+    action_noise: ActionNoise | None = None
+    #: record the cameras' images in the episode log
+    record_images: bool = False
 
 
 class ArtifactStored(_Answer):

@@ -12,6 +12,7 @@ from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.exc import DBAPIError
 
+from trifinger_cluster.policy_interface.protocol.job_options import ActionNoise
 from trifinger_cluster.policy_interface.protocol.names import ClockMode, TaskName
 from trifinger_cluster.policy_interface.protocol.robot_api import (
     ExpectedJob,
@@ -179,6 +180,8 @@ def _claimed(job: Job, robot: Robot) -> JobClaimed:
         attempt=job.attempt,
         wall_time_s=job.wall_time_s,
         robot_id=robot.id,
+        action_noise=None if job.action_noise is None else ActionNoise(**job.action_noise),
+        record_images=job.record_images,
     )
 
 
