@@ -50,6 +50,18 @@ class Goal:
 
 
 @dataclass
+class CameraRecording:
+    """An episode's camera images, encoded as the datasets store them
+    (``camera_images.py``): every camera frame is ``n_cameras`` images in a row."""
+
+    #: encoded images, camera frame by camera frame, cameras in order within a frame
+    images: list[bytes]
+    #: per policy step k: the index in ``images`` of the first camera's image of the
+    #: camera frame observation k showed
+    obs_to_image: np.ndarray  # (n,) int64
+
+
+@dataclass
 class EpisodeRecord:
     """Per-step arrays of one episode; ``n`` steps were run (``n`` may be short on failure)."""
 
@@ -71,6 +83,11 @@ class EpisodeRecord:
     #: wall-clock duration of the episode in seconds
     duration_s: float = 0.0
     extra: dict[str, float] = field(default_factory=dict)
+    #: the policy's own actions, before the worker's action noise was added; None when
+    #: the job had no noise (then they are ``actions``)
+    policy_actions: np.ndarray | None = None  # (n, 9) float64
+    #: recorded camera images, or None when the job did not record them
+    camera_images: CameraRecording | None = None
 
     @property
     def n_steps(self) -> int:
