@@ -454,7 +454,7 @@ class JobRunner:
                 self.observer.on_episode_start(index, spec.n_episodes)
                 holding = move_fingers_to_initial(robot, camera_images=loop.send_images)
                 self._cube_needs_reset = True
-                goal = goal_for(spec.task, spec.robot_id, index)
+                goal = goal_for(spec.task, spec.robot_id, spec.goal_offset + index)
                 stage = f"the reset of episode {index}"
                 try:
                     if index == 0 and spec.warm_up_calls:

@@ -60,6 +60,9 @@ class JobOrder:
     #: self-test and cube re-centring after the episodes; off only for the local
     #: validator, whose simulated robot is discarded
     post_job_checks: bool = True
+    #: episode i meets the robot's goal number goal_offset + i: 0 for a benchmark's
+    #: fixed goals, further along for a data-collection job (fresh goals per job)
+    goal_offset: int = 0
     #: Gaussian noise added to the policy's actions before they are applied
     #: (weak-policy datasets); the episode log keeps the policy's actions too
     action_noise: ActionNoise | None = None

@@ -356,6 +356,7 @@ class RobotWorker:
             clock=ClockMode(claim.clock),
             episode_length=claim.episode_length,
             wall_time_s=claim.wall_time_s,
+            goal_offset=claim.goal_offset,
             action_noise=claim.action_noise,
             record_images=claim.record_images,
             # faults an operator injected (drills, tests): every new simulated robot

@@ -131,6 +131,9 @@ class JobClaimed(_Answer):
     attempt: int
     wall_time_s: float
     robot_id: int
+    #: episode i meets the robot's goal number goal_offset + i (0: the benchmark's
+    #: fixed goals)
+    goal_offset: int = Field(default=0, ge=0)
     #: added by the worker to the policy's actions; the log keeps both
     action_noise: ActionNoise | None = None
     #: record the cameras' images in the episode log
