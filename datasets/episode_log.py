@@ -1,7 +1,8 @@
 """The HDF5 episode log of a job (``episodes.hdf5``): its layout, writer and reader.
 
 This module is the only place that knows the layout; anything else reads the file through
-:func:`read_episodes`. Layout version 1::
+:func:`read_episodes` (and a log's camera images through :class:`LogImages`). Layout
+version 2 (version 1 is the same without the optional datasets; the reader reads both)::
 
     /                        file attributes describe the layout (see LAYOUT_ATTRS below)
     observations   (N, obs)  float32   D4RL keys, one row per policy step of all episodes
@@ -27,6 +28,22 @@ This module is the only place that knows the layout; anything else reads the fil
     episodes/duration_s      float64
     episodes/extra           str       JSON object of EpisodeRecord.extra
 
+Optional, created when the first episode that has them is written:
+
+    policy_actions (N, 9)    float32   the policy's actions before the worker's action noise
+                                       (EpisodeRecord.policy_actions); present when the job
+                                       had noise. Rows of an episode without them (none in
+                                       practice: a job's noise is on or off) copy ``actions``.
+    images         (M,)      vlen uint8  every encoded camera image of the job
+                                       (``camera_images.py``): frame after frame, n_cameras
+                                       images per frame in camera order; its attributes
+                                       are ``camera_images.image_attrs()``
+    obs_to_image_index (N,)  int64     index in ``images`` of the first camera's image of
+                                       the frame observation k showed; -1 in an episode
+                                       that recorded no images
+    episodes/first_image     int64     index in ``images`` of the episode's first image
+    episodes/n_images        int64     images the episode recorded (0: none)
+
 Episodes that did not complete are written too (their ``episodes/end`` says why); they may
 be shorter than the task's episode length and even empty. D4RL readers that split on
 ``timeouts`` should split on ``episode_ends`` instead, or keep only completed episodes: a
@@ -41,6 +58,13 @@ fills up, leaves the last complete file: every episode finished before. HDF5 its
 writes to the disk, because libhdf5 does not survive a failed write: a file whose flush
 hit ENOSPC cannot be closed, and the process segfaults when it exits. The log of one job
 is a few MB (an 8-episode Push job: ~3 MB), so the image is cheap to hold and rewrite.
+Camera images change that: the simulator's 3 cameras at 10 Hz make ~30 encoded frames
+per second of episode, ~0.1 MB each for a 270 x 270 frame of three cameras (the PNG of
+the Bayer mosaic, see ``camera_images.py``; a rendered scene compresses better than
+noise), so a 30 s Lift episode adds up to ~100 MB to the image held in memory and to
+every later rewrite, and a 6-episode job holds up to ~0.6 MB x 1,000 in memory and
+writes ~2 GB in all. Images are recorded on the fast clock only, where episodes are
+short or few.
 Within the file, per-episode datasets are grown last, ``episode_ends`` very last, and the
 reader trusts only episodes that ``episode_ends`` lists.
 """
@@ -61,9 +85,12 @@ import numpy as np
 
 from trifinger_cluster.policy_interface.tasks import N_JOINTS, TICKS_PER_STEP, Task
 
-from .records import EpisodeEnd, EpisodeRecord, Goal
+from . import camera_images
+from .records import CameraRecording, EpisodeEnd, EpisodeRecord, Goal
 
-LAYOUT_VERSION = 1
+LAYOUT_VERSION = 2
+#: layouts this reader reads; version 1 has none of the optional datasets
+READABLE_LAYOUT_VERSIONS = (1, 2)
 FORMAT = "trifinger-cluster episodes"
 
 OBSERVATION_LAYOUT = (
@@ -144,6 +171,21 @@ _EPISODE_COLUMNS = (
     _Column("episodes/extra", _STRING, (), "JSON object of extra per-episode numbers"),
     _Column("episode_ends", np.int64, (), "index of the last step of each episode"),
 )
+_POLICY_ACTIONS = _Column(
+    "policy_actions", np.float32, (N_JOINTS,), "the policy's actions before the action noise"
+)
+_OBS_TO_IMAGE = _Column(
+    "obs_to_image_index",
+    np.int64,
+    (),
+    "index in images of the first camera's image of the frame observation k showed; "
+    "-1 when the episode recorded no images",
+)
+_FIRST_IMAGE = _Column("episodes/first_image", np.int64, (), "index of the first image")
+_N_IMAGES = _Column("episodes/n_images", np.int64, (), "images the episode recorded")
+_IMAGES = "images"
+#: encoded images per HDF5 chunk of ``images``: one chunk is ~3 MB
+_IMAGE_CHUNK_ROWS = 32
 
 
 class EpisodeLogWriter:
@@ -272,6 +314,7 @@ class EpisodeLogWriter:
         }
         for name, values in steps.items():
             _append(f[name], values)
+        optional = self._write_optional_steps(record, first)
         episode: dict[str, Any] = {
             "episodes/index": record.episode_index,
             "episodes/robot_id": record.robot_id,
@@ -283,6 +326,7 @@ class EpisodeLogWriter:
             "episodes/message": record.message,
             "episodes/duration_s": record.duration_s,
             "episodes/extra": json.dumps({k: float(v) for k, v in record.extra.items()}),
+            **optional,
             "episode_ends": first + n - 1,
         }
         # Insertion order above follows _EPISODE_COLUMNS: episode_ends is written last.
@@ -291,6 +335,56 @@ class EpisodeLogWriter:
         self._n_steps += n
         self._n_episodes += 1
         self._persist()
+
+    def _write_optional_steps(self, record: EpisodeRecord, first: int) -> dict[str, int]:
+        """Append the policy actions and camera images (creating their datasets the first
+        time an episode has them); returns the optional per-episode values."""
+        f = self._require_open()
+        if record.policy_actions is not None and _POLICY_ACTIONS.name not in f:
+            self._create(_POLICY_ACTIONS, _STEP_CHUNK_ROWS, compress=True)
+            _append(f[_POLICY_ACTIONS.name], f["actions"][:first])
+        if _POLICY_ACTIONS.name in f:
+            own = record.policy_actions
+            _append(f[_POLICY_ACTIONS.name], record.actions if own is None else own)
+        recording = record.camera_images
+        if recording is None and _IMAGES not in f:
+            return {}
+        if _IMAGES not in f:
+            self._create_image_datasets(first)
+        images = f[_IMAGES]
+        first_image = int(images.shape[0])
+        if recording is None:
+            _append(f[_OBS_TO_IMAGE.name], np.full(record.n_steps, -1, dtype=np.int64))
+            return {_FIRST_IMAGE.name: first_image, _N_IMAGES.name: 0}
+        if recording.images:
+            encoded = np.empty(len(recording.images), dtype=object)
+            encoded[:] = [np.frombuffer(image, dtype=np.uint8) for image in recording.images]
+            images.resize(first_image + len(encoded), axis=0)
+            images[first_image:] = encoded
+        index = np.asarray(recording.obs_to_image, dtype=np.int64) + first_image
+        _append(f[_OBS_TO_IMAGE.name], index)
+        return {_FIRST_IMAGE.name: first_image, _N_IMAGES.name: len(recording.images)}
+
+    def _create_image_datasets(self, first_step: int) -> None:
+        f = self._require_open()
+        images = f.create_dataset(
+            _IMAGES,
+            shape=(0,),
+            maxshape=(None,),
+            chunks=(_IMAGE_CHUNK_ROWS,),
+            dtype=h5py.vlen_dtype(np.dtype(np.uint8)),
+        )
+        images.attrs["description"] = (
+            "encoded camera images (trifinger_cluster.datasets.camera_images), frame after "
+            "frame, n_cameras images per frame in camera order"
+        )
+        for key, value in camera_images.image_attrs().items():
+            images.attrs[key] = value
+        self._create(_OBS_TO_IMAGE, _STEP_CHUNK_ROWS, compress=True)
+        _append(f[_OBS_TO_IMAGE.name], np.full(first_step, -1, dtype=np.int64))
+        for col in (_FIRST_IMAGE, _N_IMAGES):
+            self._create(col, _EPISODE_CHUNK_ROWS, compress=True)
+            _append(f[col.name], np.zeros(self._n_episodes, dtype=np.int64))
 
     def _check_shapes(self, record: EpisodeRecord, n: int) -> None:
         expected: dict[str, tuple[int, ...]] = {
@@ -307,6 +401,13 @@ class EpisodeLogWriter:
             for name, shape in expected.items()
             if np.shape(getattr(record, name)) != shape
         ]
+        if record.policy_actions is not None and np.shape(record.policy_actions) != (n, N_JOINTS):
+            wrong.append(
+                f"policy_actions has shape {np.shape(record.policy_actions)}, "
+                f"expected {(n, N_JOINTS)}"
+            )
+        if record.camera_images is not None:
+            wrong += _recording_problems(record.camera_images, n)
         if np.shape(record.goal.position) != (3,):
             wrong.append(f"goal.position has shape {np.shape(record.goal.position)}")
         if np.shape(record.goal.orientation) != (4,):
@@ -334,6 +435,27 @@ class EpisodeLogWriter:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+def _recording_problems(recording: CameraRecording, n: int) -> list[str]:
+    index = np.asarray(recording.obs_to_image)
+    n_images = len(recording.images)
+    if index.shape != (n,):
+        return [f"camera_images.obs_to_image has shape {index.shape}, expected {(n,)}"]
+    problems = []
+    if n_images % camera_images.N_CAMERAS:
+        problems.append(
+            f"camera_images has {n_images} images, not whole frames of "
+            f"{camera_images.N_CAMERAS} cameras"
+        )
+    if n and (index.min() < 0 or index.max() + camera_images.N_CAMERAS > n_images):
+        problems.append(
+            f"camera_images.obs_to_image points outside its {n_images} images "
+            f"({index.min()} .. {index.max()})"
+        )
+    elif n and np.any(index % camera_images.N_CAMERAS):
+        problems.append("camera_images.obs_to_image points inside a frame, not at its start")
+    return problems
 
 
 def _append(ds: h5py.Dataset, values: np.ndarray) -> None:
@@ -378,10 +500,45 @@ class EpisodesLog:
     duration_s: np.ndarray
     extra: list[dict[str, float]]
     attrs: dict[str, Any] = field(default_factory=dict)
+    #: (N, 9) float32 when the job had action noise, else None
+    policy_actions: np.ndarray | None = None
+    #: per step, the index in the log's images (see the layout); None without images
+    obs_to_image_index: np.ndarray | None = None
+    #: per episode, its first image and how many it has; None without images
+    first_image: np.ndarray | None = None
+    n_images: np.ndarray | None = None
+    #: the encoded images, when read (``read_episodes(images=True)``)
+    images: list[bytes] | None = None
+    #: the attributes of the images (``camera_images.image_attrs()``); empty without
+    image_attrs: dict[str, Any] = field(default_factory=dict)
 
     @property
     def n_episodes(self) -> int:
         return len(self.end)
+
+    @property
+    def has_images(self) -> bool:
+        """Whether the log has camera images (some of its episodes may have none)."""
+        return self.obs_to_image_index is not None
+
+    def images_of(self, i: int) -> slice:
+        """Indices in the log's images of episode ``i``'s images (empty when it has none)."""
+        if self.first_image is None or self.n_images is None:
+            return slice(0, 0)
+        start = int(self.first_image[i])
+        return slice(start, start + int(self.n_images[i]))
+
+    def camera_recording(self, i: int) -> CameraRecording | None:
+        """Episode ``i``'s images as recorded, or None when it has none."""
+        images = self.images_of(i)
+        if images.stop == images.start or self.obs_to_image_index is None:
+            return None
+        if self.images is None:
+            raise ValueError("the log was read without its images (read_episodes(images=False))")
+        return CameraRecording(
+            images=self.images[images],
+            obs_to_image=self.obs_to_image_index[self.steps_of(i)] - images.start,
+        )
 
     def steps_of(self, i: int) -> slice:
         """Rows of episode ``i`` (position in the file, not ``episode_index``)."""
@@ -411,6 +568,10 @@ class EpisodesLog:
             message=self.message[i],
             duration_s=float(self.duration_s[i]),
             extra=dict(self.extra[i]),
+            policy_actions=(
+                None if self.policy_actions is None else self.policy_actions[s].astype(np.float64)
+            ),
+            camera_images=self.camera_recording(i),
         )
 
 
@@ -425,17 +586,60 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def read_episodes(path: Path) -> EpisodesLog:
-    """Read a whole log, also one whose writer died: only fully written episodes appear."""
+def _check_format(path: Path, f: h5py.File) -> dict[str, Any]:
+    attrs = {key: _plain(value) for key, value in f.attrs.items()}
+    if attrs.get("format") != FORMAT:
+        raise ValueError(f"{path} is not a {FORMAT} file (format={attrs.get('format')!r})")
+    version = attrs.get("layout_version")
+    if version not in READABLE_LAYOUT_VERSIONS:
+        raise ValueError(
+            f"{path} has layout_version {version!r}; this reader knows "
+            f"{', '.join(map(str, READABLE_LAYOUT_VERSIONS))}"
+        )
+    return attrs
+
+
+def _encoded(rows: np.ndarray) -> list[bytes]:
+    return [np.asarray(row, dtype=np.uint8).tobytes() for row in rows]
+
+
+class LogImages:
+    """A log's encoded camera images, read a range at a time (the merge's way: a whole
+    job's images need not fit in memory); use as a context manager."""
+
+    def __init__(self, path: Path) -> None:
+        self._file = h5py.File(path, "r")
+        try:
+            _check_format(Path(path), self._file)
+        except BaseException:
+            self._file.close()
+            raise
+
+    def read(self, images: slice) -> list[bytes]:
+        """The encoded images ``images`` (e.g. ``EpisodesLog.images_of(i)``)."""
+        if images.stop == images.start:
+            return []
+        return _encoded(self._file[_IMAGES][images])
+
+    def __enter__(self) -> LogImages:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self._file.close()
+
+
+def read_episodes(path: Path, images: bool = True) -> EpisodesLog:
+    """Read a whole log, also one whose writer died: only fully written episodes appear.
+
+    ``images=False`` leaves the encoded images on disk (``EpisodesLog.images`` None; read
+    them with :class:`LogImages`); their indices are read either way."""
     with h5py.File(path, "r") as f:
-        attrs = {key: _plain(value) for key, value in f.attrs.items()}
-        if attrs.get("format") != FORMAT:
-            raise ValueError(f"{path} is not a {FORMAT} file (format={attrs.get('format')!r})")
-        version = attrs.get("layout_version")
-        if version != LAYOUT_VERSION:
-            raise ValueError(
-                f"{path} has layout_version {version!r}; this reader knows {LAYOUT_VERSION}"
-            )
+        attrs = _check_format(Path(path), f)
         # episode_ends is grown last, so its length counts the episodes written completely.
         n_episodes = int(f["episode_ends"].shape[0])
         first = np.asarray(f["episodes/first_step"][:n_episodes], dtype=np.int64)
@@ -450,6 +654,24 @@ def read_episodes(path: Path) -> EpisodesLog:
 
         def strings(name: str) -> list[str]:
             return [str(s) for s in f[name].asstr()[:n_episodes]]
+
+        optional: dict[str, Any] = {}
+        if _POLICY_ACTIONS.name in f:
+            optional["policy_actions"] = steps(_POLICY_ACTIONS.name)
+        if _IMAGES in f:
+            first_image = per_episode(_FIRST_IMAGE.name)
+            n_images = per_episode(_N_IMAGES.name)
+            optional["obs_to_image_index"] = steps(_OBS_TO_IMAGE.name)
+            optional["first_image"] = first_image
+            optional["n_images"] = n_images
+            optional["image_attrs"] = {
+                key: _plain(value)
+                for key, value in f[_IMAGES].attrs.items()
+                if key != "description"
+            }
+            if images:
+                n_written = int(first_image[-1] + n_images[-1]) if n_episodes else 0
+                optional["images"] = _encoded(f[_IMAGES][:n_written]) if n_written else []
 
         return EpisodesLog(
             observations=steps("observations"),
@@ -477,4 +699,5 @@ def read_episodes(path: Path) -> EpisodesLog:
                 {k: float(v) for k, v in json.loads(s).items()} for s in strings("episodes/extra")
             ],
             attrs=attrs,
+            **optional,
         )

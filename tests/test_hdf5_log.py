@@ -8,18 +8,21 @@ import subprocess
 import sys
 import textwrap
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
 import pytest
 
+from trifinger_cluster.datasets import camera_images
 from trifinger_cluster.datasets.episode_log import (
     FORMAT,
     LAYOUT_VERSION,
     EpisodeLogWriter,
+    LogImages,
     read_episodes,
 )
-from trifinger_cluster.datasets.records import EpisodeEnd, EpisodeRecord, Goal
+from trifinger_cluster.datasets.records import CameraRecording, EpisodeEnd, EpisodeRecord, Goal
 from trifinger_cluster.policy_interface.tasks import LIFT, PUSH
 
 OBS_SIZE = 97
@@ -126,7 +129,7 @@ def test_layout_attributes(tmp_path: Path) -> None:
     write(path, [make_record(0)], job_id="job-42", seed=7, sim_dt=0.001)
     log = read_episodes(path)
     a = log.attrs
-    assert a["layout_version"] == LAYOUT_VERSION == 1
+    assert a["layout_version"] == LAYOUT_VERSION == 2
     assert a["format"] == FORMAT == "trifinger-cluster episodes"
     assert a["task"] == "push"
     assert a["robot_id"] == 3
@@ -247,3 +250,114 @@ def test_reader_ignores_half_written_episode(tmp_path: Path) -> None:
     assert log.n_episodes == 1
     assert log.observations.shape[0] == log.rewards.shape[0] == log.t_obs.shape[0] == 5
     assert log.episode_index.shape == (1,)
+
+
+def fake_recording(n: int, n_frames: int, seed: int) -> CameraRecording:
+    """n steps showing n_frames frames in turn; the images are arbitrary bytes (the log
+    stores them as given)."""
+    rng = np.random.default_rng(seed)
+    n_images = n_frames * camera_images.N_CAMERAS
+    images = [rng.bytes(int(rng.integers(0, 50))) for _ in range(n_images)]
+    frame = np.minimum(np.arange(n) // 2, n_frames - 1)
+    return CameraRecording(images=images, obs_to_image=frame * camera_images.N_CAMERAS)
+
+
+def with_extras(r: EpisodeRecord, n_frames: int, seed: int) -> EpisodeRecord:
+    r.policy_actions = r.actions + np.random.default_rng(seed).normal(0, 0.1, r.actions.shape)
+    r.camera_images = fake_recording(r.n_steps, n_frames, seed)
+    return r
+
+
+def test_policy_actions_and_camera_images_round_trip(tmp_path: Path) -> None:
+    died_at_once = make_record(2, n=0, end=EpisodeEnd.POLICY_DIED)
+    died_at_once.policy_actions = np.zeros((0, 9))
+    died_at_once.camera_images = CameraRecording(images=[], obs_to_image=np.zeros(0, np.int64))
+    records = [
+        make_record(0, n=4),  # neither: the optional datasets appear with a later episode
+        with_extras(make_record(1, n=6), n_frames=3, seed=1),
+        died_at_once,
+        with_extras(make_record(3, n=5), n_frames=3, seed=3),
+    ]
+    path = tmp_path / "episodes.hdf5"
+    write(path, records)
+    log = read_episodes(path)
+    assert log.has_images and log.policy_actions is not None and log.images is not None
+    assert log.policy_actions.dtype == np.float32 and log.obs_to_image_index.dtype == np.int64
+    assert log.image_attrs == camera_images.image_attrs()
+    assert len(log.images) == (3 + 3) * camera_images.N_CAMERAS
+    # the first episode had neither: its actions stand in, and it points at no image
+    np.testing.assert_array_equal(log.policy_actions[:4], log.actions[:4])
+    np.testing.assert_array_equal(log.obs_to_image_index[:4], -1)
+    assert log.record(0).camera_images is None
+    offset = 0
+    for i, r in enumerate(records[1:], start=1):
+        back = log.record(i)
+        assert r.policy_actions is not None and back.policy_actions is not None
+        np.testing.assert_array_equal(back.policy_actions, r.policy_actions.astype(np.float32))
+        assert r.camera_images is not None
+        if not r.camera_images.images:
+            assert back.camera_images is None
+            continue
+        assert back.camera_images is not None
+        assert back.camera_images.images == r.camera_images.images
+        np.testing.assert_array_equal(back.camera_images.obs_to_image, r.camera_images.obs_to_image)
+        # the file's index is global: into all the log's images
+        np.testing.assert_array_equal(
+            log.obs_to_image_index[log.steps_of(i)], r.camera_images.obs_to_image + offset
+        )
+        offset += len(r.camera_images.images)
+
+    lazy = read_episodes(path, images=False)
+    assert lazy.images is None and lazy.has_images
+    with LogImages(path) as images:
+        assert images.read(lazy.images_of(3)) == records[3].camera_images.images  # type: ignore[union-attr]
+    with pytest.raises(ValueError, match="without its images"):
+        lazy.record(1)
+
+
+def test_a_log_without_extras_has_none(tmp_path: Path) -> None:
+    path = tmp_path / "episodes.hdf5"
+    write(path, [make_record(0)])
+    log = read_episodes(path)
+    assert log.policy_actions is None and not log.has_images and log.images is None
+    back = log.record(0)
+    assert back.policy_actions is None and back.camera_images is None
+    with h5py.File(path, "r") as f:
+        assert "images" not in f and "policy_actions" not in f
+
+
+def test_a_layout_1_log_still_reads(tmp_path: Path) -> None:
+    path = tmp_path / "episodes.hdf5"
+    write(path, [make_record(0, n=5)])
+    with h5py.File(path, "a") as f:
+        f.attrs["layout_version"] = 1
+    log = read_episodes(path)
+    assert log.n_episodes == 1 and log.attrs["layout_version"] == 1
+    np.testing.assert_array_equal(log.observations, make_record(0, n=5).observations)
+    with h5py.File(path, "a") as f:
+        f.attrs["layout_version"] = 99
+    with pytest.raises(ValueError, match="layout_version 99"):
+        read_episodes(path)
+
+
+@pytest.mark.parametrize(
+    "spoil, message",
+    [
+        (lambda r: setattr(r, "policy_actions", r.actions[:, :8]), "policy_actions has shape"),
+        (
+            lambda r: setattr(r.camera_images, "obs_to_image", np.zeros(2, np.int64)),
+            "obs_to_image has shape",
+        ),
+        (lambda r: r.camera_images.images.pop(), "not whole frames"),
+        (lambda r: r.camera_images.obs_to_image.__iadd__(3), "points outside"),
+        (lambda r: r.camera_images.obs_to_image.__setitem__(0, 1), "inside a frame"),
+    ],
+)
+def test_bad_extras_are_refused(tmp_path: Path, spoil: Any, message: str) -> None:
+    path = tmp_path / "episodes.hdf5"
+    with EpisodeLogWriter(path, PUSH, robot_id=3, obs_size=OBS_SIZE) as w:
+        bad = with_extras(make_record(0, n=6), n_frames=3, seed=0)
+        spoil(bad)
+        with pytest.raises(ValueError, match=message):
+            w.write_episode(bad)
+    assert read_episodes(path).n_episodes == 0
