@@ -14,6 +14,8 @@ from .protocol.names import TaskName as TaskName
 TICKS_PER_SECOND = 1000
 #: One policy step lasts this many robot ticks (50 Hz policy).
 TICKS_PER_STEP = 20
+#: One policy step in seconds of robot time.
+STEP_SECONDS = TICKS_PER_STEP / TICKS_PER_SECOND
 #: Torque limit of every TriFingerPro joint in Nm.
 TORQUE_LIMIT_NM = 0.397
 N_JOINTS = 9

@@ -81,6 +81,13 @@ def serving_since(session: Session, settings: ServerSettings) -> datetime | None
     return since
 
 
+def instance_serving(session: Session, instance: str, settings: ServerSettings) -> bool:
+    """Whether the API process ``instance`` still beats."""
+    fresh = utcnow() - timedelta(seconds=break_after_s(settings))
+    seen = session.scalar(select(ApiInstance.last_seen_at).where(ApiInstance.id == instance))
+    return seen is not None and seen >= fresh
+
+
 class ApiLiveness:
     """The API process's beat thread. :meth:`start` beats once before it returns."""
 

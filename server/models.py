@@ -164,7 +164,7 @@ class Campaign(Base):
 
 class Collection(Base):
     """A data-collection campaign: one policy run on a set of robots until the target
-    number of episodes is recorded (``collections.py``), then merged into a dataset."""
+    number of episodes is recorded (``data_collection.py``), then merged into a dataset."""
 
     __tablename__ = "collections"
 
@@ -193,6 +193,29 @@ class Collection(Base):
     cancelled_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
     user: Mapped[User] = relationship()
+
+
+class DatasetBuild(Base):
+    """The last merge of a collection's episodes into a dataset (``collection_dataset.py``)."""
+
+    __tablename__ = "dataset_builds"
+
+    collection_id: Mapped[int] = mapped_column(ForeignKey("collections.id"), primary_key=True)
+    #: a ``DatasetBuildState`` value
+    state: Mapped[str] = mapped_column(String(16))
+    #: counts up with every build; the build's folder is named after it
+    number: Mapped[int] = mapped_column(Integer)
+    include_failed_self_test: Mapped[bool] = mapped_column(Boolean)
+    minari: Mapped[bool] = mapped_column(Boolean)
+    requested_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    #: the API process building it: a build whose process is gone may be started again
+    builder: Mapped[str] = mapped_column(String(64))
+    error: Mapped[str | None] = mapped_column(Text)
+    n_episodes: Mapped[int] = mapped_column(Integer, default=0)
+    n_transitions: Mapped[int] = mapped_column(Integer, default=0)
+    #: [{"name", "size", "sha256"}] of the built files, relative to the build's folder
+    files: Mapped[list[dict[str, Any]]] = mapped_column(JSON, default=list)
 
 
 class RobotSet(Base):
@@ -288,7 +311,7 @@ class Job(Base):
     action_noise: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     # a server default: the migration adds the column to a table that has rows
     record_images: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
-    #: the data-collection campaign it collects episodes for (``collections.py``)
+    #: the data-collection campaign it collects episodes for (``data_collection.py``)
     collection_id: Mapped[int | None] = mapped_column(ForeignKey("collections.id"), index=True)
 
     user: Mapped[User] = relationship()

@@ -24,6 +24,7 @@ PACKAGES = ("policy_interface", "client", "datasets", "worker", "server")
 ROUTE_MODULES = (
     "benchmark_setup",
     "campaigns",
+    "collections",
     "dashboard",
     "evaluations",
     "internal",

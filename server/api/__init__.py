@@ -14,6 +14,7 @@ from trifinger_cluster.policy_interface.protocol.names import API_PREFIX
 from . import (
     benchmark_setup,
     campaigns,
+    collections,
     dashboard,
     evaluations,
     internal,
@@ -27,6 +28,7 @@ api = APIRouter(prefix=API_PREFIX)
 api.include_router(jobs.router)
 api.include_router(evaluations.router)
 api.include_router(campaigns.router)
+api.include_router(collections.router)
 api.include_router(leaderboards.router)
 api.include_router(benchmark_setup.router)
 api.include_router(robots.router)

@@ -23,6 +23,7 @@ from trifinger_cluster.policy_interface.protocol.robot_api import (
 from .. import claim_ahead, prefetch
 from .. import robots as robot_service
 from ..artifacts import check_artifact_name, database_full_error, record_artifact, storage_full
+from ..data_collection import goal_offset
 from ..errors import Forbidden, Invalid, refusals
 from ..models import Job, Robot, RobotState
 from ..schemas import (
@@ -180,6 +181,7 @@ def _claimed(job: Job, robot: Robot) -> JobClaimed:
         attempt=job.attempt,
         wall_time_s=job.wall_time_s,
         robot_id=robot.id,
+        goal_offset=goal_offset(job),
         action_noise=None if job.action_noise is None else ActionNoise(**job.action_noise),
         record_images=job.record_images,
     )

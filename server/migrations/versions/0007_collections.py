@@ -5,7 +5,8 @@ Revises: 0006_campaigns
 Create Date: 2026-12-18
 
 A collection runs one policy on a set of robots until a target number of episodes is
-recorded (``server/collections.py``). ``jobs`` gains the collection it collects for and
+recorded (``server/data_collection.py``), and ``dataset_builds`` its last merge into a
+dataset (``server/collection_dataset.py``). ``jobs`` gains the collection it collects for and
 two options any job may have: action noise added by the worker, and camera images
 recorded in the episode log.
 """
@@ -45,6 +46,23 @@ def upgrade() -> None:
         sa.Column("cancelled_at", sa.DateTime(timezone=True), nullable=True),
     )
     op.create_index("ix_collections_user_id", "collections", ["user_id"])
+    op.create_table(
+        "dataset_builds",
+        sa.Column(
+            "collection_id", sa.Integer(), sa.ForeignKey("collections.id"), primary_key=True
+        ),
+        sa.Column("state", sa.String(16), nullable=False),
+        sa.Column("number", sa.Integer(), nullable=False),
+        sa.Column("include_failed_self_test", sa.Boolean(), nullable=False),
+        sa.Column("minari", sa.Boolean(), nullable=False),
+        sa.Column("requested_at", sa.DateTime(timezone=True), nullable=False),
+        sa.Column("finished_at", sa.DateTime(timezone=True), nullable=True),
+        sa.Column("builder", sa.String(64), nullable=False),
+        sa.Column("error", sa.Text(), nullable=True),
+        sa.Column("n_episodes", sa.Integer(), nullable=False),
+        sa.Column("n_transitions", sa.Integer(), nullable=False),
+        sa.Column("files", sa.JSON(), nullable=False),
+    )
     # batch mode: SQLite rebuilds the table to add the foreign key
     with op.batch_alter_table("jobs") as batch_op:
         batch_op.add_column(sa.Column("action_noise", sa.JSON(), nullable=True))
@@ -65,5 +83,6 @@ def downgrade() -> None:
         batch_op.drop_column("collection_id")
         batch_op.drop_column("record_images")
         batch_op.drop_column("action_noise")
+    op.drop_table("dataset_builds")
     op.drop_index("ix_collections_user_id", table_name="collections")
     op.drop_table("collections")

@@ -1,0 +1,425 @@
+"""Data-collection campaigns: one policy recorded job after job until a target is reached.
+
+The paper's datasets were made this way: jobs of 8 Push (or 6 Lift) episodes run across
+the robots, the robots self-test after every job, and a robot that fails is taken out of
+service. Here a collection keeps at most one job queued or running per robot; each
+dispatcher round (``top_up``, called under the round's lock) submits a job for every
+robot of the collection that is in service and has none, until the episodes recorded
+and pending reach the target. The jobs are ordinary jobs of the owner, pinned to their
+robot, so the dispatcher's fair share between users applies to them.
+
+What a job contributes (``CollectionJobUse``):
+
+- its completed episodes are *counted*, whatever ended the job afterwards (a policy error
+  in episode 5 keeps episodes 0-4);
+- a job ended by host errors is left out, and its episodes are collected again;
+- a job whose robot failed the self-test after it is flagged *self_test_failed*: the
+  robot may have been broken while it recorded, so its episodes are dropped from the
+  dataset by default and collected again;
+- a job that completed nothing is *empty*. After ``MAX_EMPTY_FAILURES_IN_A_ROW`` failed
+  empty jobs in a row the collection stops as *failed*: that policy records nothing.
+
+Every collection job meets fresh goals: job ``j`` starts at goal ``j × GOAL_STRIDE`` of
+its robot's goal sequence, where a benchmark starts at 0.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, joinedload
+
+from trifinger_cluster.policy_interface.protocol.collection_api import (
+    CollectionCreate,
+    CollectionJob,
+    CollectionJobUse,
+    CollectionProgress,
+    CollectionPublic,
+    CollectionState,
+    CollectionSummary,
+)
+from trifinger_cluster.policy_interface.protocol.job_options import ActionNoise
+from trifinger_cluster.policy_interface.protocol.names import (
+    ACTIVE_STATES,
+    API_PREFIX,
+    FINAL_STATES,
+    ClockMode,
+    JobStatus,
+)
+from trifinger_cluster.policy_interface.repository_url import (
+    RepositoryUrlError,
+    check_ref,
+    check_repository_url,
+)
+from trifinger_cluster.policy_interface.tasks import STEP_SECONDS, get_task
+
+from .auth import may_see_all_jobs
+from .errors import Conflict, Invalid, NotFound
+from .evaluations import ended_by_host_errors, robots_in_service
+from .jobs import RECORD_IMAGES_NEEDS_FAST_CLOCK, cancel_job, submit_job
+from .models import Collection, Job, Robot, SelfTestRecord, User, utcnow
+from .robot_states import UNAVAILABLE
+from .schemas import JobCreate
+from .settings import ServerSettings
+
+#: goals per collection job on the robot's goal sequence (the most episodes a job has)
+GOAL_STRIDE = 100
+#: failed jobs in a row without a completed episode that stop a collection
+MAX_EMPTY_FAILURES_IN_A_ROW = 3
+#: job states that may still record episodes (``host_error`` is retried)
+_PENDING_STATES = frozenset({JobStatus.QUEUED, JobStatus.HOST_ERROR, *ACTIVE_STATES})
+
+
+def goal_offset(job: Job) -> int:
+    """Where the job's goals start on its robot's goal sequence."""
+    return 0 if job.collection_id is None else job.id * GOAL_STRIDE
+
+
+# -- creating -----------------------------------------------------------------------
+
+
+def _collection_robots(session: Session, names: list[str] | None) -> list[Robot]:
+    if names is None:
+        robots = robots_in_service(session)
+        if not robots:
+            raise Invalid("no robot is in service: a collection needs at least one")
+        return robots
+    if len(set(names)) != len(names):
+        raise Invalid(f"a robot is named twice in {names}")
+    found = {r.name: r for r in session.scalars(select(Robot).where(Robot.name.in_(names)))}
+    unknown = [n for n in names if n not in found]
+    if unknown:
+        raise Invalid(
+            f"robot {', '.join(map(repr, unknown))} does not exist; "
+            f"GET {API_PREFIX}/robots lists them"
+        )
+    return sorted(found.values(), key=lambda r: r.name)
+
+
+def target_episodes(request: CollectionCreate, episode_steps: int) -> int:
+    """The target in episodes; hours of robot time are rounded up to whole episodes."""
+    if request.target_episodes is not None:
+        return int(request.target_episodes)
+    hours = float(request.target_hours)
+    return max(1, math.ceil(hours * 3600.0 / (episode_steps * STEP_SECONDS)))
+
+
+def _name_taken(name: str) -> Conflict:
+    return Conflict(f"a collection named {name!r} exists already; choose another name")
+
+
+def create_collection(
+    session: Session, user: User, request: CollectionCreate, settings: ServerSettings
+) -> Collection:
+    if session.scalar(select(Collection.id).where(Collection.name == request.name)) is not None:
+        raise _name_taken(request.name)
+    if request.record_images and request.clock is not ClockMode.FAST:
+        raise Invalid(RECORD_IMAGES_NEEDS_FAST_CLOCK)
+    try:
+        repository = check_repository_url(request.repository, settings.repository_policy())
+        ref = check_ref(request.ref)
+    except RepositoryUrlError as error:
+        raise Invalid(str(error)) from None
+    robots = _collection_robots(session, request.robots)
+    task = get_task(request.task)
+    collection = Collection(
+        name=request.name,
+        user_id=user.id,
+        task=task.name.value,
+        repository=repository,
+        ref=ref,
+        target_episodes=target_episodes(request, request.episode_length or task.episode_length),
+        target_hours=request.target_hours,
+        robots=[r.name for r in robots],
+        episodes_per_job=request.episodes_per_job or task.default_episodes_per_job,
+        episode_length=request.episode_length,
+        clock=request.clock.value,
+        action_noise=None if request.action_noise is None else request.action_noise.model_dump(),
+        record_images=request.record_images,
+    )
+    try:
+        # a savepoint: a concurrent creation of the same name that committed first makes
+        # this insert fail on the unique index, a 409 and not a 500
+        with session.begin_nested():
+            session.add(collection)
+    except IntegrityError:
+        raise _name_taken(request.name) from None
+    return collection
+
+
+# -- reading ------------------------------------------------------------------------
+
+
+def get_collection(session: Session, user: User, name: str) -> Collection:
+    """The collection, if ``user`` owns it or may see every job; 404 otherwise."""
+    collection = session.scalar(
+        select(Collection).where(Collection.name == name).options(joinedload(Collection.user))
+    )
+    if collection is None or (collection.user_id != user.id and not may_see_all_jobs(user)):
+        raise NotFound(f"collection {name!r} not found")
+    return collection
+
+
+def list_collections(session: Session, user: User) -> list[Collection]:
+    query = select(Collection).options(joinedload(Collection.user)).order_by(Collection.id.desc())
+    if not may_see_all_jobs(user):
+        query = query.where(Collection.user_id == user.id)
+    return list(session.scalars(query).all())
+
+
+@dataclass(frozen=True)
+class CollectedJob:
+    """One job of a collection, with what it contributes."""
+
+    job: Job
+    robot: str | None
+    self_test_passed: bool | None
+    episode_steps: int
+
+    @property
+    def n_completed(self) -> int:
+        if self.job.state not in FINAL_STATES:
+            return 0
+        return int((self.job.results_summary or {}).get("n_completed", 0))
+
+    @property
+    def use(self) -> CollectionJobUse:
+        if self.job.state in _PENDING_STATES:
+            return CollectionJobUse.PENDING
+        if ended_by_host_errors(self.job):
+            return CollectionJobUse.HOST_ERROR
+        if self.n_completed == 0:
+            return CollectionJobUse.EMPTY
+        if self.self_test_passed is False:
+            return CollectionJobUse.SELF_TEST_FAILED
+        return CollectionJobUse.COUNTED
+
+    def public(self) -> CollectionJob:
+        return CollectionJob(
+            job_id=self.job.id,
+            robot=self.robot,
+            state=self.job.state,
+            commit=self.job.commit,
+            use=self.use,
+            n_completed=self.n_completed,
+            self_test_passed=self.self_test_passed,
+            error=self.job.error,
+        )
+
+
+def collected_jobs(session: Session, collection: Collection) -> list[CollectedJob]:
+    """The collection's jobs, oldest first, each with its robot's self-test after it."""
+    rows = session.execute(
+        select(Job, Robot.name)
+        .outerjoin(Robot, Job.requested_robot_id == Robot.id)
+        .where(Job.collection_id == collection.id)
+        .order_by(Job.id)
+    ).all()
+    passed: dict[int, bool] = {}
+    job_ids = [job.id for job, _ in rows]
+    if job_ids:
+        # the newest self-test of each job: the post-job one (a later operator
+        # self-test has no job)
+        for job_id, result in session.execute(
+            select(SelfTestRecord.job_id, SelfTestRecord.passed)
+            .where(SelfTestRecord.job_id.in_(job_ids))
+            .order_by(SelfTestRecord.id)
+        ).all():
+            if job_id is not None:
+                passed[job_id] = result
+    steps = collection.episode_length or get_task(collection.task).episode_length
+    return [CollectedJob(job, robot, passed.get(job.id), steps) for job, robot in rows]
+
+
+def _episodes(jobs: list[CollectedJob], use: CollectionJobUse) -> int:
+    return sum(j.n_completed for j in jobs if j.use is use)
+
+
+def _pending_episodes(jobs: list[CollectedJob]) -> int:
+    return sum(j.job.n_episodes for j in jobs if j.use is CollectionJobUse.PENDING)
+
+
+def failure_reason(jobs: list[CollectedJob]) -> str | None:
+    """Why the collection stopped on its own: its last jobs all failed empty."""
+    ended = [j for j in jobs if j.use is not CollectionJobUse.PENDING]
+    last = ended[-MAX_EMPTY_FAILURES_IN_A_ROW:]
+    if len(last) < MAX_EMPTY_FAILURES_IN_A_ROW or not all(
+        j.use is CollectionJobUse.EMPTY and j.job.state is not JobStatus.CANCELLED for j in last
+    ):
+        return None
+    return (
+        f"the policy's last {MAX_EMPTY_FAILURES_IN_A_ROW} jobs ended without a completed "
+        f"episode; the last one (job {last[-1].job.id}): {last[-1].job.error or 'no error'}"
+    )
+
+
+def collection_state(collection: Collection, jobs: list[CollectedJob]) -> CollectionState:
+    if collection.cancelled_at is not None:
+        return CollectionState.CANCELLED
+    if collection.finished_at is not None:
+        return CollectionState.FINISHED
+    if failure_reason(jobs) is not None:
+        return CollectionState.FAILED
+    return CollectionState.RUNNING
+
+
+def _eta_s(collection: Collection, jobs: list[CollectedJob], episodes: int) -> float | None:
+    """The rest of the target at the rate of episodes recorded since the first job
+    started; None before an episode was recorded, and once the collection stopped."""
+    remaining = collection.target_episodes - episodes
+    started = [j.job.started_at for j in jobs if j.job.started_at is not None]
+    if remaining <= 0 or episodes == 0 or not started:
+        return None
+    if collection.cancelled_at is not None or collection.finished_at is not None:
+        return None
+    elapsed = (utcnow() - min(started)).total_seconds()
+    return remaining * elapsed / episodes if elapsed > 0 else None
+
+
+def progress(collection: Collection, jobs: list[CollectedJob]) -> CollectionProgress:
+    counted = [j for j in jobs if j.use is CollectionJobUse.COUNTED]
+    episodes = sum(j.n_completed for j in counted)
+    transitions = sum(j.n_completed * j.episode_steps for j in counted)
+    return CollectionProgress(
+        target_episodes=collection.target_episodes,
+        episodes=episodes,
+        transitions=transitions,
+        hours=transitions * STEP_SECONDS / 3600.0,
+        episodes_pending=_pending_episodes(jobs),
+        episodes_host_error=_episodes(jobs, CollectionJobUse.HOST_ERROR),
+        episodes_self_test_failed=_episodes(jobs, CollectionJobUse.SELF_TEST_FAILED),
+        jobs_counted=len(counted),
+        jobs_pending=sum(1 for j in jobs if j.use is CollectionJobUse.PENDING),
+        eta_s=_eta_s(collection, jobs, episodes),
+    )
+
+
+def collection_summary(collection: Collection, jobs: list[CollectedJob]) -> CollectionSummary:
+    return CollectionSummary(
+        name=collection.name,
+        owner=collection.user.name,
+        task=collection.task,
+        state=collection_state(collection, jobs),
+        created_at=collection.created_at,
+        progress=progress(collection, jobs),
+    )
+
+
+def collection_public(session: Session, collection: Collection) -> CollectionPublic:
+    jobs = collected_jobs(session, collection)
+    noise = collection.action_noise
+    return CollectionPublic(
+        **collection_summary(collection, jobs).model_dump(),
+        repository=collection.repository,
+        ref=collection.ref,
+        robots=list(collection.robots),
+        episodes_per_job=collection.episodes_per_job,
+        episode_length=collection.episode_length,
+        clock=collection.clock,
+        action_noise=None if noise is None else ActionNoise(**noise),
+        record_images=collection.record_images,
+        target_hours=collection.target_hours,
+        finished_at=collection.finished_at,
+        cancelled_at=collection.cancelled_at,
+        reason=failure_reason(jobs),
+        jobs=[j.public() for j in jobs],
+    )
+
+
+# -- dispatching ----------------------------------------------------------------------
+
+
+def _job_request(collection: Collection, n_episodes: int) -> JobCreate:
+    noise = collection.action_noise
+    return JobCreate(
+        repository=collection.repository,
+        ref=collection.ref,
+        task=collection.task,
+        n_episodes=n_episodes,
+        episode_length=collection.episode_length,
+        clock=collection.clock,
+        action_noise=None if noise is None else ActionNoise(**noise),
+        record_images=collection.record_images,
+    )
+
+
+def top_up_one(session: Session, collection: Collection, settings: ServerSettings) -> list[Job]:
+    """Submit the jobs one collection needs now; mark it finished once its target is
+    recorded and nothing is pending. Returns the new jobs."""
+    jobs = collected_jobs(session, collection)
+    if collection_state(collection, jobs) is not CollectionState.RUNNING:
+        return []
+    robots = {
+        r.name: r for r in session.scalars(select(Robot).where(Robot.name.in_(collection.robots)))
+    }
+    owner = collection.user
+    for pending in (j for j in jobs if j.use is CollectionJobUse.PENDING):
+        robot = robots.get(pending.robot or "")
+        # a job not started on a robot that went out of service is recorded elsewhere
+        if pending.job.state is JobStatus.QUEUED and (robot is None or robot.state in UNAVAILABLE):
+            cancel_job(session, owner, pending.job.id)
+            pending.job.error = (
+                f"robot {pending.robot} went out of service before the job started; "
+                "its episodes are collected on the collection's other robots"
+            )
+    jobs = collected_jobs(session, collection)
+    recorded = sum(j.n_completed for j in jobs if j.use is CollectionJobUse.COUNTED)
+    pending_jobs = [j for j in jobs if j.use is CollectionJobUse.PENDING]
+    if recorded >= collection.target_episodes and not pending_jobs:
+        collection.finished_at = utcnow()
+        return []
+    needed = collection.target_episodes - recorded - _pending_episodes(jobs)
+    busy = {j.robot for j in pending_jobs}
+    submitted = []
+    for name in collection.robots:
+        robot = robots.get(name)
+        if needed <= 0:
+            break
+        if robot is None or robot.state in UNAVAILABLE or name in busy:
+            continue
+        n_episodes = min(collection.episodes_per_job, needed)
+        submitted.append(
+            submit_job(
+                session,
+                owner,
+                _job_request(collection, n_episodes),
+                settings,
+                robot=robot,
+                check_quota=False,
+                collection_id=collection.id,
+            )
+        )
+        needed -= n_episodes
+    return submitted
+
+
+def top_up(session: Session, settings: ServerSettings) -> list[Job]:
+    """Every running collection's new jobs; the dispatcher calls this in its round."""
+    running = session.scalars(
+        select(Collection)
+        .where(Collection.cancelled_at.is_(None), Collection.finished_at.is_(None))
+        .options(joinedload(Collection.user))
+        .order_by(Collection.id)
+    ).all()
+    return [job for collection in running for job in top_up_one(session, collection, settings)]
+
+
+def cancel_collection(session: Session, user: User, name: str) -> Collection:
+    """No further jobs; queued ones end now, running ones at their next heartbeat (their
+    completed episodes still count)."""
+    collection = get_collection(session, user, name)
+    if collection.cancelled_at is not None:
+        raise Conflict(f"collection {name!r} is cancelled already")
+    if collection.finished_at is not None:
+        raise Conflict(f"collection {name!r} has finished: its target is recorded")
+    collection.cancelled_at = utcnow()
+    for collected in collected_jobs(session, collection):
+        job = collected.job
+        if job.state is JobStatus.QUEUED or (
+            job.state in ACTIVE_STATES and not job.cancel_requested
+        ):
+            cancel_job(session, user, job.id)
+    return collection
