@@ -104,7 +104,7 @@ def target_episodes(request: CollectionCreate, episode_steps: int) -> int:
     if request.target_episodes is not None:
         return int(request.target_episodes)
     hours = float(request.target_hours)
-    return max(1, math.ceil(hours * 3600.0 / (episode_steps * STEP_SECONDS)))
+    return max(1, math.ceil(hours * 3600.0 / (episode_steps * float(STEP_SECONDS))))
 
 
 def _name_taken(name: str) -> Conflict:
