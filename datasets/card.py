@@ -2,8 +2,10 @@
 
 The statistics are the paper's dataset table row (duration, episodes, transitions,
 success rate, mean return, transient success rate), the success rate per robot, the
-episode-length check (every merged episode has the task's length) and the provenance of
-every episode (job, robot, commit, goal). The figures are the success rate per robot and
+episode-length check (every merged episode has the task's length), the provenance of
+every episode (job, robot, commit, goal, whether the job's post-job self-test passed)
+and the campaign's metadata (as the merge was given it). The README has the provenance
+per job; ``stats.json`` per episode. The figures are the success rate per robot and
 a histogram of the cube's distance from the arena centre after the resets (in the
 episode's first observation). Definitions follow the cluster's results: success is the
 goal achieved at the last step, transient success at any step, the return the sum of
@@ -44,6 +46,7 @@ class EpisodeRow:
     return_: float
     cube_distance_m: float
     goal: list[float]
+    self_test_passed: bool = True
 
 
 @dataclass
@@ -54,11 +57,23 @@ class DatasetCard:
     #: episodes left out of the dataset, by how they ended
     left_out: dict[str, int] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
+    #: the campaign's metadata (campaign, policy, action noise, images, ...)
+    metadata: dict[str, Any] = field(default_factory=dict)
+    #: camera images in the dataset (0: none)
+    n_images: int = 0
 
     def __post_init__(self) -> None:
         self._codec = ObservationCodec(self.task)
 
-    def add(self, log: EpisodesLog, i: int, job_id: int, robot: str, commit: str) -> None:
+    def add(
+        self,
+        log: EpisodesLog,
+        i: int,
+        job_id: int,
+        robot: str,
+        commit: str,
+        self_test_passed: bool = True,
+    ) -> None:
         rows = log.steps_of(i)
         achieved = log.achieved[rows]
         first = self._codec.unflatten(log.observations[rows.start])
@@ -75,6 +90,7 @@ class DatasetCard:
                 # the arena centre is the origin; the distance is in the plane
                 cube_distance_m=float(np.hypot(cube[0], cube[1])),
                 goal=[float(v) for v in log.goal_position[i]],
+                self_test_passed=self_test_passed,
             )
         )
 
@@ -106,6 +122,9 @@ class DatasetCard:
                 "ok": lengths == [self.task.episode_length] or not lengths,
             },
             "left_out": dict(self.left_out),
+            "n_episodes_self_test_failed": sum(not r.self_test_passed for r in self.rows),
+            "n_images": self.n_images,
+            "metadata": dict(self.metadata),
             **self.extra,
         }
 
@@ -118,9 +137,27 @@ class DatasetCard:
                 "commit": r.commit,
                 "goal_position": r.goal,
                 "n_steps": r.n_steps,
+                "self_test_passed": r.self_test_passed,
             }
             for index, r in enumerate(self.rows)
         ]
+
+    def jobs(self) -> list[dict[str, Any]]:
+        """The provenance per job, in merge order: its robot, commit, episodes, self-test."""
+        jobs: dict[int, dict[str, Any]] = {}
+        for r in self.rows:
+            job = jobs.setdefault(
+                r.job_id,
+                {
+                    "job_id": r.job_id,
+                    "robot": r.robot,
+                    "commit": r.commit,
+                    "n_episodes": 0,
+                    "self_test_passed": r.self_test_passed,
+                },
+            )
+            job["n_episodes"] += 1
+        return list(jobs.values())
 
     # -- the files --------------------------------------------------------------------
 
@@ -169,8 +206,30 @@ class DatasetCard:
         if stats["left_out"]:
             left = ", ".join(f"{n} {end}" for end, n in sorted(stats["left_out"].items()))
             lines += [f"Left out (did not complete): {left}.", ""]
+        failed = stats["n_episodes_self_test_failed"]
+        if failed:
+            lines += [
+                f"{failed} episodes come from jobs whose robot failed its post-job self-test.",
+                "",
+            ]
+        if self.n_images:
+            lines += [f"Camera images: {self.n_images:,}.", ""]
+        if self.metadata:
+            lines += ["## Collection", "", "| key | value |", "|---|---|"]
+            lines += [f"| {key} | {_cell(value)} |" for key, value in sorted(self.metadata.items())]
+            lines.append("")
         lines += [
-            "The provenance of every episode (job, robot, commit, goal) is in `stats.json`.",
+            "## Provenance",
+            "",
+            "| job | robot | commit | episodes | self-test |",
+            "|---|---|---|---|---|",
+            *(
+                f"| {j['job_id']} | {j['robot']} | `{j['commit']}` | {j['n_episodes']} | "
+                f"{'passed' if j['self_test_passed'] else 'FAILED'} |"
+                for j in self.jobs()
+            ),
+            "",
+            "Every episode's provenance (job, robot, commit, goal, self-test) is in `stats.json`.",
             "",
         ]
         return "\n".join(lines)
@@ -199,6 +258,11 @@ class DatasetCard:
         axes.set_ylabel("episodes")
         figure.tight_layout()
         figure.savefig(path, dpi=100)
+
+
+def _cell(value: Any) -> str:
+    text = value if isinstance(value, str) else json.dumps(value)
+    return text.replace("|", "\\|")
 
 
 def _mean(values: list[bool] | list[float]) -> float | None:
