@@ -52,6 +52,7 @@ from trifinger_cluster.policy_interface.protocol.benchmark_api import (
     SeedSubmission,
     TaskTablePublic,
 )
+from trifinger_cluster.policy_interface.protocol.job_options import ActionNoise
 from trifinger_cluster.policy_interface.protocol.names import (
     ACTIVE_STATES,
     API_PREFIX,
@@ -80,6 +81,7 @@ from trifinger_cluster.policy_interface.protocol.researcher_api import JobsPubli
 from trifinger_cluster.policy_interface.protocol.researcher_api import RobotPublic as Robot
 from trifinger_cluster.policy_interface.protocol.researcher_api import TrialPublic as Trial
 
+from .collections_client import CollectionsClient
 from .http import DEFAULT_RETRY, DEFAULT_TIMEOUT, ApiError, HttpClient, RetryPolicy
 from .http import ServerUnreachable as ServerUnreachable
 
@@ -197,7 +199,7 @@ def _parse_sse(lines: Iterator[str]) -> Iterator[tuple[str | None, str, str]]:
             data.append(value)
 
 
-class TrifingerClient:
+class TrifingerClient(CollectionsClient):
     """Typed calls of the public API with a researcher's token.
 
     ``url`` is the server's root (``https://cluster.example.org``) or ends in ``/api/v1``.
@@ -255,10 +257,16 @@ class TrifingerClient:
         robot: str | None = None,
         episode_length: int | None = None,
         clock: ClockMode = ClockMode.REALTIME,
+        action_noise: ActionNoise | None = None,
+        record_images: bool = False,
     ) -> JobSubmitted:
         """Queue a job (sent once: not retried, so it cannot be submitted twice)."""
         body: dict[str, Any] = {"repository": repository, "ref": ref, "task": task}
         body["clock"] = clock
+        if action_noise is not None:
+            body["action_noise"] = action_noise.model_dump()
+        if record_images:
+            body["record_images"] = True
         if n_episodes is not None:
             body["n_episodes"] = n_episodes
         if robot is not None:

@@ -7,6 +7,9 @@
     trifinger-submit campaign create crr --task push --dataset real-expert --algorithm CRR \\
         --seed-repo https://github.com/me/crr@3f2a9c1 --seed-repo ...
     trifinger-submit leaderboard push --format latex
+    trifinger-submit collect create push-expert --repo https://github.com/me/expert@3f2a9c1 \\
+        --task push --episodes 3840
+    trifinger-submit dataset build push-expert --out data/
 
 Every command takes ``--json`` (one JSON document on stdout; ``watch`` and ``logs -f``
 write one JSON object per line) and ``--url``/``--token`` (else ``TRIFINGER_URL`` /
@@ -27,6 +30,7 @@ import typer
 
 from . import (
     cli_campaign,
+    cli_collect,
     cli_download,
     cli_jobs,
     cli_leaderboard,
@@ -72,6 +76,8 @@ _register(cli_jobs.cancel, _example("cancel 42"))
 _register(cli_validate.validate, cli_validate.EXAMPLES)
 _register(cli_leaderboard.leaderboard, cli_leaderboard.EXAMPLES)
 app.add_typer(cli_campaign.app, name="campaign", epilog=EXIT_CODE_EPILOG)
+app.add_typer(cli_collect.app, name="collect", epilog=EXIT_CODE_EPILOG)
+app.add_typer(cli_collect.dataset_app, name="dataset", epilog=EXIT_CODE_EPILOG)
 
 
 if __name__ == "__main__":  # pragma: no cover

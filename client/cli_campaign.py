@@ -59,7 +59,7 @@ def parse_seed(text: str) -> tuple[str, str]:
     return repository, ref
 
 
-def _robot_names(values: list[str] | None) -> list[str] | None:
+def robot_names(values: list[str] | None) -> list[str] | None:
     """``--robots a,b --robots c`` -> [a, b, c]."""
     if not values:
         return None
@@ -176,7 +176,7 @@ def create(
             dataset,
             algorithm,
             seeds,
-            robots=_robot_names(robots),
+            robots=robot_names(robots),
             robot_set=robot_set,
             n_episodes=episodes,
             episode_length=episode_length,

@@ -27,7 +27,7 @@ from server_fixtures import API, Cluster
 from trifinger_cluster.client import api as client_api
 from trifinger_cluster.client.api import TrifingerClient
 from trifinger_cluster.client.robot_client import RobotClient
-from trifinger_cluster.policy_interface.protocol import benchmark_api, robot_api
+from trifinger_cluster.policy_interface.protocol import benchmark_api, collection_api, robot_api
 from trifinger_cluster.policy_interface.protocol.names import (
     API_PREFIX,
     ClockMode,
@@ -59,6 +59,11 @@ ANSWERS: dict[tuple[str, str], Callable[..., Any]] = {
     ("post", "/campaigns/{name}/resume"): TrifingerClient.resume_campaign,
     ("get", "/leaderboards/{task}"): TrifingerClient.task_table,
     ("get", "/leaderboards/{task}/{dataset}"): TrifingerClient.leaderboard,
+    ("post", "/collections"): TrifingerClient.create_collection,
+    ("get", "/collections/{name}"): TrifingerClient.get_collection,
+    ("post", "/collections/{name}/cancel"): TrifingerClient.cancel_collection,
+    ("post", "/collections/{name}/dataset"): TrifingerClient.build_dataset,
+    ("get", "/collections/{name}/dataset"): TrifingerClient.get_dataset,
     ("post", "/internal/robots/register"): RobotClient.register,
     ("post", "/internal/robots/heartbeat"): RobotClient.heartbeat,
     ("post", "/internal/jobs/{job_id}/claim"): RobotClient.claim_job,
@@ -70,6 +75,8 @@ REQUESTS: dict[tuple[str, str], type[BaseModel]] = {
     ("post", "/jobs"): JobCreate,
     ("post", "/evaluations"): EvaluationCreate,
     ("post", "/campaigns"): benchmark_api.CampaignCreate,
+    ("post", "/collections"): collection_api.CollectionCreate,
+    ("post", "/collections/{name}/dataset"): collection_api.DatasetBuildRequest,
     ("put", "/robot-sets/{name}"): benchmark_api.RobotSetDefine,
     ("put", "/datasets/{task}/{dataset}/reference"): benchmark_api.DatasetReferenceSet,
     ("post", "/internal/robots/register"): robot_api.RobotRegister,
@@ -212,6 +219,7 @@ def test_every_request_body_the_server_reads_is_the_contracts(
 #: routes whose answer is a bare JSON array of the model (not a page): the client method
 UNPAGED_LISTS: dict[tuple[str, str], Callable[..., Any]] = {
     ("get", "/campaigns"): TrifingerClient.list_campaigns,
+    ("get", "/collections"): TrifingerClient.list_collections,
     ("get", "/leaderboards"): TrifingerClient.list_leaderboards,
 }
 
