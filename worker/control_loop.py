@@ -30,15 +30,27 @@ policy up (:meth:`ControlLoop.warm_up`): a few calls on the first observation, w
 actions are thrown away before ``reset()``, so a JIT's first calls (TorchScript
 profiles its first two) never land in an episode.
 
-Each step runs in a fixed order: observe -> hand to the policy -> wait for the action
-(the robot repeats the last one meanwhile) -> check the action -> check the robot ->
-apply -> log. The episode always ends with the robot at zero torque on failure, and
-its end is an :class:`~.records.EpisodeEnd`, never an exception escaping the loop.
+Each step runs in a fixed order: observe (and record the camera frame, when the job
+records images) -> hand to the policy -> wait for the action (the robot repeats the
+last one meanwhile) -> check the action -> add the job's action noise, if any -> check
+the robot -> apply -> log. The episode always ends with the robot at zero torque on
+failure, and its end is an :class:`~.records.EpisodeEnd`, never an exception escaping
+the loop.
 
 The stop predicate (cancel, wall time) is looked at before every step and, while the
 loop waits on the policy (handing over an observation, waiting for its action), at
 least every ``STOP_CHECK_INTERVAL_S``: a stop ends the episode ``CANCELLED`` within a
 fraction of a second whatever the policy does with its pipes.
+
+Two options of a job change what is applied and what is logged, never what the policy
+is asked (``docs/design.md``, "Action noise and recorded images"):
+
+* **action noise** (:mod:`.action_noise`): the policy's checked action plus the
+  episode's noise, clipped to the torque limit, is applied, logged as ``actions`` and
+  shown as the next observation's ``action`` (as a robot reports the applied action);
+  the policy's own is logged as ``policy_actions``;
+* **recorded images**: the camera frame each observation showed, encoded once per frame
+  (:class:`CameraRecorder`), outside the time the policy is charged for.
 """
 
 from __future__ import annotations
@@ -50,7 +62,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from trifinger_cluster.datasets.records import EpisodeEnd, EpisodeRecord, Goal
+from trifinger_cluster.datasets.camera_images import N_CAMERAS, encode_frame
+from trifinger_cluster.datasets.records import CameraRecording, EpisodeEnd, EpisodeRecord, Goal
+from trifinger_cluster.policy_interface.protocol.job_options import ActionNoise
 from trifinger_cluster.policy_interface.protocol.names import ClockMode
 from trifinger_cluster.policy_interface.spaces import ObservationCodec
 from trifinger_cluster.policy_interface.tasks import (
@@ -61,6 +75,7 @@ from trifinger_cluster.policy_interface.tasks import (
     Task,
 )
 
+from .action_noise import EpisodeActionNoise, episode_noise_seed
 from .backend import Action, RobotBackend, RobotError, zero_torque
 from .metrics import reward
 from .observation import ObservationBuilder
@@ -181,6 +196,9 @@ def check_action(values: np.ndarray, step: int) -> str | None:
     return None
 
 
+#: ``EpisodeRecord.extra`` key: seconds the loop spent encoding the recorded images
+ENCODE_SECONDS_KEY = "image_encode_s"
+
 _FAILURE_KINDS = {
     "error": EpisodeEnd.POLICY_ERROR,
     "invalid_action": EpisodeEnd.INVALID_ACTION,
@@ -213,6 +231,44 @@ class _ImageFrames:
         return np.ascontiguousarray(np.transpose(camera.images, (0, 3, 1, 2)))
 
 
+class CameraRecorder:
+    """An episode's camera images as the datasets store them: every new frame encoded
+    once (the cameras run at 10 Hz, the loop at 50 Hz, so steps share frames), and for
+    every step the index of its frame's first image."""
+
+    def __init__(self, episode_length: int) -> None:
+        self.images: list[bytes] = []
+        self.obs_to_image = np.zeros(episode_length, dtype=np.int64)
+        self._last_timestamp_s: float | None = None
+        self._last_index = -1
+        #: seconds spent encoding, for the episode's ``extra``
+        self.encode_s = 0.0
+
+    def record(self, step: int, builder: ObservationBuilder) -> None:
+        """Note the frame observation ``step`` showed (``builder`` just built it)."""
+        camera = builder.camera
+        if camera is None or camera.images is None:
+            if self._last_index < 0:
+                raise RobotError("the cameras delivered no images to record")
+            # a frame without images (not on a healthy robot): the step keeps the last
+        elif camera.timestamp_s != self._last_timestamp_s:
+            started = time.perf_counter()
+            encoded = encode_frame(camera.images)
+            self.encode_s += time.perf_counter() - started
+            assert len(encoded) == N_CAMERAS
+            self._last_timestamp_s = camera.timestamp_s
+            self._last_index = len(self.images)
+            self.images.extend(encoded)
+        self.obs_to_image[step] = self._last_index
+
+    def recording(self, n_steps: int) -> CameraRecording:
+        """The images of the first ``n_steps`` steps: an episode that broke off at a
+        step keeps no frame only that step showed."""
+        obs_to_image = self.obs_to_image[:n_steps].copy()
+        kept = int(obs_to_image[-1]) + N_CAMERAS if n_steps else 0
+        return CameraRecording(images=self.images[:kept], obs_to_image=obs_to_image)
+
+
 @dataclass
 class StepProgress:
     episode_index: int
@@ -234,6 +290,9 @@ class ControlLoop:
         should_stop: Callable[[], bool] = lambda: False,
         on_progress: Callable[[StepProgress], None] | None = None,
         progress_every: int = 50,
+        action_noise: ActionNoise | None = None,
+        noise_seed: int = 0,
+        record_images: bool = False,
     ) -> None:
         self.task = task
         self.robot = robot
@@ -247,12 +306,32 @@ class ControlLoop:
         self.progress_every = progress_every
         assert policy.info is not None, "start the policy process before the loop"
         self.send_images = policy.info.image_obs
+        #: added to the policy's actions; each episode's draws are seeded by
+        #: ``episode_noise_seed(noise_seed, episode_index)``
+        self.action_noise = action_noise
+        self.noise_seed = noise_seed
+        self.record_images = record_images
+
+    @property
+    def needs_camera_images(self) -> bool:
+        """Whether the cameras must render during the episodes (and for their first
+        observation): for the policy, or for the log."""
+        return self.send_images or self.record_images
 
     def run_episode(self, episode_index: int, goal: Goal, previous: Action) -> EpisodeRecord:
         """One episode; ``previous`` is the action the robot holds when it starts."""
         n = self.episode_length
         observations = np.zeros((n, self.codec.size), dtype=np.float32)
         actions = np.zeros((n, N_JOINTS))
+        noise = (
+            None
+            if self.action_noise is None
+            else EpisodeActionNoise(
+                self.action_noise, episode_noise_seed(self.noise_seed, episode_index)
+            )
+        )
+        policy_actions = None if noise is None else np.zeros((n, N_JOINTS))
+        recorder = CameraRecorder(n) if self.record_images else None
         rewards = np.zeros(n)
         achieved = np.zeros(n, dtype=bool)
         t_obs_log = np.zeros(n, dtype=np.int64)
@@ -274,6 +353,9 @@ class ControlLoop:
                     break
                 flat = self.codec.flatten(observation)
                 images = frames.new_images(builder)
+                if recorder is not None:
+                    # before the policy's clock starts: encoding is not the policy's time
+                    recorder.record(k, builder)
                 first_action = k == 0
                 # The clock starts before the send: waking the policy may hand it this
                 # CPU right away, and that time is the policy's too.
@@ -298,7 +380,8 @@ class ControlLoop:
                 if problem is not None:
                     end, message = EpisodeEnd.INVALID_ACTION, problem
                     break
-                action = Action(torque=arrival.values)
+                applied = arrival.values if noise is None else noise.apply(k, arrival.values)
+                action = Action(torque=applied)
                 t_first_new = max(t_obs + self.delay, arrival.arrival_tick) + 1
                 while self.robot.get_current_timeindex() < t_first_new - 1:
                     self.robot.append_desired_action(previous)
@@ -309,13 +392,15 @@ class ControlLoop:
                 if error is not None:
                     raise RobotError(error)
                 observations[k] = flat
-                actions[k] = arrival.values
+                actions[k] = applied
+                if policy_actions is not None:
+                    policy_actions[k] = arrival.values
                 t_obs_log[k] = t_obs
                 t_action_log[k] = t_first_new
                 latency_log[k] = arrival.latency_s
                 late_log[k] = t_first_new - (t_obs + self.delay + 1)
                 t_obs = t
-                observation = builder.build(t_obs, arrival.values)
+                observation = builder.build(t_obs, applied)
                 rewards[k] = reward(
                     self.task, observation["achieved_goal"], observation["desired_goal"]
                 )
@@ -337,6 +422,9 @@ class ControlLoop:
             end, message = EpisodeEnd.ROBOT_ERROR, f"robot error: {error}"
         if end is not EpisodeEnd.COMPLETED:
             self._hold_zero_torque()
+        extra = {} if noise is None else noise.extra()
+        if recorder is not None:
+            extra[ENCODE_SECONDS_KEY] = recorder.encode_s
         return EpisodeRecord(
             episode_index=episode_index,
             robot_id=self.robot.robot_id,
@@ -352,6 +440,9 @@ class ControlLoop:
             end=end,
             message=message,
             duration_s=time.perf_counter() - started,
+            extra=extra,
+            policy_actions=None if policy_actions is None else policy_actions[:done],
+            camera_images=None if recorder is None else recorder.recording(done),
         )
 
     def warm_up(self, goal: Goal, calls: int) -> list[float]:

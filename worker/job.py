@@ -117,6 +117,11 @@ IMAGE_OBS_REALTIME_MESSAGE = (
     "three cameras on the CPU takes about 0.3 s a frame, far too slow for the realtime "
     "clock; run it on the fast clock (--clock fast) or set image_obs = False"
 )
+RECORD_IMAGES_REALTIME_MESSAGE = (
+    "the job records camera images, but rendering three cameras on the CPU takes about "
+    "0.3 s a frame, far too slow for the realtime clock; record images on the fast clock "
+    "only (--clock fast)"
+)
 
 
 def _now() -> str:
@@ -145,6 +150,13 @@ def _status_of_episode_end(end: EpisodeEnd) -> JobStatus:
     if end is EpisodeEnd.CANCELLED:
         return JobStatus.CANCELLED
     return JobStatus.SUCCEEDED
+
+
+def _noise_seed(spec: JobOrder) -> int:
+    """The job's share of its episodes' noise seeds: its id on the cluster (so a retried
+    attempt draws the same noise), 0 for a local run."""
+    job_id = spec.info.get("job_id")
+    return job_id if isinstance(job_id, int) else 0
 
 
 RobotFactory = Callable[[int, bool], RobotBackend]
@@ -262,6 +274,10 @@ class JobRunner:
         return JobStatus.FAILED, f"{hit} ({message})"
 
     def _run(self) -> tuple[JobStatus, str]:
+        if self.order.record_images and self.order.clock is ClockMode.REALTIME:
+            # the server refuses such a request; an order that still gets here fails
+            # before anything is fetched or started
+            return JobStatus.FAILED, RECORD_IMAGES_REALTIME_MESSAGE
         self.observer.on_status(JobStatus.PREPARING, "preparing the policy")
         if self.prepare is not None:
             try:
@@ -361,7 +377,7 @@ class JobRunner:
 
     def _run_on_robot(self, spec: JobSpec, policy: PolicyProcess) -> tuple[JobStatus, str]:
         assert policy.info is not None
-        robot = self.robot_factory(spec.robot_id, policy.info.image_obs)
+        robot = self.robot_factory(spec.robot_id, policy.info.image_obs or spec.record_images)
         robot.set_camera_images(False)
         try:
             try:
@@ -440,6 +456,9 @@ class JobRunner:
             episode_length=spec.episode_length,
             should_stop=self._stop_requested,
             on_progress=self.observer.on_step,
+            action_noise=spec.action_noise,
+            noise_seed=_noise_seed(spec),
+            record_images=spec.record_images,
         )
         self.observer.on_status(JobStatus.RUNNING, f"{spec.n_episodes} episodes")
         status, message = JobStatus.SUCCEEDED, f"{spec.n_episodes} episodes completed"
@@ -452,7 +471,7 @@ class JobRunner:
         ) as writer:
             for index in range(spec.n_episodes):
                 self.observer.on_episode_start(index, spec.n_episodes)
-                holding = move_fingers_to_initial(robot, camera_images=loop.send_images)
+                holding = move_fingers_to_initial(robot, camera_images=loop.needs_camera_images)
                 self._cube_needs_reset = True
                 goal = goal_for(spec.task, spec.robot_id, spec.goal_offset + index)
                 stage = f"the reset of episode {index}"
@@ -537,6 +556,8 @@ class JobRunner:
             "clock": spec.clock.value,
             "charge_policy_time": spec.charge_policy_time,
             "faults": [repr(f) for f in spec.faults],
+            "action_noise": None if spec.action_noise is None else str(spec.action_noise),
+            "record_images": spec.record_images,
             "started_at": self.started_at,
         }
         _write_json(self.out_dir / INFO_FILE, info)
