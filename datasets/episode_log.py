@@ -356,11 +356,7 @@ class EpisodeLogWriter:
         if recording is None:
             _append(f[_OBS_TO_IMAGE.name], np.full(record.n_steps, -1, dtype=np.int64))
             return {_FIRST_IMAGE.name: first_image, _N_IMAGES.name: 0}
-        if recording.images:
-            encoded = np.empty(len(recording.images), dtype=object)
-            encoded[:] = [np.frombuffer(image, dtype=np.uint8) for image in recording.images]
-            images.resize(first_image + len(encoded), axis=0)
-            images[first_image:] = encoded
+        append_encoded(images, recording.images)
         index = np.asarray(recording.obs_to_image, dtype=np.int64) + first_image
         _append(f[_OBS_TO_IMAGE.name], index)
         return {_FIRST_IMAGE.name: first_image, _N_IMAGES.name: len(recording.images)}
@@ -456,6 +452,19 @@ def _recording_problems(recording: CameraRecording, n: int) -> list[str]:
     elif n and np.any(index % camera_images.N_CAMERAS):
         problems.append("camera_images.obs_to_image points inside a frame, not at its start")
     return problems
+
+
+def append_encoded(ds: h5py.Dataset, images: list[bytes]) -> None:
+    """Append encoded images to a 1-D vlen uint8 dataset."""
+    if not images:
+        return
+    rows = np.empty(len(images), dtype=ds.dtype)
+    for k, image in enumerate(images):
+        rows[k] = np.frombuffer(image, dtype=np.uint8)
+    old = ds.shape[0]
+    ds.resize(old + len(images), axis=0)
+    # not ds[old:] = rows: h5py turns images of equal lengths into a 2-D array and fails
+    ds.write_direct(rows, dest_sel=np.s_[old:])
 
 
 def _append(ds: h5py.Dataset, values: np.ndarray) -> None:

@@ -63,7 +63,7 @@ from trifinger_cluster.policy_interface.tasks import get_task
 
 from . import camera_images
 from .card import DatasetCard
-from .episode_log import EpisodesLog, LogImages, read_episodes
+from .episode_log import EpisodesLog, LogImages, append_encoded, read_episodes
 from .minari_export import episode_buffer, minari_id, write_minari
 from .records import EpisodeEnd
 
@@ -122,7 +122,8 @@ class _StepBuffer:
 
 def _object_array(images: list[bytes]) -> np.ndarray:
     array = np.empty(len(images), dtype=object)
-    array[:] = images
+    for k, image in enumerate(images):
+        array[k] = image
     return array
 
 
@@ -316,8 +317,7 @@ class DatasetWriter:
     def _write_images(self, n: int) -> None:
         chunk, self.image_buffer = self.image_buffer[:n], self.image_buffer[n:]
         self.zarr_images.append(_object_array(chunk))
-        as_arrays = [np.frombuffer(image, dtype=np.uint8) for image in chunk]
-        _h5_append(self.h5_images, _object_array(as_arrays))  # type: ignore[arg-type]
+        append_encoded(self.h5_images, chunk)
 
     def _write(self, arrays: dict[str, np.ndarray]) -> None:
         for name in self.buffer.names:
