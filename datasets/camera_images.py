@@ -41,9 +41,12 @@ REORDER_PIXELS = True
 #: the only compression the loader supports: every image compressed on its own
 COMPRESSION = "image"
 IMAGE_CODEC = "png"
-#: zlib level of the PNG: 1 is several times faster than the default 3 at ~10 % more bytes,
-#: and the encoder runs in the worker's control loop
+#: zlib level and strategy of the PNG. The encoder runs in the worker's control loop: a
+#: rendered three-camera arena frame encodes in 3-5 ms to ~50 kB with level 1 and run-length
+#: matching, where the default strategy takes ~7 ms for 60 kB at level 1 and ~10 ms for
+#: 57 kB at level 3 (measured on a loaded 2-core machine)
 PNG_COMPRESSION_LEVEL = 1
+PNG_STRATEGY = cv2.IMWRITE_PNG_STRATEGY_RLE
 
 
 def image_attrs() -> dict[str, Any]:
@@ -85,9 +88,13 @@ def mosaic_of_blocks(blocks: np.ndarray) -> np.ndarray:
 
 def encode_image(rgb: np.ndarray) -> bytes:
     """One camera's (H, W, 3) uint8 RGB image, encoded as the datasets store it."""
-    ok, png = cv2.imencode(
-        ".png", bayer_blocks(rgb), [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION_LEVEL]
-    )
+    options = [
+        cv2.IMWRITE_PNG_COMPRESSION,
+        PNG_COMPRESSION_LEVEL,
+        cv2.IMWRITE_PNG_STRATEGY,
+        PNG_STRATEGY,
+    ]
+    ok, png = cv2.imencode(".png", bayer_blocks(rgb), options)
     if not ok:
         raise ValueError("PNG encoding failed")
     return png.tobytes()

@@ -58,13 +58,11 @@ fills up, leaves the last complete file: every episode finished before. HDF5 its
 writes to the disk, because libhdf5 does not survive a failed write: a file whose flush
 hit ENOSPC cannot be closed, and the process segfaults when it exits. The log of one job
 is a few MB (an 8-episode Push job: ~3 MB), so the image is cheap to hold and rewrite.
-Camera images change that: the simulator's 3 cameras at 10 Hz make ~30 encoded frames
-per second of episode, ~0.1 MB each for a 270 x 270 frame of three cameras (the PNG of
-the Bayer mosaic, see ``camera_images.py``; a rendered scene compresses better than
-noise), so a 30 s Lift episode adds up to ~100 MB to the image held in memory and to
-every later rewrite, and a 6-episode job holds up to ~0.6 MB x 1,000 in memory and
-writes ~2 GB in all. Images are recorded on the fast clock only, where episodes are
-short or few.
+Camera images change that: the simulator's cameras deliver 10 frames per second of
+episode, each three encoded images of together ~50 kB (``camera_images.py``; a rendered
+arena, noise would be twice that). A 30 s Lift episode adds ~15 MB to the image held in
+memory, so a 6-episode job holds ~90 MB and rewrites ~300 MB in all (each episode
+rewrites the file so far). Images are recorded on the fast clock only.
 Within the file, per-episode datasets are grown last, ``episode_ends`` very last, and the
 reader trusts only episodes that ``episode_ends`` lists.
 """

@@ -361,3 +361,13 @@ def test_bad_extras_are_refused(tmp_path: Path, spoil: Any, message: str) -> Non
         with pytest.raises(ValueError, match=message):
             w.write_episode(bad)
     assert read_episodes(path).n_episodes == 0
+
+
+def test_images_of_equal_lengths_round_trip(tmp_path: Path) -> None:
+    """h5py would take equally long images for a 2-D array: the writer avoids that."""
+    r = make_record(0, n=2)
+    same = [bytes([k]) * 7 for k in range(camera_images.N_CAMERAS)]
+    r.camera_images = CameraRecording(images=same, obs_to_image=np.zeros(2, np.int64))
+    path = tmp_path / "episodes.hdf5"
+    write(path, [r])
+    assert read_episodes(path).images == same
