@@ -17,6 +17,7 @@ and SHA-256, which the client checks after unpacking.
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import shutil
 import tarfile
@@ -48,6 +49,9 @@ log = logging.getLogger(__name__)
 
 #: the job artifact a build reads (the worker's episode log)
 EPISODE_LOG_ARTIFACT = "episodes.hdf5"
+#: the card's numbers kept with the build (the paper's statistics row)
+STATISTICS = ("duration_h", "success_rate", "mean_return", "transient_success_rate")
+CARD_STATS = "card/stats.json"
 _READ_CHUNK = 1 << 20
 _TAR_BLOCK = 512
 
@@ -82,6 +86,7 @@ def dataset_public(collection: Collection, build: DatasetBuild | None) -> Datase
         include_failed_self_test=build.include_failed_self_test,
         episodes=build.n_episodes,
         transitions=build.n_transitions,
+        statistics=dict(build.statistics or {}),
         files=[DatasetFile(**f) for f in build.files],
     )
 
@@ -115,7 +120,7 @@ def request_build(
     ):
         raise Conflict(f"the dataset of {name!r} is being built already; wait for it")
     if build is None:
-        build = DatasetBuild(collection_id=collection.id, number=0, files=[])
+        build = DatasetBuild(collection_id=collection.id, number=0, files=[], statistics={})
         session.add(build)
     build.number += 1
     build.state = DatasetBuildState.BUILDING.value
@@ -219,11 +224,20 @@ def run_build(db: Database, settings: ServerSettings, collection_id: int) -> Non
             metadata=metadata,
         )
         files = _file_list(folder)
+        card = json.loads((folder / CARD_STATS).read_text(encoding="utf-8"))
+        statistics = {key: card.get(key) for key in STATISTICS}
     except Exception as error:
         log.exception("event=dataset_build_failed collection=%s", collection_id)
         _finish(db, collection_id, number, error=str(error) or type(error).__name__)
         return
-    _finish(db, collection_id, number, files=files, stats=(stats.n_episodes, stats.n_transitions))
+    _finish(
+        db,
+        collection_id,
+        number,
+        files=files,
+        counts=(stats.n_episodes, stats.n_transitions),
+        statistics=statistics,
+    )
     # the older builds are replaced by this one
     for old in folder.parent.glob("build-*"):
         if old != folder:
@@ -236,7 +250,8 @@ def _finish(
     collection_id: int,
     number: int | None,
     files: list[dict[str, Any]] | None = None,
-    stats: tuple[int, int] = (0, 0),
+    counts: tuple[int, int] = (0, 0),
+    statistics: dict[str, float | None] | None = None,
     error: str | None = None,
 ) -> None:
     with db.write() as session:
@@ -250,7 +265,8 @@ def _finish(
             return
         build.state = DatasetBuildState.READY.value
         build.files = files or []
-        build.n_episodes, build.n_transitions = stats
+        build.n_episodes, build.n_transitions = counts
+        build.statistics = statistics or {}
 
 
 def start_build(db: Database, settings: ServerSettings, collection_id: int) -> threading.Thread:

@@ -1,10 +1,9 @@
 """The datasets' own values, the leaderboard's 'data' column: where they come from.
 
 A reference is looked up in ``SOURCES`` in order, and the first source that knows the
-dataset wins. Today there is one source, the values an operator entered
-(``PUT /datasets/{task}/{dataset}/reference``). A source computed from the cluster's own
-data-collection campaigns goes in front of it, so that a dataset recorded here is
-described by its recording, and an operator's value is the fallback for datasets made
+dataset wins: first a dataset recorded here, by the collection of the dataset's name
+(the statistics of its last build), then the values an operator entered
+(``PUT /datasets/{task}/{dataset}/reference``), the fallback for datasets made
 elsewhere.
 """
 
@@ -13,15 +12,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol
 
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.protocol.benchmark_api import (
     DatasetReferencePublic,
     DatasetReferenceSet,
 )
+from trifinger_cluster.policy_interface.protocol.collection_api import DatasetBuildState
 
 from .errors import Invalid, NotFound
-from .models import DatasetReference, utcnow
+from .models import Collection, DatasetBuild, DatasetReference, utcnow
 from .upsert import upsert
 
 
@@ -44,7 +45,32 @@ class OperatorReferences:
         return None if row is None else Reference(dict(row.values), row.source)
 
 
-SOURCES: list[ReferenceSource] = [OperatorReferences()]
+class CollectionReferences:
+    """A dataset recorded here: the collection named as the dataset, and the statistics
+    of its last dataset build (``collection_dataset.py``)."""
+
+    def lookup(self, session: Session, task: str, dataset: str) -> Reference | None:
+        row = session.execute(
+            select(DatasetBuild.statistics)
+            .join(Collection, Collection.id == DatasetBuild.collection_id)
+            .where(
+                Collection.name == dataset,
+                Collection.task == task,
+                DatasetBuild.state == DatasetBuildState.READY.value,
+            )
+        ).first()
+        if row is None:
+            return None
+        statistics: dict[str, float | None] = row[0] or {}
+        values = {}
+        for metric, key in (("success", "success_rate"), ("return", "mean_return")):
+            value = statistics.get(key)
+            if value is not None:
+                values[metric] = float(value)
+        return Reference(values, f"collection {dataset}") if values else None
+
+
+SOURCES: list[ReferenceSource] = [CollectionReferences(), OperatorReferences()]
 
 
 def reference_for(session: Session, task: str, dataset: str) -> Reference | None:

@@ -216,6 +216,8 @@ class DatasetBuild(Base):
     n_transitions: Mapped[int] = mapped_column(Integer, default=0)
     #: [{"name", "size", "sha256"}] of the built files, relative to the build's folder
     files: Mapped[list[dict[str, Any]]] = mapped_column(JSON, default=list)
+    #: the card's statistics row (``STATISTICS``: success rate, mean return, ...)
+    statistics: Mapped[dict[str, float | None]] = mapped_column(JSON, default=dict)
 
 
 class RobotSet(Base):

@@ -184,5 +184,8 @@ class DatasetPublic(_Answer):
     include_failed_self_test: bool
     episodes: int
     transitions: int
+    #: the paper's statistics row of the dataset: duration_h, success_rate, mean_return,
+    #: transient_success_rate (empty before a build is ready)
+    statistics: dict[str, float | None] = {}
     #: what ``GET .../dataset/archive`` sends, as a tar of the dataset's folder
     files: list[DatasetFile]

@@ -62,6 +62,7 @@ def upgrade() -> None:
         sa.Column("n_episodes", sa.Integer(), nullable=False),
         sa.Column("n_transitions", sa.Integer(), nullable=False),
         sa.Column("files", sa.JSON(), nullable=False),
+        sa.Column("statistics", sa.JSON(), nullable=False),
     )
     # batch mode: SQLite rebuilds the table to add the foreign key
     with op.batch_alter_table("jobs") as batch_op:
