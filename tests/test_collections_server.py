@@ -17,6 +17,7 @@ import math
 import threading
 import time
 from collections.abc import Mapping
+from datetime import timedelta
 from typing import Any
 
 import pytest
@@ -27,7 +28,7 @@ from sqlalchemy import text
 
 from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
-from trifinger_cluster.server.models import Collection, Role
+from trifinger_cluster.server.models import Collection, Job, Role
 
 #: steps per episode in these tests (a Push episode is 750)
 STEPS = 10
@@ -363,3 +364,342 @@ def test_two_creations_of_one_name_at_once_refuse_the_second(cluster: Cluster) -
     for racer in racers:
         racer.join(timeout=30)
     assert sorted(answers, key=str) == [202, 409]
+
+
+# -- top-up -------------------------------------------------------------------------------
+
+
+def test_one_job_per_robot_pinned_the_last_trimmed_until_the_target(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    workers = {name: cluster.robot(name) for name in ("r1", "r2")}
+    cluster.robot("r3")  # idle, not the collection's: never given its jobs
+    collection = create_ok(cluster, alice, "five", target_episodes=5, robots=["r1", "r2"])
+    first = pending(collection)
+    assert sorted(first) == ["r1", "r2"]
+    assert [n_episodes_of(cluster, alice, first[r]) for r in ("r1", "r2")] == [2, 2]
+    assert dispatched(cluster) == first  # each on its own robot, r3 gets nothing
+    assert dispatched(cluster) == {}  # a round while both run adds nothing
+
+    run_job(workers["r1"], first["r1"], 2)
+    # r1 is free: its next job has the one episode the target still needs (5 - 2 - 2)
+    sent = dispatched(cluster)
+    assert list(sent) == ["r1"]
+    assert n_episodes_of(cluster, alice, sent["r1"]) == 1
+    run_job(workers["r2"], first["r2"], 2)
+    assert dispatched(cluster) == {}  # recorded and pending reach the target: no job for r2
+    middle = get(cluster, alice, "five")
+    assert middle["state"] == "running" and pending(middle) == {"r1": sent["r1"]}
+    assert (middle["progress"]["episodes"], middle["progress"]["episodes_pending"]) == (4, 1)
+
+    run_job(workers["r1"], sent["r1"], 1)
+    assert dispatched(cluster) == {}
+    done = get(cluster, alice, "five")
+    assert done["state"] == "finished" and done["finished_at"] is not None
+    assert done["progress"]["episodes"] == 5 and done["progress"]["jobs_counted"] == 3
+    assert done["progress"]["eta_s"] is None
+    assert [j["use"] for j in done["jobs"]] == ["counted"] * 3
+    assert jobs_of(done) == [("r1", 2), ("r2", 2), ("r1", 1)]
+    assert dispatched(cluster) == {}  # finished: no more jobs, ever
+    assert len(get(cluster, alice, "five")["jobs"]) == 3
+
+
+def test_the_completed_episodes_of_a_failed_job_count(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    collection = create_ok(cluster, alice, "crashy", target_episodes=3, robots=["r1"])
+    (job_id,) = pending(collection).values()
+    assert dispatched(cluster) == {"r1": job_id}
+    run_job(r1, job_id, 1, final=JobStatus.FAILED, message="policy crashed in episode 1")
+    after = get(cluster, alice, "crashy")
+    (job,) = after["jobs"]
+    assert (job["state"], job["use"], job["n_completed"]) == ("failed", "counted", 1)
+    assert after["progress"]["episodes"] == 1 and after["state"] == "running"
+    assert after["reason"] is None
+    sent = dispatched(cluster)
+    assert list(sent) == ["r1"] and n_episodes_of(cluster, alice, sent["r1"]) == 2
+    run_job(r1, sent["r1"], 2)
+    assert dispatched(cluster) == {}
+    assert get(cluster, alice, "crashy")["state"] == "finished"
+
+
+def test_a_job_ended_by_host_errors_is_collected_again(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    collection = create_ok(cluster, alice, "flaky", target_episodes=2, robots=["r1"])
+    (job_id,) = pending(collection).values()
+    # every attempt on r1 (its own robot), and no second job while it is retried
+    host_errors_until_the_end(cluster, r1, job_id, completed=1)
+    after = get(cluster, alice, "flaky")
+    (job,) = [j for j in after["jobs"] if j["job_id"] == job_id]
+    assert (job["state"], job["use"]) == ("failed", "host_error")
+    progress = after["progress"]
+    assert (progress["episodes"], progress["episodes_host_error"]) == (0, 1)
+    assert after["state"] == "running" and after["reason"] is None  # not the policy's failure
+
+    sent = dispatched(cluster)
+    assert list(sent) == ["r1"] and sent["r1"] != job_id
+    assert n_episodes_of(cluster, alice, sent["r1"]) == 2  # all of it again
+    run_job(r1, sent["r1"], 2)
+    assert dispatched(cluster) == {}
+    done = get(cluster, alice, "flaky")
+    assert done["state"] == "finished" and done["progress"]["episodes"] == 2
+
+
+def test_a_failed_self_test_drops_the_jobs_episodes_and_the_robot(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    workers = {name: cluster.robot(name) for name in ("r1", "r2")}
+    collection = create_ok(cluster, alice, "selftest", target_episodes=4)
+    first = pending(collection)
+    assert dispatched(cluster) == first
+    run_job(workers["r1"], first["r1"], 2, self_test_passed=False)
+    assert cluster.robot_row(workers["r1"].id).state.value == "deactivated"
+    after = get(cluster, alice, "selftest")
+    (job,) = [j for j in after["jobs"] if j["job_id"] == first["r1"]]
+    assert (job["use"], job["self_test_passed"], job["n_completed"]) == (
+        "self_test_failed",
+        False,
+        2,
+    )
+    assert (after["progress"]["episodes"], after["progress"]["episodes_self_test_failed"]) == (
+        0,
+        2,
+    )
+    assert dispatched(cluster) == {}  # r1 is out of service, r2 still busy
+
+    run_job(workers["r2"], first["r2"], 2, self_test_passed=True)
+    sent = dispatched(cluster)
+    assert list(sent) == ["r2"]  # the lost episodes again, on the robot left
+    assert n_episodes_of(cluster, alice, sent["r2"]) == 2
+    run_job(workers["r2"], sent["r2"], 2, self_test_passed=True)
+    assert dispatched(cluster) == {}
+    done = get(cluster, alice, "selftest")
+    assert done["state"] == "finished" and done["progress"]["episodes"] == 4
+    assert [j["robot"] for j in done["jobs"]] == ["r1", "r2", "r2"]
+
+
+@pytest.mark.parametrize("verb", ["drain", "deactivate"])
+def test_a_queued_job_of_a_robot_gone_out_of_service_goes_to_the_others(
+    cluster: Cluster, verb: str
+) -> None:
+    alice = cluster.user("alice")
+    olga = cluster.user("olga", Role.OPERATOR)
+    workers = {name: cluster.robot(name) for name in ("r1", "r2")}
+    collection = create_ok(cluster, alice, "moving", target_episodes=4)
+    first = pending(collection)
+    if verb == "deactivate":
+        # dispatched, not yet claimed: it has not started
+        assert dispatched(cluster) == first
+        assert workers["r1"].claim(first["r1"]).status_code == 200
+    operator_action(cluster, olga, "r2", verb)
+    sent = dispatched(cluster)
+    assert "r2" not in sent
+    moved = get(cluster, alice, "moving")
+    (job,) = [j for j in moved["jobs"] if j["job_id"] == first["r2"]]
+    assert (job["state"], job["use"]) == ("cancelled", "empty")
+    assert "r2 went out of service before the job started" in job["error"]
+    assert moved["state"] == "running" and moved["progress"]["episodes_pending"] == 2
+    assert workers["r2"].claim(first["r2"]).status_code == 409
+
+    if verb == "drain":
+        assert sent == {"r1": first["r1"]}
+        workers["r1"].claim(first["r1"])
+    workers["r1"].finish(first["r1"], results=results(2))
+    sent = dispatched(cluster)
+    assert list(sent) == ["r1"] and n_episodes_of(cluster, alice, sent["r1"]) == 2
+    run_job(workers["r1"], sent["r1"], 2)
+    assert dispatched(cluster) == {}
+    done = get(cluster, alice, "moving")
+    assert done["state"] == "finished" and done["progress"]["episodes"] == 4
+
+
+def test_three_failed_empty_jobs_in_a_row_fail_the_collection(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    create_ok(cluster, alice, "broken", target_episodes=20, robots=["r1"])
+    errors = ["ImportError: no module named 'policy'", "ImportError again", "ImportError: 3"]
+    # two empty failures, then a job that records something: the count starts again
+    job_ids = []
+    for message in errors[:2]:
+        (job_id,) = dispatched(cluster).values()
+        run_job(r1, job_id, 0, final=JobStatus.FAILED, message=message)
+        job_ids.append(job_id)
+    (job_id,) = dispatched(cluster).values()
+    run_job(r1, job_id, 1, final=JobStatus.FAILED, message="crashed in episode 1")
+    for message in errors:
+        assert get(cluster, alice, "broken")["state"] == "running"
+        (job_id,) = dispatched(cluster).values()
+        run_job(r1, job_id, 0, final=JobStatus.FAILED, message=message)
+        job_ids.append(job_id)
+    failed = get(cluster, alice, "broken")
+    assert failed["state"] == "failed"
+    assert f"job {job_ids[-1]}" in failed["reason"] and errors[-1] in failed["reason"]
+    assert failed["progress"]["episodes"] == 1
+    assert dispatched(cluster) == {}  # no more jobs
+    assert len(get(cluster, alice, "broken")["jobs"]) == 6
+
+
+# -- fair share ---------------------------------------------------------------------------
+
+
+def test_collection_jobs_share_the_queue_fairly(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    bob = cluster.user("bob")
+    workers = {name: cluster.robot(name) for name in ("r1", "r2")}
+    first = pending(create_ok(cluster, alice, "big", target_episodes=20))
+    assert dispatched(cluster) == first
+    # bob's job is queued behind none of alice's: she was served, he was not
+    bobs = cluster.submit_ok(bob, clock="fast")
+    run_job(workers["r1"], first["r1"], 2)
+    # the round queues alice's next job for r1, and gives r1 to bob, the least recently served
+    assert dispatched(cluster) == {"r1": bobs}
+    (alices_r1,) = [j for r, j in pending(get(cluster, alice, "big")).items() if r == "r1"]
+    assert cluster.job_row(alices_r1).state is JobStatus.QUEUED
+    run_job(workers["r2"], first["r2"], 2)
+    # bob has nothing queued: alice's next job for r2 goes, her r1 job waits for r1
+    second = dispatched(cluster)
+    assert list(second) == ["r2"] and second["r2"] != alices_r1
+    run_job(workers["r1"], bobs, 1)
+    assert dispatched(cluster) == {"r1": alices_r1}
+
+
+def test_the_running_jobs_limit_applies_to_collection_jobs(
+    make_cluster: sf.ClusterFactory,
+) -> None:
+    cluster = make_cluster(max_running_jobs_per_user=1)
+    alice = cluster.user("alice")
+    bob = cluster.user("bob")
+    for name in ("r1", "r2"):
+        cluster.robot(name)
+    first = pending(create_ok(cluster, alice, "big", target_episodes=20))
+    assert sorted(first) == ["r1", "r2"]
+    bobs = cluster.submit_ok(bob, clock="fast")
+    sent = dispatched(cluster)
+    # one of alice's jobs runs (her limit), bob's takes the other robot
+    assert len(sent) == 2 and bobs in sent.values()
+    (alices,) = set(sent.values()) - {bobs}
+    assert alices in first.values()
+    assert first[next(r for r, j in sent.items() if j == alices)] == alices  # on its robot
+    waiting = [j for j in first.values() if j != alices]
+    assert [cluster.job_row(j).state for j in waiting] == [JobStatus.QUEUED]
+    assert cluster.job_row(waiting[0]).robot_id is None
+
+
+# -- progress and who sees it -------------------------------------------------------------
+
+
+def test_progress_episodes_transitions_hours_and_eta(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    collection = create_ok(cluster, alice, "progress", target_episodes=6, robots=["r1"])
+    progress = collection["progress"]
+    assert progress == {
+        "target_episodes": 6,
+        "episodes": 0,
+        "transitions": 0,
+        "hours": 0.0,
+        "episodes_pending": 2,
+        "episodes_host_error": 0,
+        "episodes_self_test_failed": 0,
+        "jobs_counted": 0,
+        "jobs_pending": 1,
+        "eta_s": None,
+    }
+    (job_id,) = pending(collection).values()
+    assert dispatched(cluster) == {"r1": job_id}
+    assert r1.claim(job_id).status_code == 200
+    assert r1.report(job_id, JobStatus.RUNNING).status_code == 204
+    assert get(cluster, alice, "progress")["progress"]["eta_s"] is None  # nothing recorded yet
+    # the job started a minute ago, and recorded its two episodes
+    with cluster.db.write() as session:
+        job = session.get(Job, job_id)
+        assert job is not None and job.started_at is not None
+        job.started_at -= timedelta(seconds=60)
+    r1.finish(job_id, results=results(2))
+    after = get(cluster, alice, "progress")["progress"]
+    assert (after["episodes"], after["transitions"]) == (2, 2 * STEPS)
+    assert after["hours"] == pytest.approx(2 * STEPS * 0.02 / 3600)
+    assert (after["jobs_counted"], after["episodes_pending"], after["jobs_pending"]) == (1, 0, 0)
+    # 4 episodes to go at 2 a minute: about two minutes
+    assert after["eta_s"] == pytest.approx(120.0, rel=0.1)
+    sent = dispatched(cluster)
+    assert get(cluster, alice, "progress")["progress"]["episodes_pending"] == 2
+    assert list(sent) == ["r1"]
+
+
+def test_only_the_owner_and_operators_see_a_collection(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    bob = cluster.user("bob")
+    olga = cluster.user("olga", Role.OPERATOR)
+    ada = cluster.user("ada", Role.ADMIN)
+    cluster.robot("r1")
+    create_ok(cluster, alice, "alices", robots=["r1"])
+    create_ok(cluster, bob, "bobs", robots=["r1"])
+
+    def names(user: UserHandle) -> list[str]:
+        response = cluster.client.get(f"{API}/collections", headers=user.headers)
+        assert response.status_code == 200, response.text
+        return [c["name"] for c in response.json()]
+
+    assert names(alice) == ["alices"] and names(bob) == ["bobs"]
+    assert names(olga) == ["bobs", "alices"] == names(ada)  # newest first
+    listed = cluster.client.get(f"{API}/collections", headers=alice.headers).json()
+    assert listed[0]["owner"] == "alice" and "jobs" not in listed[0]
+    assert listed[0]["progress"]["episodes_pending"] == 2
+    hidden = cluster.client.get(f"{API}/collections/alices", headers=bob.headers)
+    assert hidden.status_code == 404 and detail(hidden) == "collection 'alices' not found"
+    assert cancel(cluster, bob, "alices").status_code == 404
+    refused = cluster.client.post(f"{API}/collections/alices/dataset", json={}, headers=bob.headers)
+    assert refused.status_code == 404
+    assert get(cluster, alice, "alices")["state"] == "running"  # bob changed nothing
+    assert get(cluster, olga, "alices")["owner"] == "alice"
+    assert cluster.client.get(f"{API}/collections/alices").status_code == 401
+    missing = cluster.client.get(f"{API}/collections/nope", headers=alice.headers)
+    assert missing.status_code == 404
+
+
+# -- cancel -------------------------------------------------------------------------------
+
+
+def test_cancel_ends_queued_jobs_and_stops_running_ones(make_cluster: sf.ClusterFactory) -> None:
+    cluster = make_cluster(max_running_jobs_per_user=2)
+    alice = cluster.user("alice")
+    workers = {name: cluster.robot(name) for name in ("r1", "r2", "r3")}
+    first = pending(create_ok(cluster, alice, "stopping", target_episodes=20))
+    # r1's job runs, r2's is dispatched and not claimed, r3's waits (alice's limit)
+    assert dispatched(cluster) == {"r1": first["r1"], "r2": first["r2"]}
+    assert workers["r1"].claim(first["r1"]).status_code == 200
+    assert workers["r1"].report(first["r1"], JobStatus.RUNNING).status_code == 204
+
+    response = cancel(cluster, alice, "stopping")
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["state"] == "cancelled" and body["cancelled_at"] is not None
+    states = {j["robot"]: j["state"] for j in body["jobs"]}
+    assert states == {"r1": "running", "r2": "cancelled", "r3": "cancelled"}
+    assert cluster.job_row(first["r1"]).cancel_requested
+    assert workers["r1"].heartbeat()["cancel_requested"] is True
+    assert workers["r2"].claim(first["r2"]).status_code == 409
+    twice = cancel(cluster, alice, "stopping")
+    assert twice.status_code == 409 and "cancelled already" in detail(twice)
+
+    # the worker stops the job; what it completed still counts
+    assert (
+        workers["r1"].report(first["r1"], JobStatus.CANCELLED, results=results(1, 2)).status_code
+        == 204
+    )
+    ended = get(cluster, alice, "stopping")
+    assert ended["state"] == "cancelled"
+    (job,) = [j for j in ended["jobs"] if j["job_id"] == first["r1"]]
+    assert (job["use"], job["n_completed"]) == ("counted", 1)
+    assert ended["progress"]["episodes"] == 1 and ended["progress"]["eta_s"] is None
+    assert dispatched(cluster) == {}  # no top-up after a cancel, with three robots idle
+    assert len(get(cluster, alice, "stopping")["jobs"]) == 3
+
+    # a finished collection is not cancelled
+    small = pending(create_ok(cluster, alice, "small", target_episodes=1, robots=["r1"]))
+    assert dispatched(cluster) == small
+    run_job(workers["r1"], small["r1"], 1)
+    assert dispatched(cluster) == {}
+    assert get(cluster, alice, "small")["state"] == "finished"
+    finished = cancel(cluster, alice, "small")
+    assert finished.status_code == 409 and "finished" in detail(finished)
