@@ -56,9 +56,22 @@ dataset_app = typer.Typer(
 )
 
 NameArgument = Annotated[str, typer.Argument(help="The collection's name.")]
+NoiseOption = Annotated[
+    str | None,
+    typer.Option(
+        "--noise",
+        help="Gaussian action noise AMPLITUDE:PERIOD (Nm : steps), e.g. 0.2:8; added by the "
+        "robot, not the policy.",
+        show_default=False,
+    ),
+]
+ImagesOption = Annotated[
+    bool, typer.Option("--images", help="Record the cameras' images (needs --clock fast).")
+]
 
 
-def _noise(text: str | None) -> ActionNoise | None:
+def parse_noise(text: str | None) -> ActionNoise | None:
+    """``--noise AMPLITUDE:PERIOD``; a bad value is a usage error that says the form."""
     if text is None:
         return None
     try:
@@ -132,17 +145,8 @@ def create(
         float | None,
         typer.Option("--hours", min=0.0, help="Target: this many hours of robot time."),
     ] = None,
-    noise: Annotated[
-        str | None,
-        typer.Option(
-            "--noise",
-            help="Gaussian action noise AMPLITUDE:PERIOD (Nm : steps), e.g. 0.2:8; added "
-            "by the robot, not the policy.",
-        ),
-    ] = None,
-    images: Annotated[
-        bool, typer.Option("--images", help="Record the cameras' images (needs --clock fast).")
-    ] = False,
+    noise: NoiseOption = None,
+    images: ImagesOption = False,
     robots: Annotated[
         list[str] | None,
         typer.Option("--robots", help="Record on these robots (a,b or repeated); default all."),
@@ -168,7 +172,7 @@ def create(
     if (episodes is None) == (hours is None):
         raise typer.BadParameter("give the target as --episodes N or --hours H (one of them)")
     repository, ref = parse_seed(repo)
-    action_noise = _noise(noise)
+    action_noise = parse_noise(noise)
     with session(url, token, as_json) as cli:
         collection = cli.client.create_collection(
             name,

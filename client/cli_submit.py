@@ -13,6 +13,7 @@ from rich.markup import escape
 from trifinger_cluster.policy_interface.protocol.names import ClockMode, TaskName
 
 from .api import Evaluation, Job, JobSubmitted, WaitTimeout
+from .cli_collect import ImagesOption, NoiseOption, parse_noise
 from .cli_common import (
     Cli,
     JsonOption,
@@ -118,6 +119,8 @@ def submit(
     robot: Annotated[
         str | None, typer.Option("--robot", help="Run on this robot.", show_default=False)
     ] = None,
+    noise: NoiseOption = None,
+    images: ImagesOption = False,
     remote: Annotated[str, typer.Option("--remote", help="The checkout's git remote.")] = "origin",
     allow_dirty: Annotated[
         bool,
@@ -144,6 +147,12 @@ def submit(
             "an evaluation runs each robot's fixed goals (one episode per goal, on the robots "
             "the cluster picks); drop --episodes/--robot, or drop --robots"
         )
+    if robots is not None and (noise is not None or images):
+        raise typer.BadParameter(
+            "an evaluation measures the policy as it is: --noise and --images are for jobs "
+            "(and data collections: trifinger-submit collect create)"
+        )
+    action_noise = parse_noise(noise)
     with session(url, token, as_json) as cli:
         if repo is not None:
             target = _target_of_url(cli, repo, ref, task)
@@ -171,6 +180,8 @@ def submit(
                 robot=robot,
                 episode_length=episode_length,
                 clock=clock_name,
+                action_noise=action_noise,
+                record_images=images,
             )
             final = _after_job(cli, target, submitted, wait, deadline, timeout)
             final_jobs = None if final is None else [final]
