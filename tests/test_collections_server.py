@@ -13,22 +13,30 @@ polled).
 
 from __future__ import annotations
 
+import hashlib
+import io
 import math
+import tarfile
 import threading
 import time
 from collections.abc import Mapping
 from datetime import timedelta
+from pathlib import Path
 from typing import Any
 
+import h5py
+import numpy as np
 import pytest
 import server_fixtures as sf
+from _collection_logs import completed_steps, write_job_log
 from httpx import Response
 from server_fixtures import API, Cluster, UserHandle, Worker
-from sqlalchemy import text
+from sqlalchemy import select, text
 
+from trifinger_cluster.datasets.merge import STEP_ARRAYS
 from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
-from trifinger_cluster.server.models import Collection, Job, Role
+from trifinger_cluster.server.models import Collection, DatasetBuild, Job, Role
 
 #: steps per episode in these tests (a Push episode is 750)
 STEPS = 10
@@ -703,3 +711,188 @@ def test_cancel_ends_queued_jobs_and_stops_running_ones(make_cluster: sf.Cluster
     assert get(cluster, alice, "small")["state"] == "finished"
     finished = cancel(cluster, alice, "small")
     assert finished.status_code == 409 and "finished" in detail(finished)
+
+
+# -- the dataset --------------------------------------------------------------------------
+
+
+def build(cluster: Cluster, user: UserHandle, name: str, **body: Any) -> Response:
+    return cluster.client.post(
+        f"{API}/collections/{name}/dataset", json={"minari": False, **body}, headers=user.headers
+    )
+
+
+def dataset(cluster: Cluster, user: UserHandle, name: str) -> dict[str, Any]:
+    response = cluster.client.get(f"{API}/collections/{name}/dataset", headers=user.headers)
+    assert response.status_code == 200, response.text
+    answer: dict[str, Any] = response.json()
+    return answer
+
+
+def built(cluster: Cluster, user: UserHandle, name: str, **body: Any) -> dict[str, Any]:
+    """Ask for a build and wait until it has ended (ready or failed)."""
+    response = build(cluster, user, name, **body)
+    assert response.status_code == 202, response.text
+    assert response.json()["state"] == "building"
+    deadline = time.monotonic() + BUILD_DEADLINE_S
+    while True:
+        answer = dataset(cluster, user, name)
+        if answer["state"] != "building":
+            return answer
+        assert time.monotonic() < deadline, f"the build of {name} did not end: {answer}"
+        time.sleep(0.05)
+
+
+def archive_members(cluster: Cluster, user: UserHandle, name: str) -> dict[str, bytes]:
+    response = cluster.client.get(f"{API}/collections/{name}/dataset/archive", headers=user.headers)
+    assert response.status_code == 200, response.text
+    assert response.headers["content-type"] == "application/x-tar"
+    members: dict[str, bytes] = {}
+    with tarfile.open(fileobj=io.BytesIO(response.content), mode="r:") as tar:
+        for member in tar.getmembers():
+            assert member.isfile(), member.name
+            extracted = tar.extractfile(member)
+            assert extracted is not None
+            members[member.name] = extracted.read()
+    assert int(response.headers["X-Dataset-Bytes"]) == sum(len(b) for b in members.values())
+    return members
+
+
+def test_a_collections_dataset_built_on_the_server_and_downloaded(
+    cluster: Cluster, tmp_path: Path
+) -> None:
+    alice = cluster.user("alice")
+    workers = {name: cluster.robot(name) for name in ("r1", "r2")}
+    collection = create_ok(cluster, alice, "push-data", target_episodes=4)
+    assert dataset(cluster, alice, "push-data")["state"] == "none"
+    early = build(cluster, alice, "push-data")
+    assert early.status_code == 409 and "no episode yet" in detail(early)
+    nothing = cluster.client.get(
+        f"{API}/collections/push-data/dataset/archive", headers=alice.headers
+    )
+    assert nothing.status_code == 404
+
+    logs: dict[int, Path] = {}
+
+    def run_with_log(robot: str, job_id: int, ends: list[EpisodeEnd], **kwargs: Any) -> None:
+        logs[job_id] = tmp_path / f"job-{job_id}.hdf5"
+        log = write_job_log(logs[job_id], job_id, ends, STEPS)
+        completed = sum(1 for end in ends if end is COMPLETED)
+        run_job(workers[robot], job_id, completed, log=log, **kwargs)
+
+    first = pending(collection)
+    assert dispatched(cluster) == first
+    run_with_log("r1", first["r1"], [COMPLETED, COMPLETED], self_test_passed=True)
+    # r2 failed its self-test after its job: the job's episodes are flagged, r2 is out
+    run_with_log("r2", first["r2"], [COMPLETED, COMPLETED], self_test_passed=False)
+    (third,) = dispatched(cluster).values()
+    run_with_log(
+        "r1",
+        third,
+        [COMPLETED, EpisodeEnd.POLICY_ERROR],
+        final=JobStatus.FAILED,
+        message="policy crashed in episode 1",
+    )
+    (fourth,) = dispatched(cluster).values()
+    assert n_episodes_of(cluster, alice, fourth) == 1
+    run_with_log("r1", fourth, [COMPLETED])
+    assert dispatched(cluster) == {}
+    assert get(cluster, alice, "push-data")["state"] == "finished"
+    counted = [first["r1"], third, fourth]
+
+    ready = built(cluster, alice, "push-data")
+    assert ready["state"] == "ready", ready
+    assert (ready["episodes"], ready["transitions"]) == (4, 4 * STEPS)
+    assert ready["include_failed_self_test"] is False and ready["error"] is None
+    names = [f["name"] for f in ready["files"]]
+    assert "push-data.hdf5" in names and "card/README.md" in names
+    assert any(n.startswith("push-data.zarr/") for n in names)
+    assert not any(n.startswith("minari/") for n in names)  # not asked for
+
+    members = archive_members(cluster, alice, "push-data")
+    assert sorted(members) == sorted(names)
+    for entry in ready["files"]:
+        content = members[entry["name"]]
+        assert len(content) == entry["size"] > 0, entry["name"]
+        assert hashlib.sha256(content).hexdigest() == entry["sha256"], entry["name"]
+    merged = tmp_path / "merged.hdf5"
+    merged.write_bytes(members["push-data.hdf5"])
+    want = completed_steps([logs[job] for job in counted])
+    with h5py.File(merged) as d4rl:
+        for name in STEP_ARRAYS:
+            np.testing.assert_array_equal(d4rl[name][:], want[name], err_msg=name)
+        assert list(d4rl["episodes/job_id"][:]) == [first["r1"], first["r1"], third, fourth]
+        assert d4rl["episodes/self_test_passed"][:].all()
+        assert d4rl.attrs["collection"] == "push-data"
+        np.testing.assert_array_equal(d4rl["episode_ends"][:], np.arange(1, 5) * STEPS - 1)
+
+    # one file of it, by its listed name; nothing else
+    readme = cluster.client.get(
+        f"{API}/collections/push-data/dataset/files/card/README.md", headers=alice.headers
+    )
+    assert readme.status_code == 200, readme.text
+    assert readme.content == members["card/README.md"]
+    for path in (
+        "card/nope.md",
+        "..%2F..%2Fserver.db",
+        "card/..%2F..%2F..%2Fserver.db",
+        "%2e%2e/%2e%2e/%2e%2e/server.db",
+        "push-data.zarr",  # a folder, not a listed file
+        "card/..%2Fpush-data.hdf5",  # a listed file, by a name the list does not have
+    ):
+        refused = cluster.client.get(
+            f"{API}/collections/push-data/dataset/files/{path}", headers=alice.headers
+        )
+        assert refused.status_code == 404, (path, refused.status_code)
+        assert "has no file" in detail(refused), path  # the route's refusal, not routing's
+
+    # with the flagged episodes: r2's job in its place in job order, marked
+    flagged = built(cluster, alice, "push-data", include_failed_self_test=True)
+    assert flagged["state"] == "ready", flagged
+    assert (flagged["episodes"], flagged["include_failed_self_test"]) == (6, True)
+    members = archive_members(cluster, alice, "push-data")
+    merged.write_bytes(members["push-data.hdf5"])
+    with_flagged = sorted([*counted, first["r2"]])
+    want = completed_steps([logs[job] for job in with_flagged])
+    with h5py.File(merged) as d4rl:
+        np.testing.assert_array_equal(d4rl["observations"][:], want["observations"])
+        jobs = list(d4rl["episodes/job_id"][:])
+        assert jobs == [first["r1"], first["r1"], first["r2"], first["r2"], third, fourth]
+        passed = list(d4rl["episodes/self_test_passed"][:])
+        assert passed == [True, True, False, False, True, True]
+    assert (
+        cluster.client.get(
+            f"{API}/collections/push-data/dataset/files/push-data.hdf5", headers=alice.headers
+        ).content
+        == members["push-data.hdf5"]
+    )
+
+
+def test_dataset_build_refusals_and_failures(cluster: Cluster, tmp_path: Path) -> None:
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    (job_id,) = pending(
+        create_ok(cluster, alice, "lost", target_episodes=1, robots=["r1"])
+    ).values()
+    assert dispatched(cluster) == {"r1": job_id}
+    run_job(r1, job_id, 1)  # completed an episode, and never uploaded its log
+    failed = built(cluster, alice, "lost")
+    assert failed["state"] == "failed"
+    assert f"job {job_id}" in failed["error"] and "episodes.hdf5" in failed["error"]
+    assert failed["files"] == [] and failed["finished_at"] is not None
+    gone = cluster.client.get(f"{API}/collections/lost/dataset/archive", headers=alice.headers)
+    assert gone.status_code == 404
+
+    # a build in progress refuses a second one; one whose process is gone does not
+    with cluster.db.write() as session:
+        row = session.get(DatasetBuild, session.scalar(select(Collection.id)))
+        assert row is not None
+        row.state = "building"
+    again = build(cluster, alice, "lost")
+    assert again.status_code == 409 and "being built already" in detail(again)
+    with cluster.db.write() as session:
+        row = session.get(DatasetBuild, session.scalar(select(Collection.id)))
+        assert row is not None
+        row.builder = "an-api-process-that-died"
+    retried = built(cluster, alice, "lost")
+    assert retried["state"] == "failed" and f"job {job_id}" in retried["error"]
