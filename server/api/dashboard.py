@@ -144,6 +144,12 @@ def leaderboard_page() -> FileResponse:
     return _page("leaderboard.html")
 
 
+@pages.get("/dashboard/collections", include_in_schema=False)
+def collections_page() -> FileResponse:
+    # the chosen collection is the page's own query string (?name=)
+    return _page("collections.html")
+
+
 def _static_files() -> dict[str, Path]:
     """The files the static route may serve: exactly those in the folder, by name."""
     if not STATIC_DIR.is_dir():
