@@ -30,8 +30,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-#: the simulator's cameras, in this order within every frame: camera60, camera180, camera300
-N_CAMERAS = 3
+#: the simulator's cameras, in this order within every frame
+CAMERA_NAMES = ("camera60", "camera180", "camera300")
+N_CAMERAS = len(CAMERA_NAMES)
 #: channels of a decoded image (RGB)
 N_CHANNELS = 3
 #: (height, width) of one camera's image; both even, as the Bayer blocks need

@@ -28,6 +28,7 @@ import numpy as np
 from trifinger_cluster.policy_interface.spaces import ObservationCodec
 from trifinger_cluster.policy_interface.tasks import TICKS_PER_SECOND, TICKS_PER_STEP, Task
 
+from .camera_images import CAMERA_NAMES
 from .episode_log import EpisodesLog
 
 STEP_SECONDS = TICKS_PER_STEP / TICKS_PER_SECOND
@@ -61,6 +62,8 @@ class DatasetCard:
     metadata: dict[str, Any] = field(default_factory=dict)
     #: camera images in the dataset (0: none)
     n_images: int = 0
+    #: the first merged camera frame, decoded: (n_cameras, 3, H, W) uint8 RGB
+    first_frame: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self._codec = ObservationCodec(self.task)
@@ -168,6 +171,8 @@ class DatasetCard:
         (folder / "stats.json").write_text(json.dumps(document, indent=1) + "\n")
         self._plot_per_robot(folder / "success_per_robot.png", stats)
         self._plot_distances(folder / "cube_distance_after_reset.png")
+        if self.first_frame is not None:
+            self._plot_frame(folder / "camera_frame.png", self.first_frame)
         (folder / "README.md").write_text(self._readme(stats))
 
     def _readme(self, stats: dict[str, Any]) -> str:
@@ -213,7 +218,14 @@ class DatasetCard:
                 "",
             ]
         if self.n_images:
-            lines += [f"Camera images: {self.n_images:,}.", ""]
+            lines += [
+                "## Camera images",
+                "",
+                f"{self.n_images:,} images. The first frame, as the loader decodes it:",
+                "",
+                "![first camera frame](camera_frame.png)",
+                "",
+            ]
         if self.metadata:
             lines += ["## Collection", "", "| key | value |", "|---|---|"]
             lines += [f"| {key} | {_cell(value)} |" for key, value in sorted(self.metadata.items())]
@@ -247,6 +259,18 @@ class DatasetCard:
         axes.set_title(f"{self.name}: success per robot")
         figure.tight_layout()
         figure.savefig(path, dpi=100)
+
+    def _plot_frame(self, path: Path, frame: np.ndarray) -> None:
+        from matplotlib.figure import Figure
+
+        figure = Figure(figsize=(3 * len(frame), 3.3))
+        for camera, axes in enumerate(figure.subplots(1, len(frame), squeeze=False)[0]):
+            axes.imshow(np.transpose(frame[camera], (1, 2, 0)))
+            axes.set_axis_off()
+            axes.set_title(CAMERA_NAMES[camera])
+        figure.suptitle(f"{self.name}: first camera frame")
+        figure.tight_layout(rect=(0, 0, 1, 0.93))
+        figure.savefig(path, dpi=80)
 
     def _plot_distances(self, path: Path) -> None:
         from matplotlib.figure import Figure

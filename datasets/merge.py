@@ -432,6 +432,12 @@ def merge(
                         stats.left_out[end] = stats.left_out.get(end, 0) + 1
                         continue
                     writer.add_episode(log, i, source, images.read if images else None)
+                    if images is not None and card.first_frame is None:
+                        first_image = log.images_of(i).start
+                        frame = images.read(
+                            slice(first_image, first_image + camera_images.N_CAMERAS)
+                        )
+                        card.first_frame = np.stack([camera_images.decode_image(b) for b in frame])
                     card.add(
                         log,
                         i,

@@ -466,6 +466,8 @@ def test_the_card_and_minari_carry_the_metadata_and_self_tests(
     assert '| action_noise | {"std": 0.04, "period": 4} |' in readme
     assert f"| 202 | sim-2 | `{image_sources[2].commit}` | 1 | FAILED |" in readme
     assert f"| 200 | sim-0 | `{image_sources[0].commit}` | 2 | passed |" in readme
+    assert "![first camera frame](camera_frame.png)" in readme
+    assert (out / "card" / "camera_frame.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(out / "minari"))
     dataset = minari.load_dataset("lift-card-v0")
     assert dataset.total_episodes == 4
