@@ -176,7 +176,7 @@ def test_default_robots_are_those_in_service_with_the_tasks_episodes_per_job(
     olga = cluster.user("olga", Role.OPERATOR)
     for name in ("r1", "r2", "r3", "r4"):
         cluster.robot(name)
-    cluster.robot("r5", online=False)  # offline: in service, but given no job while away
+    r5 = cluster.robot("r5", online=False)  # offline: in service, given no job while away
     operator_action(cluster, olga, "r3", "drain")
     operator_action(cluster, olga, "r4", "deactivate")
 
@@ -193,6 +193,11 @@ def test_default_robots_are_those_in_service_with_the_tasks_episodes_per_job(
         assert public["collection_id"] is not None
         assert (public["episode_length"], public["clock"]) == (STEPS, "fast")
     assert (push["progress"]["episodes_pending"], push["progress"]["jobs_pending"]) == (16, 2)
+    # r5's worker starts: its job has the episodes the target still needs
+    assert r5.heartbeat()["state"] == "idle"
+    sent = dispatched(cluster)
+    assert sorted(sent) == ["r1", "r2", "r5"]
+    assert n_episodes_of(cluster, alice, sent["r5"]) == 4
 
     lift = create_ok(
         cluster,
@@ -544,6 +549,112 @@ def test_three_failed_empty_jobs_in_a_row_fail_the_collection(cluster: Cluster) 
     assert failed["progress"]["episodes"] == 1
     assert dispatched(cluster) == {}  # no more jobs
     assert len(get(cluster, alice, "broken")["jobs"]) == 6
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "server bug: a failed collection is not final. failure_reason looks at the last "
+        "3 ended jobs by job id, so when an older job of another robot ends later with "
+        "episodes, the collection is 'running' again and top_up submits new jobs"
+    ),
+)
+def test_a_failed_collection_stays_failed_when_an_older_job_ends_later(
+    cluster: Cluster,
+) -> None:
+    alice = cluster.user("alice")
+    workers = {name: cluster.robot(name) for name in ("r1", "r2")}
+    first = pending(create_ok(cluster, alice, "broken", target_episodes=20))
+    assert dispatched(cluster) == first
+    # r2's job runs long; r1's jobs fail one after the other without an episode
+    assert workers["r2"].claim(first["r2"]).status_code == 200
+    assert workers["r2"].report(first["r2"], JobStatus.RUNNING).status_code == 204
+    job_id = first["r1"]
+    for attempt in range(3):
+        run_job(workers["r1"], job_id, 0, final=JobStatus.FAILED, message=f"ImportError {attempt}")
+        sent = dispatched(cluster)
+        if attempt < 2:
+            (job_id,) = sent.values()
+    assert get(cluster, alice, "broken")["state"] == "failed"
+    assert sent == {}
+    # the long job ends with its episodes: the policy still failed three times in a row
+    workers["r2"].finish(first["r2"], results=results(2))
+    assert dispatched(cluster) == {}
+    after = get(cluster, alice, "broken")
+    assert after["state"] == "failed" and after["reason"] is not None
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "server bug: a job retried after a host error keeps the failed attempt's "
+        "results_summary (record_host_error does not clear it); when top_up then cancels "
+        "the retry (its robot went out of service before it started), the job is "
+        "'counted' with the host-error attempt's n_completed, which the target and the "
+        "progress count and whose log (of the last attempt) does not exist"
+    ),
+)
+def test_episodes_of_a_host_error_attempt_never_count_when_the_retry_is_cancelled(
+    cluster: Cluster,
+) -> None:
+    alice = cluster.user("alice")
+    olga = cluster.user("olga", Role.OPERATOR)
+    workers = {name: cluster.robot(name) for name in ("r1", "r2")}
+    first = pending(create_ok(cluster, alice, "retried", target_episodes=2, episodes_per_job=1))
+    assert dispatched(cluster) == first
+    # attempt 1 on r1 recorded its episode, then the host failed; the retry waits for r1
+    assert workers["r1"].claim(first["r1"]).status_code == 200
+    assert workers["r1"].report(first["r1"], JobStatus.RUNNING).status_code == 204
+    lost = workers["r1"].report(
+        first["r1"], JobStatus.HOST_ERROR, message="camera lost", results=results(1)
+    )
+    assert lost.status_code == 204, lost.text
+    operator_action(cluster, olga, "r1", "drain")
+    dispatched(cluster)  # the retry is cancelled: r1 is out of service
+    after = get(cluster, alice, "retried")
+    (job,) = [j for j in after["jobs"] if j["job_id"] == first["r1"]]
+    assert job["state"] == "cancelled"
+    assert job["use"] != "counted"  # its only episode ended in a host error
+    assert after["progress"]["episodes"] == 0
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "server bug: the worker reports a job whose post-job self-test failed as "
+        "host_error (worker/job.py _check_robot), so the server queues attempt 2 on the "
+        "deactivated robot and top_up cancels it; the job is 'self_test_failed' with "
+        "attempt 1's episodes, but a build with include_failed_self_test reads the log of "
+        "attempt 2 (never run) and fails: 'job N completed 2 episodes but its "
+        "episodes.hdf5 was never uploaded'"
+    ),
+)
+def test_a_self_test_failure_as_the_worker_reports_it_is_flagged_in_the_dataset(
+    cluster: Cluster, tmp_path: Path
+) -> None:
+    alice = cluster.user("alice")
+    workers = {name: cluster.robot(name) for name in ("r1", "r2")}
+    first = pending(create_ok(cluster, alice, "as-the-worker-does", target_episodes=4))
+    assert dispatched(cluster) == first
+    for robot, passed in (("r1", True), ("r2", False)):
+        worker, job_id = workers[robot], first[robot]
+        log = write_job_log(tmp_path / f"{robot}.hdf5", job_id, [COMPLETED] * 2, STEPS)
+        assert worker.claim(job_id).status_code == 200
+        assert worker.report(job_id, JobStatus.RUNNING).status_code == 204
+        assert worker.upload(job_id, "episodes.hdf5", log).status_code in (200, 201, 204)
+        assert worker.report(job_id, JobStatus.SELF_TEST).status_code == 204
+        assert worker.self_test(passed, "joint 4 stuck", job_id=job_id).status_code == 204
+        final = JobStatus.SUCCEEDED if passed else JobStatus.HOST_ERROR
+        reported = worker.report(job_id, final, message="joint 4 stuck", results=results(2))
+        assert reported.status_code == 204, reported.text
+    dispatched(cluster)
+    after = get(cluster, alice, "as-the-worker-does")
+    (flagged,) = [j for j in after["jobs"] if j["job_id"] == first["r2"]]
+    assert (flagged["use"], flagged["self_test_passed"]) == ("self_test_failed", False)
+    assert after["progress"]["episodes_self_test_failed"] == 2
+    with_flagged = built(cluster, alice, "as-the-worker-does", include_failed_self_test=True)
+    assert with_flagged["state"] == "ready", with_flagged["error"]
+    assert with_flagged["episodes"] == 4
 
 
 # -- fair share ---------------------------------------------------------------------------
