@@ -1,7 +1,8 @@
 """The HDF5 episode log of a job (``episodes.hdf5``): its layout, writer and reader.
 
 This module is the only place that knows the layout; anything else reads the file through
-:func:`read_episodes` (and a log's camera images through :class:`LogImages`). Layout
+:func:`read_episodes` (and a log's camera images through :class:`LogImages`). It is longer
+than most modules for that reason: the layout, its writer and its reader change together. Layout
 version 2 (version 1 is the same without the optional datasets; the reader reads both)::
 
     /                        file attributes describe the layout (see LAYOUT_ATTRS below)
