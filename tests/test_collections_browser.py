@@ -408,10 +408,12 @@ def test_the_page_is_served_under_the_dashboard_policy(live: Live) -> None:  # n
     assert "unsafe-inline" not in policy
     assert "/dashboard/static/collections.js" in page.text
     assert "<script>" not in page.text and "style=" not in page.text and "onclick" not in page.text
-    script = live.http.get("/dashboard/static/collections.js")
-    assert script.headers["content-type"].startswith("text/javascript")
-    for unsafe in ("innerHTML", "insertAdjacentHTML", "eval(", "document.write", ".style."):
-        assert unsafe not in script.text, unsafe
+    for module in ("collections.js", "collection_dataset.js", "collections_format.js"):
+        script = live.http.get(f"/dashboard/static/{module}")
+        assert script.status_code == 200, module
+        assert script.headers["content-type"].startswith("text/javascript")
+        for unsafe in ("innerHTML", "insertAdjacentHTML", "eval(", "document.write", ".style."):
+            assert unsafe not in script.text, (module, unsafe)
     # every page links to it
     for path in ("/dashboard", "/dashboard/leaderboard", "/dashboard/jobs/1"):
         assert 'href="/dashboard/collections"' in live.http.get(path).text, path
@@ -470,6 +472,19 @@ def test_collections_page_for_a_researcher(live: Live, browser: Browser, tmp_pat
     assert download.value.suggested_filename == "push-expert.tar"
     assert Path(download.value.path()).read_bytes() == archive.content
     assert int(archive.headers["x-dataset-bytes"]) == sum(f["size"] for f in dataset["files"])
+
+    # built again with the flagged job's episodes: the card follows the new build
+    page.check("#include-failed")
+    page.click("#build")
+    expect(page.locator('#dataset-facts dd[data-field="include_failed_self_test"]')).to_have_text(
+        "included (flagged)"
+    )
+    flagged = page.locator('#card-stats tr[data-stat="n_episodes_self_test_failed"] td.num')
+    expect(flagged).to_have_attribute("data-value", str(EPISODES_PER_JOB), timeout=BUILD_TIMEOUT_MS)
+    expect(page.locator("#dataset-state")).to_have_attribute("data-state", "ready")
+    rebuilt = live.get(f"{API}/collections/push-expert/dataset", alice).json()
+    assert rebuilt["include_failed_self_test"] and rebuilt["episodes"] == 6 + EPISODES_PER_JOB
+    _check_dataset(page, live, alice, rebuilt)
 
     shot = tmp_path / "dashboard-collections.png"
     page.screenshot(path=str(shot), full_page=True)
