@@ -223,6 +223,23 @@ def _start_lift_collection(server: Live, token: str, worker: Worker, folder: Pat
     assert collection["state"] == "running" and collection["progress"]["eta_s"] is not None
 
 
+def _fail_collection(server: Live, token: str, worker: Worker) -> None:
+    """A policy that fails at once, job after job: the collection stops as failed."""
+    _create(
+        server, token, name="broken-policy", task="push", target_episodes=8, robots=[worker.name]
+    )
+    dispatcher = Dispatcher(server.db, server.settings, server.sent.append)
+    for _ in range(3):  # data_collection.MAX_EMPTY_FAILURES_IN_A_ROW
+        (assignment,) = dispatcher.run_once()
+        _ok(worker.claim(assignment.job_id))
+        _ok(worker.report(assignment.job_id, JobStatus.RUNNING, commit=COMMIT))
+        failed = {"message": "ImportError: no module named policy", "results": _results(0)}
+        _ok(worker.report(assignment.job_id, JobStatus.FAILED, **failed))
+    assert dispatcher.run_once() == []
+    collection = _collection(server, token, "broken-policy")
+    assert collection["state"] == "failed" and collection["reason"], collection
+
+
 # -- the page ---------------------------------------------------------------------------
 
 
@@ -424,6 +441,7 @@ def test_collections_page_for_a_researcher(live: Live, browser: Browser, tmp_pat
     workers = {name: _worker(live, name) for name in ROBOTS}
     _record_push_collection(live, alice, workers, tmp_path)
     _start_lift_collection(live, alice, workers["sim-1"], tmp_path)
+    _fail_collection(live, alice, workers["sim-2"])
     # bob's own collection: alice never sees it
     _create(live, bob, name="bob-push", task="push", target_episodes=2, robots=["sim-2"])
 
@@ -438,8 +456,8 @@ def test_collections_page_for_a_researcher(live: Live, browser: Browser, tmp_pat
     expect(page.locator("#who")).to_contain_text("alice (researcher)")
 
     listed = live.get(f"{API}/collections", alice).json()
-    assert [c["name"] for c in listed] == ["lift-drill", "push-expert"]
-    expect(page.locator("#collections-count")).to_have_text("(2)")
+    assert [c["name"] for c in listed] == ["broken-policy", "lift-drill", "push-expert"]
+    expect(page.locator("#collections-count")).to_have_text("(3)")
     _check_list(page, listed)
     expect(page.locator("#live")).to_have_text("refreshing")  # lift-drill runs
 
@@ -490,6 +508,13 @@ def test_collections_page_for_a_researcher(live: Live, browser: Browser, tmp_pat
     page.screenshot(path=str(shot), full_page=True)
     check_not_blank(shot)
     _keep(shot)
+
+    # the failed one says why it stopped
+    page.click('#collections tr[data-name="broken-policy"] a.collection-link')
+    broken = _collection(live, alice, "broken-policy")
+    _check_detail(page, broken)
+    expect(page.locator("#reason")).to_have_text(f"Stopped: {broken['reason']}")
+    assert [j["use"] for j in broken["jobs"]] == ["empty"] * 3
 
     # the running collection, opened by its URL: a confirm guards Cancel
     page.goto(f"{live.base}/dashboard/collections?name=lift-drill")
