@@ -11,7 +11,6 @@ from typing import Any
 
 import gymnasium as gym
 import h5py
-import lmdb
 import numpy as np
 import pytest
 import trifinger_rl_datasets  # noqa: F401 (registers the dataset environments)
@@ -352,17 +351,8 @@ def merged_images(
     return out / "lift-images.zarr", want
 
 
-#: py-lmdb 2 refuses to open an environment twice in one process, and the loader's
-#: get_dataset opens the store again in get_image_data while it has it open
-LMDB_REFUSES_SECOND_OPEN = int(lmdb.__version__.split(".")[0]) >= 2
-
-
-@pytest.mark.xfail(
-    LMDB_REFUSES_SECOND_OPEN,
-    reason="py-lmdb >= 2: the loader's get_dataset opens the store twice; needs lmdb<2",
-    raises=lmdb.Error,
-    strict=True,
-)
+# needs py-lmdb < 2 (pyproject.toml): the loader's get_dataset opens the store again in
+# get_image_data while it has it open, which py-lmdb 2 refuses
 def test_the_reference_loaders_get_dataset_gives_every_step_its_frame(
     merged_images: tuple[Path, dict[str, Any]], tmp_path: Path
 ) -> None:
