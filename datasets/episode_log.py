@@ -90,6 +90,8 @@ from .records import CameraRecording, EpisodeEnd, EpisodeRecord, Goal
 LAYOUT_VERSION = 2
 #: layouts this reader reads; version 1 has none of the optional datasets
 READABLE_LAYOUT_VERSIONS = (1, 2)
+#: the log's file name in a job's folder and among its artifacts
+EPISODE_LOG_FILE = "episodes.hdf5"
 FORMAT = "trifinger-cluster episodes"
 
 OBSERVATION_LAYOUT = (

@@ -28,6 +28,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
+from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE
 from trifinger_cluster.datasets.merge import EpisodeSource, merge
 from trifinger_cluster.policy_interface.protocol.collection_api import (
     CollectionJobUse,
@@ -47,8 +48,6 @@ from .settings import ServerSettings
 
 log = logging.getLogger(__name__)
 
-#: the job artifact a build reads (the worker's episode log)
-EPISODE_LOG_ARTIFACT = "episodes.hdf5"
 #: the card's numbers kept with the build (the paper's statistics row)
 STATISTICS = ("duration_h", "success_rate", "mean_return", "transient_success_rate")
 CARD_STATS = "card/stats.json"
@@ -144,11 +143,11 @@ def _sources(
         elif collected.use is not CollectionJobUse.COUNTED:
             continue
         job = collected.job
-        path = store.path(job.id, job.attempt, EPISODE_LOG_ARTIFACT)
+        path = store.path(job.id, job.attempt, EPISODE_LOG_FILE)
         if not path.is_file():
             raise FileNotFoundError(
                 f"job {job.id} completed {collected.n_completed} episodes but its "
-                f"{EPISODE_LOG_ARTIFACT} was never uploaded"
+                f"{EPISODE_LOG_FILE} was never uploaded"
             )
         sources.append(
             EpisodeSource(

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Protocol
 
+from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE
 from trifinger_cluster.policy_interface.protocol.job_options import ActionNoise
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import Task
@@ -31,7 +32,7 @@ BUILD_OUTPUT_FILE = "build_output.txt"
 USER_STDOUT_FILE = "user_stdout.txt"
 USER_STDERR_FILE = "user_stderr.txt"
 RESULTS_FILE = "results.json"
-EPISODES_FILE = "episodes.hdf5"
+EPISODES_FILE = EPISODE_LOG_FILE
 REWARD_PLOT_FILE = "reward.png"
 REPORT_FILE = "report.json"
 
