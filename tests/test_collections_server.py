@@ -35,8 +35,10 @@ from sqlalchemy import select, text
 
 from trifinger_cluster.datasets.merge import STEP_ARRAYS
 from trifinger_cluster.datasets.records import EpisodeEnd
+from trifinger_cluster.policy_interface.protocol.collection_api import DatasetBuildRequest
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
-from trifinger_cluster.server.models import Collection, DatasetBuild, Job, Role
+from trifinger_cluster.server.collection_dataset import request_build
+from trifinger_cluster.server.models import Collection, DatasetBuild, Job, Role, User
 
 #: steps per episode in these tests (a Push episode is 750)
 STEPS = 10
@@ -1007,3 +1009,108 @@ def test_dataset_build_refusals_and_failures(cluster: Cluster, tmp_path: Path) -
         row.builder = "an-api-process-that-died"
     retried = built(cluster, alice, "lost")
     assert retried["state"] == "failed" and f"job {job_id}" in retried["error"]
+
+
+def recorded(cluster: Cluster, user: UserHandle, tmp_path: Path, name: str) -> int:
+    """A finished collection of one job of two episodes on a new robot, its log uploaded;
+    the job's id."""
+    worker = cluster.robot(f"{name}-robot")
+    created = create_ok(cluster, user, name, target_episodes=2, robots=[worker.name])
+    (job_id,) = pending(created).values()
+    assert dispatched(cluster) == {worker.name: job_id}
+    log = write_job_log(tmp_path / f"{name}.hdf5", job_id, [COMPLETED, COMPLETED], STEPS)
+    run_job(worker, job_id, 2, log=log)
+    assert dispatched(cluster) == {}
+    return job_id
+
+
+def api_instance(cluster: Cluster) -> str:
+    return str(cluster.client.app.state.api_liveness.instance)  # type: ignore[attr-defined]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "server bug: collection_dataset.py promises 'The previous build stays "
+        "downloadable until the next one is ready', but request_build sets the one "
+        "build row to building (and its number to the new folder's): GET "
+        ".../dataset/archive answers 404 while a rebuild runs"
+    ),
+)
+def test_the_previous_build_stays_downloadable_while_the_next_one_runs(
+    cluster: Cluster, tmp_path: Path
+) -> None:
+    alice = cluster.user("alice")
+    recorded(cluster, alice, tmp_path, "rebuilt")
+    ready = built(cluster, alice, "rebuilt")
+    assert ready["state"] == "ready", ready
+    before = archive_members(cluster, alice, "rebuilt")
+    # what a second POST leaves while its build's thread is still merging
+    with cluster.db.write() as session:
+        owner = session.get(User, alice.id)
+        assert owner is not None
+        request_build(
+            session,
+            owner,
+            "rebuilt",
+            DatasetBuildRequest(minari=False),
+            api_instance(cluster),
+            cluster.settings,
+        )
+    assert dataset(cluster, alice, "rebuilt")["state"] == "building"
+    assert archive_members(cluster, alice, "rebuilt") == before
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "server bug: two first builds of a collection's dataset at once: request_build's "
+        "SELECT ... FOR UPDATE finds no dataset_builds row in either, both insert one, "
+        "and the second's INSERT fails on the primary key: a 500 (IntegrityError), "
+        "not the 409 'being built already'"
+    ),
+)
+def test_two_first_builds_at_once_refuse_the_second(cluster: Cluster, tmp_path: Path) -> None:
+    if cluster.db.engine.dialect.name != "postgresql":
+        pytest.skip("SQLite's write lock makes the second wait for the first's commit")
+    alice = cluster.user("alice")
+    recorded(cluster, alice, tmp_path, "raced")
+    with cluster.db.read() as session:
+        collection_id = session.scalar(select(Collection.id).where(Collection.name == "raced"))
+    outcome: list[object] = []
+
+    def second() -> None:
+        try:
+            outcome.append(build(cluster, alice, "raced").status_code)
+        except Exception as error:  # the test client raises the server's error
+            outcome.append(repr(error))
+
+    thread = threading.Thread(target=second)
+    with cluster.db.write() as session:  # the first build's row, committed when the block ends
+        session.add(
+            DatasetBuild(
+                collection_id=collection_id,
+                number=1,
+                state="building",
+                include_failed_self_test=False,
+                minari=False,
+                builder=api_instance(cluster),
+                files=[],
+            )
+        )
+        session.flush()
+        thread.start()
+        with cluster.db.engine.connect() as probe:
+            for _ in range(500):
+                waiting = probe.execute(
+                    text(
+                        "SELECT count(*) FROM pg_stat_activity WHERE "
+                        "datname = current_database() AND wait_event_type = 'Lock'"
+                    )
+                ).scalar()
+                probe.rollback()
+                if waiting or not thread.is_alive():
+                    break
+                time.sleep(0.02)
+    thread.join(timeout=30)
+    assert outcome == [409]
