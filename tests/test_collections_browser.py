@@ -30,7 +30,7 @@ from test_dashboard_browser import (  # noqa: F401 (the fixtures browser, live)
     live,
 )
 
-from trifinger_cluster.datasets.episode_log import EpisodeLogWriter
+from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE, EpisodeLogWriter
 from trifinger_cluster.datasets.records import EpisodeEnd, EpisodeRecord, Goal
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH
@@ -137,7 +137,7 @@ def _run(worker: Worker, job_id: int, attempt: int, plan: str, folder: Path) -> 
         )
         return
     log = _episode_log(folder, job_id, EPISODES_PER_JOB)
-    _ok(worker.upload(job_id, "episodes.hdf5", log, attempt=attempt))
+    _ok(worker.upload(job_id, EPISODE_LOG_FILE, log, attempt=attempt))
     _ok(worker.report(job_id, JobStatus.SELF_TEST))
     _ok(worker.self_test(plan != "self_test_failed", summary="post-job self-test", job_id=job_id))
     _ok(worker.report(job_id, JobStatus.SUCCEEDED, results=_results(EPISODES_PER_JOB)))
