@@ -776,6 +776,13 @@ def test_only_the_owner_and_operators_see_a_collection(cluster: Cluster) -> None
     assert cluster.client.get(f"{API}/collections/alices").status_code == 401
     missing = cluster.client.get(f"{API}/collections/nope", headers=alice.headers)
     assert missing.status_code == 404
+    # an admin may stop it; the jobs stay alice's
+    stopped = cancel(cluster, ada, "alices")
+    assert stopped.status_code == 200, stopped.text
+    assert stopped.json()["state"] == "cancelled"
+    for job in stopped.json()["jobs"]:
+        public = cluster.get_job(alice, job["job_id"])
+        assert (public["state"], public["user"]) == ("cancelled", "alice")
 
 
 # -- cancel -------------------------------------------------------------------------------
@@ -1114,3 +1121,30 @@ def test_two_first_builds_at_once_refuse_the_second(cluster: Cluster, tmp_path: 
                 time.sleep(0.02)
     thread.join(timeout=30)
     assert outcome == [409]
+
+
+def test_the_default_build_has_a_minari_dataset_that_loads(
+    cluster: Cluster, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import minari
+
+    alice = cluster.user("alice")
+    recorded(cluster, alice, tmp_path, "with-minari")
+    response = cluster.client.post(
+        f"{API}/collections/with-minari/dataset", json={}, headers=alice.headers
+    )
+    assert response.status_code == 202, response.text
+    deadline = time.monotonic() + BUILD_DEADLINE_S
+    while (ready := dataset(cluster, alice, "with-minari"))["state"] == "building":
+        assert time.monotonic() < deadline, ready
+        time.sleep(0.05)
+    assert ready["state"] == "ready", ready
+    out = tmp_path / "downloaded"
+    for name, content in archive_members(cluster, alice, "with-minari").items():
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
+        (out / name).write_bytes(content)
+    assert (out / "minari" / "with-minari-v0").is_dir()
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(out / "minari"))
+    loaded = minari.load_dataset("with-minari-v0")
+    assert loaded.total_episodes == 2
+    assert [len(e.actions) for e in loaded.iterate_episodes()] == [STEPS - 1] * 2
