@@ -45,7 +45,6 @@ SCRIPTED_POLICIES = {
     LIFT.name: "scripted_push_example.policies.HoldStillLiftPolicy",
 }
 JOB_ID = 4711
-N_EPISODES = 2
 #: Probability of a false alarm of each std check (two-sided chi-square bounds)
 FALSE_ALARM = 1e-4
 
@@ -89,13 +88,13 @@ def test_noisy_torques_are_clipped_to_the_limit() -> None:
 
 # -- real jobs --------------------------------------------------------------------------
 def run_scripted_job(
-    tmp_path: Path, task: Task, episode_length: int, noise: ActionNoise | None
+    tmp_path: Path, task: Task, n_episodes: int, episode_length: int, noise: ActionNoise | None
 ) -> tuple[list[EpisodeRecord], Path]:
     spec = JobSpec(
         task=task,
         robot_id=3,
         policy_class=SCRIPTED_POLICIES[task.name],
-        n_episodes=N_EPISODES,
+        n_episodes=n_episodes,
         clock=ClockMode.FAST,
         charge_policy_time=False,
         episode_length=episode_length,
@@ -139,17 +138,19 @@ def std_bounds(n_draws: int, std: float) -> tuple[float, float]:
 
 
 @pytest.mark.parametrize(
-    ("task", "noise", "episode_length"),
+    ("task", "noise", "n_episodes", "episode_length"),
     [
-        (PUSH, ActionNoise(std_nm=0.2, period_steps=8), 160),
-        (LIFT, ActionNoise(std_nm=0.04, period_steps=4), 100),
+        # two episodes: each its own seed (one cube reset between them costs ~2 s)
+        (PUSH, ActionNoise(std_nm=0.2, period_steps=8), 2, 160),
+        (LIFT, ActionNoise(std_nm=0.04, period_steps=4), 1, 200),
     ],
     ids=["push-0.2:8", "lift-0.04:4"],
 )
 def test_logged_actions_are_the_policys_plus_the_requested_noise(
-    tmp_path: Path, task: Task, noise: ActionNoise, episode_length: int
+    tmp_path: Path, task: Task, noise: ActionNoise, n_episodes: int, episode_length: int
 ) -> None:
-    records, log_path = run_scripted_job(tmp_path, task, episode_length, noise)
+    records, log_path = run_scripted_job(tmp_path, task, n_episodes, episode_length, noise)
+    assert len(records) == n_episodes
     log = read_episodes(log_path)
     info = json.loads((log_path.parent / "info.json").read_text())
     assert info["action_noise"] == str(noise)
@@ -225,7 +226,7 @@ def test_logged_actions_are_the_policys_plus_the_requested_noise(
 def test_without_noise_the_policys_actions_are_applied_and_logged_as_before(
     tmp_path: Path,
 ) -> None:
-    records, log_path = run_scripted_job(tmp_path, PUSH, 60, noise=None)
+    records, log_path = run_scripted_job(tmp_path, PUSH, 1, 60, noise=None)
     log = read_episodes(log_path)
     assert log.policy_actions is None
     info = json.loads((log_path.parent / "info.json").read_text())
