@@ -93,6 +93,7 @@ def test_pages_and_static_files_are_served(cluster: Cluster) -> None:
         ("/dashboard", "fleet.js"),
         ("/dashboard/jobs/7", "job.js"),
         ("/dashboard/leaderboard", "leaderboard.js"),
+        ("/dashboard/collections", "collections.js"),
     ):
         page = cluster.client.get(path)
         assert page.status_code == 200, path
@@ -104,6 +105,9 @@ def test_pages_and_static_files_are_served(cluster: Cluster) -> None:
         ("fleet.js", "text/javascript"),
         ("job.js", "text/javascript"),
         ("leaderboard.js", "text/javascript"),
+        ("collections.js", "text/javascript"),
+        ("collection_dataset.js", "text/javascript"),
+        ("collections_format.js", "text/javascript"),
         ("common.js", "text/javascript"),
         ("style.css", "text/css"),
     ):
@@ -119,10 +123,11 @@ def test_pages_and_static_files_are_served(cluster: Cluster) -> None:
 
 def test_pages_use_no_inline_script_and_no_inner_html(cluster: Cluster) -> None:
     """The pages rely on a strict CSP and on building the DOM from text only."""
-    for name in ("index.html", "job.html", "leaderboard.html"):
+    for name in ("index.html", "job.html", "leaderboard.html", "collections.html"):
         text = (dashboard.STATIC_DIR / name).read_text()
         assert "<script>" not in text and "style=" not in text and "onclick" not in text
-    for name in ("fleet.js", "job.js", "leaderboard.js", "common.js"):
+    scripts = ("fleet.js", "job.js", "leaderboard.js", "common.js", "collections.js")
+    for name in (*scripts, "collection_dataset.js", "collections_format.js"):
         text = (dashboard.STATIC_DIR / name).read_text()
         assert "innerHTML" not in text and "insertAdjacentHTML" not in text, name
         assert "eval(" not in text, name
