@@ -38,6 +38,8 @@ from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.protocol.collection_api import DatasetBuildRequest
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.collection_dataset import request_build
+from trifinger_cluster.server.data_collection import top_up
+from trifinger_cluster.server.dispatch import lock_round
 from trifinger_cluster.server.models import Collection, DatasetBuild, Job, Role, User
 
 #: steps per episode in these tests (a Push episode is 750)
@@ -1148,3 +1150,56 @@ def test_the_default_build_has_a_minari_dataset_that_loads(
     loaded = minari.load_dataset("with-minari-v0")
     assert loaded.total_episodes == 2
     assert [len(e.actions) for e in loaded.iterate_episodes()] == [STEPS - 1] * 2
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "server bug: cancel_collection does not take the dispatch round's lock "
+        "(lock_round), so on PostgreSQL a dispatcher round whose top_up read the "
+        "collection as running before the cancel committed adds a job after it: the "
+        "cancelled collection keeps a queued job, which is then dispatched and runs"
+    ),
+)
+def test_a_cancel_during_a_dispatch_round_leaves_no_job_queued(cluster: Cluster) -> None:
+    if cluster.db.engine.dialect.name != "postgresql":
+        pytest.skip("SQLite's write lock makes the cancel wait for the round's commit")
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    (job_id,) = pending(
+        create_ok(cluster, alice, "raced", target_episodes=4, robots=["r1"])
+    ).values()
+    assert dispatched(cluster) == {"r1": job_id}
+    run_job(r1, job_id, 2)  # the next round queues the next job for r1
+    outcome: list[object] = []
+
+    def cancel_now() -> None:
+        try:
+            outcome.append(cancel(cluster, alice, "raced").status_code)
+        except Exception as error:  # the test client raises the server's error
+            outcome.append(repr(error))
+
+    thread = threading.Thread(target=cancel_now)
+    with cluster.db.write() as session:  # a dispatch round, committed when the block ends
+        lock_round(session)
+        (added,) = top_up(session, cluster.settings)
+        session.flush()
+        thread.start()
+        with cluster.db.engine.connect() as probe:
+            for _ in range(500):
+                waiting = probe.execute(
+                    text(
+                        "SELECT count(*) FROM pg_stat_activity WHERE "
+                        "datname = current_database() AND wait_event_type = 'Lock'"
+                    )
+                ).scalar()
+                probe.rollback()
+                if waiting or not thread.is_alive():
+                    break
+                time.sleep(0.02)
+    thread.join(timeout=30)
+    assert outcome == [200]
+    after = get(cluster, alice, "raced")
+    assert after["state"] == "cancelled"
+    assert pending(after) == {}, f"job {added.id} of the cancelled collection is still queued"
+    assert dispatched(cluster) == {}
