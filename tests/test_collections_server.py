@@ -1203,3 +1203,36 @@ def test_a_cancel_during_a_dispatch_round_leaves_no_job_queued(cluster: Cluster)
     assert after["state"] == "cancelled"
     assert pending(after) == {}, f"job {added.id} of the cancelled collection is still queued"
     assert dispatched(cluster) == {}
+
+
+def test_a_build_takes_the_log_of_the_jobs_last_attempt(cluster: Cluster, tmp_path: Path) -> None:
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    (job_id,) = pending(
+        create_ok(cluster, alice, "retried", target_episodes=2, robots=["r1"])
+    ).values()
+    assert dispatched(cluster) == {"r1": job_id}
+    # attempt 1 uploads its log, then its host fails; attempt 2 records the episodes again
+    assert r1.claim(job_id).status_code == 200
+    assert r1.report(job_id, JobStatus.RUNNING).status_code == 204
+    lost = write_job_log(tmp_path / "attempt-1.hdf5", 1, [COMPLETED, COMPLETED], STEPS)
+    assert r1.upload(job_id, "episodes.hdf5", lost, attempt=1).status_code in (200, 201, 204)
+    assert r1.report(job_id, JobStatus.HOST_ERROR, message="camera lost").status_code == 204
+    assert dispatched(cluster) == {"r1": job_id}
+    assert cluster.get_job(alice, job_id)["attempt"] == 2
+    kept = tmp_path / "attempt-2.hdf5"
+    log = write_job_log(kept, 2, [COMPLETED, COMPLETED], STEPS)
+    assert r1.claim(job_id).status_code == 200
+    assert r1.report(job_id, JobStatus.RUNNING).status_code == 204
+    assert r1.upload(job_id, "episodes.hdf5", log, attempt=2).status_code in (200, 201, 204)
+    r1.finish(job_id, results=results(2))
+    assert get(cluster, alice, "retried")["progress"]["episodes"] == 2
+
+    ready = built(cluster, alice, "retried")
+    assert ready["state"] == "ready", ready
+    merged = tmp_path / "merged.hdf5"
+    merged.write_bytes(archive_members(cluster, alice, "retried")["retried.hdf5"])
+    want = completed_steps([kept])
+    with h5py.File(merged) as d4rl:
+        for name in STEP_ARRAYS:
+            np.testing.assert_array_equal(d4rl[name][:], want[name], err_msg=name)
