@@ -3,7 +3,8 @@
 A short real Lift job on the fast clock, with a policy that asks for no images but moves
 the fingers: the robot renders anyway, every step of the log points at the frame its
 observation showed, each frame is encoded once (3 images), and the images decode to
-what the cameras rendered. On the realtime clock such a job fails with a message.
+what the cameras rendered. On the realtime clock such a job fails with a message. An
+episode that breaks off keeps only the frames its steps showed.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import pytest
 from policies import DETERMINISTIC, write_policy
 
 from trifinger_cluster.datasets.camera_images import N_CAMERAS, bayer_blocks, decode_image
@@ -22,8 +24,8 @@ from trifinger_cluster.datasets.records import CameraRecording
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.spaces import ObservationCodec
 from trifinger_cluster.policy_interface.tasks import LIFT, TICKS_PER_SECOND
-from trifinger_cluster.worker.backend import CameraObservation
-from trifinger_cluster.worker.control_loop import ENCODE_SECONDS_KEY, ClockMode
+from trifinger_cluster.worker.backend import CameraObservation, ObjectPose, RobotError
+from trifinger_cluster.worker.control_loop import ENCODE_SECONDS_KEY, CameraRecorder, ClockMode
 from trifinger_cluster.worker.job import (
     RECORD_IMAGES_REALTIME_MESSAGE,
     JobRunner,
@@ -161,3 +163,36 @@ def test_recording_images_on_the_realtime_clock_fails_with_a_clear_message(
     assert outcome.message == RECORD_IMAGES_REALTIME_MESSAGE
     assert "--clock fast" in outcome.message
     assert not (tmp_path / "out" / "episodes.hdf5").exists()
+
+
+def camera_frame(timestamp_s: float, images: np.ndarray | None) -> CameraObservation:
+    pose = ObjectPose(position=np.zeros(3), orientation=np.array([0, 0, 0, 1.0]), confidence=1)
+    return CameraObservation(object_pose=pose, timestamp_s=timestamp_s, images=images)
+
+
+def test_an_episode_that_broke_off_keeps_only_the_frames_its_steps_showed() -> None:
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (N_CAMERAS, 270, 270, 3), dtype=np.uint8) for _ in range(2)]
+    recorder = CameraRecorder(episode_length=10)
+    for step in range(6):
+        # a new frame at step 5; the episode then breaks off at step 5 (5 steps done)
+        recorder.record(step, camera_frame(0.1 * (step // 5), frames[step // 5]))
+    broken = recorder.recording(5)
+    assert len(broken.images) == N_CAMERAS
+    assert broken.obs_to_image.tolist() == [0] * 5
+    whole = recorder.recording(6)
+    assert len(whole.images) == 2 * N_CAMERAS
+    assert whole.obs_to_image.tolist() == [0] * 5 + [N_CAMERAS]
+    for camera in range(N_CAMERAS):
+        decoded = cv2.imdecode(np.frombuffer(whole.images[N_CAMERAS + camera], np.uint8), -1)
+        assert np.array_equal(decoded, bayer_blocks(frames[1][camera]))
+    assert recorder.recording(0).images == []
+
+    # no images at all: the robot failed to render; a frame without images later keeps
+    # the step on the last frame
+    with pytest.raises(RobotError, match="no images"):
+        CameraRecorder(3).record(0, camera_frame(0.0, None))
+    recorder = CameraRecorder(3)
+    recorder.record(0, camera_frame(0.0, frames[0]))
+    recorder.record(1, camera_frame(0.1, None))
+    assert recorder.recording(2).obs_to_image.tolist() == [0, 0]

@@ -76,7 +76,7 @@ from trifinger_cluster.policy_interface.tasks import (
 )
 
 from .action_noise import EpisodeActionNoise, episode_noise_seed
-from .backend import Action, RobotBackend, RobotError, zero_torque
+from .backend import Action, CameraObservation, RobotBackend, RobotError, zero_torque
 from .metrics import reward
 from .observation import ObservationBuilder
 from .pacing import PacedRobot
@@ -244,9 +244,9 @@ class CameraRecorder:
         #: seconds spent encoding, for the episode's ``extra``
         self.encode_s = 0.0
 
-    def record(self, step: int, builder: ObservationBuilder) -> None:
-        """Note the frame observation ``step`` showed (``builder`` just built it)."""
-        camera = builder.camera
+    def record(self, step: int, camera: CameraObservation | None) -> None:
+        """Note the frame observation ``step`` showed (the camera observation it was
+        built from)."""
         if camera is None or camera.images is None:
             if self._last_index < 0:
                 raise RobotError("the cameras delivered no images to record")
@@ -355,7 +355,7 @@ class ControlLoop:
                 images = frames.new_images(builder)
                 if recorder is not None:
                     # before the policy's clock starts: encoding is not the policy's time
-                    recorder.record(k, builder)
+                    recorder.record(k, builder.camera)
                 first_action = k == 0
                 # The clock starts before the send: waking the policy may hand it this
                 # CPU right away, and that time is the policy's too.
