@@ -116,6 +116,11 @@ def results(n_completed: int, n_episodes: int | None = None) -> dict[str, Any]:
     }
 
 
+def n_episodes_of(cluster: Cluster, user: UserHandle, job_id: int) -> int:
+    """The job's size, as its owner sees it."""
+    return int(cluster.get_job(user, job_id)["n_episodes"])
+
+
 def dispatched(cluster: Cluster) -> dict[str, int]:
     """One dispatcher round: robot -> the job it was sent."""
     return {a.robot_name: a.job_id for a in cluster.dispatch()}
@@ -215,10 +220,6 @@ def test_default_robots_are_those_in_service_with_the_tasks_episodes_per_job(
     assert lift["episodes_per_job"] == 6  # the paper's Lift jobs
     (job,) = lift["jobs"]
     assert n_episodes_of(cluster, alice, job["job_id"]) == 6
-
-
-def n_episodes_of(cluster: Cluster, user: UserHandle, job_id: int) -> int:
-    return int(cluster.get_job(user, job_id)["n_episodes"])
 
 
 @pytest.mark.parametrize(
