@@ -103,8 +103,9 @@ def target_episodes(request: CollectionCreate, episode_steps: int) -> int:
     """The target in episodes; hours of robot time are rounded up to whole episodes."""
     if request.target_episodes is not None:
         return int(request.target_episodes)
-    hours = float(request.target_hours)
-    return max(1, math.ceil(hours * 3600.0 / (episode_steps * float(STEP_SECONDS))))
+    episodes = float(request.target_hours) * 3600.0 / (episode_steps * float(STEP_SECONDS))
+    # rounded first: 1.1 h of 15 s episodes is 264 episodes, not ceil(264.00000000000003)
+    return max(1, math.ceil(round(episodes, 6)))
 
 
 def _name_taken(name: str) -> Conflict:

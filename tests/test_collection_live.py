@@ -33,7 +33,8 @@ ROBOTS = ["sim-coll-1", "sim-coll-2"]
 EPISODES_PER_JOB = 2
 TARGET = 6  # 3 jobs
 PUSH_NOISE = (0.2, 8)
-LIFT_STEPS = 200
+# rendering the cameras is slow (~0.3 s a frame, 10 frames a second of episode)
+LIFT_STEPS = 100
 
 
 @pytest.fixture(autouse=True)
@@ -108,8 +109,7 @@ def build(cluster: Cluster, name: str, out: Path) -> dict[str, Any]:
     built = run_json(cluster, "dataset", "build", name, "--out", str(out))
     dataset: dict[str, Any] = built["dataset"]
     assert dataset["state"] == "ready"
-    files = sorted(p.name for p in out.iterdir())
-    assert files == ["card", "minari", f"{name}.hdf5", f"{name}.zarr"]
+    assert {p.name for p in out.iterdir()} == {"card", "minari", f"{name}.hdf5", f"{name}.zarr"}
     return dataset
 
 
