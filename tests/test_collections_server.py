@@ -33,6 +33,7 @@ from httpx import Response
 from server_fixtures import API, Cluster, UserHandle, Worker
 from sqlalchemy import select, text
 
+from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE
 from trifinger_cluster.datasets.merge import STEP_ARRAYS
 from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.protocol.collection_api import DatasetBuildRequest
@@ -142,7 +143,7 @@ def run_job(
     assert claimed.status_code == 200, claimed.text
     assert worker.report(job_id, JobStatus.RUNNING).status_code == 204
     if log is not None:
-        uploaded = worker.upload(job_id, "episodes.hdf5", log)
+        uploaded = worker.upload(job_id, EPISODE_LOG_FILE, log)
         assert uploaded.status_code in (200, 201, 204), uploaded.text
     if self_test_passed is not None:
         assert worker.report(job_id, JobStatus.SELF_TEST).status_code == 204
@@ -660,7 +661,7 @@ def test_a_self_test_failure_as_the_worker_reports_it_is_flagged_in_the_dataset(
         log = write_job_log(tmp_path / f"{robot}.hdf5", job_id, [COMPLETED] * 2, STEPS)
         assert worker.claim(job_id).status_code == 200
         assert worker.report(job_id, JobStatus.RUNNING).status_code == 204
-        assert worker.upload(job_id, "episodes.hdf5", log).status_code in (200, 201, 204)
+        assert worker.upload(job_id, EPISODE_LOG_FILE, log).status_code in (200, 201, 204)
         assert worker.report(job_id, JobStatus.SELF_TEST).status_code == 204
         assert worker.self_test(passed, "joint 4 stuck", job_id=job_id).status_code == 204
         final = JobStatus.SUCCEEDED if passed else JobStatus.HOST_ERROR
@@ -1015,7 +1016,7 @@ def test_dataset_build_refusals_and_failures(cluster: Cluster, tmp_path: Path) -
     run_job(r1, job_id, 1)  # completed an episode, and never uploaded its log
     failed = built(cluster, alice, "lost")
     assert failed["state"] == "failed"
-    assert f"job {job_id}" in failed["error"] and "episodes.hdf5" in failed["error"]
+    assert f"job {job_id}" in failed["error"] and EPISODE_LOG_FILE in failed["error"]
     assert failed["files"] == [] and failed["finished_at"] is not None
     gone = cluster.client.get(f"{API}/collections/lost/dataset/archive", headers=alice.headers)
     assert gone.status_code == 404
@@ -1231,7 +1232,7 @@ def test_a_build_takes_the_log_of_the_jobs_last_attempt(cluster: Cluster, tmp_pa
     assert r1.claim(job_id).status_code == 200
     assert r1.report(job_id, JobStatus.RUNNING).status_code == 204
     lost = write_job_log(tmp_path / "attempt-1.hdf5", 1, [COMPLETED, COMPLETED], STEPS)
-    assert r1.upload(job_id, "episodes.hdf5", lost, attempt=1).status_code in (200, 201, 204)
+    assert r1.upload(job_id, EPISODE_LOG_FILE, lost, attempt=1).status_code in (200, 201, 204)
     assert r1.report(job_id, JobStatus.HOST_ERROR, message="camera lost").status_code == 204
     assert dispatched(cluster) == {"r1": job_id}
     assert cluster.get_job(alice, job_id)["attempt"] == 2
@@ -1239,7 +1240,7 @@ def test_a_build_takes_the_log_of_the_jobs_last_attempt(cluster: Cluster, tmp_pa
     log = write_job_log(kept, 2, [COMPLETED, COMPLETED], STEPS)
     assert r1.claim(job_id).status_code == 200
     assert r1.report(job_id, JobStatus.RUNNING).status_code == 204
-    assert r1.upload(job_id, "episodes.hdf5", log, attempt=2).status_code in (200, 201, 204)
+    assert r1.upload(job_id, EPISODE_LOG_FILE, log, attempt=2).status_code in (200, 201, 204)
     r1.finish(job_id, results=results(2))
     assert get(cluster, alice, "retried")["progress"]["episodes"] == 2
 
