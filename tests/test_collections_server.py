@@ -1148,14 +1148,7 @@ def test_the_default_build_has_a_minari_dataset_that_loads(
 
     alice = cluster.user("alice")
     recorded(cluster, alice, tmp_path, "with-minari")
-    response = cluster.client.post(
-        f"{API}/collections/with-minari/dataset", json={}, headers=alice.headers
-    )
-    assert response.status_code == 202, response.text
-    deadline = time.monotonic() + BUILD_DEADLINE_S
-    while (ready := dataset(cluster, alice, "with-minari"))["state"] == "building":
-        assert time.monotonic() < deadline, ready
-        time.sleep(0.05)
+    ready = built(cluster, alice, "with-minari", minari=True)  # the request's default
     assert ready["state"] == "ready", ready
     out = tmp_path / "downloaded"
     for name, content in archive_members(cluster, alice, "with-minari").items():
@@ -1252,3 +1245,18 @@ def test_a_build_takes_the_log_of_the_jobs_last_attempt(cluster: Cluster, tmp_pa
     with h5py.File(merged) as d4rl:
         for name in STEP_ARRAYS:
             np.testing.assert_array_equal(d4rl[name][:], want[name], err_msg=name)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "server bug: a collection's name may hold '.' and '+' (Label), but the default "
+        "build names its Minari dataset NAME-v0, and Minari's dataset ids allow only "
+        "[-_\\w]: the build of 'push.sim+noise' fails with 'Malformed dataset ID'"
+    ),
+)
+def test_any_collection_name_builds_its_default_dataset(cluster: Cluster, tmp_path: Path) -> None:
+    alice = cluster.user("alice")
+    recorded(cluster, alice, tmp_path, "push.sim+noise")
+    ready = built(cluster, alice, "push.sim+noise", minari=True)  # the request's default
+    assert ready["state"] == "ready", ready["error"]
