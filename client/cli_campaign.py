@@ -9,7 +9,6 @@
 
 from __future__ import annotations
 
-import time
 from typing import Annotated
 
 import typer
@@ -29,16 +28,12 @@ from .cli_common import (
     TimeoutOption,
     TokenOption,
     UrlOption,
-    deadline_of,
+    follow,
     print_json,
-    remaining,
     session,
 )
 from .cli_format import fmt, state_text
 from .exit_codes import ExitCode
-
-#: how often ``status --wait`` asks again
-POLL_S = 3.0
 
 app = typer.Typer(
     help="Benchmark campaigns: every seed of one algorithm on the same robots.",
@@ -236,28 +231,24 @@ def status(
     as_json: JsonOption = False,
 ) -> None:
     """Where each trial stands (seed x robot), and the campaign's progress."""
-    deadline = deadline_of(timeout)
     with session(url, token, as_json) as cli:
-        campaign = cli.client.get_campaign(name)
-        last = ""
-        while wait and campaign.state is CampaignState.RUNNING:
-            left = remaining(deadline)
-            if left is not None and left <= 0:
-                if as_json:
-                    print_json(campaign)
-                else:
-                    cli.out.print(campaign_table(campaign))
-                cli.fail(ExitCode.STOPPED, f"campaign {name} has not ended after {timeout:g} s")
-            line = progress_text(campaign)
-            if line != last:
-                cli.info(line)
-                last = line
-            time.sleep(POLL_S if left is None else min(POLL_S, left))
-            campaign = cli.client.get_campaign(name)
-        if as_json:
-            print_json(campaign)
-        else:
-            cli.out.print(campaign_table(campaign))
+
+        def show(campaign: CampaignPublic) -> None:
+            if as_json:
+                print_json(campaign)
+            else:
+                cli.out.print(campaign_table(campaign))
+
+        campaign = follow(
+            cli,
+            lambda: cli.client.get_campaign(name),
+            lambda c: wait and c.state is CampaignState.RUNNING,
+            progress_text,
+            show,
+            timeout,
+            f"campaign {name}",
+        )
+        show(campaign)
     raise typer.Exit(_exit_code(campaign) if wait else ExitCode.OK)
 
 

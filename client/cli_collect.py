@@ -10,7 +10,6 @@ robots, then merge it into the files the field's loaders read.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Annotated
 
@@ -30,21 +29,18 @@ from trifinger_cluster.policy_interface.protocol.names import ClockMode, TaskNam
 
 from .cli_campaign import parse_seed, robot_names
 from .cli_common import (
+    FOLLOW_POLL_S,
     JsonOption,
     TimeoutOption,
     TokenOption,
     UrlOption,
-    deadline_of,
+    follow,
     print_json,
-    remaining,
     session,
 )
 from .cli_format import state_text
 from .collections_client import DatasetBuildFailed, DatasetMismatch
 from .exit_codes import ExitCode
-
-#: how often ``status --wait`` and ``dataset build`` ask again
-POLL_S = 3.0
 
 app = typer.Typer(
     help="Data-collection campaigns: record episodes of a policy until a target is reached.",
@@ -234,28 +230,24 @@ def status(
     as_json: JsonOption = False,
 ) -> None:
     """Progress (episodes, transitions, hours, ETA) and every job of the collection."""
-    deadline = deadline_of(timeout)
     with session(url, token, as_json) as cli:
-        collection = cli.client.get_collection(name)
-        last = ""
-        while wait and collection.state is CollectionState.RUNNING:
-            left = remaining(deadline)
-            if left is not None and left <= 0:
-                if as_json:
-                    print_json(collection)
-                else:
-                    cli.out.print(collection_view(collection))
-                cli.fail(ExitCode.STOPPED, f"collection {name} is not done after {timeout:g} s")
-            line = progress_text(collection)
-            if line != last:
-                cli.info(line)
-                last = line
-            time.sleep(POLL_S if left is None else min(POLL_S, left))
-            collection = cli.client.get_collection(name)
-        if as_json:
-            print_json(collection)
-        else:
-            cli.out.print(collection_view(collection))
+
+        def show(collection: CollectionPublic) -> None:
+            if as_json:
+                print_json(collection)
+            else:
+                cli.out.print(collection_view(collection))
+
+        collection = follow(
+            cli,
+            lambda: cli.client.get_collection(name),
+            lambda c: wait and c.state is CollectionState.RUNNING,
+            progress_text,
+            show,
+            timeout,
+            f"collection {name}",
+        )
+        show(collection)
     raise typer.Exit(_exit_code(collection) if wait else ExitCode.OK)
 
 
@@ -315,7 +307,7 @@ def build(
         )
         cli.info(f"building the dataset of {name} on the server ...")
         try:
-            dataset = cli.client.wait_dataset(name, timeout=timeout, poll_s=POLL_S)
+            dataset = cli.client.wait_dataset(name, timeout=timeout, poll_s=FOLLOW_POLL_S)
             done = cli.client.download_dataset(name, out)
         except DatasetBuildFailed as error:
             cli.fail(ExitCode.FAILED, str(error))

@@ -12,7 +12,7 @@ import time
 from collections.abc import Callable, Iterator
 from datetime import datetime
 from importlib.metadata import PackageNotFoundError, version
-from typing import Annotated, Any, NoReturn
+from typing import Annotated, Any, NoReturn, TypeVar
 
 import typer
 from pydantic import BaseModel
@@ -27,6 +27,10 @@ from .config import LOGIN_HINT, ClientConfig, ConfigError, resolve
 from .exit_codes import EXIT_CODE_EPILOG, ExitCode
 from .git_checkout import CheckoutError
 from .http import ApiError, ServerUnreachable
+
+Followed = TypeVar("Followed")
+#: how often ``follow`` asks again
+FOLLOW_POLL_S = 3.0
 
 DISTRIBUTION = "trifinger-cluster"
 
@@ -280,3 +284,31 @@ def session(
         cli.fail(ExitCode.USAGE, str(error))
     finally:
         cli.close()
+
+
+def follow(
+    cli: Cli,
+    fetch: Callable[[], Followed],
+    running: Callable[[Followed], bool],
+    progress: Callable[[Followed], str],
+    show: Callable[[Followed], None],
+    timeout: float | None,
+    what: str,
+) -> Followed:
+    """``status --wait``: fetch until ``running`` is false, printing each new
+    ``progress`` line; past ``timeout`` show the last state and exit STOPPED."""
+    deadline = deadline_of(timeout)
+    item = fetch()
+    last = ""
+    while running(item):
+        left = remaining(deadline)
+        if left is not None and left <= 0:
+            show(item)
+            cli.fail(ExitCode.STOPPED, f"{what} has not ended after {timeout:g} s")
+        line = progress(item)
+        if line != last:
+            cli.info(line)
+            last = line
+        time.sleep(FOLLOW_POLL_S if left is None else min(FOLLOW_POLL_S, left))
+        item = fetch()
+    return item

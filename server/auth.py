@@ -5,11 +5,16 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+from typing import TypeVar
 
 from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session, joinedload
 
-from .models import ApiToken, Robot, Role, User
+from .errors import NotFound
+from .models import ApiToken, Campaign, Collection, Robot, Role, User
+
+#: the rows a user owns by name
+Owned = TypeVar("Owned", Campaign, Collection)
 
 TOKEN_PREFIX_USER = "tfc_"
 TOKEN_PREFIX_ROBOT = "tfr_"
@@ -63,3 +68,12 @@ def create_user(session: Session, name: str, role: Role, email: str | None = Non
 
 def may_see_all_jobs(user: User) -> bool:
     return user.role in (Role.OPERATOR, Role.ADMIN)
+
+
+def owned_by_name(session: Session, user: User, model: type[Owned], name: str, kind: str) -> Owned:
+    """The ``model`` row (a campaign, a collection) called ``name``, if ``user`` owns it or
+    may see every job; another researcher's is 404 as if it did not exist."""
+    row = session.scalar(select(model).where(model.name == name).options(joinedload(model.user)))
+    if row is None or (row.user_id != user.id and not may_see_all_jobs(user)):
+        raise NotFound(f"{kind} {name!r} not found")
+    return row

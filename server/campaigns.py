@@ -43,8 +43,8 @@ from trifinger_cluster.policy_interface.repository_url import (
 )
 from trifinger_cluster.policy_interface.tasks import get_task
 
-from .auth import may_see_all_jobs
-from .errors import Conflict, Invalid, NotFound
+from .auth import may_see_all_jobs, owned_by_name
+from .errors import Conflict, Invalid
 from .evaluations import robots_in_service, submit_trial, trial_status
 from .jobs import cancel_job, enforce_quota, robot_wait
 from .models import Campaign, Evaluation, Job, Robot, RobotSet, User, utcnow
@@ -167,12 +167,7 @@ def _job_request(campaign: Campaign, evaluation: Evaluation) -> JobCreate:
 
 def get_campaign(session: Session, user: User, name: str) -> Campaign:
     """The campaign, if ``user`` owns it or may see every job; 404 otherwise."""
-    campaign = session.scalar(
-        select(Campaign).where(Campaign.name == name).options(joinedload(Campaign.user))
-    )
-    if campaign is None or (campaign.user_id != user.id and not may_see_all_jobs(user)):
-        raise NotFound(f"campaign {name!r} not found")
-    return campaign
+    return owned_by_name(session, user, Campaign, name, "campaign")
 
 
 def list_campaigns(session: Session, user: User) -> list[Campaign]:

@@ -56,8 +56,8 @@ from trifinger_cluster.policy_interface.repository_url import (
 )
 from trifinger_cluster.policy_interface.tasks import STEP_SECONDS, get_task
 
-from .auth import may_see_all_jobs
-from .errors import Conflict, Invalid, NotFound
+from .auth import may_see_all_jobs, owned_by_name
+from .errors import Conflict, Invalid
 from .evaluations import ended_by_host_errors, robots_in_service
 from .jobs import RECORD_IMAGES_NEEDS_FAST_CLOCK, cancel_job, submit_job
 from .models import Collection, Job, Robot, SelfTestRecord, User, utcnow
@@ -156,12 +156,7 @@ def create_collection(
 
 def get_collection(session: Session, user: User, name: str) -> Collection:
     """The collection, if ``user`` owns it or may see every job; 404 otherwise."""
-    collection = session.scalar(
-        select(Collection).where(Collection.name == name).options(joinedload(Collection.user))
-    )
-    if collection is None or (collection.user_id != user.id and not may_see_all_jobs(user)):
-        raise NotFound(f"collection {name!r} not found")
-    return collection
+    return owned_by_name(session, user, Collection, name, "collection")
 
 
 def list_collections(session: Session, user: User) -> list[Collection]:
