@@ -229,20 +229,8 @@ def test_default_robots_are_those_in_service_with_the_tasks_episodes_per_job(
         ("push", 16.0, None, 3840),  # the paper's Push datasets: 16 h of 15 s episodes
         ("lift", 20.0, None, 2400),  # and Lift's: 20 h of 30 s episodes
         ("push", 0.001, 7, math.ceil(3.6 / 0.14)),  # 3.6 s of 0.14 s episodes: rounded up
-        pytest.param(
-            "push",
-            1.1,
-            None,
-            264,  # 3,960 s of 15 s episodes, exactly
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason=(
-                    "server bug: target_episodes() computes ceil(1.1 * 3600.0 / (750 * "
-                    "0.02)) in binary floating point, 264.00000000000006, so 1.1 h of Push "
-                    "is 265 episodes, one more than the hours hold"
-                ),
-            ),
-        ),
+        # 3,960 s of 15 s episodes, exactly: not one more for floating point's sake
+        ("push", 1.1, None, 264),
     ],
 )
 def test_a_target_in_hours_is_whole_episodes_of_robot_time(
