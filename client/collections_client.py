@@ -159,8 +159,8 @@ class CollectionsClient:
         and SHA-256 against the server's list. Files of the same name in ``out`` are
         replaced only once the whole dataset arrived and checked."""
         dataset = self.get_dataset(name)
-        if dataset.state is not DatasetBuildState.READY:
-            raise DatasetBuildFailed(name, f"it is {dataset.state}, not ready")
+        if not dataset.files:
+            raise DatasetBuildFailed(name, f"no build has completed (it is {dataset.state})")
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(prefix=".dataset-download-", dir=out) as scratch:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -29,8 +30,15 @@ from .episode_log import EpisodesLog
 VERSION_SUFFIX = "-v0"
 
 
+#: what Minari allows in a dataset id's name (letters, digits, ``_`` and ``-``)
+_NOT_IN_MINARI_ID = re.compile(r"[^-\w]")
+
+
 def minari_id(name: str) -> str:
-    return f"{name}{VERSION_SUFFIX}"
+    """The Minari id of the dataset ``name``: each character Minari refuses (``.``,
+    ``+``, which dataset names may hold) becomes ``_``; e.g. ``push.sim+noise-v0`` ->
+    ``push_sim_noise-v0``."""
+    return f"{_NOT_IN_MINARI_ID.sub('_', name)}{VERSION_SUFFIX}"
 
 
 @contextlib.contextmanager

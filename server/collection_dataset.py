@@ -23,9 +23,11 @@ import shutil
 import tarfile
 import threading
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE
@@ -111,16 +113,14 @@ def request_build(
             f"collection {name!r} has recorded no episode yet: build its dataset once a "
             "job has completed episodes (trifinger-submit collect status shows them)"
         )
+    building = Conflict(f"the dataset of {name!r} is being built already; wait for it")
     build = session.get(DatasetBuild, collection.id, with_for_update=True)
-    if (
-        build is not None
-        and build.state == DatasetBuildState.BUILDING
-        and instance_serving(session, build.builder, settings)
-    ):
-        raise Conflict(f"the dataset of {name!r} is being built already; wait for it")
     if build is None:
         build = DatasetBuild(collection_id=collection.id, number=0, files=[], statistics={})
-        session.add(build)
+    elif build.state == DatasetBuildState.BUILDING and instance_serving(
+        session, build.builder, settings
+    ):
+        raise building
     build.number += 1
     build.state = DatasetBuildState.BUILDING.value
     build.include_failed_self_test = request.include_failed_self_test
@@ -129,6 +129,13 @@ def request_build(
     build.finished_at = None
     build.builder = instance
     build.error = None
+    try:
+        # a savepoint: the first build of a collection asked twice at once inserts the
+        # row twice; the second insert waits for the first and fails (a 409, not a 500)
+        with session.begin_nested():
+            session.add(build)
+    except IntegrityError:
+        raise building from None
     return build
 
 
@@ -228,8 +235,10 @@ def run_build(db: Database, settings: ServerSettings, collection_id: int) -> Non
     except Exception as error:
         log.exception("event=dataset_build_failed collection=%s", collection_id)
         _finish(db, collection_id, number, error=str(error) or type(error).__name__)
+        if number is not None:
+            shutil.rmtree(folder, ignore_errors=True)
         return
-    _finish(
+    previous = _finish(
         db,
         collection_id,
         number,
@@ -237,9 +246,10 @@ def run_build(db: Database, settings: ServerSettings, collection_id: int) -> Non
         counts=(stats.n_episodes, stats.n_transitions),
         statistics=statistics,
     )
-    # the older builds are replaced by this one
+    # the build before stays (a download of it may still be under way); older ones go
+    keep = {folder.name, f"build-{previous}"}
     for old in folder.parent.glob("build-*"):
-        if old != folder:
+        if old.name not in keep:
             shutil.rmtree(old, ignore_errors=True)
     log.info("event=dataset_built collection=%s episodes=%s", collection_id, stats.n_episodes)
 
@@ -252,20 +262,25 @@ def _finish(
     counts: tuple[int, int] = (0, 0),
     statistics: dict[str, float | None] | None = None,
     error: str | None = None,
-) -> None:
+) -> int | None:
+    """Record the build's end; returns the number of the build it replaced."""
     with db.write() as session:
         build = session.get(DatasetBuild, collection_id)
         if build is None or (number is not None and build.number != number):
-            return  # a newer build replaced this one
+            return None  # a newer build replaced this one
         build.finished_at = utcnow()
         if error is not None:
+            # the last ready build, if any, stays the one served
             build.state = DatasetBuildState.FAILED.value
             build.error = error
-            return
+            return None
+        previous = build.ready_number
         build.state = DatasetBuildState.READY.value
+        build.ready_number = number
         build.files = files or []
         build.n_episodes, build.n_transitions = counts
         build.statistics = statistics or {}
+        return previous
 
 
 def start_build(db: Database, settings: ServerSettings, collection_id: int) -> threading.Thread:
@@ -279,15 +294,27 @@ def start_build(db: Database, settings: ServerSettings, collection_id: int) -> t
     return thread
 
 
-def ready_build(session: Session, user: User, name: str) -> tuple[Collection, DatasetBuild]:
+@dataclass(frozen=True)
+class ReadyDataset:
+    """The last build that completed: what downloads serve, also while a rebuild runs."""
+
+    name: str
+    folder: Path
+    files: list[dict[str, Any]]
+
+
+def ready_dataset(
+    session: Session, user: User, name: str, settings: ServerSettings
+) -> ReadyDataset:
     collection = get_collection(session, user, name)
     build = session.get(DatasetBuild, collection.id)
-    if build is None or build.state != DatasetBuildState.READY or not build.files:
+    if build is None or build.ready_number is None:
         raise NotFound(
             f"collection {name!r} has no built dataset; build it first "
             f"(trifinger-submit dataset build {name} --out DIR)"
         )
-    return collection, build
+    folder = build_folder(settings, collection, build.ready_number)
+    return ReadyDataset(collection.name, folder, list(build.files))
 
 
 def tar_stream(folder: Path, files: list[dict[str, Any]]) -> Iterator[bytes]:

@@ -57,6 +57,7 @@ from trifinger_cluster.policy_interface.repository_url import (
 from trifinger_cluster.policy_interface.tasks import STEP_SECONDS, get_task
 
 from .auth import may_see_all_jobs, owned_by_name
+from .dispatch import lock_round
 from .errors import Conflict, Invalid
 from .evaluations import ended_by_host_errors, robots_in_service
 from .jobs import RECORD_IMAGES_NEEDS_FAST_CLOCK, cancel_job, submit_job
@@ -185,12 +186,13 @@ class CollectedJob:
     def use(self) -> CollectionJobUse:
         if self.job.state in _PENDING_STATES:
             return CollectionJobUse.PENDING
+        # before host errors: the worker reports a failed post-job self-test as one
+        if self.self_test_passed is False and self.n_completed > 0:
+            return CollectionJobUse.SELF_TEST_FAILED
         if ended_by_host_errors(self.job):
             return CollectionJobUse.HOST_ERROR
         if self.n_completed == 0:
             return CollectionJobUse.EMPTY
-        if self.self_test_passed is False:
-            return CollectionJobUse.SELF_TEST_FAILED
         return CollectionJobUse.COUNTED
 
     def public(self) -> CollectionJob:
@@ -239,7 +241,7 @@ def _pending_episodes(jobs: list[CollectedJob]) -> int:
 
 
 def failure_reason(jobs: list[CollectedJob]) -> str | None:
-    """Why the collection stopped on its own: its last jobs all failed empty."""
+    """Why the collection must stop on its own: its last jobs all failed empty."""
     ended = [j for j in jobs if j.use is not CollectionJobUse.PENDING]
     last = ended[-MAX_EMPTY_FAILURES_IN_A_ROW:]
     if len(last) < MAX_EMPTY_FAILURES_IN_A_ROW or not all(
@@ -252,13 +254,13 @@ def failure_reason(jobs: list[CollectedJob]) -> str | None:
     )
 
 
-def collection_state(collection: Collection, jobs: list[CollectedJob]) -> CollectionState:
+def collection_state(collection: Collection) -> CollectionState:
     if collection.cancelled_at is not None:
         return CollectionState.CANCELLED
+    if collection.failure is not None:
+        return CollectionState.FAILED
     if collection.finished_at is not None:
         return CollectionState.FINISHED
-    if failure_reason(jobs) is not None:
-        return CollectionState.FAILED
     return CollectionState.RUNNING
 
 
@@ -269,7 +271,7 @@ def _eta_s(collection: Collection, jobs: list[CollectedJob], episodes: int) -> f
     started = [j.job.started_at for j in jobs if j.job.started_at is not None]
     if remaining <= 0 or episodes == 0 or not started:
         return None
-    if collection.cancelled_at is not None or collection.finished_at is not None:
+    if collection_state(collection) is not CollectionState.RUNNING:
         return None
     elapsed = (utcnow() - min(started)).total_seconds()
     return remaining * elapsed / episodes if elapsed > 0 else None
@@ -298,7 +300,7 @@ def collection_summary(collection: Collection, jobs: list[CollectedJob]) -> Coll
         name=collection.name,
         owner=collection.user.name,
         task=collection.task,
-        state=collection_state(collection, jobs),
+        state=collection_state(collection),
         created_at=collection.created_at,
         progress=progress(collection, jobs),
     )
@@ -320,7 +322,7 @@ def collection_public(session: Session, collection: Collection) -> CollectionPub
         target_hours=collection.target_hours,
         finished_at=collection.finished_at,
         cancelled_at=collection.cancelled_at,
-        reason=failure_reason(jobs),
+        reason=collection.failure,
         jobs=[j.public() for j in jobs],
     )
 
@@ -345,8 +347,13 @@ def _job_request(collection: Collection, n_episodes: int) -> JobCreate:
 def top_up_one(session: Session, collection: Collection, settings: ServerSettings) -> list[Job]:
     """Submit the jobs one collection needs now; mark it finished once its target is
     recorded and nothing is pending. Returns the new jobs."""
+    if collection_state(collection) is not CollectionState.RUNNING:
+        return []
     jobs = collected_jobs(session, collection)
-    if collection_state(collection, jobs) is not CollectionState.RUNNING:
+    failure = failure_reason(jobs)
+    if failure is not None:
+        # final: a job of it that ends well later does not bring it back
+        collection.failure = failure
         return []
     robots = {
         r.name: r for r in session.scalars(select(Robot).where(Robot.name.in_(collection.robots)))
@@ -396,7 +403,11 @@ def top_up(session: Session, settings: ServerSettings) -> list[Job]:
     """Every running collection's new jobs; the dispatcher calls this in its round."""
     running = session.scalars(
         select(Collection)
-        .where(Collection.cancelled_at.is_(None), Collection.finished_at.is_(None))
+        .where(
+            Collection.cancelled_at.is_(None),
+            Collection.finished_at.is_(None),
+            Collection.failure.is_(None),
+        )
         .options(joinedload(Collection.user))
         .order_by(Collection.id)
     ).all()
@@ -406,6 +417,8 @@ def top_up(session: Session, settings: ServerSettings) -> list[Job]:
 def cancel_collection(session: Session, user: User, name: str) -> Collection:
     """No further jobs; queued ones end now, running ones at their next heartbeat (their
     completed episodes still count)."""
+    # in the dispatch round's lock: a round's top-up must not add a job the cancel misses
+    lock_round(session)
     collection = get_collection(session, user, name)
     if collection.cancelled_at is not None:
         raise Conflict(f"collection {name!r} is cancelled already")

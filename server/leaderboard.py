@@ -218,9 +218,7 @@ def task_table(
     rows = []
     normalised: dict[str, dict[str, float | None]] = defaultdict(dict)
     for dataset, entries in sorted(by_dataset.items()):
-        cells = score_group(
-            {r.label: r.seed_values for r in entries}, comparison, ddof
-        )
+        cells = score_group({r.label: r.seed_values for r in entries}, comparison, ddof)
         reference = reference_for(session, task.value, dataset)
         data = None if reference is None else reference.values.get(metric.value)
         for algorithm, cell in cells.items():

@@ -191,6 +191,8 @@ class Collection(Base):
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     #: set by cancel: no further jobs are submitted
     cancelled_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    #: why it stopped on its own (its policy recorded nothing, job after job); final
+    failure: Mapped[str | None] = mapped_column(Text)
 
     user: Mapped[User] = relationship()
 
@@ -205,6 +207,9 @@ class DatasetBuild(Base):
     state: Mapped[str] = mapped_column(String(16))
     #: counts up with every build; the build's folder is named after it
     number: Mapped[int] = mapped_column(Integer)
+    #: the last build that completed, the one served (also while the next one runs);
+    #: ``files``, the counts and ``statistics`` are its
+    ready_number: Mapped[int | None] = mapped_column(Integer)
     include_failed_self_test: Mapped[bool] = mapped_column(Boolean)
     minari: Mapped[bool] = mapped_column(Boolean)
     requested_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)

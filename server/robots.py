@@ -106,7 +106,8 @@ def free_robot(session: Session, robot: Robot, job: Job) -> None:
 def record_host_error(
     session: Session, job: Job, robot: Robot | None, reason: str, settings: ServerSettings
 ) -> None:
-    """Ours, not the user's: retry once on another robot; a second host error fails it."""
+    """Ours, not the user's: retry once on another robot; a second host error fails it.
+    A collection's job is not retried (its collection records the episodes again)."""
     transition(session, job, JobStatus.HOST_ERROR, reason=reason)
     job.host_errors += 1
     if robot is not None:
@@ -116,6 +117,16 @@ def record_host_error(
         if job.requested_robot_id != robot.id:
             job.excluded_robot_ids = sorted({*job.excluded_robot_ids, robot.id})
         free_robot(session, robot, job)
+    if job.collection_id is not None:
+        # not retried: its collection records the episodes again, and this attempt's
+        # episodes stay with it, left out or (a failed self-test) flagged
+        transition(
+            session,
+            job,
+            JobStatus.FAILED,
+            reason=f"host error: {reason}; the collection records these episodes again",
+        )
+        return
     if job.host_errors >= settings.max_host_errors:
         transition(
             session,
@@ -128,6 +139,8 @@ def record_host_error(
     job.robot_id = None
     job.dispatched_at = None
     job.cancel_requested = False
+    # the failed attempt's numbers are not the job's: the next attempt reports its own
+    job.results_summary = None
     transition(session, job, JobStatus.QUEUED, reason="retried on another robot after a host error")
 
 

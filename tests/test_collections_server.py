@@ -160,20 +160,15 @@ def operator_action(cluster: Cluster, operator: UserHandle, robot: str, verb: st
     assert response.status_code == 200, response.text
 
 
-def host_errors_until_the_end(
-    cluster: Cluster, worker: Worker, job_id: int, completed: int
-) -> None:
-    """The job reports host errors until it ends (the last with ``completed`` episodes)."""
-    for attempt in range(cluster.settings.max_host_errors):
-        assert dispatched(cluster) == {worker.name: job_id}  # its own robot, every attempt
-        assert worker.claim(job_id).status_code == 200
-        response = worker.report(
-            job_id,
-            JobStatus.HOST_ERROR,
-            message=f"glitch {attempt}",
-            results=results(completed, completed + 1),
-        )
-        assert response.status_code == 204, response.text
+def host_error(cluster: Cluster, worker: Worker, job_id: int, completed: int) -> None:
+    """The job reports a host error after ``completed`` episodes: a collection's job is
+    not retried, it ends there."""
+    assert dispatched(cluster) == {worker.name: job_id}
+    assert worker.claim(job_id).status_code == 200
+    response = worker.report(
+        job_id, JobStatus.HOST_ERROR, message="glitch", results=results(completed, completed + 1)
+    )
+    assert response.status_code == 204, response.text
 
 
 # -- creating -----------------------------------------------------------------------------
@@ -448,8 +443,7 @@ def test_a_job_ended_by_host_errors_is_collected_again(cluster: Cluster) -> None
     r1 = cluster.robot("r1")
     collection = create_ok(cluster, alice, "flaky", target_episodes=2, robots=["r1"])
     (job_id,) = pending(collection).values()
-    # every attempt on r1 (its own robot), and no second job while it is retried
-    host_errors_until_the_end(cluster, r1, job_id, completed=1)
+    host_error(cluster, r1, job_id, completed=1)
     after = get(cluster, alice, "flaky")
     (job,) = [j for j in after["jobs"] if j["job_id"] == job_id]
     assert (job["state"], job["use"]) == ("failed", "host_error")
@@ -551,22 +545,15 @@ def test_three_failed_empty_jobs_in_a_row_fail_the_collection(cluster: Cluster) 
         (job_id,) = dispatched(cluster).values()
         run_job(r1, job_id, 0, final=JobStatus.FAILED, message=message)
         job_ids.append(job_id)
+    # the next dispatch round decides it: no more jobs, and the collection is failed
+    assert dispatched(cluster) == {}
     failed = get(cluster, alice, "broken")
     assert failed["state"] == "failed"
     assert f"job {job_ids[-1]}" in failed["reason"] and errors[-1] in failed["reason"]
     assert failed["progress"]["episodes"] == 1
-    assert dispatched(cluster) == {}  # no more jobs
     assert len(get(cluster, alice, "broken")["jobs"]) == 6
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "server bug: a failed collection is not final. failure_reason looks at the last "
-        "3 ended jobs by job id, so when an older job of another robot ends later with "
-        "episodes, the collection is 'running' again and top_up submits new jobs"
-    ),
-)
 def test_a_failed_collection_stays_failed_when_an_older_job_ends_later(
     cluster: Cluster,
 ) -> None:
@@ -592,16 +579,6 @@ def test_a_failed_collection_stays_failed_when_an_older_job_ends_later(
     assert after["state"] == "failed" and after["reason"] is not None
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "server bug: a job retried after a host error keeps the failed attempt's "
-        "results_summary (record_host_error does not clear it); when top_up then cancels "
-        "the retry (its robot went out of service before it started), the job is "
-        "'counted' with the host-error attempt's n_completed, which the target and the "
-        "progress count and whose log (of the last attempt) does not exist"
-    ),
-)
 def test_episodes_of_a_host_error_attempt_never_count_when_the_retry_is_cancelled(
     cluster: Cluster,
 ) -> None:
@@ -618,25 +595,20 @@ def test_episodes_of_a_host_error_attempt_never_count_when_the_retry_is_cancelle
     )
     assert lost.status_code == 204, lost.text
     operator_action(cluster, olga, "r1", "drain")
-    dispatched(cluster)  # the retry is cancelled: r1 is out of service
+    # a collection's job is not retried: the collection records the episode again
+    again = dispatched(cluster)
     after = get(cluster, alice, "retried")
     (job,) = [j for j in after["jobs"] if j["job_id"] == first["r1"]]
-    assert job["state"] == "cancelled"
-    assert job["use"] != "counted"  # its only episode ended in a host error
+    assert job["state"] == "failed" and job["use"] == "host_error"
+    assert cluster.get_job(alice, first["r1"])["attempt"] == 1
     assert after["progress"]["episodes"] == 0
+    assert after["progress"]["episodes_host_error"] == 1
+    assert again == {} and after["progress"]["episodes_pending"] == 1  # r2's job
+    workers["r2"].run_to(first["r2"], results=results(1))
+    (new_job,) = dispatched(cluster).values()  # on r2: r1 is drained
+    assert new_job not in first.values()
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "server bug: the worker reports a job whose post-job self-test failed as "
-        "host_error (worker/job.py _check_robot), so the server queues attempt 2 on the "
-        "deactivated robot and top_up cancels it; the job is 'self_test_failed' with "
-        "attempt 1's episodes, but a build with include_failed_self_test reads the log of "
-        "attempt 2 (never run) and fails: 'job N completed 2 episodes but its "
-        "episodes.hdf5 was never uploaded'"
-    ),
-)
 def test_a_self_test_failure_as_the_worker_reports_it_is_flagged_in_the_dataset(
     cluster: Cluster, tmp_path: Path
 ) -> None:
@@ -1041,15 +1013,6 @@ def api_instance(cluster: Cluster) -> str:
     return str(cluster.client.app.state.api_liveness.instance)  # type: ignore[attr-defined]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "server bug: collection_dataset.py promises 'The previous build stays "
-        "downloadable until the next one is ready', but request_build sets the one "
-        "build row to building (and its number to the new folder's): GET "
-        ".../dataset/archive answers 404 while a rebuild runs"
-    ),
-)
 def test_the_previous_build_stays_downloadable_while_the_next_one_runs(
     cluster: Cluster, tmp_path: Path
 ) -> None:
@@ -1074,15 +1037,6 @@ def test_the_previous_build_stays_downloadable_while_the_next_one_runs(
     assert archive_members(cluster, alice, "rebuilt") == before
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "server bug: two first builds of a collection's dataset at once: request_build's "
-        "SELECT ... FOR UPDATE finds no dataset_builds row in either, both insert one, "
-        "and the second's INSERT fails on the primary key: a 500 (IntegrityError), "
-        "not the 409 'being built already'"
-    ),
-)
 def test_two_first_builds_at_once_refuse_the_second(cluster: Cluster, tmp_path: Path) -> None:
     if cluster.db.engine.dialect.name != "postgresql":
         pytest.skip("SQLite's write lock makes the second wait for the first's commit")
@@ -1149,15 +1103,6 @@ def test_the_default_build_has_a_minari_dataset_that_loads(
     assert [len(e.actions) for e in loaded.iterate_episodes()] == [STEPS - 1] * 2
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "server bug: cancel_collection does not take the dispatch round's lock "
-        "(lock_round), so on PostgreSQL a dispatcher round whose top_up read the "
-        "collection as running before the cancel committed adds a job after it: the "
-        "cancelled collection keeps a queued job, which is then dispatched and runs"
-    ),
-)
 def test_a_cancel_during_a_dispatch_round_leaves_no_job_queued(cluster: Cluster) -> None:
     if cluster.db.engine.dialect.name != "postgresql":
         pytest.skip("SQLite's write lock makes the cancel wait for the round's commit")
@@ -1202,27 +1147,29 @@ def test_a_cancel_during_a_dispatch_round_leaves_no_job_queued(cluster: Cluster)
     assert dispatched(cluster) == {}
 
 
-def test_a_build_takes_the_log_of_the_jobs_last_attempt(cluster: Cluster, tmp_path: Path) -> None:
+def test_a_host_errors_log_is_never_merged_its_episodes_are_recorded_again(
+    cluster: Cluster, tmp_path: Path
+) -> None:
     alice = cluster.user("alice")
     r1 = cluster.robot("r1")
     (job_id,) = pending(
         create_ok(cluster, alice, "retried", target_episodes=2, robots=["r1"])
     ).values()
     assert dispatched(cluster) == {"r1": job_id}
-    # attempt 1 uploads its log, then its host fails; attempt 2 records the episodes again
+    # the job uploads its log, then its host fails: the job ends, not retried
     assert r1.claim(job_id).status_code == 200
     assert r1.report(job_id, JobStatus.RUNNING).status_code == 204
-    lost = write_job_log(tmp_path / "attempt-1.hdf5", 1, [COMPLETED, COMPLETED], STEPS)
+    lost = write_job_log(tmp_path / "lost.hdf5", 1, [COMPLETED, COMPLETED], STEPS)
     assert r1.upload(job_id, EPISODE_LOG_FILE, lost, attempt=1).status_code in (200, 201, 204)
     assert r1.report(job_id, JobStatus.HOST_ERROR, message="camera lost").status_code == 204
-    assert dispatched(cluster) == {"r1": job_id}
-    assert cluster.get_job(alice, job_id)["attempt"] == 2
-    kept = tmp_path / "attempt-2.hdf5"
+    (again,) = dispatched(cluster).values()
+    assert again != job_id and cluster.get_job(alice, job_id)["state"] == "failed"
+    kept = tmp_path / "kept.hdf5"
     log = write_job_log(kept, 2, [COMPLETED, COMPLETED], STEPS)
-    assert r1.claim(job_id).status_code == 200
-    assert r1.report(job_id, JobStatus.RUNNING).status_code == 204
-    assert r1.upload(job_id, EPISODE_LOG_FILE, log, attempt=2).status_code in (200, 201, 204)
-    r1.finish(job_id, results=results(2))
+    assert r1.claim(again).status_code == 200
+    assert r1.report(again, JobStatus.RUNNING).status_code == 204
+    assert r1.upload(again, EPISODE_LOG_FILE, log).status_code in (200, 201, 204)
+    r1.finish(again, results=results(2))
     assert get(cluster, alice, "retried")["progress"]["episodes"] == 2
 
     ready = built(cluster, alice, "retried")
@@ -1235,14 +1182,6 @@ def test_a_build_takes_the_log_of_the_jobs_last_attempt(cluster: Cluster, tmp_pa
             np.testing.assert_array_equal(d4rl[name][:], want[name], err_msg=name)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "server bug: a collection's name may hold '.' and '+' (Label), but the default "
-        "build names its Minari dataset NAME-v0, and Minari's dataset ids allow only "
-        "[-_\\w]: the build of 'push.sim+noise' fails with 'Malformed dataset ID'"
-    ),
-)
 def test_any_collection_name_builds_its_default_dataset(cluster: Cluster, tmp_path: Path) -> None:
     alice = cluster.user("alice")
     recorded(cluster, alice, tmp_path, "push.sim+noise")

@@ -174,7 +174,9 @@ class DatasetFile(_Answer):
 
 
 class DatasetPublic(_Answer):
-    """``GET /collections/{name}/dataset``: the last build and its files."""
+    """``GET /collections/{name}/dataset``: the state of the last build asked for, and
+    the dataset of the last build that completed (its counts, statistics and files:
+    what the downloads serve, also while a rebuild runs or after it failed)."""
 
     collection: str
     state: DatasetBuildState

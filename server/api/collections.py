@@ -149,14 +149,13 @@ def get_dataset(name: LabelPath, session: SessionDep, user: CurrentUser) -> Data
 def download_dataset(
     name: LabelPath, session: SessionDep, user: CurrentUser, settings: SettingsDep
 ) -> StreamingResponse:
-    collection, build = datasets.ready_build(session, user, name)
-    folder = datasets.build_folder(settings, collection, build.number)
-    size = sum(int(f["size"]) for f in build.files)
+    ready = datasets.ready_dataset(session, user, name, settings)
+    size = sum(int(f["size"]) for f in ready.files)
     return StreamingResponse(
-        datasets.tar_stream(folder, list(build.files)),
+        datasets.tar_stream(ready.folder, ready.files),
         media_type="application/x-tar",
         headers={
-            "Content-Disposition": f'attachment; filename="{collection.name}.tar"',
+            "Content-Disposition": f'attachment; filename="{ready.name}.tar"',
             "X-Dataset-Bytes": str(size),
         },
     )
@@ -172,9 +171,8 @@ def get_dataset_file(
     name: LabelPath, path: str, session: SessionDep, user: CurrentUser, settings: SettingsDep
 ) -> FileResponse:
     """One file of the built dataset, e.g. ``card/README.md`` or a card's figure."""
-    collection, build = datasets.ready_build(session, user, name)
+    ready = datasets.ready_dataset(session, user, name, settings)
     # only names the build listed: never a path the caller made up
-    if path not in {f["name"] for f in build.files}:
+    if path not in {f["name"] for f in ready.files}:
         raise NotFound(f"the dataset of {name!r} has no file {path!r}")
-    folder = datasets.build_folder(settings, collection, build.number)
-    return FileResponse(folder / path, filename=path.rsplit("/", 1)[-1])
+    return FileResponse(ready.folder / path, filename=path.rsplit("/", 1)[-1])

@@ -44,15 +44,15 @@ def upgrade() -> None:
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
         sa.Column("finished_at", sa.DateTime(timezone=True), nullable=True),
         sa.Column("cancelled_at", sa.DateTime(timezone=True), nullable=True),
+        sa.Column("failure", sa.Text(), nullable=True),
     )
     op.create_index("ix_collections_user_id", "collections", ["user_id"])
     op.create_table(
         "dataset_builds",
-        sa.Column(
-            "collection_id", sa.Integer(), sa.ForeignKey("collections.id"), primary_key=True
-        ),
+        sa.Column("collection_id", sa.Integer(), sa.ForeignKey("collections.id"), primary_key=True),
         sa.Column("state", sa.String(16), nullable=False),
         sa.Column("number", sa.Integer(), nullable=False),
+        sa.Column("ready_number", sa.Integer(), nullable=True),
         sa.Column("include_failed_self_test", sa.Boolean(), nullable=False),
         sa.Column("minari", sa.Boolean(), nullable=False),
         sa.Column("requested_at", sa.DateTime(timezone=True), nullable=False),
