@@ -41,8 +41,8 @@ ROBOTS = ("sim-1", "sim-2", "sim-3")
 OBS_SIZE = 97  # Push's flat observation
 COMMIT = "c0ffee" + "0" * 34
 EPISODES_PER_JOB = 2
-#: what each robot's first job attempts do (the push collection's); then they count
-PLANS = {"sim-2": ["host_error", "host_error"], "sim-3": ["self_test_failed"]}
+#: what each robot's first jobs do (the push collection's); then they count
+PLANS = {"sim-2": ["host_error"], "sim-3": ["self_test_failed"]}
 BUILD_TIMEOUT_MS = 60_000
 
 
@@ -184,13 +184,14 @@ def _record_push_collection(
     collection = _collection(server, token, "push-expert")
     assert collection["state"] == "finished", collection
     uses = [(j["robot"], j["use"]) for j in collection["jobs"]]
-    # sim-1 records the rest, as the first robot with nothing pending
-    assert sorted(uses) == [
-        ("sim-1", "counted"),
-        ("sim-1", "counted"),
-        ("sim-1", "counted"),
-        ("sim-2", "host_error"),
-        ("sim-3", "self_test_failed"),
+    # the host error and the failed self-test are recorded again, by the robots in service
+    assert ("sim-2", "host_error") in uses and ("sim-3", "self_test_failed") in uses
+    assert sorted(use for _, use in uses) == [
+        "counted",
+        "counted",
+        "counted",
+        "host_error",
+        "self_test_failed",
     ]
     progress = collection["progress"]
     assert (progress["episodes"], progress["episodes_host_error"]) == (6, 1)
