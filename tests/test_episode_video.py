@@ -22,7 +22,7 @@ from trifinger_cluster.datasets.episode_log import EpisodeLogWriter, read_episod
 from trifinger_cluster.datasets.records import EpisodeEnd, EpisodeRecord
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.spaces import ObservationCodec
-from trifinger_cluster.policy_interface.tasks import PUSH, TICKS_PER_SECOND
+from trifinger_cluster.policy_interface.tasks import LIFT, N_JOINTS, PUSH, TICKS_PER_SECOND, Task
 from trifinger_cluster.worker.control_loop import ClockMode
 from trifinger_cluster.worker.episode_video import (
     HEADER_HEIGHT,
@@ -34,6 +34,7 @@ from trifinger_cluster.worker.episode_video import (
     success_marker_box,
     video_name,
 )
+from trifinger_cluster.worker.goals import goal_for
 from trifinger_cluster.worker.job import JobRunner, JobSpec, PolicyLaunch
 
 STEPS = 100
@@ -180,6 +181,45 @@ def tag_object_x(codec: ObservationCodec, row: np.ndarray) -> dict[str, object]:
     observation = codec.unflatten(row.astype(np.float64))
     observation["camera_observation"]["object_position"][0] = TAG
     return observation
+
+
+@pytest.mark.parametrize("task", [PUSH, LIFT], ids=lambda t: t.name.value)
+def test_the_states_are_read_from_each_tasks_observation_layout(task: Task, tmp_path: Path) -> None:
+    codec = ObservationCodec(task)
+    codec.space.seed(7)
+    observations = [codec.space.sample() for _ in range(6)]
+    n = len(observations)
+    for observation in observations:
+        camera = observation["camera_observation"]
+        camera["delay"][:] = 0.0  # every pose captured at its own step's time
+        camera["object_orientation"] /= np.linalg.norm(camera["object_orientation"])
+    record = EpisodeRecord(
+        episode_index=4,
+        robot_id=1,
+        goal=goal_for(task, 1, 4),
+        observations=np.array([codec.flatten(o) for o in observations], dtype=np.float32),
+        actions=np.zeros((n, N_JOINTS)),
+        rewards=np.linspace(0, 1, n),
+        achieved=np.zeros(n, dtype=bool),
+        t_obs=np.arange(n, dtype=np.int64) * 20,
+        t_action=np.arange(n, dtype=np.int64) * 20 + task.obs_action_delay,
+        policy_latency_s=np.zeros(n),
+        late_ticks=np.zeros(n, dtype=np.int32),
+    )
+    path = tmp_path / "episodes.hdf5"
+    with EpisodeLogWriter(path, task, robot_id=1, obs_size=codec.size) as writer:
+        writer.write_episode(record)
+    states = episode_states(read_episodes(path), 0)
+    assert states.episode_index == 4 and states.n_steps == n
+
+    def leaves(group: str, key: str) -> np.ndarray:
+        return np.array([o[group][key] for o in observations], dtype=np.float32)
+
+    assert np.array_equal(states.joint_positions, leaves("robot_observation", "position"))
+    assert np.array_equal(states.cube_positions, leaves("camera_observation", "object_position"))
+    assert np.allclose(states.cube_orientations, leaves("camera_observation", "object_orientation"))
+    assert np.array_equal(states.goal_position, record.goal.position)
+    assert np.array_equal(states.goal_orientation, record.goal.orientation)
 
 
 def synthetic_log(real_log: Path, path: Path) -> Path:
