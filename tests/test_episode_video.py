@@ -222,6 +222,26 @@ def test_the_states_are_read_from_each_tasks_observation_layout(task: Task, tmp_
     assert np.array_equal(states.goal_orientation, record.goal.orientation)
 
 
+def cut(record: EpisodeRecord, index: int, rows: np.ndarray) -> EpisodeRecord:
+    """A failed episode of the given rows of ``record``."""
+    arrays = {
+        name: getattr(record, name)[rows]
+        for name in (
+            "observations",
+            "actions",
+            "rewards",
+            "achieved",
+            "t_obs",
+            "t_action",
+            "policy_latency_s",
+            "late_ticks",
+        )
+    }
+    return dataclasses.replace(
+        record, episode_index=index, end=EpisodeEnd.POLICY_ERROR, message="test", **arrays
+    )
+
+
 def synthetic_log(real_log: Path, path: Path) -> Path:
     """The real episode with goal-reached steps, a failed episode of FAILED_STEPS steps
     in one state, and an empty failed episode, written by the log's own writer."""
@@ -229,24 +249,6 @@ def synthetic_log(real_log: Path, path: Path) -> Path:
     real = log.record(0)
     achieved = np.zeros(real.n_steps, dtype=bool)
     achieved[list(ACHIEVED_STEPS)] = True
-
-    def cut(record: EpisodeRecord, index: int, rows: np.ndarray) -> EpisodeRecord:
-        arrays = {
-            name: getattr(record, name)[rows]
-            for name in (
-                "observations",
-                "actions",
-                "rewards",
-                "achieved",
-                "t_obs",
-                "t_action",
-                "policy_latency_s",
-                "late_ticks",
-            )
-        }
-        return dataclasses.replace(
-            record, episode_index=index, end=EpisodeEnd.POLICY_ERROR, message="test", **arrays
-        )
 
     with EpisodeLogWriter(path, PUSH, robot_id=3, obs_size=log.observations.shape[1]) as writer:
         writer.write_episode(dataclasses.replace(real, achieved=achieved))
@@ -267,7 +269,15 @@ def test_the_success_marker_is_lit_exactly_on_the_frames_of_goal_reached_steps(
         bool(real_achieved[s : s + 5].any()) for s in steps
     ]
 
-    videos = render_episode_videos(synthetic_log(real_log, tmp_path / "log.hdf5"), tmp_path, FPS)
+    calls: list[int] = []
+    videos = render_episode_videos(
+        synthetic_log(real_log, tmp_path / "log.hdf5"),
+        tmp_path,
+        FPS,
+        before_frame=lambda: calls.append(1),
+    )
+    # once before each of the 20 + 2 frames, and once more at the end of each video
+    assert len(calls) == 20 + 2 + 2
     # the failed episode with steps gets a video, the empty one none
     assert [p.name for p in videos] == ["episode-000.mp4", "episode-001.mp4"]
     frames = decode(videos[0]).frames
@@ -280,3 +290,25 @@ def test_the_success_marker_is_lit_exactly_on_the_frames_of_goal_reached_steps(
     # one state throughout: the cameras show the same picture (up to the codec)
     still = np.abs(cameras(failed[0]) - cameras(failed[1])).mean()
     assert still < 0.5, still
+
+
+def test_a_render_stopped_by_its_caller_leaves_the_videos_finished_before(
+    real_log: Path, tmp_path: Path
+) -> None:
+    real = read_episodes(real_log).record(0)
+    log = tmp_path / "log.hdf5"
+    with EpisodeLogWriter(log, PUSH, robot_id=3, obs_size=real.observations.shape[1]) as writer:
+        writer.write_episode(cut(real, 0, np.arange(10)))
+        writer.write_episode(cut(real, 1, np.arange(10, 20)))
+    calls: list[int] = []
+
+    def stop_in_the_second_video() -> None:
+        calls.append(1)
+        if len(calls) == 2 + 1 + 2:  # before the second frame of the second video
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        render_episode_videos(log, tmp_path / "videos", FPS, before_frame=stop_in_the_second_video)
+    # the second video had its first frame encoded: it is deleted, with its partial file
+    assert sorted(p.name for p in (tmp_path / "videos").iterdir()) == ["episode-000.mp4"]
+    assert len(decode(tmp_path / "videos" / "episode-000.mp4").frames) == 2

@@ -39,7 +39,7 @@ worker, or a separate renderer process) decides when and how nicely this runs.
 from __future__ import annotations
 
 import argparse
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -358,25 +358,48 @@ def episode_frames(
 
 
 # -- videos -------------------------------------------------------------------------------
+#: called before each frame is rendered (see render_episode_videos)
+BeforeFrame = Callable[[], None]
+
+
 def render_episode(
-    scene: ArenaScene, states: EpisodeStates, path: Path, fps: float = DEFAULT_FPS
+    scene: ArenaScene,
+    states: EpisodeStates,
+    path: Path,
+    fps: float = DEFAULT_FPS,
+    before_frame: BeforeFrame | None = None,
 ) -> Path:
     """Render and encode one episode's video to ``path``; returns it."""
     if states.n_steps == 0:
         raise ValueError(f"episode {states.episode_index} has no steps to render")
     width, height = frame_size(scene.tile_size)
+    frames = episode_frames(scene, states, fps)
     with Mp4Writer(path, width, height, float(_fps_fraction(fps))) as writer:
-        for frame in episode_frames(scene, states, fps):
+        while True:
+            if before_frame is not None:
+                before_frame()
+            frame = next(frames, None)  # rendered only now, after before_frame
+            if frame is None:
+                break
             writer.write(frame)
     return path
 
 
 def render_episode_videos(
-    log_path: Path, out_dir: Path, fps: float = DEFAULT_FPS, tile_size: int = TILE_SIZE
+    log_path: Path,
+    out_dir: Path,
+    fps: float = DEFAULT_FPS,
+    tile_size: int = TILE_SIZE,
+    before_frame: BeforeFrame | None = None,
 ) -> list[Path]:
     """Write ``episode-000.mp4``, ... into ``out_dir`` for every episode of the log that
     has steps (completed ones, and failed ones that got anywhere); returns their paths,
-    in the log's order. An empty episode gets no video."""
+    in the log's order. An empty episode gets no video.
+
+    ``before_frame`` is called before every frame is rendered (and once more at the end
+    of each video): a caller may block in it, e.g. while a realtime episode runs on this
+    host, or raise to stop; the video being written is then deleted, those finished
+    before stay."""
     _fps_fraction(fps)
     log = read_episodes(Path(log_path), images=False)
     codec = ObservationCodec(get_task(str(log.attrs["task"])))
@@ -388,9 +411,8 @@ def render_episode_videos(
             if int(log.n_steps[i]) == 0:
                 continue
             states = episode_states(log, i, codec)
-            paths.append(
-                render_episode(scene, states, out_dir / video_name(states.episode_index), fps)
-            )
+            path = out_dir / video_name(states.episode_index)
+            paths.append(render_episode(scene, states, path, fps, before_frame))
     return paths
 
 
