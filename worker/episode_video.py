@@ -33,7 +33,8 @@ goal. The goal cube's corners are projected with each camera's own view and proj
 matrices, filled translucent and outlined, so it shows through the fingers too.
 
 Nothing here is global: no signal handler, no priority, no environment. The caller (a
-worker, or a separate renderer process) decides when and how nicely this runs.
+worker, or a separate renderer process) decides when and how nicely this runs, and may
+hold it between frames (``before_frame``).
 """
 
 from __future__ import annotations
