@@ -83,6 +83,37 @@ def floor_render(log_path: Path, fps: float, tile_size: int) -> tuple[int, float
         return frames, time.perf_counter() - wall0, cpu_s() - cpu0
 
 
+class CpuSplit:
+    """CPU seconds spent inside the scene's rendering and inside the encoder, measured by
+    wrapping the two methods during the full render (the rest is the overlay and the
+    reading of the log)."""
+
+    def __init__(self) -> None:
+        from trifinger_cluster.worker.episode_video import ArenaScene
+        from trifinger_cluster.worker.video_encode import Mp4Writer
+
+        self.render_s = 0.0
+        self.encode_s = 0.0
+        self._restore = [(ArenaScene, "render"), (Mp4Writer, "write")]
+        self._originals = [getattr(cls, name) for cls, name in self._restore]
+        ArenaScene.render = self._timed(ArenaScene.render, "render_s")  # type: ignore[method-assign]
+        Mp4Writer.write = self._timed(Mp4Writer.write, "encode_s")  # type: ignore[method-assign]
+
+    def _timed(self, method, field):  # type: ignore[no-untyped-def]
+        def timed(*args, **kwargs):  # type: ignore[no-untyped-def]
+            started = cpu_s()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                setattr(self, field, getattr(self, field) + cpu_s() - started)
+
+        return timed
+
+    def restore(self) -> None:
+        for (cls, name), original in zip(self._restore, self._originals, strict=True):
+            setattr(cls, name, original)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=1)
@@ -121,8 +152,12 @@ def main() -> None:
     rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     load = _common.MachineLoad()
     floor_frames, floor_wall, floor_cpu = floor_render(log_path, args.fps, args.tile_size)
+    split = CpuSplit()
     wall0, cpu0 = time.perf_counter(), cpu_s()
-    videos = render_episode_videos(log_path, work / "videos", args.fps, args.tile_size)
+    try:
+        videos = render_episode_videos(log_path, work / "videos", args.fps, args.tile_size)
+    finally:
+        split.restore()
     wall, cpu = time.perf_counter() - wall0, cpu_s() - cpu0
     rss_after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     mb = sum(p.stat().st_size for p in videos) / 1e6
@@ -131,15 +166,19 @@ def main() -> None:
 
     print(
         f"videos: {len(videos)} of {n_episodes} episodes, {floor_frames} frames of "
-        f"{width}x{height} at {args.fps:g} fps (H.264, {episode_s:.0f} s of episode each)"
+        f"{width}x{height} at {args.fps:g} fps (H.264, {episode_s:.1f} s of episode each)"
     )
     print(
         f"render + encode per episode: {wall / n_episodes:.1f} s wall, "
         f"{cpu / n_episodes:.1f} CPU-s ({1000 * cpu / floor_frames:.0f} CPU-ms per frame); "
         f"baseline, TinyRenderer alone on the same frames: {floor_wall / n_episodes:.1f} s "
         f"wall, {floor_cpu / n_episodes:.1f} CPU-s ({1000 * floor_cpu / floor_frames:.0f} "
-        f"CPU-ms per frame); overlay + encoding: "
-        f"{100 * (cpu - floor_cpu) / cpu:.0f} % of the CPU"
+        f"CPU-ms per frame)"
+    )
+    print(
+        f"CPU of the full render: TinyRenderer {100 * split.render_s / cpu:.0f} %, encoding "
+        f"{100 * split.encode_s / cpu:.0f} %, overlay and the rest "
+        f"{100 * (cpu - split.render_s - split.encode_s) / cpu:.0f} %"
     )
     print(
         f"size per episode: {mb / n_episodes:.2f} MB "
