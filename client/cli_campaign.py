@@ -24,6 +24,8 @@ from trifinger_cluster.policy_interface.protocol.benchmark_api import (
 from trifinger_cluster.policy_interface.protocol.names import ClockMode, TaskName
 
 from .cli_common import (
+    ClockOption,
+    EpisodeLengthOption,
     JsonOption,
     TimeoutOption,
     TokenOption,
@@ -151,13 +153,8 @@ def create(
             "--episodes", min=1, help="Episodes per trial (default: 8 for push, 6 for lift)."
         ),
     ] = None,
-    episode_length: Annotated[
-        int | None,
-        typer.Option("--episode-length", min=1, help="Steps per episode (short drills)."),
-    ] = None,
-    clock: Annotated[ClockMode, typer.Option("--clock", help="realtime or fast.")] = (
-        ClockMode.REALTIME
-    ),
+    episode_length: EpisodeLengthOption = None,
+    clock: ClockOption = ClockMode.REALTIME,
     url: UrlOption = None,
     token: TokenOption = None,
     as_json: JsonOption = False,

@@ -30,6 +30,8 @@ from trifinger_cluster.policy_interface.protocol.names import ClockMode, TaskNam
 from .cli_campaign import parse_seed, robot_names
 from .cli_common import (
     FOLLOW_POLL_S,
+    ClockOption,
+    EpisodeLengthOption,
     JsonOption,
     TimeoutOption,
     TokenOption,
@@ -153,13 +155,8 @@ def create(
             "--episodes-per-job", min=1, help="Episodes per job (default: 8 push, 6 lift)."
         ),
     ] = None,
-    episode_length: Annotated[
-        int | None,
-        typer.Option("--episode-length", min=1, help="Steps per episode (short drills)."),
-    ] = None,
-    clock: Annotated[ClockMode, typer.Option("--clock", help="realtime or fast.")] = (
-        ClockMode.REALTIME
-    ),
+    episode_length: EpisodeLengthOption = None,
+    clock: ClockOption = ClockMode.REALTIME,
     url: UrlOption = None,
     token: TokenOption = None,
     as_json: JsonOption = False,

@@ -20,13 +20,21 @@ from rich.console import Console
 from rich.markup import escape
 
 from trifinger_cluster.policy_interface.experiment_config import ExperimentConfigError
-from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES, JobStatus
+from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES, ClockMode, JobStatus
 
 from .api import ChecksumMismatch, TrifingerClient, WaitTimeout
 from .config import LOGIN_HINT, ClientConfig, ConfigError, resolve
 from .exit_codes import EXIT_CODE_EPILOG, ExitCode
 from .git_checkout import CheckoutError
 from .http import ApiError, ServerUnreachable
+
+#: ``--episode-length``: steps per episode, for short drills (None: the task's)
+EpisodeLengthOption = Annotated[
+    int | None,
+    typer.Option("--episode-length", min=1, help="Steps per episode (short drills)."),
+]
+#: ``--clock`` of a campaign or a collection
+ClockOption = Annotated[ClockMode, typer.Option("--clock", help="realtime or fast.")]
 
 Followed = TypeVar("Followed")
 #: how often ``follow`` asks again

@@ -77,3 +77,11 @@ def owned_by_name(session: Session, user: User, model: type[Owned], name: str, k
     if row is None or (row.user_id != user.id and not may_see_all_jobs(user)):
         raise NotFound(f"{kind} {name!r} not found")
     return row
+
+
+def owned_rows(session: Session, user: User, model: type[Owned]) -> list[Owned]:
+    """The ``model`` rows ``user`` owns (every row for an operator), newest first."""
+    query = select(model).options(joinedload(model.user)).order_by(model.id.desc())
+    if not may_see_all_jobs(user):
+        query = query.where(model.user_id == user.id)
+    return list(session.scalars(query).all())

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session, joinedload
+from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.protocol.benchmark_api import (
     STANDARD_ROBOT_SET,
@@ -43,7 +43,7 @@ from trifinger_cluster.policy_interface.repository_url import (
 )
 from trifinger_cluster.policy_interface.tasks import get_task
 
-from .auth import may_see_all_jobs, owned_by_name
+from .auth import owned_by_name, owned_rows
 from .errors import Conflict, Invalid
 from .evaluations import robots_in_service, submit_trial, trial_status
 from .jobs import cancel_job, enforce_quota, robot_wait
@@ -171,10 +171,7 @@ def get_campaign(session: Session, user: User, name: str) -> Campaign:
 
 
 def list_campaigns(session: Session, user: User) -> list[Campaign]:
-    query = select(Campaign).options(joinedload(Campaign.user)).order_by(Campaign.id.desc())
-    if not may_see_all_jobs(user):
-        query = query.where(Campaign.user_id == user.id)
-    return list(session.scalars(query).all())
+    return owned_rows(session, user, Campaign)
 
 
 @dataclass(frozen=True)

@@ -56,7 +56,7 @@ from trifinger_cluster.policy_interface.repository_url import (
 )
 from trifinger_cluster.policy_interface.tasks import STEP_SECONDS, get_task
 
-from .auth import may_see_all_jobs, owned_by_name
+from .auth import owned_by_name, owned_rows
 from .dispatch import lock_round
 from .errors import Conflict, Invalid
 from .evaluations import ended_by_host_errors, robots_in_service
@@ -161,10 +161,7 @@ def get_collection(session: Session, user: User, name: str) -> Collection:
 
 
 def list_collections(session: Session, user: User) -> list[Collection]:
-    query = select(Collection).options(joinedload(Collection.user)).order_by(Collection.id.desc())
-    if not may_see_all_jobs(user):
-        query = query.where(Collection.user_id == user.id)
-    return list(session.scalars(query).all())
+    return owned_rows(session, user, Collection)
 
 
 @dataclass(frozen=True)
