@@ -4,7 +4,8 @@ kernel's per-group accounting (cgroups) and a capped workspace (tmpfs).
 
 The three reproductions of the issue run as submitted jobs (``run_repository_job``, real
 bwrap, real cgroups, a simulated robot), scaled down to fit a CI box: each checks the
-host's MemAvailable and free disk while and after the job ran, and the job's message.
+host's MemAvailable and free disk while the job ran, the job's message, and that
+nothing of the job (process, mount, cgroup) is left after it.
 The mechanisms underneath are tested directly: the kernel memory of files charged to
 the job, stale groups and mounts of a dead worker, the start-up check, the uid pool.
 """
@@ -26,7 +27,6 @@ import pytest
 from hostile_repos import (
     HostSampler,
     host_disk_bytes,
-    mem_available,
     mounts_under,
     policy_repo,
     read_text,
@@ -134,7 +134,8 @@ def test_three_children_over_the_memory_limit_fail_the_job(tmp_path: Path) -> No
     assert -signal.SIGKILL in codes, codes  # the kernel's OOM killer, inside the job's group
     # the host gave the job at most its limit (plus noise of other processes on the host)
     assert host.mem_drop < limit + 768 * MiB, format_bytes(host.mem_drop)
-    assert wait_until(lambda: mem_available() > host.mem_before - 512 * MiB, 10)
+    # its memory is given back: none of its processes and no cgroup of it is left (the
+    # host's MemAvailable afterwards would also count whatever else runs on the host)
     _assert_clean_after(job_dir, host)
 
 
