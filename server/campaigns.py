@@ -159,6 +159,8 @@ def _job_request(campaign: Campaign, evaluation: Evaluation) -> JobCreate:
         n_episodes=campaign.n_episodes,
         episode_length=campaign.episode_length,
         clock=campaign.clock,
+        # a campaign's many trials render no videos; a single job or evaluation does
+        video=False,
     )
 
 

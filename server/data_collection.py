@@ -338,6 +338,8 @@ def _job_request(collection: Collection, n_episodes: int) -> JobCreate:
         clock=collection.clock,
         action_noise=None if noise is None else ActionNoise(**noise),
         record_images=collection.record_images,
+        # bulk data: the robots' idle time renders no videos nobody asked for
+        video=False,
     )
 
 

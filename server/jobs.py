@@ -20,6 +20,7 @@ from trifinger_cluster.policy_interface.repository_url import (
 )
 from trifinger_cluster.policy_interface.tasks import get_task
 
+from . import videos
 from .auth import may_see_all_jobs
 from .errors import Conflict, Invalid, NotFound, QuotaExceeded
 from .job_states import ACTIVE_STATES, transition
@@ -83,6 +84,9 @@ def submit_job(
         action_noise=None if request.action_noise is None else request.action_noise.model_dump(),
         record_images=request.record_images,
         collection_id=collection_id,
+        video_state=videos.initial_state(
+            request.video, request.n_episodes or task.default_episodes_per_job
+        ).value,
     )
     session.add(job)
     session.flush()
@@ -493,4 +497,6 @@ def job_public(
         action_noise=None if job.action_noise is None else ActionNoise(**job.action_noise),
         record_images=job.record_images,
         collection_id=job.collection_id,
+        video_state=videos.state_of(job),
+        video_message=job.video_message,
     )

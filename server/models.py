@@ -25,7 +25,7 @@ from sqlalchemy import (
 from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-from trifinger_cluster.policy_interface.protocol.names import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus, VideoState
 from trifinger_cluster.policy_interface.protocol.names import RobotState as RobotState
 
 
@@ -320,6 +320,11 @@ class Job(Base):
     record_images: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     #: the data-collection campaign it collects episodes for (``data_collection.py``)
     collection_id: Mapped[int | None] = mapped_column(ForeignKey("collections.id"), index=True)
+    #: ``VideoState``: the episode videos the robot renders after the job (``videos.py``)
+    video_state: Mapped[str] = mapped_column(
+        String(16), default=VideoState.OFF.value, server_default=VideoState.OFF.value
+    )
+    video_message: Mapped[str | None] = mapped_column(Text)
 
     user: Mapped[User] = relationship()
     robot: Mapped[Robot | None] = relationship(foreign_keys=[robot_id])

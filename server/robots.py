@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 
-from . import alerts, api_liveness, claim_ahead
+from . import alerts, api_liveness, claim_ahead, videos
 from .errors import Conflict, Invalid, NotFound
 from .job_states import ACTIVE_STATES, FINAL_STATES, transition
 from .models import (
@@ -141,6 +141,7 @@ def record_host_error(
     job.cancel_requested = False
     # the failed attempt's numbers are not the job's: the next attempt reports its own
     job.results_summary = None
+    videos.restart_for_retry(job)
     transition(session, job, JobStatus.QUEUED, reason="retried on another robot after a host error")
 
 

@@ -29,6 +29,7 @@ from trifinger_cluster.policy_interface.protocol.researcher_api import (
     JobPublic,
     JobsPublic,
     JobSubmitted,
+    JobTimeline,
     MetricSummary,
     Progress,
     RobotPublic,
@@ -49,6 +50,7 @@ from trifinger_cluster.policy_interface.protocol.robot_api import (
     SelfTestReportIn,
     StateReport,
     StoredText,
+    VideoReport,
 )
 
 __all__ = [
@@ -72,6 +74,7 @@ __all__ = [
     "JobCreate",
     "JobPublic",
     "JobSubmitted",
+    "JobTimeline",
     "JobsPublic",
     "LogReport",
     "MetricSummary",
@@ -87,6 +90,7 @@ __all__ = [
     "StreamTicket",
     "TrialPublic",
     "TrialStatus",
+    "VideoReport",
 ]
 
 

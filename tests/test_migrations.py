@@ -25,7 +25,7 @@ from trifinger_cluster.server.models import Base, Job, Robot, Role, User
 
 # The session-scoped server and a fresh database per test (see tests/pg.py).
 
-HEAD = "0007_collections"
+HEAD = "0008_videos"
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])

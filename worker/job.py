@@ -80,7 +80,7 @@ from .policy_process import (
 )
 from .realtime_priority import realtime_priority
 from .resets import load_cube_reset_trajectory, move_fingers_to_initial, reset_cube
-from .results import episode_summary, plot_rewards, write_results
+from .results import episode_summary, latency_budget_ms, plot_rewards, write_results
 from .self_test import SelfTestReport, run_self_test
 from .sim_backend import SimRobot
 
@@ -507,7 +507,7 @@ class JobRunner:
                 robot.set_camera_images(False)
                 self.records.append(record)
                 writer.write_episode(record)
-                summary = episode_summary(record)
+                summary = episode_summary(record, latency_budget_ms(spec.task))
                 self.summaries.append(summary)
                 self.observer.on_episode_end(summary)
                 log.info(

@@ -42,7 +42,61 @@ STEP_SECONDS = TICKS_PER_STEP / TICKS_PER_SECOND
 #: steps per bin of the momentary-success curve: 0.2 s, 75 bins for a Push episode
 CURVE_BIN_STEPS = 10
 
+#: bins of the policy-latency histogram between 0 and twice the task's budget (the
+#: observation-action delay); slower answers are counted apart, as ``above_ms``
+LATENCY_HISTOGRAM_BINS = 20
+LATENCY_HISTOGRAM_SPAN = 2.0
+
 Summary = dict[str, Any]
+
+
+def latency_budget_ms(task: Task) -> float:
+    """The policy's time per step: the task's fixed observation-action delay."""
+    return task.obs_action_delay * 1000.0 / TICKS_PER_SECOND
+
+
+def latency_histogram(latency_ms: np.ndarray, budget_ms: float) -> dict[str, Any]:
+    """Counts of the policy's answer times in :data:`LATENCY_HISTOGRAM_BINS` bins from 0
+    to ``LATENCY_HISTOGRAM_SPAN`` x the budget; ``over_budget`` counts the answers
+    slower than the budget, ``above_ms`` those beyond the last bin, ``unanswered`` the
+    steps without an answer (NaN)."""
+    answered = latency_ms[np.isfinite(latency_ms)]
+    top = LATENCY_HISTOGRAM_SPAN * budget_ms
+    counts, edges = np.histogram(
+        np.clip(answered, 0.0, None), bins=LATENCY_HISTOGRAM_BINS, range=(0.0, top)
+    )
+    return {
+        "budget_ms": budget_ms,
+        "edges_ms": [round(float(e), 6) for e in edges],
+        "counts": [int(c) for c in counts],
+        "above_ms": int(np.count_nonzero(answered > top)),
+        "over_budget": int(np.count_nonzero(answered > budget_ms)),
+        "unanswered": int(latency_ms.size - answered.size),
+    }
+
+
+def merged_latency_histogram(summaries: list[Summary]) -> dict[str, Any] | None:
+    """The episodes' histograms added up (they share the task's bins)."""
+    histograms = [
+        s["policy_latency_histogram"] for s in summaries if s.get("policy_latency_histogram")
+    ]
+    if not histograms:
+        return None
+    merged = dict(histograms[0])
+    for key in ("above_ms", "over_budget", "unanswered"):
+        merged[key] = sum(int(h[key]) for h in histograms)
+    merged["counts"] = [
+        int(sum(column)) for column in zip(*(h["counts"] for h in histograms), strict=True)
+    ]
+    return merged
+
+
+def mean_bins(values: np.ndarray) -> list[float | None]:
+    """The mean of each ``CURVE_BIN_STEPS`` steps (the last bin may be shorter)."""
+    return [
+        _json_float(values[start : start + CURVE_BIN_STEPS].mean())
+        for start in range(0, values.size, CURVE_BIN_STEPS)
+    ]
 
 
 def json_safe(value: Any) -> Any:
@@ -83,16 +137,17 @@ def momentary_success_curve(summaries: list[Summary]) -> list[float]:
     return [float(v) for v in padded.mean(axis=0)]
 
 
-def episode_summary(record: EpisodeRecord) -> Summary:
-    """The seed's metrics of one episode plus timing and identity; JSON-ready."""
+def episode_summary(record: EpisodeRecord, budget_ms: float | None = None) -> Summary:
+    """The seed's metrics of one episode plus timing and identity; JSON-ready. With the
+    task's ``budget_ms`` (:func:`latency_budget_ms`), the policy-latency histogram too."""
     n = record.n_steps
     achieved = np.asarray(record.achieved, dtype=bool)
     rewards = np.asarray(record.rewards, dtype=np.float64)
     late_ticks = np.asarray(record.late_ticks)
     completed = record.end is EpisodeEnd.COMPLETED
     # Latencies of steps the policy never answered may be NaN; they are counted as late.
-    latency_ms = np.asarray(record.policy_latency_s, dtype=np.float64) * 1000.0
-    latency_ms = latency_ms[np.isfinite(latency_ms)]
+    all_latency_ms = np.asarray(record.policy_latency_s, dtype=np.float64) * 1000.0
+    latency_ms = all_latency_ms[np.isfinite(all_latency_ms)]
 
     def percentile(q: float) -> float | None:
         return _json_float(np.percentile(latency_ms, q)) if latency_ms.size else None
@@ -118,6 +173,10 @@ def episode_summary(record: EpisodeRecord) -> Summary:
         "message": str(record.message),
         "duration_s": _json_float(record.duration_s),
         "momentary_success_bins": momentary_success_bins(achieved),
+        "reward_bins": mean_bins(rewards),
+        "policy_latency_histogram": None
+        if budget_ms is None
+        else latency_histogram(all_latency_ms, budget_ms),
     }
 
 
@@ -134,6 +193,7 @@ def aggregate(summaries: list[Summary]) -> dict[str, Any]:
         "late_steps": int(sum(int(s["late_steps"]) for s in summaries)),
         "curve_bin_steps": CURVE_BIN_STEPS,
         "momentary_success_curve": momentary_success_curve(summaries),
+        "policy_latency_histogram": merged_latency_histogram(summaries),
     }
     for name in METRICS:
         values = np.array([s[name] for s in summaries if s[name] is not None], dtype=np.float64)

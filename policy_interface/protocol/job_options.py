@@ -17,6 +17,15 @@ from ..tasks import TORQUE_LIMIT_NM
 
 #: the longest noise period: a Lift episode
 MAX_NOISE_PERIOD_STEPS = 1500
+#: a job of at most this many episodes gets episode videos unless it asks not to: a
+#: debugging run, not a campaign's or a collection's bulk (rendering takes ~25 s of a
+#: robot PC's idle time per Push episode, BENCHMARKS.md)
+VIDEO_DEFAULT_MAX_EPISODES = 8
+
+
+def wants_videos(requested: bool | None, n_episodes: int) -> bool:
+    """Whether a job renders episode videos: as asked, else by its size."""
+    return n_episodes <= VIDEO_DEFAULT_MAX_EPISODES if requested is None else requested
 
 
 class ActionNoise(BaseModel):

@@ -43,6 +43,26 @@ FINAL_STATES = frozenset(
 ATTEMPT_OVER_STATES = FINAL_STATES | {JobStatus.HOST_ERROR}
 
 
+class VideoState(enum.StrEnum):
+    """Where a job's episode videos stand. They are rendered by the robot's worker after
+    the job has ended (``worker/video_spool.py``), so a final job may still be
+    ``pending`` or ``rendering``."""
+
+    #: not asked for (``--no-video``, or more episodes than videos are made for by default)
+    OFF = "off"
+    #: asked for; the robot has not started rendering (the job may still be running)
+    PENDING = "pending"
+    RENDERING = "rendering"
+    READY = "ready"
+    #: no video: the robot does not render them, the job had no steps, or rendering failed
+    #: (the message says which)
+    UNAVAILABLE = "unavailable"
+
+    @property
+    def is_settled(self) -> bool:
+        return self in (VideoState.OFF, VideoState.READY, VideoState.UNAVAILABLE)
+
+
 class RobotState(enum.StrEnum):
     IDLE = "idle"
     BUSY = "busy"

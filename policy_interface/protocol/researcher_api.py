@@ -17,7 +17,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from .job_options import ActionNoise
-from .names import ClockMode, JobStatus, RobotState, TaskName
+from .names import ClockMode, JobStatus, RobotState, TaskName, VideoState
 from .robot_api import StoredText
 
 
@@ -48,6 +48,9 @@ class JobCreate(_Request):
     #: record the three cameras' images in the episode log (fast clock only: rendering
     #: them costs more than a realtime step has)
     record_images: bool = False
+    #: episode videos, rendered by the robot after the job; None: yes for jobs of at most
+    #: ``job_options.VIDEO_DEFAULT_MAX_EPISODES`` episodes
+    video: bool | None = None
 
 
 class EvaluationCreate(_Request):
@@ -124,6 +127,11 @@ class JobPublic(_Answer):
     record_images: bool = False
     #: the data-collection campaign it collects for
     collection_id: int | None = None
+    #: the episode videos (artifacts ``episode-000.mp4``, ...), which come after the job
+    #: has ended
+    video_state: VideoState = VideoState.OFF
+    #: why there is no video, or how far rendering is
+    video_message: str | None = None
 
     @property
     def is_finished(self) -> bool:
@@ -152,6 +160,32 @@ class EventPublic(_Answer):
     kind: str
     created_at: datetime | None = None
     data: dict[str, Any]
+
+
+class TimelineEntry(_Answer):
+    """One state a job went through (``kind`` "state"), or a step of its videos
+    (``kind`` "video", after the job's end)."""
+
+    kind: str
+    #: the job's state (a ``JobStatus``) or the videos' (a ``VideoState``)
+    state: str
+    attempt: int
+    at: datetime
+    #: how long the job was in this state; for the current state, until now
+    duration_s: float | None
+    #: the state the job is in now (its duration still grows)
+    current: bool = False
+    #: why the job got here (a failure's reason), or the videos' message
+    message: str | None = None
+    robot: str | None = None
+
+
+class JobTimeline(_Answer):
+    """``GET /jobs/{id}/timeline``: queued -> ... -> final, oldest first."""
+
+    job_id: int
+    state: JobStatus
+    entries: list[TimelineEntry]
 
 
 class ArtifactPublic(_Answer):

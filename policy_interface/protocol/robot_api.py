@@ -18,7 +18,7 @@ from typing import Annotated, Any
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from .job_options import ActionNoise
-from .names import ClockMode, JobStatus, RobotState, TaskName
+from .names import ClockMode, JobStatus, RobotState, TaskName, VideoState
 
 #: The largest value of an INTEGER column: 32 bits on PostgreSQL (SQLite's are 64).
 MAX_INT = 2**31 - 1
@@ -138,6 +138,17 @@ class JobClaimed(_Answer):
     action_noise: ActionNoise | None = None
     #: record the cameras' images in the episode log
     record_images: bool = False
+    #: render the episodes' videos after the job (unless the robot is set not to)
+    render_videos: bool = False
+
+
+class VideoReport(_Request):
+    """``POST /internal/jobs/{id}/video``: where the robot's rendering of a job's videos
+    stands (``rendering``, ``ready`` or ``unavailable``); accepted after the job's end."""
+
+    attempt: int = Field(ge=1)
+    state: VideoState
+    message: StoredText = Field(default="", max_length=2000)
 
 
 class ArtifactStored(_Answer):

@@ -20,7 +20,7 @@ from trifinger_cluster.policy_interface.protocol.robot_api import (
     NextJobClaimed,
 )
 
-from .. import claim_ahead, prefetch
+from .. import claim_ahead, prefetch, videos
 from .. import robots as robot_service
 from ..artifacts import check_artifact_name, database_full_error, record_artifact, storage_full
 from ..data_collection import goal_offset
@@ -36,6 +36,7 @@ from ..schemas import (
     RobotRegister,
     SelfTestReportIn,
     StateReport,
+    VideoReport,
 )
 from .deps import (
     CurrentRobot,
@@ -184,6 +185,7 @@ def _claimed(job: Job, robot: Robot) -> JobClaimed:
         goal_offset=goal_offset(job),
         action_noise=None if job.action_noise is None else ActionNoise(**job.action_noise),
         record_images=job.record_images,
+        render_videos=videos.renders_videos(job),
     )
 
 
@@ -263,6 +265,21 @@ def report_self_test(
         settings=settings,
         command_id=command_id,
     )
+
+
+@router.post(
+    "/jobs/{job_id}/video",
+    status_code=status.HTTP_204_NO_CONTENT,
+    operation_id="report_video",
+    responses=refusals(404, 409, 413, 422),
+)
+def report_video(
+    job_id: Id, body: VideoReport, session: WriteSessionDep, robot: CurrentRobot
+) -> None:
+    """Where the rendering of an ended job's episode videos stands; the videos are the
+    attempt's artifacts, uploaded before ``ready`` is reported."""
+    job = robot_service.own_job(session, _robot_in(session, robot), job_id)
+    videos.record_report(session, job, body.attempt, body.state, body.message)
 
 
 @router.put(

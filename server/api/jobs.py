@@ -18,6 +18,7 @@ from .. import jobs as job_service
 from ..errors import refusals
 from ..event_hub import JobEventHub
 from ..job_states import FINAL_STATES
+from ..job_timeline import job_timeline
 from ..models import JobEvent, User
 from ..schemas import (
     ArtifactPublic,
@@ -27,6 +28,7 @@ from ..schemas import (
     JobPublic,
     JobsPublic,
     JobSubmitted,
+    JobTimeline,
 )
 from .deps import (
     BearerDep,
@@ -109,6 +111,17 @@ async def get_job(
             return job_service.job_public(job, job_service.QueueSnapshot(session), settings)
 
     return await run_in_threadpool(read)
+
+
+@router.get(
+    "/{job_id}/timeline",
+    response_model=JobTimeline,
+    operation_id="job_timeline",
+    responses=refusals(404, 422),
+)
+def get_job_timeline(job_id: Id, session: SessionDep, user: CurrentUser) -> JobTimeline:
+    """The states the job went through, with how long it was in each, and its videos'."""
+    return job_timeline(session, job_service.get_job(session, user, job_id))
 
 
 @router.post(
