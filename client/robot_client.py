@@ -36,7 +36,7 @@ from typing import Any, TypeVar
 import httpx
 from pydantic import BaseModel, ValidationError
 
-from trifinger_cluster.policy_interface.protocol.names import API_PREFIX, JobStatus
+from trifinger_cluster.policy_interface.protocol.names import API_PREFIX, JobStatus, VideoState
 from trifinger_cluster.policy_interface.protocol.robot_api import (
     ArtifactStored,
     CommandAck,
@@ -49,6 +49,7 @@ from trifinger_cluster.policy_interface.protocol.robot_api import (
     RobotRegister,
     SelfTestReportIn,
     StateReport,
+    VideoReport,
 )
 
 from .http import DEFAULT_TIMEOUT, NO_RETRY, ApiError, HttpClient, RetryPolicy
@@ -226,6 +227,14 @@ class RobotClient:
             summary=summary,
         )
         self._post(path, body)
+
+    def report_video(self, job_id: int, attempt: int, state: VideoState, message: str = "") -> None:
+        """Where the rendering of an ended job's videos stands; repeating the last report
+        is a no-op."""
+        path = f"/internal/jobs/{job_id}/video"
+        self._post(
+            path, self._body(VideoReport, path, attempt=attempt, state=state, message=message)
+        )
 
     def report_logs(self, job_id: int, lines: list[str]) -> None:
         path = f"/internal/jobs/{job_id}/logs"

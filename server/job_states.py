@@ -21,6 +21,7 @@ from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES, FINAL_STATES, JobStatus
 
+from . import videos
 from .models import Job, JobEvent, utcnow
 
 S = JobStatus
@@ -77,6 +78,7 @@ def transition(
         job.started_at = now
     elif target in FINAL_STATES:
         job.finished_at = now
+        videos.settle_at_job_end(job, current)
     if reason is not None and target in (S.FAILED, S.HOST_ERROR, S.CANCELLED, S.TIMED_OUT):
         job.error = reason
     event = {"from": current.value, "to": target.value}

@@ -22,7 +22,7 @@ from __future__ import annotations
 from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.protocol.job_options import wants_videos
-from trifinger_cluster.policy_interface.protocol.names import VideoState
+from trifinger_cluster.policy_interface.protocol.names import JobStatus, VideoState
 
 from .errors import Conflict, Invalid
 from .models import Job, JobEvent
@@ -56,6 +56,22 @@ def restart_for_retry(job: Job) -> None:
         job.video_message = None
 
 
+def settle_at_job_end(job: Job, previous: JobStatus) -> None:
+    """The job has just become final: videos no robot will render are unavailable now,
+    with why (never ran; or its last attempt ended in a host error, whose log is not
+    rendered). Otherwise the robot that ran it renders them."""
+    if state_of(job) is not VideoState.PENDING:
+        return
+    if job.started_at is None:
+        why = "the job never ran"
+    elif previous is JobStatus.HOST_ERROR:
+        why = "the job's last attempt ended in a host error"
+    else:
+        return
+    job.video_state = VideoState.UNAVAILABLE.value
+    job.video_message = why
+
+
 def record_report(
     session: Session, job: Job, attempt: int, state: VideoState, message: str
 ) -> None:
@@ -70,6 +86,8 @@ def record_report(
         raise Conflict(
             f"job {job.id} is {job.state.value}: videos are reported after the job's end"
         )
+    if state is VideoState.PENDING or state is VideoState.OFF:
+        raise Invalid(f"a robot reports rendering, ready or unavailable, not {state.value}")
     current = state_of(job)
     if current is state and (job.video_message or "") == message:
         return
@@ -79,8 +97,6 @@ def record_report(
         raise Conflict(
             f"job {job.id}'s videos are {current.value}; a report of {state.value} comes too late"
         )
-    if state is VideoState.PENDING or state is VideoState.OFF:
-        raise Invalid(f"a robot reports rendering, ready or unavailable, not {state.value}")
     job.video_state = state.value
     job.video_message = message or None
     session.add(

@@ -78,6 +78,7 @@ from .policy_process import (
     PolicyProcess,
     PolicyStopped,
 )
+from .realtime_gate import realtime_episodes
 from .realtime_priority import realtime_priority
 from .resets import load_cube_reset_trajectory, move_fingers_to_initial, reset_cube
 from .results import episode_summary, latency_budget_ms, plot_rewards, write_results
@@ -188,6 +189,7 @@ class JobRunner:
         prepare: Preparer | None = None,
         output_cap_bytes: int = DEFAULT_CAP_BYTES,
         await_robot: Callable[[], bool] | None = None,
+        realtime_gate_file: Path | None = None,
     ) -> None:
         if prepare is None and not isinstance(spec, JobSpec):
             raise TypeError("a JobOrder needs prepare= to name its policy class")
@@ -204,6 +206,8 @@ class JobRunner:
         #: a job claimed ahead: blocks once its policy is ready until the robot's current
         #: job has ended; False: the robot was not handed over (claim-ahead, robot_worker.py)
         self.await_robot = await_robot
+        #: held around realtime episodes: the host's video renderers pause meanwhile
+        self.realtime_gate_file = realtime_gate_file
         self.records: list[EpisodeRecord] = []
         self.summaries: list[dict[str, Any]] = []
         self.self_test: SelfTestReport | None = None
@@ -462,13 +466,17 @@ class JobRunner:
         )
         self.observer.on_status(JobStatus.RUNNING, f"{spec.n_episodes} episodes")
         status, message = JobStatus.SUCCEEDED, f"{spec.n_episodes} episodes completed"
-        with EpisodeLogWriter(
-            self.out_dir / EPISODES_FILE,
-            spec.task,
-            spec.robot_id,
-            flat_size(spec.task),
-            file_attrs={"clock": spec.clock.value, "policy_class": spec.policy_class},
-        ) as writer:
+        gate = self.realtime_gate_file if paced is not None else None
+        with (
+            realtime_episodes(gate),
+            EpisodeLogWriter(
+                self.out_dir / EPISODES_FILE,
+                spec.task,
+                spec.robot_id,
+                flat_size(spec.task),
+                file_attrs={"clock": spec.clock.value, "policy_class": spec.policy_class},
+            ) as writer,
+        ):
             for index in range(spec.n_episodes):
                 self.observer.on_episode_start(index, spec.n_episodes)
                 holding = move_fingers_to_initial(robot, camera_images=loop.needs_camera_images)

@@ -395,6 +395,7 @@ def run_repository_job(
         output_cap_bytes=settings.output_cap_bytes,
         robot_factory=robot_factory,
         await_robot=await_robot,
+        realtime_gate_file=settings.realtime_gate_file,
     )
     try:
         return runner.run()

@@ -52,7 +52,7 @@ Summary = dict[str, Any]
 
 def latency_budget_ms(task: Task) -> float:
     """The policy's time per step: the task's fixed observation-action delay."""
-    return task.obs_action_delay * 1000.0 / TICKS_PER_SECOND
+    return float(task.obs_action_delay * 1000.0 / TICKS_PER_SECOND)
 
 
 def latency_histogram(latency_ms: np.ndarray, budget_ms: float) -> dict[str, Any]:

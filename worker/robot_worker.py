@@ -52,12 +52,13 @@ from .delivery import deliver
 from .final_report import FinalReport, find_pending
 from .heartbeat import Heartbeat
 from .job_end import JobEndSender
-from .job_types import JobObserver, JobOrder, JobOutcome
+from .job_types import EPISODES_FILE, JobObserver, JobOrder, JobOutcome
 from .prefetch import Prefetcher
 from .reporting import ApiObserver, JobReporter
 from .repository_job import RepositoryJobRequest, run_repository_job
 from .robot_token import ConfigurationError
 from .settings import WorkerSettings
+from .video_spool import VideoOrder, VideoSpool
 
 log = logging.getLogger(__name__)
 
@@ -157,6 +158,7 @@ class RobotWorker:
             on_commands=self.commands.submit,
         )
         self.prefetcher = Prefetcher(client, settings, lambda: self.robot)
+        self.videos = VideoSpool(client, settings, lambda: self.robot)
 
     @classmethod
     def create(cls, settings: WorkerSettings) -> RobotWorker:
@@ -180,9 +182,12 @@ class RobotWorker:
 
     def start(self) -> None:
         self.heartbeat.start()
+        if self.settings.render_videos:
+            self.videos.start()  # with what an earlier worker process left to render
 
     def stop(self) -> None:
         self.heartbeat.stop()
+        self.videos.stop()
 
     def _on_registered(self, answer: HeartbeatAnswer) -> None:
         """A job the server still counts as ours that this process is not running was
@@ -443,10 +448,34 @@ class RobotWorker:
         if report.states != unsent:
             report = dataclasses.replace(report, states=unsent)
             job_end.keep(report, job_dir)
+        video = self._take_videos(claim, status, outcome)
         if reporter.lost:
             log.warning("event=job_not_reported %s reason=lost_to_server", context)
             shutil.rmtree(job_dir, ignore_errors=True)
+            if video is not None:
+                self.videos.drop(video)
             return status
         job_end.send(report, job_dir)
         log.info("event=job_end_sent %s t=%.3f", context, time.time())
+        if video is not None:
+            self.videos.release(video)
+        elif claim.render_videos and status.is_final:
+            why = (
+                f"robot {self.robot} renders no videos (its worker's render_videos setting)"
+                if not self.settings.render_videos
+                else "the job ran no episode to show"
+            )
+            self.videos.report_unavailable(claim.id, claim.attempt, why)
         return status
+
+    def _take_videos(
+        self, claim: JobClaimed, status: JobStatus, outcome: JobOutcome | None
+    ) -> VideoOrder | None:
+        """The job's log kept for its videos, before its folder goes; None when it asked
+        for none, will be retried (a host error: the next attempt's log gets them), or
+        this robot renders none."""
+        if not (claim.render_videos and self.settings.render_videos and status.is_final):
+            return None
+        if outcome is None:
+            return None
+        return self.videos.take(claim.id, claim.attempt, outcome.out_dir / EPISODES_FILE)

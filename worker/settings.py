@@ -8,6 +8,7 @@ it; nothing hands a setting on through the environment.
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 from typing import Literal
 
@@ -131,6 +132,17 @@ class WorkerSettings(BaseSettings):
     #: its policy, and run it right after the current job's end (claim_ahead.py), so
     #: that the robot does not wait between jobs for a fetch, a build or a policy start.
     claim_ahead: bool = True
+    #: Render the episode videos of the jobs that ask for them, after each job, at idle
+    #: priority and never beside a realtime episode (video_spool.py). False: this robot
+    #: renders none; its jobs' videos are reported unavailable.
+    render_videos: bool = True
+    #: Frames per second of the videos (the loop runs at 50 steps per second).
+    video_fps: float = Field(default=10.0, ge=1.0, le=50.0)
+    #: One job's videos may take this long to render (a stuck renderer is stopped).
+    video_render_timeout_s: float = Field(default=4 * 3600.0, gt=0)
+    #: The host's realtime gate, shared by every worker of this PC (realtime_gate.py):
+    #: held by realtime episodes, it pauses the renderers.
+    realtime_gate_file: Path = Path(tempfile.gettempdir()) / "trifinger-cluster-realtime.lock"
     #: "sim" (PyBullet TriFingerPro) or "kinematic" (no physics, no self-test: for
     #: scale tests of the queue only; its results mean nothing about a policy)
     robot_backend: Literal["sim", "kinematic"] = "sim"

@@ -1,14 +1,26 @@
-// A researcher's job page: state, progress, the reward plot (reward.png, fetched with the
-// token and shown through a blob URL), per-episode success (results.json, or the episode
-// summaries of the live stream until it exists) and downloads.
+// A researcher's job page, where `trifinger-submit submit` sends them: the job's state
+// and progress, its timeline, the episode table, the reward and momentary success over
+// time, the policy latency against the task's budget, the self-test, a video per
+// episode and every artifact with its checksum. docs/job-page.md tells where each figure
+// comes from.
 //
-// The live part reads GET {API}/jobs/{id}/events with fetch(), which, unlike
-// EventSource, can send the Authorization header: no ticket is needed here.
+// While the job runs the page follows its event stream (job_events.js): progress,
+// episodes as they end, state changes. After the job's end the videos may still be on
+// their way: the page then polls GET {API}/jobs/{id} every VIDEO_POLL_MS until they are
+// ready (or unavailable), and shows them without a reload.
 
-import { API, api, badge, download, explain, fill, getToken, h, localTime, loginBar, progressBar } from "./common.js";
+import { API, api, badge, explain, fill, h, localTime, loginBar, progressBar } from "./common.js";
+import { renderDownloads } from "./job_downloads.js";
+import { renderEpisodes } from "./job_episodes.js";
+import { followEvents } from "./job_events.js";
+import { renderLatency, renderRewardChart, renderSuccessChart } from "./job_figures.js";
+import { renderSelfTest } from "./job_self_test.js";
+import { renderTimeline } from "./job_timeline.js";
+import { VIDEOS_COMING, renderVideos } from "./job_videos.js";
 
 const FINAL = new Set(["succeeded", "failed", "cancelled", "timed_out"]);
 const RETRY_MS = 3000;
+const VIDEO_POLL_MS = 3000;
 
 const match = location.pathname.match(/\/dashboard\/jobs\/(\d+)/);
 const jobId = match ? Number(match[1]) : null;
@@ -17,15 +29,20 @@ const page = {
   job: null,
   follow: null,
   lastEventId: 0,
+  poll: null,
+  artifacts: [],
+  /** artifact name -> sha256 of the copy already shown (results.json, report.json, reward.png) */
+  shown: new Map(),
   plotUrl: null,
-  plotSha: null,
-  haveResults: false,
+  results: null,
   liveEpisodes: new Map(),
+  /** one artifact refresh at a time: a poll and a state event may both ask for one */
+  refreshing: Promise.resolve(),
 };
 
 const $ = (id) => document.getElementById(id);
 
-const login = loginBar($("login"), { onLogin: load, onLogout: stopFollowing });
+const login = loginBar($("login"), { onLogin: load, onLogout: stopAll });
 
 function message(text, kind = "error") {
   const box = $("message");
@@ -37,6 +54,8 @@ function setLive(kind, text) {
   $("live").className = `live ${kind}`;
   $("live").textContent = text;
 }
+
+const isFinal = (job) => FINAL.has(job.state);
 
 async function load() {
   if (jobId === null) {
@@ -52,12 +71,13 @@ async function load() {
     return;
   }
   renderJob(job);
-  await loadArtifacts();
-  if (FINAL.has(job.state)) {
+  await Promise.all([loadTimeline(), refreshArtifacts()]);
+  if (isFinal(job)) {
     stopFollowing();
     setLive("off", job.state);
+    pollVideos();
   } else if (!page.follow) {
-    followEvents();
+    startFollowing();
   }
 }
 
@@ -66,7 +86,7 @@ function fact(term, ...value) {
 }
 
 function renderJob(job) {
-  page.job = job;
+  page.job = { ...job, is_final: isFinal(job) };
   document.title = `TriFinger cluster — job #${job.id}`;
   fill($("job-title"), `Job #${job.id} `, badge(job.state));
   $("job-title").dataset.state = job.state;
@@ -76,20 +96,39 @@ function renderJob(job) {
     fact("Task", job.task),
     fact("Repository", `${job.repository} @ ${job.ref}`, job.commit ? ` (${job.commit.slice(0, 12)})` : ""),
     fact("Robot", job.robot || "—"),
+    fact("Episodes", `${job.n_episodes}`, job.episode_length ? ` × ${job.episode_length} steps` : ""),
     fact("Attempt", String(job.attempt)),
     fact("Clock", job.clock),
     job.queue_position !== null && job.queue_position !== undefined
       ? fact("Queue position", String(job.queue_position))
       : [],
+    job.waiting_reason ? fact("Waiting", job.waiting_reason) : [],
     fact("Submitted", localTime(job.created_at)),
     fact("Started", localTime(job.started_at)),
     fact("Finished", localTime(job.finished_at)),
+    fact("Videos", h("span", { id: "video-state-fact", dataset: { videoState: job.video_state || "off" } }, job.video_state || "off")),
   );
   fill($("job-progress"), progressBar(job.progress, job.state));
   const error = $("job-error");
   error.textContent = job.error || "";
   error.classList.toggle("hidden", !job.error);
 }
+
+async function loadTimeline() {
+  try {
+    renderTimeline($("timeline"), await api(`${API}/jobs/${jobId}/timeline`));
+  } catch (error) {
+    message(explain(error, "Loading the timeline"));
+  }
+}
+
+/** Re-lists the artifacts and shows what changed; one refresh at a time. */
+function refreshArtifacts() {
+  page.refreshing = page.refreshing.then(loadArtifacts, loadArtifacts);
+  return page.refreshing;
+}
+
+const changed = (artifact) => artifact && page.shown.get(artifact.name) !== artifact.sha256;
 
 async function loadArtifacts() {
   let artifacts;
@@ -99,170 +138,145 @@ async function loadArtifacts() {
     message(explain(error, "Listing the artifacts"));
     return;
   }
-  const list = $("downloads");
-  if (!artifacts.length) {
-    fill(list, h("li", { class: "empty" }, "no artifacts yet"));
-  } else {
-    fill(
-      list,
-      artifacts.map((artifact) =>
-        h(
-          "li",
-          {},
-          h(
-            "a",
-            {
-              href: artifact.url,
-              class: "download",
-              dataset: { name: artifact.name },
-              onclick: (event) => {
-                event.preventDefault();
-                download(artifact.url, artifact.name).catch((e) => message(explain(e, `Downloading ${artifact.name}`)));
-              },
-            },
-            artifact.name,
-          ),
-          h("span", { class: "muted" }, ` ${formatSize(artifact.size)} · sha256 ${artifact.sha256.slice(0, 12)}…`),
-        ),
-      ),
-    );
+  page.artifacts = artifacts;
+  renderDownloads($("downloads"), artifacts, message);
+  const byName = new Map(artifacts.map((a) => [a.name, a]));
+  const results = byName.get("results.json");
+  if (changed(results)) await showResults(results);
+  const plot = byName.get("reward.png");
+  if (!page.results && page.liveEpisodes.size === 0) showFigures([], null);
+  if (changed(plot) && !hasRewardBins()) await showPlot(plot);
+  const report = byName.get("report.json");
+  if (changed(report)) await showReport(report);
+  else if (!report) renderSelfTest($("self-test"), null, page.job.is_final);
+  await renderVideos($("video-status"), $("videos"), page.job, artifacts, api);
+}
+
+function hasRewardBins() {
+  const episodes = page.results ? page.results.episodes || [] : [...page.liveEpisodes.values()];
+  return episodes.some((e) => Array.isArray(e.reward_bins));
+}
+
+async function showResults(artifact) {
+  try {
+    const document_ = await api(artifact.url);
+    page.shown.set(artifact.name, artifact.sha256);
+    page.results = document_;
+    showEpisodes(document_.episodes || [], document_.aggregate || null);
+  } catch (error) {
+    message(explain(error, "Loading results.json"));
   }
-  const plot = artifacts.find((a) => a.name === "reward.png");
-  if (plot && plot.sha256 !== page.plotSha) await showPlot(plot);
-  const results = artifacts.find((a) => a.name === "results.json");
-  if (results) await showResults(results);
 }
 
-function formatSize(bytes) {
-  if (bytes < 1024) return `${bytes} B`;
-  if (bytes < 1024 ** 2) return `${(bytes / 1024).toFixed(1)} KiB`;
-  return `${(bytes / 1024 ** 2).toFixed(1)} MiB`;
+async function showReport(artifact) {
+  try {
+    const report = await api(artifact.url);
+    page.shown.set(artifact.name, artifact.sha256);
+    renderSelfTest($("self-test"), report.self_test ?? null, true);
+  } catch (error) {
+    message(explain(error, "Loading report.json"));
+  }
 }
 
+/** reward.png, for results from before the episodes had reward bins. */
 async function showPlot(artifact) {
   try {
     const response = await api(artifact.url, { raw: true });
     const url = URL.createObjectURL(await response.blob());
     if (page.plotUrl) URL.revokeObjectURL(page.plotUrl);
     page.plotUrl = url;
-    page.plotSha = artifact.sha256;
+    page.shown.set(artifact.name, artifact.sha256);
     fill($("plot"), h("img", { src: url, alt: "reward over time, one line per episode", id: "reward-plot" }));
   } catch (error) {
     fill($("plot"), h("p", { class: "error-text" }, explain(error, "Loading reward.png")));
   }
 }
 
-async function showResults(artifact) {
-  try {
-    const document_ = await api(artifact.url);
-    page.haveResults = true;
-    renderEpisodes(document_.episodes || [], document_.aggregate || null);
-  } catch (error) {
-    message(explain(error, "Loading results.json"));
-  }
+function showEpisodes(episodes, aggregate) {
+  renderEpisodes($("episodes"), $("aggregate"), episodes, aggregate);
+  showFigures(episodes, aggregate);
 }
 
-const number = (value, digits = 3) => (typeof value === "number" ? value.toFixed(digits) : "—");
-const meanStd = (metric) =>
-  metric && typeof metric.mean === "number" ? `${metric.mean.toFixed(3)} ± ${(metric.std ?? 0).toFixed(3)}` : "—";
-
-function renderEpisodes(episodes, aggregate) {
-  const tbody = document.querySelector("#episodes tbody");
-  if (!episodes.length) {
-    fill(tbody, h("tr", {}, h("td", { colspan: 8, class: "empty" }, "no episodes yet")));
-  } else {
-    fill(
-      tbody,
-      episodes.map((episode, i) =>
-        h(
-          "tr",
-          { class: episode.success ? "success" : "no-success", dataset: { episode: i } },
-          h("td", { class: "num" }, String((episode.episode_index ?? i) + 1)),
-          h("td", { class: episode.success ? "passed" : "failed" }, episode.success ? "✓ yes" : "✗ no"),
-          h("td", {}, episode.transient_success ? "yes" : "no"),
-          h("td", { class: "num" }, number(episode.mean_momentary_success)),
-          h("td", { class: "num" }, number(episode.return)),
-          h("td", { class: "num" }, episode.n_steps ?? "—"),
-          h("td", { class: "num" }, episode.late_steps ?? "—"),
-          h("td", { title: episode.message || "" }, episode.end || ""),
-        ),
-      ),
-    );
+function showFigures(episodes, aggregate) {
+  if (!renderRewardChart($("plot"), episodes, aggregate) && !page.shown.has("reward.png")) {
+    fill($("plot"), h("p", { class: "empty" }, "no rewards yet (they appear as episodes end)"));
   }
-  const successes = episodes.filter((e) => e.success).length;
-  $("aggregate").textContent = aggregate
-    ? `${successes} of ${aggregate.n_episodes} episodes succeeded (${aggregate.n_completed} completed) · ` +
-      `success ${meanStd(aggregate.success)} · return ${meanStd(aggregate.return)} · late steps ${aggregate.late_steps}`
-    : episodes.length
-      ? `${successes} of ${episodes.length} episodes so far succeeded (live)`
-      : "";
+  renderSuccessChart($("success-chart"), episodes, aggregate);
+  renderLatency($("latency-chart"), $("latency-counts"), episodes, aggregate);
 }
 
-// -- live events ----------------------------------------------------------------------
+// -- while the job runs: its events ------------------------------------------------------
 
 function stopFollowing() {
   if (page.follow) page.follow.abort();
   page.follow = null;
 }
 
-async function followEvents() {
-  const controller = new AbortController();
-  page.follow = controller;
-  setLive("connecting", "connecting…");
-  try {
-    const response = await fetch(`${API}/jobs/${jobId}/events?after=${page.lastEventId}`, {
-      headers: { Authorization: `Bearer ${getToken()}`, Accept: "text/event-stream" },
-      signal: controller.signal,
-    });
-    if (!response.ok) throw new Error(`${response.status} ${response.statusText}`);
-    setLive("on", "live");
-    const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
-    let buffer = "";
-    for (;;) {
-      const { value, done } = await reader.read();
-      if (done) break;
-      buffer += value;
-      let cut;
-      while ((cut = buffer.indexOf("\n\n")) >= 0) {
-        const frame = buffer.slice(0, cut);
-        buffer = buffer.slice(cut + 2);
-        await onFrame(frame);
-      }
-    }
-  } catch (error) {
-    if (controller.signal.aborted) return;
-    setLive("error", "reconnecting…");
-    message(`Live updates interrupted (${error.message}); retrying.`, "pending");
-  }
-  if (page.follow !== controller) return;
-  page.follow = null;
-  setTimeout(load, RETRY_MS); // the stream ended: the job is final, or it broke
+function stopAll() {
+  stopFollowing();
+  if (page.poll) clearTimeout(page.poll);
+  page.poll = null;
 }
 
-async function onFrame(frame) {
-  let kind = "message";
-  let data = "";
-  for (const line of frame.split("\n")) {
-    if (line.startsWith("event:")) kind = line.slice(6).trim();
-    else if (line.startsWith("data:")) data += line.slice(5).trim();
-    else if (line.startsWith("id:")) page.lastEventId = Number(line.slice(3).trim()) || page.lastEventId;
-  }
-  if (!data) return;
-  const event = JSON.parse(data);
+function startFollowing() {
+  setLive("connecting", "connecting…");
+  const controller = followEvents(jobId, page.lastEventId, {
+    onOpen: () => setLive("on", "live"),
+    onEvent: onEvent,
+    onClose: (error, lastId) => {
+      page.lastEventId = lastId;
+      if (page.follow !== controller) return;
+      page.follow = null;
+      if (error) {
+        setLive("error", "reconnecting…");
+        message(`Live updates interrupted (${error.message}); retrying.`, "pending");
+      }
+      setTimeout(load, error ? RETRY_MS : 0); // the stream ended: the job is final, or it broke
+    },
+  });
+  page.follow = controller;
+}
+
+async function onEvent(kind, event, lastId) {
+  page.lastEventId = lastId;
   if (kind === "progress" && page.job) {
     const payload = event.data;
     page.job.progress = { ...page.job.progress, ...payload, n_episodes: page.job.progress.n_episodes };
     fill($("job-progress"), progressBar(page.job.progress, page.job.state));
-    if (payload.summary && !page.haveResults) {
+    if (payload.summary && !page.results) {
       page.liveEpisodes.set(payload.summary.episode_index ?? page.liveEpisodes.size, payload.summary);
-      renderEpisodes([...page.liveEpisodes.values()], null);
+      showEpisodes([...page.liveEpisodes.values()], null);
     }
   } else if (kind === "state") {
     const job = await api(`${API}/jobs/${jobId}`).catch(() => null);
     if (job) renderJob(job);
-    if (job && FINAL.has(job.state)) await loadArtifacts();
+    await loadTimeline();
+    if (job && isFinal(job)) await refreshArtifacts();
   } else if (kind === "end") {
     stopFollowing();
     await load();
   }
+}
+
+// -- after the job's end: its videos ------------------------------------------------------
+
+/** While the robot still renders the videos, re-reads the job every VIDEO_POLL_MS; a
+ * change of the videos' state brings the new timeline and artifacts (the videos). */
+function pollVideos() {
+  if (page.poll || !page.job || !VIDEOS_COMING.has(page.job.video_state)) return;
+  page.poll = setTimeout(async () => {
+    page.poll = null;
+    let job;
+    try {
+      job = await api(`${API}/jobs/${jobId}`);
+    } catch (error) {
+      message(explain(error, "Checking on the videos"), "pending");
+      pollVideos();
+      return;
+    }
+    const before = page.job.video_state;
+    renderJob(job);
+    if (job.video_state !== before) await Promise.all([loadTimeline(), refreshArtifacts()]);
+    pollVideos();
+  }, VIDEO_POLL_MS);
 }

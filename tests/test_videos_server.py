@@ -1,0 +1,223 @@
+"""A job's episode videos on the server, through the real HTTP API: asked for by default
+for small jobs, told to the robot in its claim, reported by the robot only after the
+job's end, uploaded as the attempt's artifacts, started again by a retry, settled when
+no robot will render them; and the job's timeline.
+
+The real app on SQLite and PostgreSQL; robots play the internal API
+(``server_fixtures``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import server_fixtures as sf
+from httpx import Response
+from server_fixtures import API, Cluster, Worker
+
+from trifinger_cluster.policy_interface.protocol.job_options import VIDEO_DEFAULT_MAX_EPISODES
+from trifinger_cluster.policy_interface.protocol.names import VideoState
+
+cluster = sf.cluster
+make_cluster = sf.make_cluster
+database_url = sf.database_url
+
+
+def report_video(
+    worker: Worker, job_id: int, state: VideoState | str, attempt: int = 1, message: str = ""
+) -> Response:
+    return worker._post(
+        f"/jobs/{job_id}/video",
+        json={"attempt": attempt, "state": str(state), "message": message},
+    )
+
+
+def claimed(cluster: Cluster, worker: Worker, job_id: int) -> dict[str, Any]:
+    assert cluster.dispatch()[0].job_id == job_id
+    response = worker.claim(job_id)
+    assert response.status_code == 200, response.text
+    claim: dict[str, Any] = response.json()
+    return claim
+
+
+def test_small_jobs_get_videos_unless_they_say_no_and_the_claim_says_so(
+    make_cluster: sf.ClusterFactory,
+) -> None:
+    cluster = make_cluster(max_queued_jobs_per_user=10)
+    alice = cluster.user("alice")
+    worker = cluster.robot("r1")
+    default = cluster.submit_ok(alice, n_episodes=VIDEO_DEFAULT_MAX_EPISODES)
+    big = cluster.submit_ok(alice, n_episodes=VIDEO_DEFAULT_MAX_EPISODES + 1)
+    refused = cluster.submit_ok(alice, n_episodes=2, video=False)
+    asked = cluster.submit_ok(alice, n_episodes=20, video=True)
+    states = {j: cluster.get_job(alice, j)["video_state"] for j in (default, big, refused, asked)}
+    assert states == {default: "pending", big: "off", refused: "off", asked: "pending"}
+
+    claim = claimed(cluster, worker, default)
+    assert claim["render_videos"] is True
+    worker.finish(default)
+    claim = claimed(cluster, worker, big)
+    assert claim["render_videos"] is False
+
+
+def test_videos_are_reported_after_the_end_then_uploaded_and_listed(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    worker = cluster.robot("r1")
+    job_id = cluster.submit_ok(alice, n_episodes=2)
+    claimed(cluster, worker, job_id)
+    assert worker.report(job_id, "running").status_code == 204
+
+    early = report_video(worker, job_id, "rendering")
+    assert early.status_code == 409
+    assert "after the job's end" in early.json()["detail"]
+
+    worker.finish(job_id)
+    job = cluster.get_job(alice, job_id)
+    assert job["state"] == "succeeded" and job["video_state"] == "pending"
+
+    assert report_video(worker, job_id, "rendering", message="rendering").status_code == 204
+    assert report_video(worker, job_id, "rendering", message="rendering").status_code == 204
+    assert cluster.get_job(alice, job_id)["video_state"] == "rendering"
+    for name in ("episode-000.mp4", "episode-001.mp4"):
+        assert worker.upload(job_id, name, b"\x00\x00\x00\x18ftypmp42" + name.encode()).is_success
+    assert report_video(worker, job_id, "ready", message="2 episode videos").status_code == 204
+    job = cluster.get_job(alice, job_id)
+    assert (job["video_state"], job["video_message"]) == ("ready", "2 episode videos")
+
+    listed = cluster.client.get(f"{API}/jobs/{job_id}/artifacts", headers=alice.headers).json()
+    names = [a["name"] for a in listed["data"]]
+    assert {"episode-000.mp4", "episode-001.mp4"} <= set(names)
+    video = cluster.client.get(
+        f"{API}/jobs/{job_id}/artifacts/episode-001.mp4", headers=alice.headers
+    )
+    assert video.headers["content-type"] == "video/mp4"
+    assert video.content.endswith(b"episode-001.mp4")
+
+    # ready is the end: a late report of another state is refused, the same one is not
+    assert report_video(worker, job_id, "rendering").status_code == 409
+    assert report_video(worker, job_id, "ready", message="2 episode videos").status_code == 204
+
+    assert [e["state"] for e in cluster.events(job_id, "video")] == ["rendering", "ready"]
+
+
+def test_a_robot_reports_only_its_own_jobs_current_attempt(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    worker = cluster.robot("r1")
+    other = cluster.robot("r2")
+    job_id = cluster.submit_ok(alice, n_episodes=1, robot="r1")
+    claimed(cluster, worker, job_id)
+    worker.finish(job_id)
+    assert report_video(other, job_id, "rendering").status_code == 404
+    stale = report_video(worker, job_id, "rendering", attempt=2)
+    assert stale.status_code == 409 and "attempt" in stale.json()["detail"]
+    assert report_video(worker, job_id, "pending").status_code == 422
+
+
+def test_a_job_without_videos_refuses_reports(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    worker = cluster.robot("r1")
+    job_id = cluster.submit_ok(alice, n_episodes=1, video=False)
+    claimed(cluster, worker, job_id)
+    worker.finish(job_id)
+    refused = report_video(worker, job_id, "ready")
+    assert refused.status_code == 409 and "no videos" in refused.json()["detail"]
+
+
+def test_a_retry_renders_the_next_attempts_videos(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    first = cluster.robot("r1")
+    second = cluster.robot("r2")
+    job_id = cluster.submit_ok(alice, n_episodes=1)
+    robot = {first.name: first, second.name: second}
+    worker = robot[cluster.dispatch()[0].robot_name]
+    assert worker.claim(job_id).status_code == 200
+    assert worker.report(job_id, "running").status_code == 204
+    assert worker.report(job_id, "host_error", message="camera lost").status_code == 204
+    job = cluster.get_job(alice, job_id)
+    assert (job["state"], job["attempt"], job["video_state"]) == ("queued", 2, "pending")
+
+    retry = robot[cluster.dispatch()[0].robot_name]
+    assert retry is not worker
+    assert retry.claim(job_id).status_code == 200
+    retry.finish(job_id)
+    assert report_video(worker, job_id, "rendering").status_code == 404
+    assert report_video(retry, job_id, "rendering", attempt=1).status_code == 409
+    assert report_video(retry, job_id, "ready", attempt=2).status_code == 204
+
+
+def test_videos_no_robot_will_render_are_unavailable_with_why(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    cancelled = cluster.submit_ok(alice, n_episodes=1)
+    assert cluster.cancel(alice, cancelled).status_code == 200
+    job = cluster.get_job(alice, cancelled)
+    assert (job["video_state"], job["video_message"]) == ("unavailable", "the job never ran")
+
+    worker = cluster.robot("r1")
+    failed = cluster.submit_ok(alice, n_episodes=1)
+    claimed(cluster, worker, failed)
+    assert worker.report(failed, "running").status_code == 204
+    assert worker.report(failed, "failed", message="policy crashed").status_code == 204
+    # a job the robot ran: the robot says what became of its videos
+    assert cluster.get_job(alice, failed)["video_state"] == "pending"
+    assert report_video(worker, failed, "unavailable", message="no steps").status_code == 204
+    assert cluster.get_job(alice, failed)["video_state"] == "unavailable"
+
+
+def test_a_collections_jobs_render_no_videos(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    cluster.robot("r1")
+    created = cluster.client.post(
+        f"{API}/collections",
+        json={
+            "name": "push-expert",
+            "repository": sf.REPOSITORY,
+            "ref": "main",
+            "task": "push",
+            "target_episodes": 8,
+        },
+        headers=alice.headers,
+    )
+    assert created.status_code == 202, created.text
+    cluster.dispatch()
+    jobs = cluster.client.get(f"{API}/jobs", headers=alice.headers).json()["data"]
+    assert jobs and all(j["collection_id"] is not None for j in jobs)
+    assert {j["video_state"] for j in jobs} == {"off"}
+
+
+def test_the_timeline_has_every_state_with_its_duration_then_the_videos(
+    cluster: Cluster,
+) -> None:
+    alice = cluster.user("alice")
+    worker = cluster.robot("r1")
+    job_id = cluster.submit_ok(alice, n_episodes=1)
+    claimed(cluster, worker, job_id)
+    assert worker.report(job_id, "running").status_code == 204
+
+    running = cluster.client.get(f"{API}/jobs/{job_id}/timeline", headers=alice.headers).json()
+    assert [e["state"] for e in running["entries"]] == ["queued", "preparing", "running"]
+    current = running["entries"][-1]
+    assert current["current"] is True and current["duration_s"] >= 0
+    assert running["entries"][1]["robot"] == "r1"
+
+    worker.finish(job_id)
+    assert report_video(worker, job_id, "rendering").status_code == 204
+    assert report_video(worker, job_id, "ready", message="1 episode video").status_code == 204
+    timeline = cluster.client.get(f"{API}/jobs/{job_id}/timeline", headers=alice.headers).json()
+    states = [(e["kind"], e["state"]) for e in timeline["entries"]]
+    assert states == [
+        ("state", "queued"),
+        ("state", "preparing"),
+        ("state", "running"),
+        ("state", "self_test"),
+        ("state", "succeeded"),
+        ("video", "rendering"),
+        ("video", "ready"),
+    ]
+    entries = timeline["entries"]
+    assert all(e["duration_s"] >= 0 for e in entries[:4])
+    assert entries[4]["duration_s"] is None and not any(e["current"] for e in entries)
+    assert entries[5]["duration_s"] >= 0 and entries[6]["message"] == "1 episode video"
+
+    bob = cluster.user("bob")
+    hidden = cluster.client.get(f"{API}/jobs/{job_id}/timeline", headers=bob.headers)
+    assert hidden.status_code == 404
