@@ -20,7 +20,7 @@ submission or cancel (POST) is sent once, because repeating it after a lost answ
 submit twice. The event stream reconnects with ``Last-Event-ID`` and so misses nothing;
 a download resumes with ``Range`` from the bytes it already has.
 
-Why one file of about 550 lines: it is one class with one short method per API
+Why one file of about 750 lines: it is one class with one short method per API
 operation (the answers' models are the contract's, ``policy_interface/protocol``), so a
 researcher reads the whole client surface on one page of contents.
 """
@@ -60,6 +60,7 @@ from trifinger_cluster.policy_interface.protocol.names import (
     ClockMode,
     JobStatus,
     TaskName,
+    VideoState,
 )
 from trifinger_cluster.policy_interface.protocol.researcher_api import ArtifactPublic as Artifact
 from trifinger_cluster.policy_interface.protocol.researcher_api import (
@@ -120,8 +121,16 @@ __all__ = [
     "Trial",
     "TrialStatus",
     "TrifingerClient",
+    "VideoState",
     "WaitTimeout",
+    "job_page_url",
+    "server_root",
 ]
+
+#: the dashboard's page of one job, under the server's root
+JOB_PAGE_PATH = "/dashboard/jobs/{job_id}"
+#: how often :meth:`TrifingerClient.wait_videos` asks for the job again
+VIDEO_POLL_S = 2.0
 
 
 class WaitTimeout(TimeoutError):
@@ -166,6 +175,17 @@ class DownloadResult:
 def api_base(url: str) -> str:
     base = url.rstrip("/")
     return base if base.endswith(API_PREFIX) else base + API_PREFIX
+
+
+def server_root(url: str) -> str:
+    """The server's root, whether ``url`` is the root or ends in ``/api/v1``."""
+    return url.rstrip("/").removesuffix(API_PREFIX).rstrip("/")
+
+
+def job_page_url(url: str, job_id: int) -> str:
+    """The dashboard's page of a job (``<server>/dashboard/jobs/<id>``) for the server at
+    ``url`` (its root, or its API under ``/api/v1``)."""
+    return server_root(url) + JOB_PAGE_PATH.format(job_id=job_id)
 
 
 def file_sha256(path: Path) -> str:
@@ -259,14 +279,21 @@ class TrifingerClient(CollectionsClient):
         clock: ClockMode = ClockMode.REALTIME,
         action_noise: ActionNoise | None = None,
         record_images: bool = False,
+        video: bool | None = None,
     ) -> JobSubmitted:
-        """Queue a job (sent once: not retried, so it cannot be submitted twice)."""
+        """Queue a job (sent once: not retried, so it cannot be submitted twice).
+
+        ``video``: render episode videos after the job (True), or not (False); None lets
+        the server decide (videos for jobs of at most
+        ``job_options.VIDEO_DEFAULT_MAX_EPISODES`` episodes)."""
         body: dict[str, Any] = {"repository": repository, "ref": ref, "task": task}
         body["clock"] = clock
         if action_noise is not None:
             body["action_noise"] = action_noise.model_dump()
         if record_images:
             body["record_images"] = True
+        if video is not None:
+            body["video"] = video
         if n_episodes is not None:
             body["n_episodes"] = n_episodes
         if robot is not None:
@@ -315,6 +342,29 @@ class TrifingerClient(CollectionsClient):
 
     def get_job(self, job_id: int) -> Job:
         return Job.model_validate(self.http.request("GET", f"/jobs/{job_id}").json())
+
+    def job_page_url(self, job_id: int) -> str:
+        """The job's page on the dashboard: its timeline, episodes, latency, videos."""
+        return job_page_url(self.url, job_id)
+
+    def wait_videos(
+        self, job_id: int, timeout: float | None = None, poll_s: float | None = None
+    ) -> Job:
+        """Ask for the job every ``poll_s`` seconds (default :data:`VIDEO_POLL_S`) until
+        its videos are settled (``video_state`` off, ready or unavailable: the job has
+        ended, and the robot has rendered them or given up), or ``timeout`` seconds have
+        passed; returns the job as last seen (check ``video_state.is_settled``). The
+        videos come after the job's end, so its event stream has ended before them."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        poll_s = VIDEO_POLL_S if poll_s is None else poll_s
+        job = self.get_job(job_id)
+        while not job.video_state.is_settled:
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                break
+            time.sleep(poll_s if left is None else min(poll_s, left))
+            job = self.get_job(job_id)
+        return job
 
     def cancel_job(self, job_id: int) -> Job:
         """A queued job is cancelled at once; a running one stops at the worker's next

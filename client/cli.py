@@ -3,6 +3,7 @@
     trifinger-submit login --url https://cluster.example.org
     trifinger-submit submit --wait            # from the policy's git checkout
     trifinger-submit results 42
+    trifinger-submit open 42                  # the job's page on the dashboard
     trifinger-submit download 42 --only episodes.hdf5
     trifinger-submit campaign create crr --task push --dataset real-expert --algorithm CRR \\
         --seed-repo https://github.com/me/crr@3f2a9c1 --seed-repo ...
@@ -35,6 +36,7 @@ from . import (
     cli_jobs,
     cli_leaderboard,
     cli_login,
+    cli_open,
     cli_submit,
     cli_validate,
 )
@@ -72,6 +74,7 @@ _register(cli_jobs.watch, _example("watch 42", "watch 42 --timeout 600 --json"))
 _register(cli_jobs.logs, _example("logs 42", "logs -f 42"))
 _register(cli_jobs.results, _example("results 42", "results e7      # an evaluation"))
 _register(cli_download.download, cli_download.EXAMPLES)
+_register(cli_open.open_page, cli_open.EXAMPLES, name="open")
 _register(cli_jobs.cancel, _example("cancel 42"))
 _register(cli_validate.validate, cli_validate.EXAMPLES)
 _register(cli_leaderboard.leaderboard, cli_leaderboard.EXAMPLES)

@@ -189,9 +189,10 @@ class Cli:
     def warn(self, message: str) -> None:
         self.err.print(f"[yellow]warning:[/yellow] {escape(message)}")
 
-    def info(self, message: str) -> None:
-        """A human note: on stderr in --json mode, so stdout stays one document."""
-        (self.err if self.as_json else self.out).print(message)
+    def info(self, message: str, soft_wrap: bool | None = None) -> None:
+        """A human note: on stderr in --json mode, so stdout stays one document.
+        ``soft_wrap``: not folded at the terminal's width (a URL stays clickable)."""
+        (self.err if self.as_json else self.out).print(message, soft_wrap=soft_wrap)
 
     def fail(self, code: int, message: str, hint: str | None = None, **extra: Any) -> NoReturn:
         if self.as_json:

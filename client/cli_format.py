@@ -10,7 +10,7 @@ from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
-from trifinger_cluster.policy_interface.protocol.names import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus, VideoState
 
 from .api import Attempt, Evaluation, Job, Robot, TrialStatus
 
@@ -96,7 +96,35 @@ def attempt_text(attempt: Attempt) -> str:
     return text + (f": {escape(attempt.error)}" if attempt.error else "")
 
 
-def job_detail(job: Job) -> Table:
+_VIDEO_STYLE = {
+    VideoState.READY: "green",
+    VideoState.RENDERING: "cyan",
+    VideoState.PENDING: "cyan",
+    VideoState.UNAVAILABLE: "yellow",
+}
+
+_VIDEO_NOTE = {
+    VideoState.OFF: "not asked for",
+    VideoState.PENDING: "the robot renders them after the job",
+    VideoState.RENDERING: "the robot is rendering them",
+    VideoState.READY: "episode-000.mp4, ... among the files",
+}
+
+
+def video_note(job: Job) -> str:
+    """Why the job's videos are where they are: the robot's message, else what the state
+    means."""
+    return job.video_message or _VIDEO_NOTE.get(job.video_state, "")
+
+
+def video_text(job: Job) -> str:
+    """Where the job's episode videos stand, and why."""
+    note = video_note(job)
+    return _styled(job.video_state.value, _VIDEO_STYLE) + (f" ({escape(note)})" if note else "")
+
+
+def job_detail(job: Job, page_url: str | None = None) -> Table:
+    """The ``status JOB`` view; ``page_url`` is the job's page on the dashboard."""
     table = Table.grid(padding=(0, 2))
     table.add_column(style="bold")
     table.add_column()
@@ -124,9 +152,13 @@ def job_detail(job: Job) -> Table:
     if job.results:
         rows.append(("success", mean_std(job.results.get("success"))))
         rows.append(("return", mean_std(job.results.get("return"))))
+    if job.is_finished:  # before the end, the videos are only ever pending
+        rows.append(("videos", video_text(job)))
     rows.append(("created", job.created_at.isoformat(timespec="seconds")))
     if job.finished_at:
         rows.append(("finished", job.finished_at.isoformat(timespec="seconds")))
+    if page_url:
+        rows.append(("page", escape(page_url)))
     for key, value in rows:
         table.add_row(key, value)
     return table

@@ -21,6 +21,7 @@ from .cli_common import (
     session,
 )
 from .cli_format import evaluation_table, job_detail, jobs_table, robots_table, state_text
+from .cli_latency import latency_summary
 from .cli_watch import exit_for, show_job_results, watch_job
 from .exit_codes import exit_for_state
 
@@ -47,7 +48,7 @@ def status(
             if as_json:
                 print_json(found)
             else:
-                cli.out.print(job_detail(found))
+                cli.out.print(job_detail(found, cli.client.job_page_url(job)))
             return
         robots = cli.client.list_robots()
         active = [
@@ -148,8 +149,9 @@ def results(
     token: TokenOption = None,
     as_json: JsonOption = False,
 ) -> None:
-    """Per-episode success, transient success, return and lateness, the aggregate beneath
-    (for an evaluation: each robot, and mean ± std across robots)."""
+    """Per-episode success, transient success, return and lateness, the aggregate beneath,
+    then the policy's latency against the task's budget (for an evaluation: each robot,
+    and mean ± std across robots)."""
     kind, number = parse_target(target)
     with session(url, token, as_json) as cli:
         if kind == "evaluation":
@@ -170,6 +172,8 @@ def results(
                 )
             return
         document = show_job_results(cli, job)
+        if not as_json and document is not None:
+            cli.out.print(latency_summary(document))
         if as_json:
             print_json({"job": job, "results": document})
         elif job.error:

@@ -10,6 +10,7 @@ from typing import Annotated, Any
 import typer
 from rich.markup import escape
 
+from trifinger_cluster.policy_interface.protocol.job_options import VIDEO_DEFAULT_MAX_EPISODES
 from trifinger_cluster.policy_interface.protocol.names import ClockMode, TaskName
 
 from .api import Evaluation, Job, JobSubmitted, WaitTimeout
@@ -44,7 +45,8 @@ Examples:
   trifinger-submit submit --wait --task lift   # and watch it to the end
   trifinger-submit submit --robots 4 --wait    # an evaluation on 4 robots
   trifinger-submit submit --repo https://github.com/me/policy --ref main --task push
-  trifinger-submit submit --episodes 1 --episode-length 500 --clock fast   # a quick try"""
+  trifinger-submit submit --episodes 1 --episode-length 500 --clock fast   # a quick try
+  trifinger-submit submit --no-video           # no episode videos for this job"""
 
 
 @dataclass(frozen=True)
@@ -121,6 +123,16 @@ def submit(
     ] = None,
     noise: NoiseOption = None,
     images: ImagesOption = False,
+    video: Annotated[
+        bool | None,
+        typer.Option(
+            "--video/--no-video",
+            show_default=False,
+            help="Episode videos, rendered after the job (default: the server's choice, "
+            f"videos for jobs of at most {VIDEO_DEFAULT_MAX_EPISODES} episodes). Not with "
+            "--robots.",
+        ),
+    ] = None,
     remote: Annotated[str, typer.Option("--remote", help="The checkout's git remote.")] = "origin",
     allow_dirty: Annotated[
         bool,
@@ -152,6 +164,10 @@ def submit(
             "an evaluation measures the policy as it is: --noise and --images are for jobs "
             "(and data collections: trifinger-submit collect create)"
         )
+    if robots is not None and video is not None:
+        raise typer.BadParameter(
+            "--video/--no-video are for jobs: an evaluation's jobs get the server's choice"
+        )
     action_noise = parse_noise(noise)
     with session(url, token, as_json) as cli:
         if repo is not None:
@@ -182,6 +198,7 @@ def submit(
                 clock=clock_name,
                 action_noise=action_noise,
                 record_images=images,
+                video=video,
             )
             final = _after_job(cli, target, submitted, wait, deadline, timeout)
             final_jobs = None if final is None else [final]
@@ -248,13 +265,16 @@ def _after_job(
     deadline: float | None,
     timeout: float | None,
 ) -> Job | None:
-    """Say what was submitted; with ``--wait``, watch it and return how it ended."""
+    """Say what was submitted and where its page is; with ``--wait``, watch it and
+    return how it ended."""
+    page_url = cli.client.job_page_url(submitted.id)
     document: dict[str, Any] = {
         **submitted.model_dump(mode="json"),
         "repository": target.repository,
         "ref": target.ref,
         "commit": target.commit,
         "task": target.task,
+        "page_url": page_url,
     }
     if not cli.as_json:
         cli.out.print(
@@ -262,6 +282,7 @@ def _after_job(
             f"{escape(target.repository)} @ {escape(target.ref[:12])}): {submitted.state}, "
             f"position {submitted.queue_position} in the queue"
         )
+        cli.out.print(f"  job page: {escape(page_url)}", soft_wrap=True)
     if not wait:
         if cli.as_json:
             print_json(document)
@@ -273,7 +294,7 @@ def _after_job(
             final = cli.client.wait(submitted.id, timeout=remaining(deadline))
             print_json({**document, "job": final})
         else:
-            final = watch_job(cli, submitted.id, remaining(deadline))
+            final = watch_job(cli, submitted.id, remaining(deadline), announce_page=False)
             show_job_results(cli, final)
     return final
 

@@ -24,7 +24,7 @@ from trifinger_cluster.policy_interface.protocol.names import FINAL_STATES, JobS
 
 from .api import ApiError, Job, JobEvent, ServerUnreachable, TrifingerClient
 from .cli_common import Cli, print_json_line
-from .cli_format import attempt_text, episodes_table, fmt, job_where, state_text
+from .cli_format import attempt_text, episodes_table, fmt, job_where, state_text, video_text
 from .exit_codes import ExitCode, exit_for_state
 
 
@@ -161,10 +161,13 @@ def _queue_poller(cli: Cli, view: JobView, stop: threading.Event) -> threading.T
     return thread
 
 
-def watch_job(cli: Cli, job_id: int, timeout: float | None) -> Job:
+def watch_job(cli: Cli, job_id: int, timeout: float | None, announce_page: bool = True) -> Job:
     """Follow a job to its end: a live view on a terminal, NDJSON events with --json,
-    else one line per state change and finished episode."""
+    else one line per state change and finished episode. ``announce_page``: first say
+    where the job's page is (``submit`` has said so already)."""
     job = cli.client.get_job(job_id)
+    if announce_page:
+        cli.info(f"job page: {escape(cli.client.job_page_url(job_id))}", soft_wrap=True)
     if cli.as_json:
         final = cli.client.wait(job_id, print_json_line, timeout=timeout)
         print_json_line({"kind": "job", "data": final})
@@ -197,6 +200,8 @@ def watch_job(cli: Cli, job_id: int, timeout: float | None) -> Job:
             console.print(f"  attempt {attempt.attempt}: {attempt_text(attempt)}")
     if final.error:
         console.print(f"[red]{escape(final.error)}[/red]")
+    if final.is_finished:
+        console.print(f"videos: {video_text(final)}")
     return final
 
 
