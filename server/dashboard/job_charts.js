@@ -148,7 +148,9 @@ export function latencyHistogram(id, histogram) {
   root.dataset.budgetMs = String(budget);
   root.dataset.steps = String(steps);
   const yTicks = [0, 1, 10, 100, 1000, 10000, 100000].filter((c) => c <= biggest);
-  frame(root, niceTicks(0, top), yTicks, x, y, "policy answer time [ms]", "steps (log scale)");
+  // the range's end is labelled by the beyond bar (">20"), not as a tick of its own
+  const xTicks = niceTicks(0, top).filter((v) => v < top);
+  frame(root, xTicks, yTicks, x, y, "policy answer time [ms]", "steps (log scale)");
   const bars = svg("g", { class: "bars" });
   const bar = (from, to, count, late, extra, text) => {
     const rect = svg(
