@@ -13,6 +13,7 @@ import fcntl
 import json
 import os
 import pty
+import re
 import select
 import struct
 import subprocess
@@ -141,6 +142,7 @@ def test_submit_wait_results_download_from_a_checkout(live: Cluster, tmp_path: P
     assert "succeeded" in submitted.stdout
     assert "mean ± std" in submitted.stdout  # the results table after --wait
     job_id = int(submitted.stdout.split("Submitted job ")[1].split()[0])
+    assert f"job page: {live.base_url}/dashboard/jobs/{job_id}\n" in submitted.stdout
 
     status = parsed(run(["status", str(job_id), "--json"], env))
     assert status["state"] == "succeeded" and status["commit"] == commit
@@ -152,6 +154,9 @@ def test_submit_wait_results_download_from_a_checkout(live: Cluster, tmp_path: P
     for header in ("Episode", "Success", "Transient success", "Return", "Late steps"):
         assert header in table.stdout
     assert "mean ± std" in table.stdout and "1/1 completed" in table.stdout
+    # the latency of the real run, against the task's budget
+    assert "policy latency per episode" in table.stdout and "┄┄ budget" in table.stdout
+    assert re.search(r"\d+ steps over the [\d.]+ ms budget, \d+ late", table.stdout)
     document = parsed(run(["results", str(job_id), "--json"], env))
     (episode,) = document["results"]["episodes"]
     assert episode["n_steps"] == 10 and episode["success"] in (0, 1)
@@ -351,7 +356,7 @@ def test_version_completion_and_exit_codes_in_help() -> None:
     assert version.exit_code == 0 and version.stdout.startswith("trifinger-submit ")
     top = run(["--help"])
     assert "--install-completion" in top.stdout and "Exit codes:" in top.stdout
-    for command in ("submit", "status", "list", "watch", "logs", "results", "download"):
+    for command in ("submit", "status", "list", "watch", "logs", "results", "download", "open"):
         shown = run([command, "--help"]).stdout
         assert "Examples:" in shown and f"trifinger-submit {command}" in shown, command
         assert "7  the server refused" in shown, command
