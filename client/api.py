@@ -11,6 +11,9 @@ typed answers, waiting by the job's event stream, and resumable, verified downlo
         finished = [client.wait(j.id) for j in jobs]          # streams events, no polling
         results = [client.results(j.id) for j in finished]     # results.json of each job
         client.download(jobs[0].id, "episodes.hdf5", "out/")   # resumes, checks sha256
+        print(client.job_page_url(jobs[0].id))                 # its page on the dashboard
+        if client.wait_videos(jobs[0].id, timeout=600).video_state == "ready":
+            client.download(jobs[0].id, "episode-000.mp4", "out/")
 
 ``TrifingerClient.from_config()`` reads the URL and token as the CLI does (environment,
 then ``trifinger-submit login``'s config file).
@@ -20,7 +23,7 @@ submission or cancel (POST) is sent once, because repeating it after a lost answ
 submit twice. The event stream reconnects with ``Last-Event-ID`` and so misses nothing;
 a download resumes with ``Range`` from the bytes it already has.
 
-Why one file of about 750 lines: it is one class with one short method per API
+Why one file of about 770 lines: it is one class with one short method per API
 operation (the answers' models are the contract's, ``policy_interface/protocol``), so a
 researcher reads the whole client surface on one page of contents.
 """
