@@ -99,7 +99,7 @@ def download(
         elif waited_out:
             cli.err.print(
                 f"the videos of job {job} are still {found.video_state.value} after "
-                f"{timeout:g} s; the other files are downloaded: run this again later "
+                f"{timeout or 0:g} s; the other files are downloaded: run this again later "
                 "for the videos"
             )
         elif not only:
@@ -131,7 +131,10 @@ def _chosen(
         missing = sorted(set(only) - {a.name for a in artifacts})
         if missing:
             names = ", ".join(a.name for a in artifacts) or "none yet"
-            rendering = not found.video_state.is_settled
+            # a video asked for by name may just not be rendered yet
+            rendering = not found.video_state.is_settled and any(
+                name.endswith(".mp4") for name in missing
+            )
             cli.fail(
                 ExitCode.USAGE,
                 f"job {job} has no file {', '.join(missing)}; it has: {names}",
