@@ -17,7 +17,7 @@ import contextlib
 import fcntl
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 #: the renderer's wait before it asks again while an episode holds the gate
@@ -65,8 +65,10 @@ class RenderGate:
     """The renderer's side: :meth:`before_frame` returns once no realtime episode runs,
     holding the gate until the next call (or :meth:`close`)."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, on_wait: Callable[[], None] | None = None) -> None:
         self.path = path
+        #: called when a frame starts waiting for realtime episodes to end
+        self.on_wait = on_wait
         self._fd = _open(path)
         self._held = False
         #: seconds spent waiting for realtime episodes, in all
@@ -78,11 +80,15 @@ class RenderGate:
             self._held = False
             time.sleep(_HAND_OVER_S)
         started = time.monotonic()
+        waiting = False
         while True:
             try:
                 fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                 break
             except BlockingIOError:
+                if not waiting and self.on_wait is not None:
+                    self.on_wait()
+                waiting = True
                 time.sleep(RETRY_S)
         self._held = True
         self.waited_s += time.monotonic() - started

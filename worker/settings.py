@@ -136,6 +136,10 @@ class WorkerSettings(BaseSettings):
     #: priority and never beside a realtime episode (video_spool.py). False: this robot
     #: renders none; its jobs' videos are reported unavailable.
     render_videos: bool = True
+    #: "idle": the renderer runs at SCHED_IDLE (nice 19 where refused) off the fast
+    #: clock's CPU, so it never takes time the robot's jobs want. "normal": at the
+    #: worker's own priority (tests on a shared machine).
+    video_priority: Literal["idle", "normal"] = "idle"
     #: Frames per second of the videos (the loop runs at 50 steps per second).
     video_fps: float = Field(default=10.0, ge=1.0, le=50.0)
     #: One job's videos may take this long to render (a stuck renderer is stopped).

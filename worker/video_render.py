@@ -1,8 +1,9 @@
 """The renderer process: one job's episode videos, rendered at idle priority, off the
 fast clock's CPU, and paused while a realtime episode runs on the host.
 
-``python -m trifinger_cluster.worker.video_render LOG OUT_DIR --gate FILE [--fps 10]``
-prints one line per video written. The worker starts it for every ended job whose
+``python -m trifinger_cluster.worker.video_render LOG OUT_DIR --gate FILE [--fps 10]
+[--priority idle|normal]`` prints one line per video written (and on stderr, when a
+frame waits for realtime episodes). The worker starts it for every ended job whose
 videos were asked for (``video_spool.py``); it is a process of its own so that its
 scheduling class (``SCHED_IDLE``: it runs only on a CPU nothing else wants), its
 memory and a crash of the renderer stay apart from the worker.
@@ -21,10 +22,17 @@ from .cpu_affinity import background_cpus
 from .episode_video import DEFAULT_FPS, render_episode_videos
 from .realtime_gate import RenderGate
 
+#: "normal": at the worker's priority (tests on a shared machine, where an idle process
+#: may wait for minutes)
+PRIORITIES = ("idle", "normal")
 
-def become_idle(cpus: set[int]) -> None:
-    """Idle scheduling class (below any nice level), on ``cpus`` only."""
+
+def place(cpus: set[int], priority: str) -> None:
+    """On ``cpus`` only; for "idle", in the idle scheduling class (below any nice
+    level: it waits while the PC has anything else to do)."""
     os.sched_setaffinity(0, cpus)
+    if priority != "idle":
+        return
     with contextlib.suppress(OSError):  # a kernel without SCHED_IDLE: the lowest nice
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     with contextlib.suppress(OSError):
@@ -37,9 +45,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("out_dir", type=Path)
     parser.add_argument("--gate", type=Path, required=True, help="the host's realtime gate")
     parser.add_argument("--fps", type=float, default=DEFAULT_FPS)
+    parser.add_argument("--priority", choices=PRIORITIES, default="idle")
     args = parser.parse_args(argv)
-    become_idle(background_cpus())
-    with RenderGate(args.gate) as gate:
+    place(background_cpus(), args.priority)
+
+    def waiting() -> None:
+        print("event=render_waits_for_realtime", file=sys.stderr, flush=True)
+
+    with RenderGate(args.gate, on_wait=waiting) as gate:
         for path in render_episode_videos(
             args.log, args.out_dir, args.fps, before_frame=gate.before_frame
         ):

@@ -257,6 +257,8 @@ class VideoSpool:
             str(self.settings.realtime_gate_file),
             "--fps",
             str(self.settings.video_fps),
+            "--priority",
+            self.settings.video_priority,
         ]
         log.info("event=video_render_start %s", order.context)
         process = subprocess.Popen(
