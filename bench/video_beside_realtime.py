@@ -27,6 +27,7 @@ meanwhile and the command. The gate file is a private one under a temporary dire
 
     python bench/video_beside_realtime.py [--rounds 2] [--steps 750] [--busy-ms 5]
         [--gap-s 2] [--conditions ABCD] [--log PATH] [--log-episodes 1] [--log-steps 750]
+        [--details]
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common
-from _realtime_timing import Steal, StepTimes
+from _realtime_timing import Steal, StepTimes, describe
 from _video_beside import Renderer, write_push_log
 from realtime_episode import PRODUCT, Episodes, merged
 
@@ -246,6 +247,9 @@ def main() -> int:
     parser.add_argument("--log", type=Path, default=None, help="render this log instead")
     parser.add_argument("--log-episodes", type=int, default=1)
     parser.add_argument("--log-steps", type=int, default=750)
+    parser.add_argument(
+        "--details", action="store_true", help="realtime_episode.py's full figures per condition"
+    )
     args = parser.parse_args()
     conditions = [c for c in "ABCD" if c in args.conditions.upper()]
     args.conditions = "".join(conditions)
@@ -290,6 +294,11 @@ def main() -> int:
     )
     for line in lines:
         print(line)
+    if args.details:
+        for condition, runs in results.items():
+            print(f"{condition} {CONDITIONS[condition]}:")
+            for line in describe(merged([m.times for m in runs])):
+                print(line)
     for line in verdict(results):
         print(line)
     print(load_text)
