@@ -34,7 +34,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common
 
-#: frames the record holds (about 2,000 frames a minute at most on 2 CPUs)
+#: frames the record holds: hours of rendering at a few frames per second
 _CAPACITY = 200_000
 
 

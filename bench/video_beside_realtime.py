@@ -81,6 +81,9 @@ class Measured:
 
 
 class Bench:
+    """The policy process, the simulator and the renderers of the whole run; :meth:`run`
+    runs one episode of a condition, after its gap."""
+
     def __init__(self, args: argparse.Namespace, work: Path, log: Path) -> None:
         task = get_task("push")
         self.steps = task.episode_length if args.steps is None else args.steps
