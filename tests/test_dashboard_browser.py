@@ -208,7 +208,9 @@ def check_not_blank(path: Path) -> None:
     assert pixels.ndim == 3 and pixels.shape[0] > 200 and pixels.shape[1] > 200
     rgb = pixels[..., :3].reshape(-1, 3)
     assert float(rgb.var()) > 0.002, f"{path} looks blank (variance {rgb.var():.5f})"
-    colours = np.unique((rgb * 255).astype(np.uint8), axis=0)
+    # one integer per colour: np.unique over rows (axis=0) takes seconds on a full page
+    channels = (rgb * 255).astype(np.uint32)
+    colours = np.unique(channels[:, 0] << 16 | channels[:, 1] << 8 | channels[:, 2])
     assert len(colours) > 20, f"{path} has only {len(colours)} colours"
 
 

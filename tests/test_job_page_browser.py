@@ -300,7 +300,9 @@ def test_the_job_page_of_a_real_job_live_then_with_its_videos(
     expect(page.locator("#live")).to_have_text("live")
     current = page.locator("#timeline li.tl-current")
     expect(current).to_have_attribute("data-state", "running")
-    expect(current.locator(".tl-duration")).to_contain_text("so far")
+    growing = current.locator(".tl-duration")
+    expect(growing).to_contain_text("so far")
+    expect(growing).not_to_have_text(growing.inner_text())  # it grows every second
     expect(page.locator("#video-status")).to_contain_text("after the job's end")
     expect(page.locator("#episodes tbody td.empty")).to_have_count(1)
     page.evaluate("window.__no_reload = true")
