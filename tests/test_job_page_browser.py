@@ -371,3 +371,60 @@ def test_the_job_page_of_a_real_job_live_then_with_its_videos(
     assert Path(download.value.path()).read_bytes() == real_job.videos[1].read_bytes()
     _shot(page, tmp_path / "job-page-final.png")
     assert not errors, errors
+
+
+def test_the_job_page_says_why_a_job_has_no_videos(
+    live: Live,  # noqa: F811
+    browser: Browser,  # noqa: F811
+) -> None:
+    alice = live.user("alice")
+    robot_token = live.robot("sim-1")
+    live.internal(robot_token, "/robots/heartbeat")
+
+    def submit(**options: Any) -> int:
+        body = {"repository": REPOSITORY, "ref": "main", "task": "push", "n_episodes": 2}
+        response = live.post(f"{API}/jobs", alice, json={**body, **options})
+        assert response.status_code == 202, response.text
+        job_id: int = response.json()["id"]
+        return job_id
+
+    without = submit(video=False)
+    unrendered = submit()
+    live.sent.clear()
+    Dispatcher(live.db, live.settings, live.sent.append).run_once()
+    (assignment,) = live.sent
+    assert assignment.job_id == without  # the older first
+    robot = Robot(live, robot_token, without)
+    robot.post("claim")
+    for state in (JobStatus.RUNNING, JobStatus.SELF_TEST, JobStatus.SUCCEEDED):
+        robot.state(state)
+
+    page = browser.new_page(viewport={"width": 1200, "height": 900})
+    page.set_default_timeout(TIMEOUT_MS)
+    errors: list[str] = []
+    page.on("pageerror", lambda error: errors.append(str(error)))
+    page.goto(f"{live.base}/dashboard/jobs/{without}")
+    page.fill("#token-input", alice)
+    page.click("#login-button")
+    status = page.locator("#video-status")
+    expect(status).to_have_attribute("data-video-state", "off")
+    expect(status).to_contain_text("did not ask for them")
+    expect(page.locator("#self-test")).to_contain_text("no self-test ran")
+    expect(page.locator("#downloads tbody")).to_contain_text("no artifacts yet")
+    assert page.locator("#videos > *").count() == 0
+
+    Dispatcher(live.db, live.settings, live.sent.append).run_once()
+    robot = Robot(live, robot_token, unrendered)
+    robot.post("claim")
+    for state in (JobStatus.RUNNING, JobStatus.SELF_TEST, JobStatus.SUCCEEDED):
+        robot.state(state)
+    page.goto(f"{live.base}/dashboard/jobs/{unrendered}")
+    expect(status).to_have_attribute("data-video-state", "pending")
+    expect(page.locator("#videos .video-placeholder")).to_have_count(2)
+    robot.video("unavailable", "the renderer ran out of memory")
+    expect(status).to_have_attribute("data-video-state", "unavailable")  # polled
+    expect(status).to_contain_text("No videos: the renderer ran out of memory")
+    expect(page.locator("#videos .video-placeholder")).to_have_count(0)
+    expect(page.locator('#timeline li.tl-video[data-state="unavailable"]')).to_have_count(1)
+    expect(page.locator("#timeline li.tl-current")).to_have_count(0)
+    assert not errors, errors
