@@ -334,6 +334,8 @@ class Cluster:
             "TRIFINGER_WORKER_STARTUP_TIMEOUT_S": "60",
             "TRIFINGER_WORKER_BUILD_TIMEOUT_S": "120",
             "TRIFINGER_WORKER_SANDBOX_MAX_PROCESSES": "64",
+            # rendering is the video tests' own: other tests' robots report none
+            "TRIFINGER_WORKER_RENDER_VIDEOS": "false",
             "PYTHONUNBUFFERED": "1",
             **self.worker_env,
             **(env or {}),

@@ -173,6 +173,6 @@ def test_status_and_watch_show_each_attempt(tmp_path: Path) -> None:
         assert f"state host_error (attempt 1): {SELF_TEST_FAILED}" in out
         assert "state queued (attempt 2): retried on another robot" in out
         assert f"job {job_id} succeeded\n  attempt 1: sim-a: host_error: {SELF_TEST_FAILED}" in out
-        assert out.rstrip().endswith("attempt 2: sim-b: succeeded")
+        assert "  attempt 2: sim-b: succeeded\nvideos: " in out
         sim_a.http.close()
         sim_b.http.close()
