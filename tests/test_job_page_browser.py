@@ -317,6 +317,7 @@ def test_the_job_page_of_a_real_job_live_then_with_its_videos(
     expect(page.locator(".progress-text")).to_contain_text(f"episode 2/2, step {STEPS}")
     robot.state(JobStatus.SELF_TEST)
     expect(current).to_have_attribute("data-state", "self_test")
+    expect(page.locator("#self-test")).to_contain_text("the self-test is running")
     _shot(page, tmp_path / "job-page-running.png")
 
     # the job's end: its files, then the final state with the aggregate

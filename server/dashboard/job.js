@@ -148,7 +148,7 @@ async function loadArtifacts() {
   if (changed(plot) && !hasRewardBins()) await showPlot(plot);
   const report = byName.get("report.json");
   if (changed(report)) await showReport(report);
-  else if (!report) renderSelfTest($("self-test"), null, page.job.is_final);
+  else if (!report) renderSelfTest($("self-test"), null, page.job);
   await renderVideos($("video-status"), $("videos"), page.job, artifacts, api);
 }
 
@@ -172,7 +172,7 @@ async function showReport(artifact) {
   try {
     const report = await api(artifact.url);
     page.shown.set(artifact.name, artifact.sha256);
-    renderSelfTest($("self-test"), report.self_test ?? null, true);
+    renderSelfTest($("self-test"), report.self_test ?? null, page.job);
   } catch (error) {
     message(explain(error, "Loading report.json"));
   }
@@ -252,6 +252,7 @@ async function onEvent(kind, event, lastId) {
     if (job) renderJob(job);
     await loadTimeline();
     if (job && isFinal(job)) await refreshArtifacts();
+    else if (job && !page.shown.has("report.json")) renderSelfTest($("self-test"), null, page.job);
   } else if (kind === "end") {
     stopFollowing();
     await load();

@@ -20,13 +20,17 @@ function checkRow(check) {
   );
 }
 
-/** selfTest: report.json's self_test; `final`: whether the job has ended. */
-export function renderSelfTest(container, selfTest, final) {
+const WAITING = {
+  self_test: "the self-test is running (its report comes at the job's end)",
+  final: "no self-test ran after this job",
+  other: "the self-test runs after the episodes",
+};
+
+/** selfTest: report.json's self_test, or null; job: the job (its state says why none). */
+export function renderSelfTest(container, selfTest, job) {
   if (!selfTest) {
-    fill(
-      container,
-      h("p", { class: "empty" }, final ? "no self-test ran after this job" : "the self-test runs after the episodes"),
-    );
+    const why = job.is_final ? "final" : job.state === "self_test" ? "self_test" : "other";
+    fill(container, h("p", { class: "empty" }, WAITING[why]));
     return;
   }
   const checks = selfTest.checks || [];
