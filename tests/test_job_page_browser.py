@@ -14,6 +14,9 @@ played, and the screenshots are checked for content.
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,13 +39,13 @@ from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH
 from trifinger_cluster.server.dispatcher import Dispatcher
 from trifinger_cluster.worker.control_loop import ClockMode
-from trifinger_cluster.worker.episode_video import render_episode_videos
 from trifinger_cluster.worker.job import JobRunner, JobSpec, PolicyLaunch
 
 N_EPISODES = 2
 STEPS = 150
 FPS = 10
 VIDEO_SIZE = (810, 318)
+RENDER_TIMEOUT_S = 120
 #: the page's fields (job_episodes.js data-field) and their digits on screen
 NUMBER_FIELDS = {
     "mean_momentary_success": 3,
@@ -56,10 +59,12 @@ FLAG_FIELDS = ("success", "transient_success")
 
 @dataclass(frozen=True)
 class RealJob:
-    """A real job's output folder (what its worker uploads) and its videos."""
+    """A real job's output folder (what its worker uploads), and its videos: rendered by
+    a renderer process (as on a robot, apart from the job) while the browser works."""
 
     out: Path
-    videos: list[Path]
+    video_dir: Path
+    renderer: subprocess.Popen[bytes]
 
     def json(self, name: str) -> dict[str, Any]:
         document: dict[str, Any] = json.loads((self.out / name).read_text())
@@ -69,9 +74,14 @@ class RealJob:
     def files(self) -> list[Path]:
         return sorted(p for p in self.out.iterdir() if p.is_file())
 
+    def videos(self) -> list[Path]:
+        _, errors = self.renderer.communicate(timeout=RENDER_TIMEOUT_S)
+        assert self.renderer.returncode == 0, errors.decode(errors="replace")
+        return sorted(self.video_dir.glob("episode-*.mp4"))
+
 
 @pytest.fixture(scope="module")
-def real_job(tmp_path_factory: pytest.TempPathFactory) -> RealJob:
+def real_job(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RealJob]:
     out = tmp_path_factory.mktemp("job") / "out"
     spec = JobSpec(
         task=PUSH,
@@ -85,11 +95,20 @@ def real_job(tmp_path_factory: pytest.TempPathFactory) -> RealJob:
     )
     outcome = JobRunner(spec, out, launch=PolicyLaunch(python_path=[SCRIPTED_PUSH_DIR])).run()
     assert outcome.status is JobStatus.SUCCEEDED, outcome.message
-    videos = render_episode_videos(
-        out / "episodes.hdf5", tmp_path_factory.mktemp("videos"), fps=FPS
+    video_dir = tmp_path_factory.mktemp("videos")
+    command = [sys.executable, "-m", "trifinger_cluster.worker.episode_video"]
+    log = out / "episodes.hdf5"
+    renderer = subprocess.Popen(
+        [*command, str(log), str(video_dir), "--fps", str(FPS)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
     )
-    assert len(videos) == N_EPISODES
-    return RealJob(out, videos)
+    try:
+        yield RealJob(out, video_dir, renderer)
+    finally:
+        if renderer.poll() is None:
+            renderer.kill()
+        renderer.communicate()
 
 
 class Robot:
@@ -335,13 +354,15 @@ def test_the_job_page_of_a_real_job_live_then_with_its_videos(
     _shot(page, tmp_path / "job-page-rendering.png")
 
     # the videos: uploaded, then "ready"; the page polls and shows them
-    for path in real_job.videos:
+    videos = real_job.videos()
+    assert [p.name for p in videos] == [f"episode-{i:03d}.mp4" for i in range(N_EPISODES)]
+    for path in videos:
         robot.upload(path)
     robot.video("ready")
     expect(page.locator("video.episode-video")).to_have_count(N_EPISODES, timeout=TIMEOUT_MS)
     expect(page.locator("#video-status")).to_have_attribute("data-video-state", "ready")
     assert page.evaluate("window.__no_reload") is True
-    for i, path in enumerate(real_job.videos):
+    for i, path in enumerate(videos):
         video = page.locator(f"#video-{i}")
         assert video.get_attribute("data-name") == path.name
         assert video.get_attribute("src").startswith("blob:")
@@ -365,11 +386,11 @@ def test_the_job_page_of_a_real_job_live_then_with_its_videos(
         c["name"] for c in self_test["checks"]
     ]
     _check_timeline(page, live, alice, job_id)
-    names = {p.name for p in real_job.files} | {p.name for p in real_job.videos}
+    names = {p.name for p in real_job.files} | {p.name for p in videos}
     _check_downloads(page, live, alice, job_id, names)
     with page.expect_download() as download:
         page.locator('a.download[data-name="episode-001.mp4"]').click()
-    assert Path(download.value.path()).read_bytes() == real_job.videos[1].read_bytes()
+    assert Path(download.value.path()).read_bytes() == videos[1].read_bytes()
     _shot(page, tmp_path / "job-page-final.png")
     assert not errors, errors
 
