@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Installs trifinger-cluster, brings up a local cluster (API, dispatcher, two simulated
 # robots; SQLite and a daemon-less broker), submits the bundled TorchScript example policy
-# over HTTP with trifinger-submit, waits for it, prints its results and downloads them.
+# over HTTP with trifinger-submit, waits for it, prints its results and downloads them,
+# with the episode videos the robot renders after the job.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT="$PWD"
@@ -45,5 +46,7 @@ JOB="$("$ROOT"/.venv/bin/trifinger-submit submit . --task push --episodes "$EPIS
 cd - > /dev/null
 .venv/bin/trifinger-submit watch "$JOB"
 .venv/bin/trifinger-submit results "$JOB"
-.venv/bin/trifinger-submit download "$JOB" --to "$DATA/results"
-echo "outputs of job $JOB in $DATA/results"
+# the videos come after the job's end: the robot renders them in its idle time
+.venv/bin/trifinger-submit download "$JOB" --to "$DATA/results" --wait-videos --timeout 900
+echo "outputs of job $JOB in $DATA/results (episode-000.mp4, ... are its videos)"
+echo "job page: $(.venv/bin/trifinger-submit open "$JOB" --print)"

@@ -131,4 +131,4 @@ def test_a_push_job_comes_back_with_a_watchable_video_per_episode(
     assert [e["state"] for e in timeline if e["kind"] == "video"] == ["rendering", "ready"]
     assert "event=videos_ready" in cluster.worker_log_text(ROBOT)
     # the spool is emptied once the server has every video
-    assert not list((cluster.work_dir(ROBOT) / "videos").glob("job-*"))
+    assert not list((cluster.work_dir(ROBOT) / "videos").glob("*/job-*"))

@@ -3,7 +3,7 @@
 ::
 
     job ends (robot_worker.py)
-      -> take(): the episode log hard-linked into  WORK_DIR/videos/job-N-attempt-M/
+      -> take(): the episode log hard-linked into  WORK_DIR/videos/QUEUE/job-N-attempt-M/
       -> the job's end is sent (the job is final before any video exists)
       -> release(): the renderer thread may start on it
     renderer thread, one job at a time, oldest first
@@ -90,7 +90,8 @@ class VideoSpool:
         self.client = client
         self.settings = settings
         self.robot = robot
-        self.root = settings.work_dir / SPOOL_DIR_NAME
+        # per robot: the workers of one PC may share a work folder (``trifinger-cluster up``)
+        self.root = settings.work_dir / SPOOL_DIR_NAME / (settings.queue or "robot")
         #: taken in this process, their job's end not yet sent
         self._held: set[Path] = set()
         self._lock = threading.Lock()
