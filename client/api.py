@@ -60,6 +60,7 @@ from trifinger_cluster.policy_interface.protocol.names import (
     ACTIVE_STATES,
     API_PREFIX,
     FINAL_STATES,
+    JOB_PAGE_PATH,
     ClockMode,
     JobStatus,
     TaskName,
@@ -131,7 +132,6 @@ __all__ = [
 ]
 
 #: the dashboard's page of one job, under the server's root
-JOB_PAGE_PATH = "/dashboard/jobs/{job_id}"
 #: how often :meth:`TrifingerClient.wait_videos` asks for the job again
 VIDEO_POLL_S = 2.0
 
@@ -188,7 +188,7 @@ def server_root(url: str) -> str:
 def job_page_url(url: str, job_id: int) -> str:
     """The dashboard's page of a job (``<server>/dashboard/jobs/<id>``) for the server at
     ``url`` (its root, or its API under ``/api/v1``)."""
-    return server_root(url) + JOB_PAGE_PATH.format(job_id=job_id)
+    return server_root(url) + str(JOB_PAGE_PATH).format(job_id=job_id)
 
 
 def file_sha256(path: Path) -> str:

@@ -126,9 +126,10 @@ def test_pages_use_no_inline_script_and_no_inner_html(cluster: Cluster) -> None:
     for name in ("index.html", "job.html", "leaderboard.html", "collections.html"):
         text = (dashboard.STATIC_DIR / name).read_text()
         assert "<script>" not in text and "style=" not in text and "onclick" not in text
-    scripts = ("fleet.js", "job.js", "leaderboard.js", "common.js", "collections.js")
-    for name in (*scripts, "collection_dataset.js", "collections_format.js"):
-        text = (dashboard.STATIC_DIR / name).read_text()
+    scripts = sorted(dashboard.STATIC_DIR.glob("*.js"))
+    assert {"job.js", "job_videos.js", "common.js"} <= {p.name for p in scripts}
+    for path in scripts:
+        name, text = path.name, path.read_text()
         assert "innerHTML" not in text and "insertAdjacentHTML" not in text, name
         assert "eval(" not in text, name
 

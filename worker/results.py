@@ -192,6 +192,8 @@ def aggregate(summaries: list[Summary]) -> dict[str, Any]:
         "n_completed": sum(1 for s in summaries if s["end"] == EpisodeEnd.COMPLETED.value),
         "late_steps": int(sum(int(s["late_steps"]) for s in summaries)),
         "curve_bin_steps": CURVE_BIN_STEPS,
+        #: seconds per policy step, for plotting the bins over time
+        "step_s": STEP_SECONDS,
         "momentary_success_curve": momentary_success_curve(summaries),
         "policy_latency_histogram": merged_latency_histogram(summaries),
     }

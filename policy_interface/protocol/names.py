@@ -88,6 +88,9 @@ class ClockMode(enum.StrEnum):
 
 #: Every HTTP route of the server lives under this prefix.
 API_PREFIX = "/api/v1"
+#: The dashboard's page of one job (not under the API prefix): where a researcher lands
+#: from ``trifinger-submit submit``.
+JOB_PAGE_PATH = "/dashboard/jobs/{job_id}"
 #: The one Celery task the dispatcher sends and the robot workers run.
 RUN_JOB_TASK = "trifinger.run_job"
 #: A robot's own Celery queue is this prefix plus the robot's name.

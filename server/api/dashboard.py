@@ -41,7 +41,11 @@ from fastapi.responses import FileResponse, StreamingResponse
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES, JobStatus
+from trifinger_cluster.policy_interface.protocol.names import (
+    ACTIVE_STATES,
+    JOB_PAGE_PATH,
+    JobStatus,
+)
 
 from .. import fleet, models
 from ..errors import refusals
@@ -132,7 +136,7 @@ def fleet_page() -> FileResponse:
     return _page("index.html")
 
 
-@pages.get("/dashboard/jobs/{job_id}", include_in_schema=False)
+@pages.get(JOB_PAGE_PATH, include_in_schema=False)
 def job_page(job_id: int) -> FileResponse:
     # The page reads the id from its own URL; an int here refuses nonsense paths early.
     del job_id

@@ -40,7 +40,7 @@ export function renderRewardChart(container, episodes, aggregate) {
       "reward-chart",
       withBins.map((e, i) => ({ key: `episode-${e.episode_index ?? i}`, label: episodeLabel(e, i), values: e.reward_bins })),
       {
-        binSeconds: binSteps * STEP_SECONDS,
+        binSeconds: binSteps * (aggregate?.step_s ?? STEP_SECONDS),
         xLabel: "time in episode [s]",
         yLabel: `reward (mean of ${binSteps} steps)`,
         summary: `reward over time of ${withBins.length} episodes`,
@@ -67,7 +67,7 @@ export function renderSuccessChart(container, episodes, aggregate) {
   fill(
     container,
     lineChart("success-chart-svg", series, {
-      binSeconds: binSteps * STEP_SECONDS,
+      binSeconds: binSteps * (aggregate?.step_s ?? STEP_SECONDS),
       xLabel: "time in episode [s]",
       yLabel: "goal achieved (fraction)",
       yMin: 0,

@@ -24,8 +24,8 @@ export function formatDuration(seconds) {
   return `${Math.floor(minutes / 60)} h ${String(minutes % 60).padStart(2, "0")} min`;
 }
 
-/** Seconds of policy time per step: TICKS_PER_STEP / TICKS_PER_SECOND of
- * policy_interface/tasks.py (the results give their bins in steps, curve_bin_steps). */
+/** Seconds of policy time per step when the results do not say (their aggregate's
+ * step_s; results from before it): TICKS_PER_STEP / TICKS_PER_SECOND. */
 export const STEP_SECONDS = 0.02;
 /** The bin width when the results do not say (worker/results.py CURVE_BIN_STEPS). */
 export const DEFAULT_BIN_STEPS = 10;
