@@ -12,6 +12,7 @@ states, no overlay, no encoding), so the renderer's own cost is the difference. 
 the peak RSS of this process, the other processes' CPU meanwhile, and the command.
 
     python bench/episode_video.py [--episodes 1] [--steps 750] [--fps 10] [--log PATH]
+        [--keep DIR]
 """
 
 from __future__ import annotations
@@ -121,6 +122,7 @@ def main() -> None:
     parser.add_argument("--fps", type=float, default=10.0)
     parser.add_argument("--tile-size", type=int, default=270)
     parser.add_argument("--log", type=Path, default=None, help="render this log instead")
+    parser.add_argument("--keep", type=Path, default=None, help="copy the videos here")
     parser.add_argument("--write-log", type=Path, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.write_log is not None:
@@ -195,11 +197,38 @@ def main() -> None:
         f"peak RSS of the rendering process: {rss_after:.0f} MiB (before rendering, with "
         f"the log read and the imports: {rss_before:.0f} MiB)"
     )
+    print_cube_to_goal(log, args.fps)
     print(load.report())
     _common.print_footer()
     import shutil
 
+    if args.keep is not None:
+        args.keep.mkdir(parents=True, exist_ok=True)
+        for path in videos:
+            shutil.copy2(path, args.keep / path.name)
+        print(f"videos kept in {args.keep}")
     shutil.rmtree(work, ignore_errors=True)
+
+
+def print_cube_to_goal(log: object, fps: float) -> None:
+    """What the videos show of the policy: the cube's distance to the goal on each
+    video's first and last frame (the tracked pose drawn there)."""
+    import numpy as np
+
+    from trifinger_cluster.worker.episode_video import episode_states, frame_steps
+
+    rows = []
+    for i in range(log.n_episodes):  # type: ignore[attr-defined]
+        states = episode_states(log, i)  # type: ignore[arg-type]
+        if states.n_steps == 0:
+            continue
+        shown = frame_steps(states.n_steps, fps)
+        first, last = (
+            1000 * float(np.linalg.norm(states.cube_positions[k] - states.goal_position))
+            for k in (shown[0], shown[-1])
+        )
+        rows.append(f"{states.episode_index}: {first:.0f} -> {last:.0f} mm")
+    print("cube to goal, first -> last frame: " + ", ".join(rows))
 
 
 if __name__ == "__main__":

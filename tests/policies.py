@@ -160,6 +160,43 @@ SCRIPTED_PUSH_DIR = Path(__file__).resolve().parent.parent / "examples" / "scrip
 SCRIPTED_PUSH_CLASS = "scripted_push_example.policies.ScriptedPushPolicy"
 
 
+def run_scripted_push(
+    out: Path,
+    n_episodes: int,
+    steps: int,
+    *,
+    clock: str = "fast",
+    post_job_checks: bool = False,
+    robot_id: int = 1,
+    realtime_gate_file: Path | None = None,
+) -> Path:
+    """A real Push job of the bundled scripted policy on the simulator, in this process
+    (no sandbox); returns its episode log. The job must succeed."""
+    from trifinger_cluster.policy_interface.protocol.names import ClockMode, JobStatus
+    from trifinger_cluster.policy_interface.tasks import PUSH
+    from trifinger_cluster.worker.job import JobRunner, JobSpec, PolicyLaunch
+
+    spec = JobSpec(
+        task=PUSH,
+        robot_id=robot_id,
+        policy_class=SCRIPTED_PUSH_CLASS,
+        n_episodes=n_episodes,
+        clock=ClockMode(clock),
+        charge_policy_time=False,
+        episode_length=steps,
+        post_job_checks=post_job_checks,
+    )
+    runner = JobRunner(
+        spec,
+        out,
+        launch=PolicyLaunch(python_path=[SCRIPTED_PUSH_DIR]),
+        realtime_gate_file=realtime_gate_file,
+    )
+    outcome = runner.run()
+    assert outcome.status is JobStatus.SUCCEEDED, outcome.message
+    return out / "episodes.hdf5"
+
+
 def scripted_push_repo(path: Path) -> Path:
     """A copy of examples/scripted_push as a researcher's git repository (branch main)."""
     import shutil

@@ -16,14 +16,12 @@ from pathlib import Path
 import av
 import numpy as np
 import pytest
-from policies import SCRIPTED_PUSH_CLASS, SCRIPTED_PUSH_DIR
+from policies import run_scripted_push
 
 from trifinger_cluster.datasets.episode_log import EpisodeLogWriter, read_episodes
 from trifinger_cluster.datasets.records import EpisodeEnd, EpisodeRecord
-from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.spaces import ObservationCodec
 from trifinger_cluster.policy_interface.tasks import LIFT, N_JOINTS, PUSH, TICKS_PER_SECOND, Task
-from trifinger_cluster.worker.control_loop import ClockMode
 from trifinger_cluster.worker.episode_video import (
     HEADER_HEIGHT,
     SUCCESS_COLOUR,
@@ -35,7 +33,6 @@ from trifinger_cluster.worker.episode_video import (
     video_name,
 )
 from trifinger_cluster.worker.goals import goal_for
-from trifinger_cluster.worker.job import JobRunner, JobSpec, PolicyLaunch
 
 STEPS = 100
 FPS = 10
@@ -83,20 +80,7 @@ def cameras(frame: np.ndarray) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def real_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("job") / "out"
-    spec = JobSpec(
-        task=PUSH,
-        robot_id=3,
-        policy_class=SCRIPTED_PUSH_CLASS,
-        n_episodes=1,
-        clock=ClockMode.FAST,
-        charge_policy_time=False,
-        episode_length=STEPS,
-        post_job_checks=False,
-    )
-    outcome = JobRunner(spec, out, launch=PolicyLaunch(python_path=[SCRIPTED_PUSH_DIR])).run()
-    assert outcome.status is JobStatus.SUCCEEDED, outcome.message
-    return out / "episodes.hdf5"
+    return run_scripted_push(tmp_path_factory.mktemp("job") / "out", 1, STEPS, robot_id=3)
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,7 @@ from typing import Any
 
 import pytest
 from playwright.sync_api import Browser, ConsoleMessage, Page, expect
-from policies import SCRIPTED_PUSH_CLASS, SCRIPTED_PUSH_DIR
+from policies import run_scripted_push
 from server_fixtures import REPOSITORY
 from test_dashboard_browser import (  # noqa: F401 (the fixtures browser, live)
     API,
@@ -36,10 +36,7 @@ from test_dashboard_browser import (  # noqa: F401 (the fixtures browser, live)
 )
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
-from trifinger_cluster.policy_interface.tasks import PUSH
 from trifinger_cluster.server.dispatcher import Dispatcher
-from trifinger_cluster.worker.control_loop import ClockMode
-from trifinger_cluster.worker.job import JobRunner, JobSpec, PolicyLaunch
 
 N_EPISODES = 2
 STEPS = 150
@@ -83,21 +80,9 @@ class RealJob:
 @pytest.fixture(scope="module")
 def real_job(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RealJob]:
     out = tmp_path_factory.mktemp("job") / "out"
-    spec = JobSpec(
-        task=PUSH,
-        robot_id=1,
-        policy_class=SCRIPTED_PUSH_CLASS,
-        n_episodes=N_EPISODES,
-        clock=ClockMode.FAST,
-        charge_policy_time=False,
-        episode_length=STEPS,
-        post_job_checks=True,
-    )
-    outcome = JobRunner(spec, out, launch=PolicyLaunch(python_path=[SCRIPTED_PUSH_DIR])).run()
-    assert outcome.status is JobStatus.SUCCEEDED, outcome.message
+    log = run_scripted_push(out, N_EPISODES, STEPS, post_job_checks=True)
     video_dir = tmp_path_factory.mktemp("videos")
     command = [sys.executable, "-m", "trifinger_cluster.worker.episode_video"]
-    log = out / "episodes.hdf5"
     renderer = subprocess.Popen(
         [*command, str(log), str(video_dir), "--fps", str(FPS)],
         stdout=subprocess.DEVNULL,

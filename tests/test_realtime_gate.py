@@ -16,12 +16,10 @@ import time
 from pathlib import Path
 
 import pytest
-from policies import SCRIPTED_PUSH_CLASS, SCRIPTED_PUSH_DIR
+from policies import run_scripted_push
 
-from trifinger_cluster.policy_interface.protocol.names import ClockMode, JobStatus
-from trifinger_cluster.policy_interface.tasks import PUSH
+from trifinger_cluster.policy_interface.protocol.names import ClockMode
 from trifinger_cluster.worker.cpu_affinity import background_cpus
-from trifinger_cluster.worker.job import JobRunner, JobSpec, PolicyLaunch
 from trifinger_cluster.worker.realtime_gate import RenderGate, realtime_episodes, realtime_running
 
 STEPS = 60
@@ -29,22 +27,7 @@ WAITING = "event=render_waits_for_realtime"
 
 
 def run_job(out: Path, clock: ClockMode, gate: Path | None = None) -> Path:
-    spec = JobSpec(
-        task=PUSH,
-        robot_id=2,
-        policy_class=SCRIPTED_PUSH_CLASS,
-        n_episodes=1,
-        clock=clock,
-        charge_policy_time=False,
-        episode_length=STEPS,
-        post_job_checks=False,
-    )
-    runner = JobRunner(
-        spec, out, launch=PolicyLaunch(python_path=[SCRIPTED_PUSH_DIR]), realtime_gate_file=gate
-    )
-    outcome = runner.run()
-    assert outcome.status is JobStatus.SUCCEEDED, outcome.message
-    return out / "episodes.hdf5"
+    return run_scripted_push(out, 1, STEPS, clock=clock.value, robot_id=2, realtime_gate_file=gate)
 
 
 @pytest.fixture(scope="module")
