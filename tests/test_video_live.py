@@ -132,3 +132,60 @@ def test_a_push_job_comes_back_with_a_watchable_video_per_episode(
     assert "event=videos_ready" in cluster.worker_log_text(ROBOT)
     # the spool is emptied once the server has every video
     assert not list((cluster.work_dir(ROBOT) / "videos").glob("*/job-*"))
+
+
+def renderers_of(job_dir: Path) -> list[int]:
+    """The renderer processes working on a spooled job's log (this test's only)."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            command = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"trifinger_cluster.worker.video_render" in command and any(
+            str(job_dir).encode() in part for part in command
+        ):
+            found.append(int(proc.name))
+    return found
+
+
+def test_videos_survive_a_killed_worker_and_a_robot_may_render_none(
+    cluster: Cluster, tmp_path: Path
+) -> None:
+    repo = scripted_push_repo(tmp_path / "policy")
+    job_id = cluster.submit(str(repo), n_episodes=3, episode_length=150)
+    cluster.wait_state(job_id, {"succeeded"}, timeout=300)
+    wait_for(lambda: cluster.job(job_id)["video_state"] == "rendering", 120, "rendering")
+    spool = cluster.work_dir(ROBOT) / "videos"
+    wait_for(lambda: renderers_of(spool), 60, "the renderer process")
+
+    # kill -9 mid-render: the renderer dies with its worker, the spool stays on disk
+    cluster.kill_worker(ROBOT)
+    wait_for(lambda: not renderers_of(spool), 10, "the renderer to die with its worker")
+    assert list(spool.glob("*/job-*"))
+    cluster.start_worker(ROBOT)
+    job = wait_for(
+        lambda: (j := cluster.job(job_id))["video_state"] in ("ready", "unavailable") and j,
+        300,
+        "the videos after the restart",
+        interval=1.0,
+    )
+    assert (job["video_state"], job["video_message"]) == ("ready", "3 episode videos")
+    names = {a["name"] for a in cluster.artifacts(job_id)}
+    assert {f"episode-{i:03d}.mp4" for i in range(3)} <= names
+
+    # the robot's own switch: its jobs' videos are unavailable, and it says why
+    cluster.stop_worker(ROBOT)
+    cluster.start_worker(ROBOT, env={"TRIFINGER_WORKER_RENDER_VIDEOS": "false"})
+    other = cluster.submit(str(repo), n_episodes=1, episode_length=20)
+    cluster.wait_state(other, {"succeeded"}, timeout=300)
+    job = wait_for(
+        lambda: (j := cluster.job(other))["video_state"] == "unavailable" and j, 60, "unavailable"
+    )
+    assert (
+        job["video_message"]
+        == f"robot {ROBOT} renders no videos (its worker's render_videos setting)"
+    )
+    assert not [a for a in cluster.artifacts(other) if a["name"].endswith(".mp4")]

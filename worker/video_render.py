@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import ctypes
 import os
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,6 +27,19 @@ from .realtime_gate import RenderGate
 #: "normal": at the worker's priority (tests on a shared machine, where an idle process
 #: may wait for minutes)
 PRIORITIES = ("idle", "normal")
+
+
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with(parent: int) -> None:
+    """Killed when ``parent`` (the worker) dies, even by SIGKILL: a restarted worker
+    renders the job again, and two renderers must never write the same videos."""
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent:  # it died before the signal was armed
+        sys.exit(f"the worker (pid {parent}) is gone")
 
 
 def place(cpus: set[int], priority: str) -> None:
@@ -46,7 +61,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--gate", type=Path, required=True, help="the host's realtime gate")
     parser.add_argument("--fps", type=float, default=DEFAULT_FPS)
     parser.add_argument("--priority", choices=PRIORITIES, default="idle")
+    parser.add_argument("--parent", type=int, default=None, help="die with this process")
     args = parser.parse_args(argv)
+    if args.parent is not None:
+        die_with(args.parent)
     place(background_cpus(), args.priority)
 
     def waiting() -> None:

@@ -140,8 +140,14 @@ class VideoSpool:
         shutil.rmtree(order.folder, ignore_errors=True)
 
     def report_unavailable(self, job_id: int, attempt: int, why: str) -> None:
-        """Videos asked for that this robot will not render (said once, after the end)."""
-        self._report(VideoOrder(job_id, attempt, self.root), VideoState.UNAVAILABLE, why)
+        """Videos asked for that this robot will not render: said from a thread (after
+        the job's end), so that the robot's next job does not wait for the answer."""
+        threading.Thread(
+            target=self._report,
+            args=(VideoOrder(job_id, attempt, self.root), VideoState.UNAVAILABLE, why),
+            name=f"trifinger-video-unavailable-{job_id}",
+            daemon=True,
+        ).start()
 
     # -- the renderer thread -----------------------------------------------------------
     def start(self) -> None:
@@ -260,6 +266,8 @@ class VideoSpool:
             str(self.settings.video_fps),
             "--priority",
             self.settings.video_priority,
+            "--parent",
+            str(os.getpid()),
         ]
         log.info("event=video_render_start %s", order.context)
         process = subprocess.Popen(
@@ -267,7 +275,8 @@ class VideoSpool:
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
-            start_new_session=True,  # a terminal's Ctrl-C stops the worker, which stops it
+            # a terminal's Ctrl-C stops the worker, which stops it; it dies with the worker
+            start_new_session=True,
         )
         self._renderer = process
         try:
