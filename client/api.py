@@ -71,9 +71,11 @@ from trifinger_cluster.policy_interface.protocol.researcher_api import (
     ArtifactsPublic,
     EvaluationState,
     JobSubmitted,
+    JobTimeline,
     MetricSummary,
     Progress,
     RobotsPublic,
+    TimelineEntry,
     TrialStatus,
 )
 from trifinger_cluster.policy_interface.protocol.researcher_api import AttemptPublic as Attempt
@@ -114,6 +116,7 @@ __all__ = [
     "JobList",
     "JobStatus",
     "JobSubmitted",
+    "JobTimeline",
     "LeaderboardMetric",
     "LeaderboardPublic",
     "MetricSummary",
@@ -122,6 +125,7 @@ __all__ = [
     "ServerUnreachable",
     "TaskName",
     "TaskTablePublic",
+    "TimelineEntry",
     "Trial",
     "TrialStatus",
     "TrifingerClient",
@@ -131,7 +135,6 @@ __all__ = [
     "server_root",
 ]
 
-#: the dashboard's page of one job, under the server's root
 #: how often :meth:`TrifingerClient.wait_videos` asks for the job again
 VIDEO_POLL_S = 2.0
 
@@ -345,6 +348,12 @@ class TrifingerClient(CollectionsClient):
 
     def get_job(self, job_id: int) -> Job:
         return Job.model_validate(self.http.request("GET", f"/jobs/{job_id}").json())
+
+    def job_timeline(self, job_id: int) -> JobTimeline:
+        """The states the job went through, with how long it was in each, then its
+        videos' steps."""
+        answer = self.http.request("GET", f"/jobs/{job_id}/timeline")
+        return JobTimeline.model_validate(answer.json())
 
     def job_page_url(self, job_id: int) -> str:
         """The job's page on the dashboard: its timeline, episodes, latency, videos."""

@@ -12,7 +12,7 @@ from rich.text import Text
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus, VideoState
 
-from .api import Attempt, Evaluation, Job, Robot, TrialStatus
+from .api import Attempt, Evaluation, Job, JobTimeline, Robot, TrialStatus
 
 
 def fmt(value: Any, digits: int = 3) -> str:
@@ -123,8 +123,28 @@ def video_text(job: Job) -> str:
     return _styled(job.video_state.value, _VIDEO_STYLE) + (f" ({escape(note)})" if note else "")
 
 
-def job_detail(job: Job, page_url: str | None = None) -> Table:
-    """The ``status JOB`` view; ``page_url`` is the job's page on the dashboard."""
+def timeline_text(timeline: JobTimeline) -> str:
+    """``queued 0.4 s -> preparing 12 s -> running 41 s (now) -> ...`` (states only)."""
+    parts = []
+    for entry in timeline.entries:
+        if entry.kind != "state":
+            continue
+        text = entry.state
+        if entry.duration_s is not None:
+            text += f" {_seconds(entry.duration_s)}"
+        if entry.current:
+            text += " (now)"
+        parts.append(text)
+    return " -> ".join(parts)
+
+
+def _seconds(value: float) -> str:
+    return f"{value:.1f} s" if value < 60 else f"{value / 60:.1f} min"
+
+
+def job_detail(job: Job, page_url: str | None = None, timeline: JobTimeline | None = None) -> Table:
+    """The ``status JOB`` view; ``page_url`` is the job's page on the dashboard,
+    ``timeline`` its states with their durations."""
     table = Table.grid(padding=(0, 2))
     table.add_column(style="bold")
     table.add_column()
@@ -145,6 +165,8 @@ def job_detail(job: Job, page_url: str | None = None) -> Table:
         rows.append(
             ("progress", f"episode {p.episode}/{p.n_episodes}, step {p.step}/{p.episode_length}")
         )
+    if timeline is not None and timeline.entries:
+        rows.append(("timeline", escape(timeline_text(timeline))))
     if len(job.attempts) > 1:
         rows.extend((f"attempt {a.attempt}", attempt_text(a)) for a in job.attempts)
     if job.error:

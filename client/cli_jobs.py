@@ -48,7 +48,8 @@ def status(
             if as_json:
                 print_json(found)
             else:
-                cli.out.print(job_detail(found, cli.client.job_page_url(job)))
+                timeline = cli.client.job_timeline(job)
+                cli.out.print(job_detail(found, cli.client.job_page_url(job), timeline))
             return
         robots = cli.client.list_robots()
         active = [

@@ -213,6 +213,10 @@ def test_watch_and_status_show_the_page_and_then_the_videos(
     status = run(["status", str(job_id)], served, alice)
     assert "videos      rendering (episode 1 of 2)" in status.stdout
     assert f"page        {page_of(served, job_id)}" in status.stdout
+    timeline = next(line for line in status.stdout.splitlines() if line.startswith("timeline"))
+    states = [part.split()[0] for part in timeline.removeprefix("timeline").split(" -> ")]
+    assert states == ["queued", "preparing", "running", "self_test", "succeeded"]
+    assert " s -> " in timeline and "(now)" not in timeline
     # a job that has not ended says nothing of its videos yet
     queued = cluster.submit_ok(alice, n_episodes=1)
     assert "videos" not in run(["status", str(queued)], served, alice).stdout

@@ -48,6 +48,7 @@ ANSWERS: dict[tuple[str, str], Callable[..., Any]] = {
     ("post", "/jobs"): TrifingerClient.submit_job,
     ("get", "/jobs"): TrifingerClient.list_jobs,
     ("get", "/jobs/{job_id}"): TrifingerClient.get_job,
+    ("get", "/jobs/{job_id}/timeline"): TrifingerClient.job_timeline,
     ("post", "/jobs/{job_id}/cancel"): TrifingerClient.cancel_job,
     ("get", "/jobs/{job_id}/artifacts"): TrifingerClient.list_artifacts,
     ("post", "/evaluations"): TrifingerClient.submit_evaluation,
@@ -85,6 +86,7 @@ REQUESTS: dict[tuple[str, str], type[BaseModel]] = {
     ("post", "/internal/jobs/{job_id}/progress"): robot_api.ProgressReport,
     ("post", "/internal/jobs/{job_id}/logs"): robot_api.LogReport,
     ("post", "/internal/robots/self-test"): robot_api.SelfTestReportIn,
+    ("post", "/internal/jobs/{job_id}/video"): robot_api.VideoReport,
 }
 
 #: keys that document a schema without constraining what is on the wire
