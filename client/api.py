@@ -359,6 +359,12 @@ class TrifingerClient(CollectionsClient):
         """The job's page on the dashboard: its timeline, episodes, latency, videos."""
         return job_page_url(self.url, job_id)
 
+    def request_videos(self, job_id: int) -> Job:
+        """Render an ended job's videos now (it has none: more than 8 episodes,
+        ``video=False``, or they were unavailable): the robot that ran it renders them
+        from the job's log. Then :meth:`wait_videos`."""
+        return Job.model_validate(self.http.request("POST", f"/jobs/{job_id}/videos").json())
+
     def wait_videos(
         self, job_id: int, timeout: float | None = None, poll_s: float | None = None
     ) -> Job:

@@ -39,6 +39,7 @@ from . import (
     cli_open,
     cli_submit,
     cli_validate,
+    cli_videos,
 )
 from .cli_common import command_line_app, examples
 from .exit_codes import EXIT_CODE_EPILOG
@@ -75,6 +76,7 @@ _register(cli_jobs.logs, _example("logs 42", "logs -f 42"))
 _register(cli_jobs.results, _example("results 42", "results e7      # an evaluation"))
 _register(cli_download.download, cli_download.EXAMPLES)
 _register(cli_open.open_page, cli_open.EXAMPLES, name="open")
+_register(cli_videos.videos, cli_videos.EXAMPLES)
 _register(cli_jobs.cancel, _example("cancel 42"))
 _register(cli_validate.validate, cli_validate.EXAMPLES)
 _register(cli_leaderboard.leaderboard, cli_leaderboard.EXAMPLES)

@@ -240,6 +240,34 @@ class RobotClient:
         path = f"/internal/jobs/{job_id}/logs"
         self._post(path, self._body(LogReport, path, lines=lines))
 
+    def download_artifact(self, job_id: int, attempt: int, name: str, path: Path) -> Path:
+        """A file of one of this robot's jobs into ``path`` (written whole, then renamed),
+        checked against the sha256 the server sends."""
+        partial = path.with_name(path.name + ".partial")
+        digest = hashlib.sha256()
+        try:
+            with (
+                self.http.stream(
+                    "GET",
+                    f"/internal/jobs/{job_id}/artifacts/{name}",
+                    params={"attempt": attempt},
+                    timeout=_UPLOAD_TIMEOUT,
+                ) as response,
+                partial.open("wb") as handle,
+            ):
+                expected = response.headers.get("X-Checksum-Sha256", "")
+                for chunk in response.iter_bytes(_CHUNK):
+                    digest.update(chunk)
+                    handle.write(chunk)
+            if expected and digest.hexdigest() != expected.lower():
+                raise OSError(
+                    f"{name} of job {job_id}: sha256 {digest.hexdigest()}, the server's {expected}"
+                )
+            partial.replace(path)
+        finally:
+            partial.unlink(missing_ok=True)
+        return path
+
     def upload_artifact(
         self, job_id: int, attempt: int, path: Path, name: str | None = None
     ) -> ArtifactStored:

@@ -389,7 +389,7 @@ class RobotEvent(Base):
 class RobotCommand(Base):
     """An operator's command to a robot's worker, delivered in heartbeat answers until the
     worker acknowledges it (so it runs once): ``selftest``, ``inject_fault``,
-    ``clear_faults``."""
+    ``clear_faults``, and a user's ``render_videos`` (``video_requests.py``)."""
 
     __tablename__ = "robot_commands"
     __table_args__ = (Index("ix_robot_commands_robot_open", "robot_id", "acked_at"),)

@@ -49,6 +49,7 @@ ANSWERS: dict[tuple[str, str], Callable[..., Any]] = {
     ("get", "/jobs"): TrifingerClient.list_jobs,
     ("get", "/jobs/{job_id}"): TrifingerClient.get_job,
     ("get", "/jobs/{job_id}/timeline"): TrifingerClient.job_timeline,
+    ("post", "/jobs/{job_id}/videos"): TrifingerClient.request_videos,
     ("post", "/jobs/{job_id}/cancel"): TrifingerClient.cancel_job,
     ("get", "/jobs/{job_id}/artifacts"): TrifingerClient.list_artifacts,
     ("post", "/evaluations"): TrifingerClient.submit_evaluation,

@@ -380,9 +380,10 @@ def test_the_job_page_of_a_real_job_live_then_with_its_videos(
     assert not errors, errors
 
 
-def test_the_job_page_says_why_a_job_has_no_videos(
+def test_the_job_page_says_why_a_job_has_no_videos_and_asks_for_them(
     live: Live,  # noqa: F811
     browser: Browser,  # noqa: F811
+    tmp_path: Path,
 ) -> None:
     alice = live.user("alice")
     robot_token = live.robot("sim-1")
@@ -434,4 +435,20 @@ def test_the_job_page_says_why_a_job_has_no_videos(
     expect(page.locator("#videos .video-placeholder")).to_have_count(0)
     expect(page.locator('#timeline li.tl-video[data-state="unavailable"]')).to_have_count(1)
     expect(page.locator("#timeline li.tl-current")).to_have_count(0)
+
+    # asked for again from the page: the robot that ran the job is told to render them
+    button = page.locator("#render-videos")
+    expect(button).to_be_hidden()  # no episode log to render from
+    log = tmp_path / "episodes.hdf5"
+    log.write_bytes(b"\x89HDF\r\n\x1a\n")
+    robot.upload(log)
+    page.reload()
+    expect(button).to_be_visible()
+    button.click()
+    expect(status).to_have_attribute("data-video-state", "pending")
+    expect(page.locator("#message")).to_contain_text("Asked the robot that ran the job")
+    expect(button).to_be_hidden()
+    expect(page.locator("#videos .video-placeholder")).to_have_count(2)
+    commands = live.internal(robot_token, "/robots/heartbeat").json()["commands"]
+    assert [(c["kind"], c["job_id"]) for c in commands] == [("render_videos", unrendered)]
     assert not errors, errors

@@ -20,7 +20,9 @@ import numpy as np
 import pytest
 from live_cluster import Cluster, RedisServer, start_cluster, wait_for
 from policies import scripted_push_repo
+from typer.testing import CliRunner
 
+from trifinger_cluster.client.cli import app
 from trifinger_cluster.datasets.episode_log import read_episodes
 from trifinger_cluster.policy_interface.tasks import CUBE_WIDTH_M
 from trifinger_cluster.worker.episode_video import (
@@ -37,6 +39,12 @@ ROBOT = "sim-video-1"
 N_EPISODES = 8
 STEPS = 150
 FPS = 10.0
+
+
+@pytest.fixture(autouse=True)
+def _isolated_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("TRIFINGER_SUBMIT_CONFIG", str(tmp_path / "config" / "config.toml"))
+    monkeypatch.setenv("COLUMNS", "250")
 
 
 @pytest.fixture
@@ -189,3 +197,14 @@ def test_videos_survive_a_killed_worker_and_a_robot_may_render_none(
         == f"robot {ROBOT} renders no videos (its worker's render_videos setting)"
     )
     assert not [a for a in cluster.artifacts(other) if a["name"].endswith(".mp4")]
+
+    # asked for later, the videos of that old job come from a robot that renders them
+    cluster.stop_worker(ROBOT)
+    cluster.start_worker(ROBOT)
+    env = {"TRIFINGER_URL": cluster.base_url, "TRIFINGER_TOKEN": cluster.user_tokens["alice"]}
+    asked = CliRunner().invoke(
+        app, ["videos", str(other), "--wait", "--timeout", "120"], env=env, catch_exceptions=False
+    )
+    assert asked.exit_code == 0, asked.output
+    assert f"job {other}: videos ready (1 episode video)" in asked.stdout
+    assert "episode-000.mp4" in {a["name"] for a in cluster.artifacts(other)}

@@ -9,6 +9,7 @@ The real app on SQLite and PostgreSQL; robots play the internal API
 
 from __future__ import annotations
 
+import hashlib
 from typing import Any
 
 import server_fixtures as sf
@@ -221,3 +222,51 @@ def test_the_timeline_has_every_state_with_its_duration_then_the_videos(
     bob = cluster.user("bob")
     hidden = cluster.client.get(f"{API}/jobs/{job_id}/timeline", headers=bob.headers)
     assert hidden.status_code == 404
+
+
+def test_an_old_jobs_videos_are_asked_of_the_robot_that_ran_it(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    worker = cluster.robot("r1")
+    other = cluster.robot("r2")
+    job_id = cluster.submit_ok(alice, n_episodes=1, video=False, robot="r1")
+
+    def ask(user: sf.UserHandle = alice) -> Response:
+        return cluster.client.post(f"{API}/jobs/{job_id}/videos", headers=user.headers)
+
+    assert "after its end" in ask().json()["detail"]  # queued
+    claimed(cluster, worker, job_id)
+    worker.finish(job_id)
+    no_log = ask()
+    assert no_log.status_code == 409 and "no episode log" in no_log.json()["detail"]
+    log = b"\x89HDF\r\n\x1a\n not a real log"
+    assert worker.upload(job_id, "episodes.hdf5", log).is_success
+
+    bob = cluster.user("bob")
+    assert ask(bob).status_code == 404
+    asked = ask()
+    assert asked.status_code == 202, asked.text
+    assert asked.json()["video_state"] == "pending"
+    assert "asked for by alice" in asked.json()["video_message"]
+    assert ask().status_code == 409  # on its way already
+
+    # a command for the robot that ran it, in its heartbeat answer, and none for another
+    commands = worker.heartbeat()["commands"]
+    assert [(c["kind"], c["job_id"], c["attempt"]) for c in commands] == [
+        ("render_videos", job_id, 1)
+    ]
+    assert other.heartbeat()["commands"] == []
+    # the robot may download its own job's log, and no other robot may
+    path = f"{API}/internal/jobs/{job_id}/artifacts/episodes.hdf5"
+    fetched = cluster.client.get(path, params={"attempt": 1}, headers=worker.headers)
+    assert fetched.status_code == 200 and fetched.content == log
+    assert fetched.headers["x-checksum-sha256"] == hashlib.sha256(log).hexdigest()
+    refused = cluster.client.get(path, params={"attempt": 1}, headers=other.headers)
+    assert refused.status_code == 404
+    mine = cluster.client.get(path, params={"attempt": 1}, headers=alice.headers)
+    assert mine.status_code == 401
+
+    assert report_video(worker, job_id, "rendering").status_code == 204
+    assert worker.upload(job_id, "episode-000.mp4", b"\x00\x00\x00\x18ftypmp42").is_success
+    assert report_video(worker, job_id, "ready", message="1 episode video").status_code == 204
+    assert cluster.get_job(alice, job_id)["video_state"] == "ready"
+    assert "has its videos already" in ask().json()["detail"]

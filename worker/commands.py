@@ -8,6 +8,9 @@
     {"id": 7, "kind": "selftest", "robot_id": 3}   the self-test on a fresh robot with
                                           those faults, when no job runs (it waits for
                                           ``robot_lock``), reported with the command id
+    {"id": 10, "kind": "render_videos", "job_id": 42, "attempt": 1}
+                                          an old job's videos, asked for by its user: its
+                                          log downloaded into the video spool
 
 Each command is acknowledged (a self-test by its report), after which the server no
 longer sends it; one whose acknowledgement failed runs again from a later answer.
@@ -18,6 +21,7 @@ from __future__ import annotations
 import functools
 import logging
 import queue
+import shutil
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -29,10 +33,12 @@ from trifinger_cluster.client.robot_client import RobotClient
 from .backend import RobotBackend
 from .delivery import deliver
 from .faults import Fault, parse_fault
+from .job_types import EPISODES_FILE
 from .results import json_safe
 from .self_test import run_self_test
 from .settings import WorkerSettings
 from .sim_backend import SimRobot
+from .video_spool import VideoSpool
 
 log = logging.getLogger(__name__)
 
@@ -56,8 +62,10 @@ class CommandHandler:
         settings: WorkerSettings,
         robot_lock: threading.Lock,
         robot_factory: RobotFactory = sim_robot,
+        videos: VideoSpool | None = None,
     ) -> None:
         self.client = client
+        self.videos = videos
         self.settings = settings
         self.robot_lock = robot_lock
         self.robot_factory = robot_factory
@@ -140,6 +148,8 @@ class CommandHandler:
             return self._ack(command, {"faults": []})
         if kind == "selftest":
             return self._self_test(command)
+        if kind == "render_videos":
+            return self._render_videos(command)
         return self._ack(command, {"error": f"unknown command {kind!r}"})
 
     def _self_test(self, command: dict[str, Any]) -> bool:
@@ -171,6 +181,43 @@ class CommandHandler:
             f"command={command_id}",
         )
         return not isinstance(result, ApiError)
+
+    def _render_videos(self, command: dict[str, Any]) -> bool:
+        """An old job's log into the video spool: rendered, uploaded and reported as a
+        job's own videos are."""
+        job_id, attempt = int(command["job_id"]), int(command["attempt"])
+        if self.videos is None or not self.settings.render_videos:
+            why = "this robot renders no videos (its worker's render_videos setting)"
+            if self.videos is not None:
+                self.videos.report_unavailable(job_id, attempt, why)
+            return self._ack(command, {"error": why})
+        folder = self.settings.work_dir / f"render-{job_id}-attempt-{attempt}"
+        folder.mkdir(parents=True, exist_ok=True)
+        try:
+            downloaded = deliver(
+                "download_log",
+                functools.partial(
+                    self.client.download_artifact,
+                    job_id,
+                    attempt,
+                    EPISODES_FILE,
+                    folder / EPISODES_FILE,
+                ),
+                self.settings.control_report_patience_s,
+                f"job={job_id} command={command['id']}",
+            )
+            if isinstance(downloaded, ApiError):
+                self.videos.report_unavailable(
+                    job_id, attempt, f"the robot could not download the log: {downloaded}"
+                )
+                return self._ack(command, {"error": str(downloaded)})
+            order = self.videos.take(job_id, attempt, downloaded)
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
+        if order is None:
+            return self._ack(command, {"error": "the log could not be kept for rendering"})
+        self.videos.release(order)
+        return self._ack(command, {"spooled": True})
 
     def _ack(self, command: dict[str, Any], result: dict[str, Any]) -> bool:
         command_id = int(command["id"])

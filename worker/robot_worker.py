@@ -148,7 +148,8 @@ class RobotWorker:
         self._cpus = os.sched_getaffinity(0)
         #: held while a job or an operator's self-test uses the robot
         self.robot_lock = threading.Lock()
-        self.commands = CommandHandler(client, settings, self.robot_lock)
+        self.videos = VideoSpool(client, settings, lambda: self.robot)
+        self.commands = CommandHandler(client, settings, self.robot_lock, videos=self.videos)
         self.heartbeat = Heartbeat(
             client,
             settings.backend,
@@ -158,7 +159,6 @@ class RobotWorker:
             on_commands=self.commands.submit,
         )
         self.prefetcher = Prefetcher(client, settings, lambda: self.robot)
-        self.videos = VideoSpool(client, settings, lambda: self.robot)
 
     @classmethod
     def create(cls, settings: WorkerSettings) -> RobotWorker:

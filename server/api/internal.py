@@ -10,6 +10,7 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Query, Request, status
 from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse
 from sqlalchemy.exc import DBAPIError
 
 from trifinger_cluster.policy_interface.protocol.job_options import ActionNoise
@@ -22,7 +23,13 @@ from trifinger_cluster.policy_interface.protocol.robot_api import (
 
 from .. import claim_ahead, prefetch, videos
 from .. import robots as robot_service
-from ..artifacts import check_artifact_name, database_full_error, record_artifact, storage_full
+from ..artifacts import (
+    check_artifact_name,
+    database_full_error,
+    get_artifact,
+    record_artifact,
+    storage_full,
+)
 from ..data_collection import goal_offset
 from ..errors import Forbidden, Invalid, refusals
 from ..models import Job, Robot, RobotState
@@ -280,6 +287,30 @@ def report_video(
     attempt's artifacts, uploaded before ``ready`` is reported."""
     job = robot_service.own_job(session, _robot_in(session, robot), job_id)
     videos.record_report(session, job, body.attempt, body.state, body.message)
+
+
+@router.get(
+    "/jobs/{job_id}/artifacts/{name}",
+    operation_id="robot_download_artifact",
+    responses=refusals(404, 422),
+)
+def robot_download_artifact(
+    job_id: Id,
+    name: str,
+    attempt: IdQuery,
+    session: SessionDep,
+    robot: CurrentRobot,
+    store: StoreDep,
+) -> FileResponse:
+    """A file of one of this robot's jobs (the episode log of an old job whose videos
+    were asked for)."""
+    job = robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
+    artifact = get_artifact(session, job, name, attempt)
+    return FileResponse(
+        store.path(job.id, artifact.attempt, artifact.name),
+        filename=artifact.name,
+        headers={"X-Checksum-Sha256": artifact.sha256},
+    )
 
 
 @router.put(

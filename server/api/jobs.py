@@ -30,6 +30,7 @@ from ..schemas import (
     JobSubmitted,
     JobTimeline,
 )
+from ..video_requests import request_videos
 from .deps import (
     BearerDep,
     CurrentUser,
@@ -122,6 +123,21 @@ async def get_job(
 def get_job_timeline(job_id: Id, session: SessionDep, user: CurrentUser) -> JobTimeline:
     """The states the job went through, with how long it was in each, and its videos'."""
     return job_timeline(session, job_service.get_job(session, user, job_id))
+
+
+@router.post(
+    "/{job_id}/videos",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobPublic,
+    operation_id="request_job_videos",
+    responses=refusals(404, 409, 422),
+)
+def request_job_videos(job_id: Id, session: WriteSessionDep, user: CurrentUser) -> JobPublic:
+    """Render an ended job's episode videos now (it had none: too many episodes,
+    ``--no-video``, or they failed): the robot that ran it renders them from its log."""
+    job = job_service.get_job(session, _user_in(session, user), job_id)
+    request_videos(session, job, user)
+    return job_service.job_public(job)
 
 
 @router.post(

@@ -150,6 +150,7 @@ async function loadArtifacts() {
   if (changed(report)) await showReport(report);
   else if (!report) renderSelfTest($("self-test"), null, page.job);
   await renderVideos($("video-status"), $("videos"), page.job, artifacts, api);
+  showRenderButton(byName.has("episodes.hdf5"));
 }
 
 function hasRewardBins() {
@@ -260,6 +261,30 @@ async function onEvent(kind, event, lastId) {
 }
 
 // -- after the job's end: its videos ------------------------------------------------------
+
+/** An ended job without videos (not asked for, or unavailable) whose log is there may
+ * have them rendered now by the robot that ran it (POST {API}/jobs/{id}/videos). */
+function showRenderButton(hasLog) {
+  const state = page.job ? page.job.video_state || "off" : "off";
+  const may = page.job && page.job.is_final && hasLog && (state === "off" || state === "unavailable");
+  $("render-videos").classList.toggle("hidden", !may);
+}
+
+$("render-videos").addEventListener("click", async () => {
+  const button = $("render-videos");
+  button.disabled = true;
+  try {
+    renderJob(await api(`${API}/jobs/${jobId}/videos`, { method: "POST" }));
+    message("Asked the robot that ran the job to render its videos.", "ok");
+    await Promise.all([loadTimeline(), refreshArtifacts()]);
+    pollVideos();
+  } catch (error) {
+    if (error.status === 401) login.expired(error);
+    else message(explain(error, "Asking for the videos"));
+  } finally {
+    button.disabled = false;
+  }
+});
 
 /** While the robot still renders the videos, re-reads the job every VIDEO_POLL_MS; a
  * change of the videos' state brings the new timeline and artifacts (the videos). */
