@@ -292,7 +292,11 @@ def report_video(
 @router.get(
     "/jobs/{job_id}/artifacts/{name}",
     operation_id="robot_download_artifact",
-    responses=refusals(404, 422),
+    response_class=FileResponse,
+    responses={
+        **refusals(404, 422),
+        200: {"content": {"application/octet-stream": {}}, "description": "the file's bytes"},
+    },
 )
 def robot_download_artifact(
     job_id: Id,
@@ -308,6 +312,7 @@ def robot_download_artifact(
     artifact = get_artifact(session, job, name, attempt)
     return FileResponse(
         store.path(job.id, artifact.attempt, artifact.name),
+        media_type="application/octet-stream",
         filename=artifact.name,
         headers={"X-Checksum-Sha256": artifact.sha256},
     )
