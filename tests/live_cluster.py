@@ -37,8 +37,8 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import uvicorn
 from hostile_repos import GitRepo, git_repo, policy_repo
+from served_app import free_port, serve_in_thread
 from sqlalchemy import select
 
 from trifinger_cluster.policy_interface.protocol.names import robot_queue
@@ -57,7 +57,6 @@ __all__ = [
     "GitRepo",
     "RedisServer",
     "create_schema",
-    "free_port",
     "git_repo",
     "make_policy_repo",
     "start_cluster",
@@ -70,13 +69,6 @@ FINAL = {"succeeded", "failed", "cancelled", "timed_out"}
 KINEMATIC = {"TRIFINGER_WORKER_ROBOT_BACKEND": "kinematic"}
 #: the name of the admin user every cluster has (``cluster.client(ADMIN)``)
 ADMIN = "admin"
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
 
 
 def wait_for(predicate: Callable[[], Any], timeout: float, what: str, interval: float = 0.2) -> Any:
@@ -194,11 +186,6 @@ def create_schema(url: str, db: Database) -> None:
         Base.metadata.create_all(db.engine)
     else:
         upgrade(url)
-
-
-class _Uvicorn(uvicorn.Server):
-    def install_signal_handlers(self) -> None:  # the test process keeps its own
-        pass
 
 
 def settings_env(settings: ServerSettings) -> dict[str, str]:
@@ -637,20 +624,12 @@ def start_cluster(
     port = free_port()
     base_url = f"http://127.0.0.1:{port}"
     api: ApiProcess | None = None
-    server: _Uvicorn | None = None
-    server_thread: threading.Thread | None = None
+    serving = contextlib.ExitStack()
     if api_process:
         api = ApiProcess(server_settings, port, folder / "api.log")
         api.start()
     else:
-        server = _Uvicorn(
-            uvicorn.Config(
-                create_app(server_settings, db), host="127.0.0.1", port=port, log_level="warning"
-            )
-        )
-        server_thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
-        server_thread.start()
-        wait_for(lambda: server is not None and server.started, 20, "the server to start", 0.05)
+        serving.enter_context(serve_in_thread(create_app(server_settings, db), port=port))
 
     stop_dispatcher = threading.Event()
     dispatcher = Dispatcher(db, server_settings, celery_sender(server_settings))
@@ -687,9 +666,7 @@ def start_cluster(
         dispatcher_thread.join(10)
         if api is not None:
             api.stop()
-        if server is not None and server_thread is not None:
-            server.should_exit = True
-            server_thread.join(10)
+        serving.close()
         for client in clients.values():
             client.close()
         db.dispose()

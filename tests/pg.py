@@ -34,7 +34,6 @@ import pwd
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import tempfile
 import time
@@ -46,6 +45,7 @@ from typing import Any
 
 import psycopg
 import pytest
+from served_app import free_port
 
 #: Where Debian and Ubuntu put the server binaries, one directory per major version.
 DEFAULT_SEARCH = ("/usr/lib/postgresql/*/bin",)
@@ -100,13 +100,6 @@ def find_postgres_bin(search: tuple[str, ...] = DEFAULT_SEARCH) -> Path:
         f"PostgreSQL server binaries not found (looked in {', '.join(search)} and PATH); "
         + INSTALL_HINT
     )
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
 
 
 _running: set[PostgresServer] = set()

@@ -22,7 +22,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -30,9 +29,8 @@ from pathlib import Path
 import pg
 import pytest
 import server_fixtures as sf
-import uvicorn
 from fastapi.testclient import TestClient
-from live_cluster import free_port, wait_for
+from served_app import serve_in_thread
 
 from trifinger_cluster.server import alerts
 from trifinger_cluster.server.app import create_app
@@ -55,11 +53,6 @@ CHECKS = [
     "response_headers_conformance",
     "response_schema_conformance",
 ]
-
-
-class _Uvicorn(uvicorn.Server):
-    def install_signal_handlers(self) -> None:  # the test process keeps its own
-        pass
 
 
 def _seed(cluster: sf.Cluster) -> dict[str, dict[str, str]]:
@@ -106,20 +99,10 @@ def served(
     db = Database(url)
     with TestClient(create_app(server_settings, db)) as client:
         callers = _seed(sf.Cluster(server_settings, db, client))
-    port = free_port()
-    server = _Uvicorn(
-        uvicorn.Config(
-            create_app(server_settings, db), host="127.0.0.1", port=port, log_level="warning"
-        )
-    )
-    thread = threading.Thread(target=server.run, name="uvicorn-fuzz", daemon=True)
-    thread.start()
-    wait_for(lambda: server.started, 30, "uvicorn to start", 0.05)
     try:
-        yield f"http://127.0.0.1:{port}", callers
+        with serve_in_thread(create_app(server_settings, db), name="uvicorn-fuzz") as url:
+            yield url, callers
     finally:
-        server.should_exit = True
-        thread.join(30)
         db.dispose()
 
 

@@ -17,7 +17,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +25,6 @@ from typing import Any
 import httpx
 import pytest
 import server_fixtures as sf
-import uvicorn
 from live_cluster import (
     KINEMATIC,
     RedisServer,
@@ -35,6 +33,7 @@ from live_cluster import (
     start_cluster,
     wait_for,
 )
+from served_app import serve_in_thread
 from small_disk import fill, tmpfs
 
 from trifinger_cluster.server import auth
@@ -122,28 +121,6 @@ def make_world(database: Path, artifact_dir: Path) -> World:
     )
 
 
-@contextlib.contextmanager
-def uvicorn_thread(world: World) -> Iterator[str]:
-    """The real app under uvicorn, in a thread of the test; yields its URL."""
-    port = free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(
-            create_app(world.settings, world.db), host="127.0.0.1", port=port, log_level="warning"
-        )
-    )
-    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        assert thread.is_alive() and time.monotonic() < deadline, "the API did not start"
-        time.sleep(0.05)
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(timeout=10)
-
-
 def claim_a_job(world: World, http: httpx.Client) -> int:
     """The robot beats, alice submits, one dispatcher round, the robot claims: attempt 1."""
     beat = http.post(f"{API}/internal/robots/heartbeat", headers=world.robot_headers)
@@ -167,7 +144,10 @@ def claim_a_job(world: World, http: httpx.Client) -> int:
 def live_server(database: Path, artifact_dir: Path) -> Iterator[Live]:
     world = make_world(database, artifact_dir)
     try:
-        with uvicorn_thread(world) as url, httpx.Client(base_url=url, timeout=60) as http:
+        with (
+            serve_in_thread(create_app(world.settings, world.db)) as url,
+            httpx.Client(base_url=url, timeout=60) as http,
+        ):
             job_id = claim_a_job(world, http)
             yield Live(http, world.user_headers, world.robot_headers, job_id, artifact_dir)
     finally:

@@ -40,7 +40,8 @@ import httpx
 import pytest
 import redis
 from hostile_repos import policy_repo
-from pg import PostgresServer, free_port
+from pg import PostgresServer
+from served_app import free_port
 
 from trifinger_cluster.server.cli import listen_message
 from trifinger_cluster.worker.settings import WorkerSettings

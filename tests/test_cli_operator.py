@@ -9,7 +9,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from live_cluster import Cluster, RedisServer, free_port, start_cluster
+from live_cluster import Cluster, RedisServer, start_cluster
+from served_app import free_port
 from typer.testing import CliRunner, Result
 
 from trifinger_cluster.client.config import save_config

@@ -14,7 +14,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from live_cluster import Cluster, RedisServer, free_port, make_policy_repo, start_cluster
+from live_cluster import Cluster, RedisServer, make_policy_repo, start_cluster
+from served_app import free_port
 
 from trifinger_cluster.client.api import (
     ApiError,

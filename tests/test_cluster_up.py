@@ -29,7 +29,8 @@ import h5py
 import httpx
 import pytest
 from hostile_repos import git_repo
-from live_cluster import free_port, wait_for
+from live_cluster import wait_for
+from served_app import free_port
 
 from trifinger_cluster.worker.robot_token import ConfigurationError, read_token_file
 

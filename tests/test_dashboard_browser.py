@@ -15,9 +15,6 @@ from __future__ import annotations
 import io
 import os
 import shutil
-import socket
-import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,10 +24,10 @@ import httpx
 import numpy as np
 import pytest
 import server_fixtures as sf
-import uvicorn
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.image import imread
+from served_app import serve_in_thread
 
 from trifinger_cluster.server import auth
 from trifinger_cluster.server.app import create_app
@@ -62,13 +59,6 @@ try:
     from playwright.sync_api import Browser, expect, sync_playwright
 except ImportError as error:  # an error, not a skip: CI must run these
     raise ImportError(INSTALL_HINT) from error
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 @dataclass
@@ -130,21 +120,11 @@ def live(tmp_path: Path) -> Iterator[Live]:
     settings = sf.test_settings(url, tmp_path / "artifacts", max_request_bytes=1024 * 1024)
     upgrade(url)
     db = Database(url)
-    port = _free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(create_app(settings, db), host="127.0.0.1", port=port, log_level="warning")
-    )
-    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 20
-    while not server.started:
-        assert thread.is_alive() and time.monotonic() < deadline, "the API did not start"
-        time.sleep(0.05)
-    base = f"http://127.0.0.1:{port}"
-    with httpx.Client(base_url=base, timeout=10) as http:
+    with (
+        serve_in_thread(create_app(settings, db)) as base,
+        httpx.Client(base_url=base, timeout=10) as http,
+    ):
         yield Live(base, db, settings, http, [])
-    server.should_exit = True
-    thread.join(timeout=10)
     db.dispose()
 
 

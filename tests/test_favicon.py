@@ -8,7 +8,6 @@ chromium driven by Playwright, against uvicorn on a free port).
 from __future__ import annotations
 
 import struct
-import threading
 import time
 import zlib
 from collections.abc import Iterator
@@ -16,13 +15,12 @@ from pathlib import Path
 
 import pytest
 import server_fixtures as sf
-import uvicorn
 from playwright.sync_api import Browser
+from served_app import serve_in_thread
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from test_dashboard_browser import (  # noqa: F401 (the fixtures browser, live)
     TIMEOUT_MS,
     Live,
-    _free_port,
     browser,
     live,
 )
@@ -112,17 +110,8 @@ def logged_server(tmp_path: Path) -> Iterator[tuple[str, RequestLog]]:
     upgrade(url)
     db = Database(url)
     log = RequestLog(create_app(settings, db))
-    port = _free_port()
-    server = uvicorn.Server(uvicorn.Config(log, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, name="uvicorn", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 20
-    while not server.started:
-        assert thread.is_alive() and time.monotonic() < deadline, "the API did not start"
-        time.sleep(0.05)
-    yield f"http://127.0.0.1:{port}", log
-    server.should_exit = True
-    thread.join(timeout=10)
+    with serve_in_thread(log) as url:
+        yield url, log
     db.dispose()
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from hostile_repos import PACKAGE as FILES_PACKAGE
 from hostile_repos import policy_files
-from live_cluster import free_port
+from served_app import free_port
 from typer.testing import CliRunner, Result
 
 from trifinger_cluster.client.cli import app

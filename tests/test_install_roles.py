@@ -8,13 +8,13 @@ One venv for every check (about 10 s of pip, most of it numpy and the build back
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 import venv
 from pathlib import Path
 
 import pytest
+from served_app import free_port
 
 from trifinger_cluster.client.exit_codes import ExitCode
 
@@ -103,12 +103,6 @@ def test_no_robot_or_server_packages(plain: Path, module: str) -> None:
     done = run(plain, "python", "-c", f"import {module}")
     assert done.returncode != 0
     assert f"No module named '{module}'" in done.stderr
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
 
 
 def test_submit_to_an_unreachable_server_says_so(plain: Path, tmp_path: Path) -> None:

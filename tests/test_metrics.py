@@ -3,47 +3,24 @@ prometheus_client's own parser."""
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Iterator
 from typing import Any
 
 import httpx
 import pytest
-import uvicorn
-from alert_receivers import free_port
 from prometheus_client.parser import text_string_to_metric_families
+from served_app import serve_in_thread
 from server_fixtures import Cluster, ClusterFactory
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.app import create_app
 
 
-class _Server(uvicorn.Server):
-    def install_signal_handlers(self) -> None:
-        pass
-
-
 @pytest.fixture
 def served(make_cluster: ClusterFactory) -> Iterator[tuple[Cluster, str]]:
     cluster = make_cluster(alert_delivery_interval_s=0)
-    port = free_port()
-    server = _Server(
-        uvicorn.Config(
-            create_app(cluster.settings, cluster.db),
-            host="127.0.0.1",
-            port=port,
-            log_level="warning",
-        )
-    )
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    while not server.started:
-        thread.join(0.05)
-    try:
-        yield cluster, f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(10)
+    with serve_in_thread(create_app(cluster.settings, cluster.db)) as url:
+        yield cluster, url
 
 
 def scrape(url: str) -> dict[str, list[Any]]:

@@ -20,8 +20,9 @@ import httpx
 import pytest
 from celery import Celery
 from hostile_repos import policy_repo
-from live_cluster import Cluster, RedisServer, free_port, start_cluster, states_of, wait_for
+from live_cluster import Cluster, RedisServer, start_cluster, states_of, wait_for
 from policies import scripted_push_repo
+from served_app import free_port
 
 from trifinger_cluster.client.http import ApiError, HttpClient, RetryPolicy, ServerUnreachable
 from trifinger_cluster.client.robot_client import RobotClient

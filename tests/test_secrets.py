@@ -27,8 +27,9 @@ from typing import Any
 
 import httpx
 import pytest
-from live_cluster import free_port, wait_for
+from live_cluster import wait_for
 from pydantic import ValidationError
+from served_app import free_port
 
 from trifinger_cluster.server.local_secrets import (
     SECRETS_FILE,

@@ -293,7 +293,7 @@ def test_remote_urls_become_what_the_cluster_fetches(tmp_path: Path) -> None:
 
 
 def test_unreachable_server_exits_3_naming_the_url(tmp_path: Path) -> None:
-    from live_cluster import free_port
+    from served_app import free_port
 
     url = f"http://127.0.0.1:{free_port()}"
     result = run(["status", "1", "--url", url, "--token", "tfr_x"])

@@ -5,7 +5,6 @@ own poll is 30 s, and a stream of another job hears nothing."""
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -14,8 +13,8 @@ from typing import Any
 
 import httpx
 import pytest
-import uvicorn
 from live_cluster import RedisServer
+from served_app import serve_in_thread
 from server_fixtures import API, Cluster, ClusterFactory
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
@@ -85,21 +84,8 @@ def served(cluster: Cluster) -> Iterator[tuple[Cluster, str, Any]]:
     client does not stream while the app runs): its URL and its event hub."""
     app = create_app(cluster.settings, cluster.db)
     app.state.event_hub.poll_s = LONG_POLL_S
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
-    server = _Uvicorn(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    _until(lambda: server.started, 20.0)
-    yield cluster, f"http://127.0.0.1:{port}", app.state.event_hub
-    server.should_exit = True
-    thread.join(10)
-
-
-class _Uvicorn(uvicorn.Server):
-    def install_signal_handlers(self) -> None:  # the test process keeps its own
-        pass
+    with serve_in_thread(app) as url:
+        yield cluster, url, app.state.event_hub
 
 
 class _Stream:
