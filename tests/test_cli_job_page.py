@@ -18,7 +18,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -26,8 +25,7 @@ from typing import Any
 import numpy as np
 import pytest
 import server_fixtures as sf
-import uvicorn
-from live_cluster import free_port
+from served_app import serve_in_thread
 from server_fixtures import Cluster, UserHandle, Worker
 from typer.testing import CliRunner, Result
 
@@ -66,27 +64,8 @@ def _isolated_config(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
 @pytest.fixture
 def served(cluster: Cluster) -> Iterator[str]:
     """The cluster's app under uvicorn (the CLI's HTTP), on the cluster's database."""
-    port = free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(
-            create_app(cluster.settings, cluster.db),
-            host="127.0.0.1",
-            port=port,
-            log_level="warning",
-        )
-    )
-    server.install_signal_handlers = lambda: None  # type: ignore[method-assign]
-    thread = threading.Thread(target=server.run, name="uvicorn-cli", daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        assert thread.is_alive() and time.monotonic() < deadline, "the API did not start"
-        time.sleep(0.05)
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(timeout=10)
+    with serve_in_thread(create_app(cluster.settings, cluster.db), name="uvicorn-cli") as url:
+        yield url
 
 
 @pytest.fixture
@@ -404,9 +383,19 @@ def test_download_waits_for_the_videos(
     assert "still pending after 0.5 s" in gave_up.stderr
     assert (out / "results.json").exists() and not (out / "episode-000.mp4").exists()
 
-    # the robot renders them while download waits
+    # the robot renders them while download waits (once it waits: a loaded machine may
+    # be slow to get there, and the videos must still be pending when it looks)
+    waiting = threading.Event()
+    wait_videos = client_api.TrifingerClient.wait_videos
+
+    def waits(self: client_api.TrifingerClient, *args: Any, **kwargs: Any) -> Any:
+        waiting.set()
+        return wait_videos(self, *args, **kwargs)
+
+    monkeypatch.setattr(client_api.TrifingerClient, "wait_videos", waits)
+
     def robot_renders() -> None:
-        time.sleep(0.5)
+        assert waiting.wait(30), "download never waited for the videos"
         render_videos(robot, job_id)
 
     renderer = threading.Thread(target=robot_renders)
