@@ -1,6 +1,6 @@
 """The dispatcher process: reap silent robots, give up on evaluation jobs whose robot
-stays out of service, queue the jobs data collections need, assign queued jobs, send
-them to Celery. It needs no API process.
+stays out of service and on videos whose robot sends no news, queue the jobs data
+collections need, assign queued jobs, send them to Celery. It needs no API process.
 
 The server sends ``run_job(job_id)`` by task name to the robot's own queue and imports
 no worker code. Only ids cross the broker, never pickles.
@@ -18,7 +18,7 @@ from celery import Celery
 
 from trifinger_cluster.policy_interface.protocol.names import RUN_JOB_TASK, robot_queue
 
-from . import wakeup
+from . import videos, wakeup
 from .data_collection import top_up
 from .db import Database
 from .dispatch import (
@@ -149,6 +149,8 @@ class Dispatcher:
                 log.warning(
                     "event=robot_wait_expired job=%s evaluation=%s", job.id, job.evaluation_id
                 )
+            for job in videos.expire_overdue(session, self.settings):
+                log.warning("event=videos_overdue job=%s", job.id)
             for job in top_up(session, self.settings):
                 log.info("event=collection_job job=%s collection=%s", job.id, job.collection_id)
             assignments = assign(session, self.settings) + unclaimed(session)

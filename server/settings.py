@@ -153,6 +153,10 @@ class ServerSettings(BaseSettings):
     #: while the robot is out of service (draining, deactivated, offline); then the job
     #: is cancelled and the evaluation counts that robot's trial as missing.
     evaluation_robot_wait_s: float = 3600.0
+    #: How long a job's videos (pending or rendering) may go without news from its robot
+    #: after the job's end before they are unavailable (the robot renders at idle
+    #: priority, between realtime jobs: a day leaves it room). A late delivery still counts.
+    video_wait_s: float = 24 * 3600.0
 
     # -- alerts (server/alerts.py, server/notify.py) --------------------------------------
     #: SMTP server for alert mails; no mail is sent while it is empty

@@ -14,18 +14,32 @@ module keeps the state the job page and ``trifinger-submit`` show.
            \\-> unavailable <-/           no steps, the robot renders none, or it failed
 
 A host-error retry starts again at ``pending``: the videos belong to the attempt whose
-log they show.
+log they show. Videos a robot leaves without news for ``video_wait_s`` after the job's
+end (the robot is gone, or its spool was lost) become ``unavailable`` too, so no job
+shows "rendering" forever; the robot's late delivery still counts, and the researcher
+may ask again (``video_requests.py``).
 """
 
 from __future__ import annotations
 
+from datetime import datetime, timedelta
+
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.protocol.job_options import wants_videos
-from trifinger_cluster.policy_interface.protocol.names import JobStatus, VideoState
+from trifinger_cluster.policy_interface.protocol.names import (
+    FINAL_STATES,
+    JobStatus,
+    VideoState,
+)
 
 from .errors import Conflict, Invalid
-from .models import Job, JobEvent
+from .models import Job, JobEvent, Robot, utcnow
+from .settings import ServerSettings
+
+#: the states in which the server waits for the robot's next report
+_AWAITED = (VideoState.PENDING.value, VideoState.RENDERING.value)
 
 #: the moves a robot's report may make
 _NEXT: dict[VideoState, frozenset[VideoState]] = {
@@ -33,6 +47,8 @@ _NEXT: dict[VideoState, frozenset[VideoState]] = {
     VideoState.RENDERING: frozenset(
         {VideoState.RENDERING, VideoState.READY, VideoState.UNAVAILABLE}
     ),
+    # the server gave up waiting (``expire_overdue``), but the robot's videos still came
+    VideoState.UNAVAILABLE: frozenset({VideoState.RENDERING, VideoState.READY}),
 }
 
 
@@ -106,3 +122,47 @@ def record_report(
             data={"state": state.value, "message": message, "attempt": attempt},
         )
     )
+
+
+def expire_overdue(
+    session: Session, settings: ServerSettings, now: datetime | None = None
+) -> list[Job]:
+    """Ended jobs whose videos had no news from their robot for ``video_wait_s`` (since
+    the job's end, or the robot's last report or the last request) are ``unavailable``
+    now, with why and what to do. Takes the caller's session; no commit."""
+    now = utcnow() if now is None else now
+    cutoff = now - timedelta(seconds=settings.video_wait_s)
+    last_news = (
+        select(JobEvent.job_id, func.max(JobEvent.created_at).label("at"))
+        .where(JobEvent.kind == "video")
+        .group_by(JobEvent.job_id)
+        .subquery()
+    )
+    overdue = session.scalars(
+        select(Job)
+        .outerjoin(last_news, last_news.c.job_id == Job.id)
+        .where(
+            Job.video_state.in_(_AWAITED),
+            Job.state.in_(list(FINAL_STATES)),
+            func.coalesce(last_news.c.at, Job.finished_at) < cutoff,
+        )
+        .with_for_update(of=Job)
+    ).all()
+    for job in overdue:
+        robot = None if job.robot_id is None else session.get(Robot, job.robot_id)
+        who = "its robot" if robot is None else f"robot {robot.name}"
+        hours = settings.video_wait_s / 3600
+        message = (
+            f"{who} sent no news of the videos for {hours:g} h; they may still come, "
+            f"or ask again with `trifinger-submit videos {job.id}`"
+        )
+        job.video_state = VideoState.UNAVAILABLE.value
+        job.video_message = message
+        session.add(
+            JobEvent(
+                job_id=job.id,
+                kind="video",
+                data={"state": job.video_state, "message": message, "attempt": job.attempt},
+            )
+        )
+    return list(overdue)

@@ -1,7 +1,7 @@
 """A job's episode videos on the server, through the real HTTP API: asked for by default
 for small jobs, told to the robot in its claim, reported by the robot only after the
 job's end, uploaded as the attempt's artifacts, started again by a retry, settled when
-no robot will render them; and the job's timeline.
+no robot will render them or its robot sends no news; and the job's timeline.
 
 The real app on SQLite and PostgreSQL; robots play the internal API
 (``server_fixtures``).
@@ -10,6 +10,7 @@ The real app on SQLite and PostgreSQL; robots play the internal API
 from __future__ import annotations
 
 import hashlib
+from datetime import timedelta
 from typing import Any
 
 import server_fixtures as sf
@@ -18,6 +19,7 @@ from server_fixtures import API, Cluster, Worker
 
 from trifinger_cluster.policy_interface.protocol.job_options import VIDEO_DEFAULT_MAX_EPISODES
 from trifinger_cluster.policy_interface.protocol.names import VideoState
+from trifinger_cluster.server import videos
 
 cluster = sf.cluster
 make_cluster = sf.make_cluster
@@ -270,3 +272,60 @@ def test_an_old_jobs_videos_are_asked_of_the_robot_that_ran_it(cluster: Cluster)
     assert report_video(worker, job_id, "ready", message="1 episode video").status_code == 204
     assert cluster.get_job(alice, job_id)["video_state"] == "ready"
     assert "has its videos already" in ask().json()["detail"]
+
+
+def test_videos_without_news_are_unavailable_after_the_wait_and_a_late_delivery_counts(
+    cluster: Cluster,
+) -> None:
+    alice = cluster.user("alice")
+    worker = cluster.robot("r1")
+    silent = cluster.submit_ok(alice, n_episodes=1, robot="r1")
+    claimed(cluster, worker, silent)
+    worker.finish(silent)
+    rendering = cluster.submit_ok(alice, n_episodes=1, robot="r1")
+    claimed(cluster, worker, rendering)
+    worker.finish(rendering)
+    assert report_video(worker, rendering, "rendering").status_code == 204
+    ended = cluster.job_row(rendering).finished_at
+    assert ended is not None
+
+    def expire(after_s: float) -> list[int]:
+        with cluster.db.write() as session:
+            now = ended + timedelta(seconds=after_s)
+            return [job.id for job in videos.expire_overdue(session, cluster.settings, now)]
+
+    wait_s = cluster.settings.video_wait_s
+    assert wait_s == 24 * 3600
+    assert expire(wait_s - 60) == []  # a day leaves an idle-priority renderer room
+    assert sorted(expire(wait_s + 60)) == [silent, rendering]
+    assert expire(wait_s + 120) == []  # settled once
+    job = cluster.get_job(alice, silent)
+    assert job["video_state"] == "unavailable"
+    assert "robot r1 sent no news of the videos for 24 h" in job["video_message"]
+    assert f"trifinger-submit videos {silent}" in job["video_message"]
+    assert [e["state"] for e in cluster.events(rendering, "video")] == [
+        "rendering",
+        "unavailable",
+    ]
+
+    # the robot was only slow: its videos still come, and win over the server's guess
+    assert worker.upload(rendering, "episode-000.mp4", b"\x00\x00\x00\x18ftypmp42").is_success
+    assert report_video(worker, rendering, "ready", message="1 episode video").status_code == 204
+    assert cluster.get_job(alice, rendering)["video_state"] == "ready"
+    # and the researcher may ask again for the silent one
+    assert worker.upload(silent, "episodes.hdf5", b"\x89HDF\r\n\x1a\n").is_success
+    again = cluster.client.post(f"{API}/jobs/{silent}/videos", headers=alice.headers)
+    assert again.status_code == 202 and again.json()["video_state"] == "pending"
+
+
+def test_the_dispatcher_settles_overdue_videos(make_cluster: sf.ClusterFactory) -> None:
+    cluster = make_cluster(video_wait_s=0)
+    alice = cluster.user("alice")
+    worker = cluster.robot("r1")
+    job_id = cluster.submit_ok(alice, n_episodes=1)
+    claimed(cluster, worker, job_id)
+    cluster.dispatch()
+    assert cluster.get_job(alice, job_id)["video_state"] == "pending"  # running: not overdue
+    worker.finish(job_id)
+    cluster.dispatch()
+    assert cluster.get_job(alice, job_id)["video_state"] == "unavailable"
