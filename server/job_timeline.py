@@ -9,6 +9,7 @@ from datetime import datetime
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from trifinger_cluster.policy_interface.protocol.names import VideoState
 from trifinger_cluster.policy_interface.protocol.researcher_api import (
     JobTimeline,
     TimelineEntry,
@@ -28,7 +29,7 @@ def job_timeline(session: Session, job: Job, now: datetime | None = None) -> Job
         .order_by(JobEvent.id)
     ).all()
     attempt = 1
-    states: list[dict[str, object]] = []
+    states: list[TimelineEntry] = []
     videos: list[TimelineEntry] = []
     for event in events:
         data = event.data
@@ -40,54 +41,39 @@ def job_timeline(session: Session, job: Job, now: datetime | None = None) -> Job
                     attempt=int(data.get("attempt", attempt)),
                     at=event.created_at,
                     duration_s=None,
-                    message=data.get("message") or None,
+                    message=_text(data.get("message")),
                 )
             )
             continue
         if starts_attempt(data):
             attempt += 1
         states.append(
-            {
-                "state": str(data.get("to")),
-                "attempt": attempt,
-                "at": event.created_at,
-                "message": data.get("reason"),
-                "robot": data.get("robot"),
-            }
-        )
-    entries: list[TimelineEntry] = []
-    for i, entry in enumerate(states):
-        at = entry["at"]
-        assert isinstance(at, datetime)
-        last = i == len(states) - 1
-        if not last:
-            following = states[i + 1]["at"]
-            assert isinstance(following, datetime)
-            duration: float | None = (following - at).total_seconds()
-        else:
-            duration = None if job.state.is_final else (now - at).total_seconds()
-        entries.append(
             TimelineEntry(
                 kind="state",
-                state=str(entry["state"]),
-                attempt=int(entry["attempt"]),  # type: ignore[call-overload]
-                at=at,
-                duration_s=None if duration is None else max(0.0, duration),
-                current=last and not job.state.is_final,
-                message=entry["message"] if isinstance(entry["message"], str) else None,
-                robot=entry["robot"] if isinstance(entry["robot"], str) else None,
+                state=str(data.get("to")),
+                attempt=attempt,
+                at=event.created_at,
+                duration_s=None,
+                message=_text(data.get("reason")),
+                robot=_text(data.get("robot")),
             )
         )
-    # video steps: each lasts until the next one
-    for i, video in enumerate(videos):
-        end = videos[i + 1].at if i + 1 < len(videos) else None
-        settled = video.state in ("ready", "unavailable")
-        duration = (end - video.at).total_seconds() if end else None
-        if end is None and not settled:
-            duration = (now - video.at).total_seconds()
-        entries.append(
-            video.model_copy(
-                update={"duration_s": duration, "current": end is None and not settled}
-            )
-        )
+    videos_going_on = bool(videos) and not VideoState(videos[-1].state).is_settled
+    entries = _timed(states, not job.state.is_final, now) + _timed(videos, videos_going_on, now)
     return JobTimeline(job_id=job.id, state=job.state, entries=entries)
+
+
+def _timed(steps: list[TimelineEntry], going_on: bool, now: datetime) -> list[TimelineEntry]:
+    """Each step lasts until the next one; the last one until ``now`` while it is
+    ``going_on`` (then it is the current one), else it has no duration."""
+    timed = []
+    for i, step in enumerate(steps):
+        last = i == len(steps) - 1
+        end = (now if going_on else None) if last else steps[i + 1].at
+        duration = None if end is None else max(0.0, (end - step.at).total_seconds())
+        timed.append(step.model_copy(update={"duration_s": duration, "current": last and going_on}))
+    return timed
+
+
+def _text(value: object) -> str | None:
+    return value if isinstance(value, str) and value else None
