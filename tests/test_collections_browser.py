@@ -1,5 +1,5 @@
 """The dashboard's data-collections page in a real browser (Debian's chromium driven by
-Playwright, against uvicorn on a free port), the harness of ``test_dashboard_browser``.
+Playwright, against uvicorn on a free port), ``browser_harness``.
 
 A researcher's Push collection runs to its target on three fake robots through the
 internal API, as their workers report: counted jobs that upload a real ``episodes.hdf5``
@@ -16,19 +16,19 @@ from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
+from browser_harness import (  # noqa: F401 (the fixtures browser, live)
+    API,
+    TIMEOUT_MS,
+    Live,
+    browser,
+    check_not_blank,
+    keep_screenshot,
+    live,
+)
 from fastapi.testclient import TestClient
 from playwright.sync_api import Browser, Dialog, Page, expect
 from server_fixtures import REPOSITORY, Worker
 from sqlalchemy import select
-from test_dashboard_browser import (  # noqa: F401 (the fixtures browser, live)
-    API,
-    TIMEOUT_MS,
-    Live,
-    _keep,
-    browser,
-    check_not_blank,
-    live,
-)
 
 from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE, EpisodeLogWriter
 from trifinger_cluster.datasets.records import EpisodeEnd, EpisodeRecord, Goal
@@ -508,7 +508,7 @@ def test_collections_page_for_a_researcher(live: Live, browser: Browser, tmp_pat
     shot = tmp_path / "dashboard-collections.png"
     page.screenshot(path=str(shot), full_page=True)
     check_not_blank(shot)
-    _keep(shot)
+    keep_screenshot(shot)
 
     # the failed one says why it stopped
     page.click('#collections tr[data-name="broken-policy"] a.collection-link')

@@ -1,145 +1,32 @@
-"""The dashboard in a real browser: Debian's ``chromium`` (headless) driven by Playwright,
-against the real API server (uvicorn on a free port, a migrated SQLite database).
-
-Robot activity is faked the way workers report it: the internal API with each robot's
-own token (heartbeats, self-tests, a claimed job with progress, artifacts).
-
-The browser must be the system's: ``scripts/install-system-deps.sh`` installs Debian's
-``chromium``; ``pip install -e .[test]`` installs Playwright. ``playwright install``
-(which downloads browsers) is never needed. Screenshots go to the test's ``tmp_path``,
-and also to ``$TRIFINGER_SCREENSHOT_DIR`` if that is set (to look at them).
+"""The dashboard in a real browser (``browser_harness``: Debian's chromium driven by
+Playwright, against the real API server): the fleet view, drain with live updates, the
+job page, and what needs an operator.
 """
 
 from __future__ import annotations
 
 import io
-import os
-import shutil
-from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
-import pytest
 import server_fixtures as sf
+from browser_harness import (  # noqa: F401 (the fixtures browser, live)
+    API,
+    TIMEOUT_MS,
+    Live,
+    browser,
+    check_not_blank,
+    keep_screenshot,
+    live,
+)
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from matplotlib.image import imread
-from served_app import serve_in_thread
+from playwright.sync_api import Browser, expect
 
-from trifinger_cluster.server import auth
-from trifinger_cluster.server.app import create_app
-from trifinger_cluster.server.db import Database
-from trifinger_cluster.server.dispatch import Assignment
 from trifinger_cluster.server.dispatcher import Dispatcher
-from trifinger_cluster.server.migrate import upgrade
-from trifinger_cluster.server.models import Robot, RobotState, Role
-
-CHROMIUM = Path(os.environ.get("TRIFINGER_CHROMIUM", "/usr/bin/chromium"))
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
-INSTALL_HINT = (
-    "the browser tests need Debian's chromium (bash scripts/install-system-deps.sh) and "
-    "Playwright for Python (pip install -e '.[test]'); never `playwright install`"
-)
-TIMEOUT_MS = 15_000
-API = "/api/v1"
-
-try:
-    from playwright.sync_api import Browser, expect, sync_playwright
-except ImportError as error:  # an error, not a skip: CI must run these
-    raise ImportError(INSTALL_HINT) from error
-
-
-@dataclass
-class Live:
-    """The running server, its database, and a way to act as users and robots."""
-
-    base: str
-    db: Database
-    settings: Any
-    http: httpx.Client
-    sent: list[Assignment]
-
-    def user(self, name: str, role: Role = Role.RESEARCHER) -> str:
-        with self.db.write() as session:
-            user = auth.create_user(session, name, role)
-            return auth.issue_user_token(session, user, self.settings.token_pepper)
-
-    def robot(self, name: str) -> str:
-        with self.db.write() as session:
-            robot = Robot(name=name, backend="sim", state=RobotState.OFFLINE)
-            session.add(robot)
-            session.flush()
-            return auth.issue_robot_token(session, robot, self.settings.token_pepper)
-
-    def post(self, path: str, token: str, **kwargs: Any) -> httpx.Response:
-        return self.http.post(path, headers={"Authorization": f"Bearer {token}"}, **kwargs)
-
-    def get(self, path: str, token: str, **kwargs: Any) -> httpx.Response:
-        return self.http.get(path, headers={"Authorization": f"Bearer {token}"}, **kwargs)
-
-    def internal(self, token: str, path: str, **kwargs: Any) -> httpx.Response:
-        response = self.post(f"{API}/internal{path}", token, **kwargs)
-        assert response.status_code in (200, 204), response.text
-        return response
-
-    def self_test(self, robot_token: str, joint_error: float, threshold: float = 0.2) -> None:
-        checks = [
-            {
-                "name": f"reach_pose_{i}",
-                "passed": joint_error + i * 0.002 <= threshold,
-                "value": joint_error + i * 0.002,
-                "threshold": threshold,
-                "bound": "max",
-                "detail": "",
-            }
-            for i in range(3)
-        ]
-        passed = all(c["passed"] for c in checks)
-        self.internal(
-            robot_token,
-            "/robots/self-test",
-            json={"passed": passed, "summary": f"max error {joint_error}", "checks": checks},
-        )
-
-
-@pytest.fixture
-def live(tmp_path: Path) -> Iterator[Live]:
-    url = f"sqlite:///{tmp_path / 'server.db'}"
-    settings = sf.test_settings(url, tmp_path / "artifacts", max_request_bytes=1024 * 1024)
-    upgrade(url)
-    db = Database(url)
-    with (
-        serve_in_thread(create_app(settings, db)) as base,
-        httpx.Client(base_url=base, timeout=10) as http,
-    ):
-        yield Live(base, db, settings, http, [])
-    db.dispose()
-
-
-@pytest.fixture
-def browser() -> Iterator[Browser]:
-    if not CHROMIUM.exists():
-        pytest.fail(f"{CHROMIUM} not found: {INSTALL_HINT}")
-    with sync_playwright() as playwright:
-        browser = playwright.chromium.launch(
-            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
-        )
-        try:
-            yield browser
-        finally:
-            browser.close()
+from trifinger_cluster.server.models import Role
 
 
 def _reward_png() -> bytes:
@@ -182,33 +69,16 @@ def _results() -> dict[str, Any]:
     return {"task": "push", "robot_id": 1, "episodes": episodes, "aggregate": aggregate}
 
 
-def check_not_blank(path: Path) -> None:
-    """A real picture: many pixels differ (variance), and not all of one colour."""
-    pixels = imread(path)  # floats in 0..1, (height, width, channels)
-    assert pixels.ndim == 3 and pixels.shape[0] > 200 and pixels.shape[1] > 200
-    rgb = pixels[..., :3].reshape(-1, 3)
-    assert float(rgb.var()) > 0.002, f"{path} looks blank (variance {rgb.var():.5f})"
-    # one integer per colour: np.unique over rows (axis=0) takes seconds on a full page
-    channels = (rgb * 255).astype(np.uint32)
-    colours = np.unique(channels[:, 0] << 16 | channels[:, 1] << 8 | channels[:, 2])
-    assert len(colours) > 20, f"{path} has only {len(colours)} colours"
-
-
-def _keep(shot: Path) -> None:
-    target = os.environ.get("TRIFINGER_SCREENSHOT_DIR")
-    if target:
-        Path(target).mkdir(parents=True, exist_ok=True)
-        shutil.copy(shot, Path(target) / shot.name)
-
-
-def _robots(live: Live, token: str) -> dict[str, dict[str, Any]]:
+def _robots(live: Live, token: str) -> dict[str, dict[str, Any]]:  # noqa: F811
     response = live.get(f"{API}/robots", token)
     assert response.status_code == 200, response.text
     return {r["name"]: r for r in response.json()["data"]}
 
 
 def test_fleet_view_drain_live_updates_and_job_page(
-    live: Live, browser: Browser, tmp_path: Path
+    live: Live,  # noqa: F811
+    browser: Browser,  # noqa: F811
+    tmp_path: Path,
 ) -> None:
     operator = live.user("olga", Role.OPERATOR)
     alice = live.user("alice")
@@ -299,7 +169,7 @@ def test_fleet_view_drain_live_updates_and_job_page(
     shot = tmp_path / "dashboard-fleet.png"
     page.screenshot(path=str(shot), full_page=True)
     check_not_blank(shot)
-    _keep(shot)
+    keep_screenshot(shot)
 
     # acknowledge the alert
     alert.locator("button.ack").click()
@@ -342,14 +212,14 @@ def test_fleet_view_drain_live_updates_and_job_page(
     job_shot = tmp_path / "dashboard-job.png"
     page.screenshot(path=str(job_shot), full_page=True)
     check_not_blank(job_shot)
-    _keep(job_shot)
+    keep_screenshot(job_shot)
 
     # the drained robot finished its job and stays drained
     assert _robots(live, operator)[busy]["state"] == "draining"
     assert not console_errors, console_errors
 
 
-def test_actions_need_an_operator_and_say_so(live: Live, browser: Browser) -> None:
+def test_actions_need_an_operator_and_say_so(live: Live, browser: Browser) -> None:  # noqa: F811
     """A 403 from an operator endpoint is shown as such (the researcher's page hides the
     buttons, so call an action the way a stale page would)."""
     alice = live.user("alice")
@@ -369,7 +239,7 @@ def test_actions_need_an_operator_and_say_so(live: Live, browser: Browser) -> No
     assert _robots(live, live.user("olga", Role.OPERATOR))["sim-1"]["state"] == "idle"
 
 
-def test_job_page_without_a_token_asks_for_one(live: Live, browser: Browser) -> None:
+def test_job_page_without_a_token_asks_for_one(live: Live, browser: Browser) -> None:  # noqa: F811
     page = browser.new_page()
     page.set_default_timeout(TIMEOUT_MS)
     page.goto(f"{live.base}/dashboard/jobs/1")

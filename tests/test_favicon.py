@@ -1,7 +1,7 @@
 """``/favicon.ico``: every browser asks for it unprompted; a 404 there is an error in the
 console of every dashboard page. Served from an icon drawn in ``server/favicon.py``.
 
-The browser test reuses the real-browser harness of ``test_dashboard_browser`` (Debian's
+The browser test reuses the real-browser harness ``browser_harness`` (Debian's
 chromium driven by Playwright, against uvicorn on a free port).
 """
 
@@ -15,15 +15,15 @@ from pathlib import Path
 
 import pytest
 import server_fixtures as sf
-from playwright.sync_api import Browser
-from served_app import serve_in_thread
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
-from test_dashboard_browser import (  # noqa: F401 (the fixtures browser, live)
+from browser_harness import (  # noqa: F401 (the fixtures browser, live)
     TIMEOUT_MS,
     Live,
     browser,
     live,
 )
+from playwright.sync_api import Browser
+from served_app import serve_in_thread
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from trifinger_cluster.server.app import create_app
 from trifinger_cluster.server.db import Database
@@ -104,7 +104,7 @@ class RequestLog:
 
 @pytest.fixture
 def logged_server(tmp_path: Path) -> Iterator[tuple[str, RequestLog]]:
-    """The API server as ``test_dashboard_browser.live`` starts it, with a RequestLog."""
+    """The API server as ``browser_harness.live`` starts it, with a RequestLog."""
     url = f"sqlite:///{tmp_path / 'server.db'}"
     settings = sf.test_settings(url, tmp_path / "artifacts")
     upgrade(url)

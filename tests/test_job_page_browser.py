@@ -1,5 +1,5 @@
 """The job page in a real browser (Debian's chromium driven by Playwright, against the
-real API on uvicorn; the harness of ``test_dashboard_browser``), on real data.
+real API on uvicorn; ``browser_harness``), on real data.
 
 One real short Push job of the bundled scripted policy runs in-process once for the
 module (fast clock, two episodes, the post-job self-test), and its episode videos are
@@ -22,18 +22,18 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from playwright.sync_api import Browser, ConsoleMessage, Page, expect
-from policies import run_scripted_push
-from server_fixtures import REPOSITORY
-from test_dashboard_browser import (  # noqa: F401 (the fixtures browser, live)
+from browser_harness import (  # noqa: F401 (the fixtures browser, live)
     API,
     TIMEOUT_MS,
     Live,
-    _keep,
     browser,
     check_not_blank,
+    keep_screenshot,
     live,
 )
+from playwright.sync_api import Browser, ConsoleMessage, Page, expect
+from policies import run_scripted_push
+from server_fixtures import REPOSITORY
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.dispatcher import Dispatcher
@@ -130,7 +130,7 @@ class Robot:
 def _shot(page: Page, path: Path, **kwargs: Any) -> None:
     page.screenshot(path=str(path), full_page=True, **kwargs)
     check_not_blank(path)
-    _keep(path)
+    keep_screenshot(path)
 
 
 def _check_episode_table(page: Page, episodes: list[dict[str, Any]]) -> None:
@@ -250,7 +250,7 @@ def _play_video(page: Page, tmp_path: Path) -> None:
     shot = tmp_path / "job-page-video.png"
     page.locator("#video-0").screenshot(path=str(shot))
     check_not_blank(shot)
-    _keep(shot)
+    keep_screenshot(shot)
 
 
 def test_the_job_page_of_a_real_job_live_then_with_its_videos(

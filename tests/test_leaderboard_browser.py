@@ -1,5 +1,5 @@
 """The dashboard's leaderboard page in a real browser (Debian's chromium driven by
-Playwright, against uvicorn on a free port), the harness of ``test_dashboard_browser``.
+Playwright, against uvicorn on a free port), ``browser_harness``.
 
 Two researchers' campaigns run to the end on two fake robots (the internal API with each
 robot's token, as a worker reports), with per-trial results chosen so that the stars are
@@ -14,17 +14,17 @@ from pathlib import Path
 from typing import Any
 
 import server_fixtures as sf
-from playwright.sync_api import Browser, Page, expect
-from scipy import stats
-from test_dashboard_browser import (  # noqa: F401 (the fixtures browser, live)
+from browser_harness import (  # noqa: F401 (the fixtures browser, live)
     API,
     TIMEOUT_MS,
     Live,
-    _keep,
     browser,
     check_not_blank,
+    keep_screenshot,
     live,
 )
+from playwright.sync_api import Browser, Page, expect
+from scipy import stats
 
 from trifinger_cluster.policy_interface.protocol.benchmark_api import Comparison, LeaderboardRow
 from trifinger_cluster.server.dispatcher import Dispatcher
@@ -328,7 +328,7 @@ def test_leaderboard_page_for_a_researcher(live: Live, browser: Browser, tmp_pat
     shot = tmp_path / "dashboard-leaderboard.png"
     page.screenshot(path=str(shot), full_page=True)
     check_not_blank(shot)
-    _keep(shot)
+    keep_screenshot(shot)
 
     # the return: BC is best now, with one star
     page.select_option("#metric", "return")
