@@ -108,6 +108,14 @@ class VideoSpool:
             return None
         folder = self.root / f"job-{job_id}-attempt-{attempt}"
         order = VideoOrder(job_id, attempt, folder)
+        if order.log_path.is_file() and (folder / _ORDER_FILE).is_file():
+            # asked for again while the attempt's log is still spooled (the server gave
+            # up waiting): that order delivers them; replacing it could pull the log
+            # from under a renderer working on it
+            log.info("event=video_already_spooled %s", order.context)
+            with self._lock:
+                self._held.add(folder)
+            return order
         try:
             shutil.rmtree(folder, ignore_errors=True)
             folder.mkdir(parents=True, mode=0o700)
