@@ -140,6 +140,8 @@ def test_the_event_stream_resumes_after_a_dropped_connection(live: Cluster, tmp_
             repo.url, "main", "push", n_episodes=1, episode_length=10, clock="fast"
         ).id
         direct.wait(job_id, timeout=240)
+        # the robot's word on the videos is the job's last event (it comes after the end)
+        assert direct.wait_videos(job_id, timeout=60).video_state.is_settled
         expected = [e.id for e in direct.events(job_id)]
     proxy = DroppingProxy(int(live.base_url.rsplit(":", 1)[1]))
     try:
