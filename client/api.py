@@ -402,11 +402,16 @@ class TrifingerClient(CollectionsClient):
         """The job's events from the server-sent event stream, oldest first.
 
         ``follow``: until the job ends (the ``end`` event, yielded last); otherwise only
-        the events there are now (the stream is read until it is silent for ``idle_s``).
+        the events there are now (an ended job's, up to its ``end``; a running job's
+        until the stream is silent for ``idle_s``).
         A dropped connection is reopened with ``Last-Event-ID``, so nothing is missed or
         repeated. ``timeout``: :class:`WaitTimeout` after that many seconds.
         """
         deadline = None if timeout is None else time.monotonic() + timeout
+        if not follow and self.get_job(job_id).state.is_final:
+            # an ended job's stream ends with "end" by itself: read to it, never cut off
+            # by ``idle_s``, which a slow server (a loaded machine) hits before the end
+            follow = True
         last_id = after
         failures = 0
         connected = False
