@@ -16,6 +16,15 @@ from pg import cluster_database_url, postgres_server, postgres_url  # noqa: F401
 from policies import PolicyDir
 from server_fixtures import cluster, database_url, make_cluster  # noqa: F401
 
+# The run's own report: test-times.json, the skipped tests, CI=true failing on a missing part.
+from suite_report import (  # noqa: F401
+    pytest_collectreport,
+    pytest_runtest_logreport,
+    pytest_runtest_makereport,
+    pytest_sessionfinish,
+    pytest_terminal_summary,
+)
+
 from trifinger_cluster.datasets.records import EpisodeRecord
 from trifinger_cluster.policy_interface.tasks import PUSH, Task
 from trifinger_cluster.worker.backend import Action
