@@ -19,6 +19,7 @@ from server_fixtures import cluster, database_url, make_cluster  # noqa: F401
 # The run's own report: test-times.json, the skipped tests, CI=true failing on a missing part.
 from suite_report import (  # noqa: F401
     pytest_collectreport,
+    pytest_make_collect_report,
     pytest_runtest_logreport,
     pytest_runtest_makereport,
     pytest_sessionfinish,

@@ -44,7 +44,7 @@ def in_ci() -> bool:
     return os.environ.get("CI", "").lower() in {"1", "true", "yes"}
 
 
-def _skip_reason(report: pytest.TestReport) -> str:
+def _skip_reason(report: pytest.TestReport | pytest.CollectReport) -> str:
     longrepr = report.longrepr
     if isinstance(longrepr, tuple) and len(longrepr) == 3:
         reason = str(longrepr[2])
@@ -52,17 +52,27 @@ def _skip_reason(report: pytest.TestReport) -> str:
     return str(longrepr)
 
 
-@pytest.hookimpl(hookwrapper=True)
-def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[Any]) -> Any:
-    outcome = yield
-    report: pytest.TestReport = outcome.get_result()
+def _fail_if_missing_in_ci(report: pytest.TestReport | pytest.CollectReport) -> None:
     if report.skipped and in_ci() and MISSING_ON_HOST in _skip_reason(report):
         report.outcome = "failed"
         report.longrepr = (
-            f"CI=true and a part this test needs is {_skip_reason(report)} "
+            f"CI=true, and a part these tests need is {_skip_reason(report)} "
             "(`bash scripts/install-system-deps.sh` installs the Debian packages; "
-            "the per-job limits need root and cgroups)"
+            "the per-job limits need root and cgroup v2)"
         )
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[Any]) -> Any:
+    outcome = yield
+    _fail_if_missing_in_ci(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector: pytest.Collector) -> Any:
+    # a module that skips itself at import (allow_module_level=True)
+    outcome = yield
+    _fail_if_missing_in_ci(outcome.get_result())
 
 
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:

@@ -42,6 +42,7 @@ import redis
 from hostile_repos import policy_repo
 from pg import PostgresServer
 from served_app import free_port
+from suite_report import missing_on_host
 
 from trifinger_cluster.server.cli import listen_message
 from trifinger_cluster.worker.settings import WorkerSettings
@@ -171,7 +172,7 @@ def test_units_parse_and_read_the_guides_environment_files() -> None:
 def test_units_pass_systemd_analyze_verify(tmp_path: Path) -> None:
     analyze = shutil.which("systemd-analyze")
     if analyze is None:
-        pytest.skip("systemd-analyze is not installed (Debian package systemd)")
+        pytest.skip(missing_on_host("systemd-analyze (Debian package systemd)"))
     copies = []
     for unit in sorted(UNITS.glob("*.service")):
         copy = tmp_path / unit.name

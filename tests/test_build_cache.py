@@ -4,12 +4,14 @@ sandboxed build of a small repository, no episodes)."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 from pathlib import Path
 
 import pytest
 from hostile_repos import policy_repo, settings_for
+from suite_report import missing_on_host
 
 from trifinger_cluster.policy_interface.protocol.names import ClockMode
 from trifinger_cluster.policy_interface.tasks import PUSH
@@ -18,7 +20,7 @@ from trifinger_cluster.worker.build_cache import MANIFEST, BuildCache, build_key
 from trifinger_cluster.worker.job_limits import JobLimits, JobLimitsUnavailable
 from trifinger_cluster.worker.job_types import JobOrder
 from trifinger_cluster.worker.repository_job import RepositoryJobRequest, RepositoryPreparer
-from trifinger_cluster.worker.runtime import PolicyRuntime
+from trifinger_cluster.worker.runtime import PolicyRuntime, _identity, interpreter_version
 from trifinger_cluster.worker.sandbox import Sandbox, SandboxUnavailable
 
 COMMIT = "a" * 40
@@ -57,10 +59,23 @@ def test_the_key_changes_with_everything_the_build_depends_on() -> None:
     }) == 6  # fmt: skip
 
 
-def test_the_runtime_identity_is_stable_and_names_the_python_version() -> None:
+def test_the_runtime_identity_is_stable_and_names_the_python_version(tmp_path: Path) -> None:
     runtime = PolicyRuntime.current()
     assert runtime.identity() == runtime.identity()
     assert len(runtime.identity()) == 64
+    # the same interpreter path, upgraded in place: another version, another key
+    python = tmp_path / "bin" / "python3"
+    python.parent.mkdir()
+    keys = []
+    for version in ("3.11.7 (main)", "3.12.1 (main)"):
+        python.write_text(f"#!/bin/sh\necho '{version}'\n")
+        python.chmod(0o755)
+        _identity.cache_clear()
+        upgraded = dataclasses.replace(runtime, python=python)
+        assert interpreter_version(python) == version
+        keys.append(build_key(URL, COMMIT, upgraded.identity(), PIP_FLAGS, False))
+    _identity.cache_clear()
+    assert keys[0] != keys[1]
 
 
 def test_miss_then_hit_restores_a_copy_pointing_at_the_new_folder(tmp_path: Path) -> None:
@@ -138,12 +153,12 @@ def _preparer(
             settings.job_limit_config(), job_dir / "sandbox"
         )
     except JobLimitsUnavailable as error:
-        pytest.skip(f"per-job limits unavailable here: {error.reason}")
+        pytest.skip(missing_on_host(f"per-job limits: {error.reason}"))
     identity = {} if limits is None else {"uid": limits.uid, "gid": limits.gid}
     try:
         sandbox = Sandbox.create(runtime_paths=list(runtime.read_only_paths), **identity)
     except SandboxUnavailable as error:
-        pytest.skip(f"bubblewrap sandbox unavailable: {error}")
+        pytest.skip(missing_on_host(f"the bubblewrap sandbox: {error}"))
     order = JobOrder(task=PUSH, robot_id=1, n_episodes=1, clock=ClockMode.FAST)
     request = RepositoryJobRequest(url, "main", order)
     return RepositoryPreparer(request, job_dir, settings, sandbox, runtime, limits), limits

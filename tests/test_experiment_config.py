@@ -5,6 +5,11 @@ from __future__ import annotations
 import contextlib
 import os
 import random
+import re
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
 
 import pytest
 
@@ -238,12 +243,46 @@ def test_a_fifo_is_refused_without_blocking(tmp_path):
         load_experiment_config(tmp_path)
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root reads any file")
-def test_an_unreadable_file(tmp_path):
-    (tmp_path / CONFIG_FILE_NAME).write_text(VALID)
-    (tmp_path / CONFIG_FILE_NAME).chmod(0)
-    with pytest.raises(ExperimentConfigError, match=r"cannot be read \(permission denied\)"):
-        load_experiment_config(tmp_path)
+#: who reads the unreadable file when the tests run as root (CI does), which reads any file
+UNPRIVILEGED_UID = 65534  # nobody
+
+_LOAD_AS_UNPRIVILEGED = """
+import sys
+from trifinger_cluster.policy_interface.experiment_config import (
+    ExperimentConfigError, load_experiment_config,
+)
+try:
+    load_experiment_config(sys.argv[1])
+except ExperimentConfigError as error:
+    print(error)
+"""
+
+
+def test_an_unreadable_file():
+    # a folder of its own that an unprivileged user may enter (tmp_path's parent is 0700)
+    with tempfile.TemporaryDirectory(prefix="trifinger-unreadable-") as folder:
+        os.chmod(folder, 0o755)
+        path = Path(folder) / CONFIG_FILE_NAME
+        path.write_text(VALID)
+        path.chmod(0)
+        if os.geteuid() != 0:
+            with pytest.raises(ExperimentConfigError) as error:
+                load_experiment_config(folder)
+            message = str(error.value)
+        else:
+            as_nobody = [
+                "setpriv", f"--reuid={UNPRIVILEGED_UID}", f"--regid={UNPRIVILEGED_UID}",
+                "--clear-groups", "--",
+            ]  # fmt: skip
+            result = subprocess.run(
+                [*as_nobody, sys.executable, "-c", _LOAD_AS_UNPRIVILEGED, folder],
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+            assert result.returncode == 0, result.stderr
+            message = result.stdout
+    assert re.search(r"cannot be read \(permission denied\)", message), message
 
 
 @pytest.mark.parametrize(

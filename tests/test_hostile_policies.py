@@ -43,6 +43,7 @@ from hostile_repos import (
     uid_pids,
     wait_until,
 )
+from suite_report import missing_on_host
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import LIFT
@@ -55,7 +56,7 @@ from trifinger_cluster.worker.settings import WorkerSettings
 try:
     Sandbox().probe()
 except SandboxUnavailable as error:  # pragma: no cover - depends on the host
-    pytest.skip(f"bubblewrap sandbox unavailable: {error}", allow_module_level=True)
+    pytest.skip(missing_on_host(f"the bubblewrap sandbox: {error}"), allow_module_level=True)
 
 #: every job runs as a uid leased from this range (one per concurrent job on the host)
 _SANDBOX_UIDS = range(

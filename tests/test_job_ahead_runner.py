@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 from policies import SCRIPTED_PUSH_CLASS, SCRIPTED_PUSH_DIR
+from suite_report import missing_on_host
 
 from trifinger_cluster.policy_interface.protocol.names import ClockMode, JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH
@@ -22,7 +23,9 @@ from trifinger_cluster.worker.job import JobRunner, JobSpec, PolicyLaunch, sim_r
 from trifinger_cluster.worker.process_tree import thread_children
 
 LOOP_CPU = shared_cpu()
-pytestmark = pytest.mark.skipif(LOOP_CPU is None, reason="needs two CPUs to place a policy apart")
+pytestmark = pytest.mark.skipif(
+    LOOP_CPU is None, reason=missing_on_host("two CPUs (to place a policy apart)")
+)
 
 
 def _spec(wall_time_s: float | None = None) -> JobSpec:

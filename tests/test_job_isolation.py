@@ -31,6 +31,7 @@ from hostile_repos import (
     uid_pids,
     wait_until,
 )
+from suite_report import missing_on_host
 
 from trifinger_cluster.worker.job_limits import JobLimitConfig, JobLimitsUnavailable, startup_check
 from trifinger_cluster.worker.sandbox import Sandbox, SandboxUnavailable
@@ -40,7 +41,7 @@ try:
     Sandbox().probe()
     startup_check(JobLimitConfig(), Path("/tmp"))
 except (SandboxUnavailable, JobLimitsUnavailable) as error:  # pragma: no cover - host
-    pytest.skip(f"sandbox or per-job limits unavailable: {error}", allow_module_level=True)
+    pytest.skip(missing_on_host(f"the sandbox or per-job limits: {error}"), allow_module_level=True)
 if os.uname().machine != "x86_64":  # pragma: no cover - the keyring code's syscall numbers
     pytest.skip("keyring probes use x86_64 syscall numbers", allow_module_level=True)
 

@@ -18,7 +18,6 @@ from policies import (
     RANDOM_TORQUE,
     SCRIPTED_PUSH_CLASS,
     SCRIPTED_PUSH_DIR,
-    cube_travel_m,
     write_policy,
 )
 
@@ -26,7 +25,6 @@ from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import PUSH
 from trifinger_cluster.worker.control_loop import ClockMode, StepProgress
 from trifinger_cluster.worker.job import (
-    EPISODES_FILE,
     JobOutcome,
     JobSpec,
     PolicyLaunch,
@@ -38,12 +36,32 @@ from trifinger_cluster.worker.sim_backend import SimRobot
 CUBE_RESET_TICKS = CUBE_RESET_TRAJECTORY_LENGTH // CUBE_RESET_STRIDE
 
 
-class Recorder:
-    """Observer and robot factory in one: when did what happen, in robot ticks."""
+#: Where :class:`Recorder` puts the cube at each episode's end when asked to: a face
+#: against the barrier (arena radius 0.195 m, half side 0.0325 m). From there the cube
+#: reset brings it to ~0.075 m from the centre, with either OpenBLAS kernel.
+CUBE_AT_BARRIER = (0.16, 0.0, 0.0325)
+#: Off the barrier: the cube's centre this close to the arena's centre.
+OFF_THE_BARRIER_M = 0.12
 
-    def __init__(self) -> None:
+
+def cube_xy_distance(robot: SimRobot) -> float:
+    position, _ = robot.platform.cube.get_state()
+    return float(np.linalg.norm(np.asarray(position)[:2]))
+
+
+class Recorder:
+    """Observer and robot factory in one: when did what happen, in robot ticks.
+
+    With ``cube_to_barrier``, each episode's end puts the cube against the barrier, so
+    that what the reset does is seen whatever the policy did (a contact-rich push ends
+    differently on another CPU or BLAS kernel)."""
+
+    def __init__(self, cube_to_barrier: bool = False) -> None:
         self.robot: SimRobot | None = None
         self.events: list[tuple[str, int]] = []
+        self.cube_to_barrier = cube_to_barrier
+        #: the cube's distance from the centre, in m, at each event that looks at it
+        self.cube_distance: dict[str, float] = {}
 
     def factory(self, robot_id: int, render_cameras: bool) -> SimRobot:
         self.robot = SimRobot(robot_id, render_cameras=render_cameras)
@@ -59,17 +77,23 @@ class Recorder:
         self.events.append((f"status:{status.value}", self._tick()))
         if status is JobStatus.SELF_TEST:
             assert self.robot is not None
-            position, _ = self.robot.platform.cube.get_state()
-            self.cube_at_self_test = np.asarray(position)
+            self.cube_distance["self_test"] = cube_xy_distance(self.robot)
 
     def on_episode_start(self, episode_index: int, n_episodes: int) -> None:
         self.events.append((f"episode_start:{episode_index}", self._tick()))
+        assert self.robot is not None
+        self.cube_distance[f"episode_start:{episode_index}"] = cube_xy_distance(self.robot)
 
     def on_step(self, progress: StepProgress) -> None:
         pass
 
     def on_episode_end(self, summary: dict[str, Any]) -> None:
-        self.events.append((f"episode_end:{summary['episode_index']}", self._tick()))
+        name = f"episode_end:{summary['episode_index']}"
+        self.events.append((name, self._tick()))
+        if self.cube_to_barrier:
+            assert self.robot is not None
+            self.robot.platform.cube.set_state(CUBE_AT_BARRIER, (0.0, 0.0, 0.0, 1.0))
+            self.cube_distance[name] = cube_xy_distance(self.robot)
 
 
 def run_moving_job(
@@ -107,7 +131,7 @@ def assert_healthy_success(outcome: JobOutcome) -> None:
 
 
 def test_cube_moved_off_the_barrier_after_every_episode_then_self_test(tmp_path: Path) -> None:
-    recorder = Recorder()
+    recorder = Recorder(cube_to_barrier=True)
     outcome = run_moving_job(tmp_path / "out", n_episodes=2, episode_length=750, recorder=recorder)
     assert_healthy_success(outcome)
     names = [name for name, _ in recorder.events]
@@ -117,9 +141,12 @@ def test_cube_moved_off_the_barrier_after_every_episode_then_self_test(tmp_path:
     # the reset trajectory ran between the episodes *and* after the last one
     assert ticks["episode_start:1"] - ticks["episode_end:0"] >= CUBE_RESET_TICKS
     assert ticks["status:self_test"] - ticks["episode_end:1"] >= CUBE_RESET_TICKS
-    # the policy really moved the cube, and the self-test found it off the barrier
-    assert max(cube_travel_m(tmp_path / "out" / EPISODES_FILE)) > 0.03
-    assert np.linalg.norm(recorder.cube_at_self_test[:2]) < 0.12
+    # each episode left the cube against the barrier; the reset moved it off, before the
+    # next episode and before the self-test
+    distance = recorder.cube_distance
+    assert distance["episode_end:0"] > OFF_THE_BARRIER_M < distance["episode_end:1"]
+    assert distance["episode_start:1"] < OFF_THE_BARRIER_M, distance
+    assert distance["self_test"] < OFF_THE_BARRIER_M, distance
 
 
 @pytest.mark.parametrize("robot_id", range(1, 9))

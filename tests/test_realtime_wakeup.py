@@ -15,6 +15,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from suite_report import missing_on_host
 
 from trifinger_cluster.policy_interface.policy_host import ObservationPace
 from trifinger_cluster.policy_interface.wire import Channel
@@ -76,7 +77,7 @@ def test_no_host_in_a_tree_without_one():
     assert policy_host_pid(other.pid) is None  # gone: no error either
 
 
-@pytest.mark.skipif(not _may_raise_priority(), reason="needs root or CAP_SYS_NICE")
+@pytest.mark.skipif(not _may_raise_priority(), reason=missing_on_host("root or CAP_SYS_NICE"))
 def test_the_policy_runs_just_below_the_loop_inside_the_block_only(wrapped_host):
     wrapper, host = wrapped_host
     before = os.sched_getscheduler(host)
@@ -94,7 +95,7 @@ def test_the_policy_runs_just_below_the_loop_inside_the_block_only(wrapped_host)
     assert os.sched_getscheduler(0) != os.SCHED_FIFO
 
 
-@pytest.mark.skipif(not _may_raise_priority(), reason="needs root or CAP_SYS_NICE")
+@pytest.mark.skipif(not _may_raise_priority(), reason=missing_on_host("root or CAP_SYS_NICE"))
 def test_a_policy_gone_inside_the_block_is_no_error(wrapped_host):
     wrapper, host = wrapped_host
     with realtime_priority(policy_pid=wrapper.pid) as took:

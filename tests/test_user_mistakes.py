@@ -37,6 +37,7 @@ from hostile_repos import (
     run_repo,
     wait_until,
 )
+from suite_report import missing_on_host
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.worker import repository_job
@@ -46,10 +47,15 @@ from trifinger_cluster.worker.sandbox import Sandbox, SandboxUnavailable
 try:
     Sandbox().probe()
 except SandboxUnavailable as error:  # pragma: no cover - depends on the host
-    pytest.skip(f"bubblewrap sandbox unavailable: {error}", allow_module_level=True)
+    pytest.skip(missing_on_host(f"the bubblewrap sandbox: {error}"), allow_module_level=True)
 
 SECTION = "[trifinger_rl_experiment]"
 GOOD_TOML = f'{SECTION}\ntask = "push"\npush_policy = "{CLASS_PATH}"\n'
+#: the build timeout where a build leaves a process holding its output: the worker tells
+#: that apart a few seconds after setup.py ends (``LEFT_BEHIND_GRACE_S``), the timeout
+#: would end the build only now; wide enough that a loaded machine's clone, venv and pip
+#: start-up do not reach it (the property is which check acts, not how fast)
+LEFT_BEHIND_BUILD_TIMEOUT_S = 60.0
 
 
 def assert_outcome(
@@ -279,15 +285,14 @@ def test_build_that_leaves_a_process_holding_its_output(tmp_path: Path) -> None:
     files: dict[str, str | bytes] = dict(policy_files(packaging=None))
     files["setup.py"] = DAEMON_SETUP_PY
     repo = git_repo(tmp_path / "repo", files)
-    timeout_s = 15.0
     started = time.monotonic()
-    outcome = run_repo(repo.url, _job(tmp_path), build_timeout_s=timeout_s)
+    outcome = run_repo(repo.url, _job(tmp_path), build_timeout_s=LEFT_BEHIND_BUILD_TIMEOUT_S)
     elapsed = time.monotonic() - started
     # the user's, whatever the message, and the background process is gone with the job
     assert_outcome(outcome, _job(tmp_path), "build failed")
-    # not "did not finish within 15 s": setup.py itself had finished
+    # not "did not finish within 60 s": setup.py itself had finished
     assert "do not start background processes in setup.py" in outcome.message
-    assert elapsed < timeout_s, "a left-over process is told apart before the build timeout"
+    assert elapsed < LEFT_BEHIND_BUILD_TIMEOUT_S, "told apart before the build timeout"
 
 
 # -- the policy ------------------------------------------------------------------------------

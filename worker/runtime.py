@@ -62,8 +62,23 @@ def _identity(python: Path, site_packages: Path) -> str:
         f"{d.metadata['Name']}=={d.version}"
         for d in importlib.metadata.distributions(path=[str(site_packages)])
     )
-    text = "\n".join([str(python.resolve()), sys.version, str(site_packages), *distributions])
+    version = interpreter_version(python)
+    text = "\n".join([str(python.resolve()), version, str(site_packages), *distributions])
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def interpreter_version(python: Path) -> str:
+    """``sys.version`` of ``python``, asked of that interpreter unless it is this one: a
+    runtime on another interpreter (or the same path after an upgrade) builds differently."""
+    if python.resolve() == Path(sys.executable).resolve():
+        return sys.version
+    return subprocess.run(
+        [str(python), "-c", "import sys; print(sys.version)"],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=60,
+    ).stdout.strip()
 
 
 def job_venv_python(venv_dir: Path) -> Path:
