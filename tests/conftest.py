@@ -6,6 +6,7 @@ test fails; outputs go to the test's own ``tmp_path``.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 from typing import IO, Any
 
@@ -37,7 +38,21 @@ from trifinger_cluster.worker.resets import hold_position, move_fingers_to_initi
 from trifinger_cluster.worker.sim_backend import SimRobot
 
 RobotFactory = Callable[..., tuple[SimRobot, Action]]
+
 PolicyStarter = Callable[..., PolicyProcess]
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """With pytest-xdist, each worker process and all it starts keep to one CPU of their
+    own, as on a machine of their own. Otherwise every fast-clock job of every worker
+    would pin itself to the same CPU (``cpu_affinity.shared_cpu``: the last one) and
+    leave the others idle. Tests that need the machine's CPUs are marked ``serial`` and
+    run without xdist (scripts/test.sh)."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if worker is None:
+        return
+    allowed = sorted(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {allowed[int(worker.removeprefix("gw")) % len(allowed)]})
 
 
 @pytest.fixture

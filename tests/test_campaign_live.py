@@ -117,18 +117,20 @@ def test_a_small_campaign_makes_a_leaderboard_the_scripted_policy_wins(
     for row in rows.values():
         assert row["n_seeds"] == 2 and row["n_counted"] == 4
         assert set(row["per_robot"]) == set(ROBOTS)
-    # the scripted policy pushes the cube: it wins on success and on return
-    assert rows["scripted"]["cell"]["mean"] > rows["zero-torque"]["cell"]["mean"]
-    assert board["rows"][0]["algorithm"] == "scripted" and rows["scripted"]["cell"]["bold"]
-    assert not rows["zero-torque"]["cell"]["bold"]
+    # the scripted policy pushes the cube: it ranks first on return, which the cube's
+    # distance to the goal at every step decides, and is never below on success. (How
+    # many of its 8 episodes reach the goal, if any, differs with the CPU's BLAS kernel:
+    # 1 or 2 of 8 on one robot, so success alone cannot rank it here.)
+    assert rows["scripted"]["cell"]["mean"] >= rows["zero-torque"]["cell"]["mean"]
     returns = json.loads(
         run(cluster, "leaderboard", "push", "sim-expert", "--metric", "return", "--json").stdout
     )
     by_return = {r["algorithm"]: r["cell"]["mean"] for r in returns["rows"]}
     assert by_return["scripted"] > by_return["zero-torque"]
-    # the momentary success curve: 750 steps in 0.2 s bins
-    assert len(rows["scripted"]["momentary_success"]) == 75
-    assert max(rows["scripted"]["momentary_success"]) > 0
+    assert returns["rows"][0]["algorithm"] == "scripted" and returns["rows"][0]["cell"]["bold"]
+    # the momentary success curve: 750 steps in 0.2 s bins, a fraction of episodes each
+    curve = rows["scripted"]["momentary_success"]
+    assert len(curve) == 75 and all(0 <= value <= 1 for value in curve)
 
     # each seed's value is its trials' episodes, from the jobs' own results
     for name, algorithm in (("scripted-sim", "scripted"), ("zero-sim", "zero-torque")):

@@ -29,6 +29,9 @@ from trifinger_cluster.datasets.episode_log import EpisodesLog, read_episodes
 from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.tasks import TORQUE_LIMIT_NM
 
+#: the reward (1 at the goal, ~0.18 at 10 cm, the paper's kernel) rose this much over an
+#: episode: the cube was pushed a few cm towards its goal
+PUSHED_CLOSER = 0.05
 ROBOTS = ["sim-coll-1", "sim-coll-2"]
 EPISODES_PER_JOB = 2
 TARGET = 6  # 3 jobs
@@ -169,8 +172,12 @@ def test_a_push_collection_with_weak_noise_is_read_by_the_fields_loader(
         "obs_size": logs[0].observations.shape[1],
         "action_size": 9,
     }
-    # the cube really moved: the scripted policy reaches some goals
-    assert merged["rewards"].max() > -0.02
+    # the cube really moved: in some episode the policy brought it closer to its goal
+    # than it started (by how much, and in how many episodes, a contact-rich push
+    # decides differently on another CPU or BLAS kernel)
+    rewards = merged["rewards"].reshape(TARGET, 750)
+    rose = rewards.max(axis=1) - rewards[:, 0]
+    assert rose.max() > PUSHED_CLOSER, rose
 
     import minari
 

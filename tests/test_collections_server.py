@@ -708,18 +708,19 @@ def test_progress_episodes_transitions_hours_and_eta(cluster: Cluster) -> None:
     assert r1.claim(job_id).status_code == 200
     assert r1.report(job_id, JobStatus.RUNNING).status_code == 204
     assert get(cluster, alice, "progress")["progress"]["eta_s"] is None  # nothing recorded yet
-    # the job started a minute ago, and recorded its two episodes
+    # the job started ten minutes ago, and recorded its two episodes (the ETA moves with
+    # the clock: a minute of this test's own time would be 10 % of it)
     with cluster.db.write() as session:
         job = session.get(Job, job_id)
         assert job is not None and job.started_at is not None
-        job.started_at -= timedelta(seconds=60)
+        job.started_at -= timedelta(seconds=600)
     r1.finish(job_id, results=results(2))
     after = get(cluster, alice, "progress")["progress"]
     assert (after["episodes"], after["transitions"]) == (2, 2 * STEPS)
     assert after["hours"] == pytest.approx(2 * STEPS * 0.02 / 3600)
     assert (after["jobs_counted"], after["episodes_pending"], after["jobs_pending"]) == (1, 0, 0)
-    # 4 episodes to go at 2 a minute: about two minutes
-    assert after["eta_s"] == pytest.approx(120.0, rel=0.1)
+    # 4 episodes to go at 2 in ten minutes: about twenty minutes
+    assert after["eta_s"] == pytest.approx(1200.0, rel=0.1)
     sent = dispatched(cluster)
     assert get(cluster, alice, "progress")["progress"]["episodes_pending"] == 2
     assert list(sent) == ["r1"]

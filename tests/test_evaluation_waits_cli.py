@@ -26,6 +26,15 @@ from trifinger_cluster.client.cli import app
 ROBOTS = ["sim-a", "sim-b"]
 #: how long the first cluster's evaluations wait for a robot
 SHORT_WAIT_S = 3.0
+#: ``--timeout`` of a watch of two jobs, and when the first of them is cancelled (well
+#: before the timeout, however late the cancel comes on a loaded machine): a timeout per
+#: watched job would end the command at CANCEL_AFTER_S + TIMEOUT_S, the bound of the
+#: whole command ends it at TIMEOUT_S
+TIMEOUT_S = 20.0
+CANCEL_AFTER_S = 11.0
+#: how late after TIMEOUT_S the command may end here: a wide margin for a loaded machine
+#: (the property is which bound acts, not how fast), still below CANCEL_AFTER_S
+LATE_S = 10.0
 
 
 @pytest.fixture(autouse=True)
@@ -91,28 +100,27 @@ def test_wait_says_what_it_waits_for_and_ends_with_the_trials_missing(
 def test_timeout_bounds_the_whole_command_and_the_waits_are_shown(
     long_wait: Cluster, tmp_path: Path
 ) -> None:
-    timeout = 6.0
-    cancel_after = 4.0
     alice = long_wait.client("alice")
 
     def cancel_the_first_job_later() -> None:
         jobs = wait_for(
             lambda: alice.get("/api/v1/jobs").json()["data"], 20, "the evaluation's jobs"
         )
-        time.sleep(max(0.0, started + cancel_after - time.monotonic()))
+        time.sleep(max(0.0, started + CANCEL_AFTER_S - time.monotonic()))
         alice.post(f"/api/v1/jobs/{min(j['id'] for j in jobs)}/cancel")
 
     canceller = threading.Thread(target=cancel_the_first_job_later, daemon=True)
-    args = evaluation_args(tmp_path, "--robots", "2", "--wait", "--timeout", f"{timeout:g}")
+    args = evaluation_args(tmp_path, "--robots", "2", "--wait", "--timeout", f"{TIMEOUT_S:g}")
     started = time.monotonic()
     canceller.start()
     result = run(long_wait, args)
     elapsed = time.monotonic() - started
     canceller.join(10)
-    # the first job ended after 4 s: the second gets the 2 s left, not 6 s more
+    # the first job ended after CANCEL_AFTER_S: the second gets what is left of
+    # TIMEOUT_S, not TIMEOUT_S more
     assert result.exit_code == 4, result.output
-    assert f"has not ended after {timeout:g} s" in result.stderr
-    assert elapsed < cancel_after + timeout - 1, f"took {elapsed:.1f} s"
+    assert f"has not ended after {TIMEOUT_S:g} s" in result.stderr
+    assert elapsed < TIMEOUT_S + LATE_S < CANCEL_AFTER_S + TIMEOUT_S, f"took {elapsed:.1f} s"
     # the table printed on the way out: where each trial stands
     assert "waiting for sim-b, out of service (offline)" in result.stdout
     assert "over 0 of 2 robots; 0 failed, 1 cancelled (sim-a), 0 missing" in result.stdout

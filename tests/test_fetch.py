@@ -22,6 +22,10 @@ from trifinger_cluster.worker.fetch import (
 )
 
 LOCAL = RepositoryPolicy(allow_local=True)
+#: how long a refused URL (no git started), a timeout or a size limit may take here to
+#: end a fetch (the git of the last two would hang for ever): a wide margin for a loaded
+#: machine; the property is that the check acts, not how fast
+ENDS_WITHIN_S = 10.0
 
 
 def _git_env(home: Path) -> dict[str, str]:
@@ -272,7 +276,7 @@ def test_refused_urls_fail_fast_without_git(
     start = time.monotonic()
     with pytest.raises(FetchError) as info:
         fetch_repository(url, "main", dest, policy)
-    assert time.monotonic() - start < 1.0
+    assert time.monotonic() - start < ENDS_WITHIN_S
     assert info.value.reason == reason
     assert "SECRET" not in str(info.value)
     assert not dest.exists()
@@ -347,7 +351,7 @@ def test_timeout_kills_git(make_repo: MakeRepo, tmp_path: Path) -> None:
     elapsed = time.monotonic() - start
     assert info.value.reason == "timeout"
     assert "took longer than 0.5 s" in str(info.value)
-    assert 0.5 <= elapsed < 3.0
+    assert 0.5 <= elapsed < ENDS_WITHIN_S
     assert not dest.exists()
     # The whole process group went, upload-pack included (it held the FIFO open).
     ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True, check=True)
@@ -528,7 +532,7 @@ def test_size_limit_kills_a_running_git(make_repo: MakeRepo, tmp_path: Path) -> 
         start = time.monotonic()
         with pytest.raises(FetchError) as info:
             runner.run("ls-remote", "--", repo.url)
-    assert time.monotonic() - start < 2.0
+    assert time.monotonic() - start < ENDS_WITHIN_S
     assert info.value.reason == "too_large"
     assert "(and still growing)" in str(info.value)
     ps = subprocess.run(["ps", "-eo", "args"], capture_output=True, text=True, check=True)

@@ -32,6 +32,11 @@ from trifinger_cluster.worker.goals import goal_for
 from trifinger_cluster.worker.job import JobOutcome, JobSpec, PolicyLaunch, run_job
 from trifinger_cluster.worker.pacing import PacedRobot
 
+#: how long an episode whose policy never answers its first call (it sleeps an hour) may
+#: take to end at its 1.5 s first-action timeout here: a wide margin for a loaded
+#: machine, far below the hang; the property is that the timeout acts, not how fast
+FIRST_ACTION_TIMED_OUT_WITHIN_S = 20.0
+
 #: sleeps 2 s on the first call of every episode, then answers at once
 SLOW_FIRST_CALL = """
 if self.step == 0:
@@ -98,7 +103,11 @@ def _late_when_charged(latency_s: np.ndarray) -> np.ndarray:
     return np.maximum(charged - PUSH.obs_action_delay, 0)
 
 
-@pytest.mark.parametrize("clock", ["fast", "realtime"])
+#: the realtime clock's lateness is real time: measured alone on the machine
+REALTIME_ALONE = pytest.param("realtime", marks=pytest.mark.serial)
+
+
+@pytest.mark.parametrize("clock", ["fast", REALTIME_ALONE])
 def test_a_slow_first_action_is_not_late(tmp_path, make_robot, run_episodes, clock):
     policy = write_policy(tmp_path, SLOW_FIRST_CALL)
     robot, holding = make_robot()
@@ -156,7 +165,7 @@ def test_a_policy_that_never_gives_its_first_action_times_out(
     record = loop.run_episode(0, goal_for(PUSH, 1, 0), holding)
     assert record.end is EpisodeEnd.POLICY_TIMEOUT
     assert "1.5 s" in record.message and "first action" in record.message, record.message
-    assert 1.4 <= record.duration_s < 10.0
+    assert 1.4 <= record.duration_s < FIRST_ACTION_TIMED_OUT_WITHIN_S
     assert len(record.rewards) == 0
 
 

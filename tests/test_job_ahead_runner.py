@@ -23,9 +23,13 @@ from trifinger_cluster.worker.job import JobRunner, JobSpec, PolicyLaunch, sim_r
 from trifinger_cluster.worker.process_tree import thread_children
 
 LOOP_CPU = shared_cpu()
-pytestmark = pytest.mark.skipif(
-    LOOP_CPU is None, reason=missing_on_host("two CPUs (to place a policy apart)")
-)
+pytestmark = [
+    # alone on the machine, with all its CPUs (a parallel run gives each worker one)
+    pytest.mark.serial,
+    pytest.mark.skipif(
+        LOOP_CPU is None, reason=missing_on_host("two CPUs (to place a policy apart)")
+    ),
+]
 
 
 def _spec(wall_time_s: float | None = None) -> JobSpec:

@@ -35,6 +35,7 @@ from hostile_repos import (
     uid_pids,
     wait_until,
 )
+from suite_report import missing_on_host
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.worker import cgroups, job_limits
@@ -58,11 +59,15 @@ try:
     Sandbox().probe()
     startup_check(JobLimitConfig(), Path("/tmp"))
 except (SandboxUnavailable, JobLimitsUnavailable) as error:  # pragma: no cover - host
-    pytest.skip(f"sandbox or per-job limits unavailable: {error}", allow_module_level=True)
+    pytest.skip(missing_on_host(f"the sandbox or per-job limits: {error}"), allow_module_level=True)
 
 MiB = 1024**2
 GiB = 1024**3
 VENV = Path(sys.prefix)
+#: how long the worker's start-up check, or its sweep of what a dead worker left (a
+#: process that sleeps 1000 s among it), may take here: a wide margin for a loaded
+#: machine; the property is that they finish and leave nothing, not how fast
+FINISHES_WITHIN_S = 20.0
 
 
 def _report(outcome: JobOutcome) -> dict[str, Any]:
@@ -310,7 +315,7 @@ def test_cpu_bandwidth_bounds_all_processes_together(tmp_path: Path) -> None:
 def test_startup_check_passes_here(tmp_path: Path) -> None:
     t0 = time.perf_counter()
     assert check_worker_host(WorkerSettings(work_dir=tmp_path / "jobs")) is True
-    assert time.perf_counter() - t0 < 5
+    assert time.perf_counter() - t0 < FINISHES_WITHIN_S
     assert list((tmp_path / "jobs").iterdir()) == []  # the probes left nothing
 
 
@@ -409,8 +414,8 @@ def test_sweep_removes_what_a_dead_worker_left(tmp_path: Path) -> None:
         subprocess.run(["umount", "-l", str(workspace.parent / "tmp")], check=False)
     assert not mounts_with_source(f"{job_limits.GROUP_PREFIX}{uid}")
     assert not any(Path(d).exists() for d in left["dirs"])
-    assert wait_until(lambda: not uid_pids(uid), 5), uid_pids(uid)
-    assert sweep_s < 5, sweep_s
+    assert wait_until(lambda: not uid_pids(uid), FINISHES_WITHIN_S), uid_pids(uid)
+    assert sweep_s < FINISHES_WITHIN_S, sweep_s
     # and the next job in the same folder starts on a clean workspace
     limits = JobLimits.acquire(config, workspace)
     try:

@@ -153,6 +153,7 @@ def test_prefetch_is_off_with_the_setting(tmp_path: Path) -> None:
     assert prefetcher._thread is None
 
 
+@pytest.mark.serial  # with the whole machine's CPUs, so that there is a loop CPU to keep off
 def test_a_background_build_runs_at_idle_priority_off_the_loops_cpu() -> None:
     probe = "import os; print(os.sched_getscheduler(0), sorted(os.sched_getaffinity(0)))"
     done = subprocess.run(

@@ -22,6 +22,9 @@ from trifinger_cluster.policy_interface.protocol.names import ClockMode
 from trifinger_cluster.worker.cpu_affinity import background_cpus
 from trifinger_cluster.worker.realtime_gate import RenderGate, realtime_episodes, realtime_running
 
+# realtime jobs and the renderer beside them: alone on the machine, with all its CPUs
+pytestmark = pytest.mark.serial
+
 STEPS = 60
 WAITING = "event=render_waits_for_realtime"
 

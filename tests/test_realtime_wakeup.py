@@ -25,6 +25,9 @@ from trifinger_cluster.worker.realtime_priority import (
     realtime_priority,
 )
 
+# wake-ups and priorities in real time: alone on the machine
+pytestmark = pytest.mark.serial
+
 #: a stand-in for the policy host that only sleeps: its command line names the module
 _HOST_ARGV = [
     sys.executable,

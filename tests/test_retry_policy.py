@@ -11,6 +11,7 @@ real sockets: a server that answers what a test says, or accepts and never answe
 from __future__ import annotations
 
 import json
+import logging
 import socket
 import threading
 import time
@@ -28,6 +29,14 @@ from trifinger_cluster.worker.heartbeat import Heartbeat
 from trifinger_cluster.worker.settings import WorkerSettings
 
 REGISTERED = {"robot": "sim-1", "state": "idle", "job_id": None, "cancel_requested": False}
+#: a heartbeat's timeout in the test of a registration to a silent server: the one wait
+#: (~3 s) is then 11 s below the worker's bound (``heartbeat_bound_s``, 14 s), a wide
+#: margin for a loaded machine
+SHORT_HEARTBEAT_TIMEOUT_S = 3.0
+#: how long ``deliver`` may go on here once told to stop: a wide margin for a loaded
+#: machine, far below the patience it would otherwise use up (60 s); the property is
+#: that the stop acts, not how fast
+STOPS_WITHIN_S = 10.0
 
 
 class SocketServer:
@@ -143,10 +152,12 @@ def test_a_heartbeat_to_a_server_that_never_answers_gives_up_within_the_bound(
 def test_a_registration_to_a_silent_server_gives_up_within_the_bound(
     server: SocketServer, tmp_path: Path
 ) -> None:
-    settings = _settings(tmp_path, heartbeat_timeout_s=1.0)
+    settings = _settings(tmp_path, heartbeat_timeout_s=SHORT_HEARTBEAT_TIMEOUT_S)
     server.silent.set()
     with RobotClient(server.url, "tfr_x") as client:
-        heartbeat = Heartbeat(client, "sim", settings.heartbeat_interval_s, 1.0)
+        heartbeat = Heartbeat(
+            client, "sim", settings.heartbeat_interval_s, SHORT_HEARTBEAT_TIMEOUT_S
+        )
         started = time.monotonic()
         assert heartbeat.beat() is None
         assert time.monotonic() - started < settings.heartbeat_bound_s
@@ -161,16 +172,24 @@ def test_the_robot_client_sends_each_request_once(server: SocketServer) -> None:
     assert server.requests == 1
 
 
-def test_deliver_retries_a_failing_server_within_its_patience(server: SocketServer) -> None:
+def test_deliver_retries_a_failing_server_within_its_patience(
+    server: SocketServer, caplog: pytest.LogCaptureFixture
+) -> None:
     server.status, server.body = 503, {"detail": "down for a moment"}
-    with RobotClient(server.url, "tfr_x") as client:
+    with (
+        RobotClient(server.url, "tfr_x") as client,
+        caplog.at_level(logging.INFO, logger=deliver.__module__),
+    ):
         started = time.monotonic()
         result = deliver("state", lambda: client.report_state(7, JobStatus.RUNNING), 2.5, "job=7")
         took = time.monotonic() - started
     assert isinstance(result, ApiError) and result.status_code == 503
-    # tries at 0 s and 1 s; the next (after 2 s more) would start past the patience
+    # tries at 0 s and 1 s; the next (after 2 s more) would start past the patience, so it
+    # is not waited for: one wait of 1 s (as logged, not as timed on a busy machine)
     assert server.requests == 2
-    assert 0.9 <= took < 2.5, took
+    waits = [r.getMessage() for r in caplog.records if "event=report_retry" in r.getMessage()]
+    assert len(waits) == 1 and " wait_s=1 " in waits[0], waits
+    assert took >= 0.9, took
 
 
 def test_deliver_returns_a_refusal_at_once(server: SocketServer) -> None:
@@ -203,7 +222,7 @@ def test_deliver_stops_waiting_when_told(server: SocketServer) -> None:
         started = time.monotonic()
         result = deliver("logs", lambda: client.report_logs(7, ["x"]), 60.0, "job=7", stop)
     assert isinstance(result, ApiError) and result.status_code == 503
-    assert time.monotonic() - started < 1.0 and server.requests == 1
+    assert time.monotonic() - started < STOPS_WITHIN_S and server.requests == 1
 
 
 def test_an_unreachable_server_is_transient_and_named(tmp_path: Path) -> None:

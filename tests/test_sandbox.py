@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from suite_report import missing_on_host
 
 from trifinger_cluster.worker.cgroups import CgroupLimits, JobCgroup
 from trifinger_cluster.worker.sandbox import (
@@ -49,6 +50,10 @@ def _release_the_uid() -> Iterator[None]:
 #: the test interpreter is the project venv; bind it (and the interpreter it points at,
 #: sys.base_prefix, which Sandbox binds by default)
 VENV = Path(sys.prefix)
+#: how long a busy loop under a 1 s CPU-time limit may take here to be killed (1 CPU-s
+#: is several seconds of wall time on a loaded machine): a wide margin, below
+#: run_in_sandbox's 30 s timeout; the property is that the limit acts, not how fast
+KILLED_WITHIN_S = 20.0
 
 
 def _spec(job: Path, limits: SandboxLimits | None = None, **kw: object) -> SandboxSpec:
@@ -392,7 +397,7 @@ def test_cpu_time_limit(tmp_path: Path) -> None:
     t0 = time.monotonic()
     proc = run_in_sandbox(tmp_path, "while True: pass", limits=SandboxLimits(cpu_time_s=1))
     assert proc.returncode != 0
-    assert time.monotonic() - t0 < 10
+    assert time.monotonic() - t0 < KILLED_WITHIN_S
 
 
 FORK_BOMB = """
@@ -501,7 +506,7 @@ def test_symlinked_tmp_dir_is_refused(tmp_path: Path) -> None:
         SANDBOX.wrap(_spec(tmp_path / "job", tmp_dir=tmp_path / "tmp-link"), ["/bin/true"])
 
 
-@pytest.mark.skipif(os.geteuid() != 0, reason="the chown needs root")
+@pytest.mark.skipif(os.geteuid() != 0, reason=missing_on_host("root (the chown needs it)"))
 def test_chown_leaves_what_lies_in_tmp_dir_alone(tmp_path: Path) -> None:
     job = tmp_path / "job"
     (job / "tmp" / "made-by-bwrap").mkdir(parents=True)
@@ -516,7 +521,7 @@ def test_chown_leaves_what_lies_in_tmp_dir_alone(tmp_path: Path) -> None:
 @pytest.fixture
 def job_cgroup() -> Iterator[JobCgroup]:
     if os.geteuid() != 0:
-        pytest.skip("job cgroups need root")
+        pytest.skip(missing_on_host("root (job cgroups need it)"))
     group = JobCgroup.create(
         f"trifinger-test-sandbox-{os.getpid()}", CgroupLimits(256 * 1024**2, 32, 1.0)
     )

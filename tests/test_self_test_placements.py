@@ -5,7 +5,7 @@ finger's test pose, tilted, on an edge, held between the fingertips) and the sel
 runs *without* the barrier reset first: its free-space poses must be out of any resting
 cube's reach on their own (``FINGER_CLEARANCE_M``). The job adds the reset on top.
 
-CI runs one placement of each kind; ``pytest -m stress tests/test_self_test_placements.py``
+CI runs one placement of each kind; ``bash scripts/test.sh --stress`` (or ``pytest -m stress``)
 runs all 200 (about 15 minutes on 2 cores).
 """
 

@@ -23,8 +23,10 @@ from trifinger_cluster.server.app import create_app
 
 #: far longer than any test waits: whatever arrives sooner came by a wake-up
 LONG_POLL_S = 30.0
-#: how long a wake-up may take here (a loaded test machine), still far below LONG_POLL_S
-PROMPT_S = 5.0
+#: how long a wake-up may take here: a wide margin for a loaded machine, still far below
+#: LONG_POLL_S; the property is that a wake-up acts, not how fast (bench/dispatch_latency.py
+#: and bench/sse_streams.py time it)
+PROMPT_S = 10.0
 
 
 def _until(condition: Any, timeout_s: float = PROMPT_S) -> float:

@@ -29,6 +29,12 @@ from trifinger_cluster.policy_interface.wire import (
     ProtocolError,
 )
 
+#: how long a timeout, a deadline or a stop may take here to end a wait that would
+#: otherwise last for ever (or until a 30 or 60 s timeout): a wide margin for a loaded
+#: machine; the property is that it acts, not how fast (bench/wire_roundtrip.py times
+#: the wire)
+ENDS_WITHIN_S = 10.0
+
 
 @pytest.fixture
 def pipe_pair() -> Iterator[tuple[Channel, Channel]]:
@@ -167,7 +173,7 @@ def test_timeout_when_nothing_arrives(pipe_pair):
     started = time.monotonic()
     with pytest.raises(ChannelTimeout):
         b.recv(0.1)
-    assert 0.09 <= time.monotonic() - started < 1.0
+    assert 0.09 <= time.monotonic() - started < ENDS_WITHIN_S
     assert not b.poll(0.0)
 
 
@@ -204,7 +210,7 @@ def test_poll_returns_when_the_frame_arrives_not_at_its_timeout(pipe_pair):
         assert b.poll(30.0)
     finally:
         writer.join()
-    assert time.monotonic() - started < 10.0
+    assert time.monotonic() - started < ENDS_WITHIN_S
     assert b.recv(0.5).kind is FrameKind.ACK
 
 
@@ -346,7 +352,7 @@ def test_a_send_to_a_peer_that_stopped_reading_ends_at_its_deadline(pipe_pair):
     started = time.monotonic()
     with pytest.raises(ChannelTimeout):
         a.send(FrameKind.ACK, deadline=started + 0.2)
-    assert 0.2 <= time.monotonic() - started < 2.0
+    assert 0.2 <= time.monotonic() - started < ENDS_WITHIN_S
     # the frames that went in are whole
     assert b.recv(1.0).kind is FrameKind.ACK
 
@@ -359,7 +365,7 @@ def test_a_frame_larger_than_the_pipe_is_cut_off_by_the_deadline(pipe_pair):
         a.send_arrays(
             FrameKind.OBSERVATION, 0, flat, images, flags=FLAG_IMAGES, deadline=started + 0.2
         )
-    assert 0.2 <= time.monotonic() - started < 2.0
+    assert 0.2 <= time.monotonic() - started < ENDS_WITHIN_S
 
 
 def test_should_stop_interrupts_a_blocked_send(pipe_pair):
@@ -376,7 +382,7 @@ def test_should_stop_interrupts_a_blocked_send(pipe_pair):
         a.send(FrameKind.ACK, deadline=started + 60.0, should_stop=should_stop)
     # looked at every STOP_CHECK_INTERVAL_S, not only at the deadline
     assert len(looks) == 3
-    assert looks[-1] - started < 2.0
+    assert looks[-1] - started < ENDS_WITHIN_S
 
 
 def test_should_stop_interrupts_a_recv_without_deadline(pipe_pair):
