@@ -13,7 +13,6 @@ from typing import Annotated
 
 import typer
 from rich.console import Group, RenderableType
-from rich.markup import escape
 from rich.table import Table
 
 from trifinger_cluster.policy_interface.protocol.benchmark_api import (
@@ -36,6 +35,7 @@ from .cli_common import (
 )
 from .cli_format import fmt, state_text
 from .exit_codes import ExitCode
+from .terminal_text import escape
 
 app = typer.Typer(
     help="Benchmark campaigns: every seed of one algorithm on the same robots.",

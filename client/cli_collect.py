@@ -15,7 +15,6 @@ from typing import Annotated
 
 import typer
 from rich.console import Group, RenderableType
-from rich.markup import escape
 from rich.table import Table
 
 from trifinger_cluster.policy_interface.protocol.collection_api import (
@@ -43,6 +42,7 @@ from .cli_common import (
 from .cli_format import state_text
 from .collections_client import DatasetBuildFailed, DatasetMismatch
 from .exit_codes import ExitCode
+from .terminal_text import escape
 
 app = typer.Typer(
     help="Data-collection campaigns: record episodes of a policy until a target is reached.",

@@ -17,7 +17,6 @@ from typing import Annotated, Any, NoReturn, TypeVar
 import typer
 from pydantic import BaseModel
 from rich.console import Console
-from rich.markup import escape
 
 from trifinger_cluster.policy_interface.experiment_config import ExperimentConfigError
 from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES, ClockMode, JobStatus
@@ -27,6 +26,7 @@ from .config import LOGIN_HINT, ClientConfig, ConfigError, resolve
 from .exit_codes import EXIT_CODE_EPILOG, ExitCode
 from .git_checkout import CheckoutError
 from .http import ApiError, ServerUnreachable
+from .terminal_text import escape
 
 #: ``--episode-length``: steps per episode, for short drills (None: the task's)
 EpisodeLengthOption = Annotated[

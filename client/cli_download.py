@@ -10,7 +10,6 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.markup import escape
 from rich.progress import (
     BarColumn,
     DownloadColumn,
@@ -24,6 +23,7 @@ from .api import Artifact, DownloadResult, Job, VideoState
 from .cli_common import Cli, JsonOption, TokenOption, UrlOption, print_json, session
 from .cli_format import video_note, video_text
 from .exit_codes import ExitCode
+from .terminal_text import escape
 
 EXAMPLES = """\b
 Examples:

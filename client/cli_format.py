@@ -6,13 +6,13 @@ from __future__ import annotations
 from typing import Any
 
 from rich.console import Group
-from rich.markup import escape
 from rich.table import Table
 from rich.text import Text
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus, VideoState
 
 from .api import Attempt, Evaluation, Job, JobTimeline, Robot, TrialStatus
+from .terminal_text import escape
 
 
 def fmt(value: Any, digits: int = 3) -> str:

@@ -7,7 +7,6 @@ import re
 from typing import Annotated, Any
 
 import typer
-from rich.markup import escape
 
 from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES, JobStatus
 
@@ -24,6 +23,7 @@ from .cli_format import evaluation_table, job_detail, jobs_table, robots_table, 
 from .cli_latency import latency_summary
 from .cli_watch import exit_for, show_job_results, watch_job
 from .exit_codes import exit_for_state
+from .terminal_text import escape
 
 
 def parse_target(target: str) -> tuple[str, int]:

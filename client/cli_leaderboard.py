@@ -16,7 +16,6 @@ from typing import Annotated
 
 import typer
 from rich.console import Group, RenderableType
-from rich.markup import escape
 from rich.table import Table
 
 from trifinger_cluster.policy_interface.protocol.benchmark_api import (
@@ -29,6 +28,7 @@ from trifinger_cluster.policy_interface.protocol.benchmark_api import (
 from trifinger_cluster.policy_interface.protocol.names import TaskName
 
 from .cli_common import JsonOption, TokenOption, UrlOption, examples, print_json, session
+from .terminal_text import escape
 
 
 class BoardFormat(enum.StrEnum):

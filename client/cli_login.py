@@ -7,11 +7,11 @@ import sys
 from typing import Annotated
 
 import typer
-from rich.markup import escape
 
 from .cli_common import Cli, JsonOption, UrlOption, print_json, session
 from .config import URL_ENV, ClientConfig, load_config, save_config
 from .exit_codes import ExitCode
+from .terminal_text import escape
 
 EXAMPLES = """\b
 Examples:

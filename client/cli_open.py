@@ -9,9 +9,9 @@ import webbrowser
 from typing import Annotated
 
 import typer
-from rich.markup import escape
 
 from .cli_common import JsonOption, TokenOption, UrlOption, print_json, session
+from .terminal_text import escape
 
 EXAMPLES = """\b
 Examples:

@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.markup import escape
 
 from trifinger_cluster.policy_interface.protocol.job_options import VIDEO_DEFAULT_MAX_EPISODES
 from trifinger_cluster.policy_interface.protocol.names import ClockMode, TaskName
@@ -38,6 +37,7 @@ from .git_checkout import (
     push_command,
     resolve_commit,
 )
+from .terminal_text import escape
 
 EXAMPLES = """\b
 Examples:

@@ -13,13 +13,13 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.markup import escape
 
 from trifinger_cluster.policy_interface.experiment_config import load_experiment_config
 from trifinger_cluster.policy_interface.protocol.names import TaskName
 
 from .cli_common import Cli, JsonOption, print_json, session
 from .exit_codes import ExitCode
+from .terminal_text import escape
 
 EXAMPLES = """\b
 Examples:

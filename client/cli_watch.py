@@ -9,7 +9,6 @@ from typing import Any
 
 from rich.console import Console, Group
 from rich.live import Live
-from rich.markup import escape
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -26,6 +25,7 @@ from .api import ApiError, Job, JobEvent, ServerUnreachable, TrifingerClient
 from .cli_common import Cli, print_json_line
 from .cli_format import attempt_text, episodes_table, fmt, job_where, state_text, video_text
 from .exit_codes import ExitCode, exit_for_state
+from .terminal_text import escape
 
 
 def _episode_line(summary: dict[str, Any], n_episodes: int) -> str:

@@ -104,11 +104,19 @@ def send_email(alert: AlertMessage, settings: ServerSettings) -> None:
         smtp.send_message(mail)
 
 
+def chat_escaped(text: str) -> str:
+    """``text`` with the three characters chat webhooks read as markup escaped (Slack and
+    Mattermost: ``&``, ``<``, ``>``), so that a policy's or a repository's words quoted in
+    an alert cannot ping ``<!channel>`` or hide a link."""
+    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+
+
 def send_webhook(alert: AlertMessage, settings: ServerSettings) -> None:
-    """POST ``{"text": ..., "alert": {...}}``; a status other than 2xx is a failure."""
+    """POST ``{"text": ..., "alert": {...}}``; a status other than 2xx is a failure. The
+    text is for a chat (markup escaped); the alert's fields are the plain values."""
     response = httpx.post(
         settings.alert_webhook_url,
-        json={"text": alert.text(), "alert": alert.document()},
+        json={"text": chat_escaped(alert.text()), "alert": alert.document()},
         timeout=settings.alert_webhook_timeout_s,
     )
     if not 200 <= response.status_code < 300:

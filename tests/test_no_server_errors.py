@@ -247,4 +247,4 @@ def test_a_nul_in_a_workers_message_does_not_lose_the_report(cluster: Cluster) -
     assert failed.status_code == 204, failed.text
     job = cluster.job_row(job_id)
     assert isinstance(job, Job) and job.state is JobStatus.FAILED
-    assert cluster.get_job(researcher, job_id)["error"] == "policy raised: a\ufffdb"
+    assert cluster.get_job(researcher, job_id)["error"] == "policy raised: a\\x00b"

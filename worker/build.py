@@ -17,6 +17,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from trifinger_cluster.policy_interface.untrusted_text import safe_text
+
 from .cpu_affinity import background_cpus
 from .output_capture import DEFAULT_CAP_BYTES, CappedCapture
 from .process_tree import left_behind
@@ -55,8 +57,11 @@ def is_installable(repository: Path) -> bool:
 
 
 def _tail(path: Path, lines: int = 15) -> str:
+    """The build's last lines, for a message: the repository's setup code wrote them."""
     with path.open("r", encoding="utf-8", errors="replace") as handle:
-        return "".join(deque(handle, maxlen=lines)).rstrip()
+        last: str = "".join(deque(handle, maxlen=lines))
+    shown: str = safe_text(last.rstrip())
+    return shown
 
 
 def _wait_for_build(process: subprocess.Popen[bytes], deadline: float, watch: bool) -> int | None:

@@ -73,6 +73,7 @@ from trifinger_cluster.policy_interface.repository_url import (
     is_full_sha,
     is_short_sha,
 )
+from trifinger_cluster.policy_interface.untrusted_text import safe_text
 
 from .tree import MAX_TREE_DEPTH, TreeTooDeep, remove_tree, walk
 
@@ -127,6 +128,15 @@ _KEPT_ENV = (
 )
 
 # Phrases git and its remote helpers print when a repository does not exist or is private.
+#: git's words for a tree entry this host cannot write (a name longer than the file
+#: system allows, a path git refuses here): the repository's content, the user's to fix
+_TREE_NOT_WRITABLE = re.compile(
+    r"file name too long|filename too long|unable to create file|invalid path"
+    r"|cannot create directory|unable to write file",
+    re.IGNORECASE,
+)
+#: How much of a message about a fetch a job keeps (git's last line fits).
+MAX_FETCH_MESSAGE_CHARS = 2_000
 _NOT_FOUND = re.compile(
     r"repository .* not found|not found|does not appear to be a git repository"
     r"|could not read username|authentication failed|does not exist|no such file",
@@ -147,13 +157,15 @@ class FetchError(RuntimeError):
     """A fetch that failed for a reason the user can act on.
 
     ``reason``: "not_found", "ref_not_found", "too_large", "too_many_files", "timeout",
-    "unsafe_symlink", "too_deep", "git_failed" (anything else git reported), or a
+    "unsafe_symlink", "too_deep", "bad_tree" (an entry git cannot check out here),
+    "git_failed" (anything else git reported), or a
     :class:`RepositoryUrlError` reason ("bad_url", "bad_ref", "scheme_not_allowed",
     "host_not_allowed", "local_not_allowed", "ssh_not_allowed").
     """
 
     def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
+        # git's output and the repository's file names are the repository's text
+        super().__init__(safe_text(message, MAX_FETCH_MESSAGE_CHARS))
         self.reason = reason
 
 
@@ -391,13 +403,27 @@ def _full_fetch(runner: _Runner) -> None:
     runner.run("fetch", "--quiet", "--tags", *shallow, "origin")
 
 
+def _detach_at(runner: _Runner, commit: str) -> None:
+    """Check out ``commit``; a tree entry this host cannot write is the user's to fix."""
+    try:
+        runner.run("checkout", "--quiet", "--detach", commit)
+    except _GitFailed as err:
+        if _TREE_NOT_WRITABLE.search(err.stderr):
+            raise FetchError(
+                "bad_tree",
+                f"the repository {runner.url} cannot be checked out: {err.last_line}; "
+                "rename or remove that file (names of at most 255 bytes) and push again",
+            ) from err
+        raise
+
+
 def _check_out(runner: _Runner, ref: str, refs: dict[str, str]) -> None:
     """Fetch what ``ref`` names into the fresh repository at dest and check it out."""
     url = runner.url
     name = _remote_ref_name(ref, refs)
     if name is not None:
         runner.run("fetch", "--quiet", "--depth", "1", "--no-tags", "origin", name)
-        runner.run("checkout", "--quiet", "--detach", "FETCH_HEAD")
+        _detach_at(runner, "FETCH_HEAD")
         return
     if is_full_sha(ref):
         try:
@@ -407,9 +433,10 @@ def _check_out(runner: _Runner, ref: str, refs: dict[str, str]) -> None:
             # commit that is not a ref tip ("unadvertised object"): fetch everything.
             _full_fetch(runner)
         try:
-            runner.run("checkout", "--quiet", "--detach", f"{ref}^{{commit}}")
+            runner.run("rev-parse", "--verify", "--quiet", f"{ref}^{{commit}}")
         except _GitFailed as err:
             raise _ref_not_found(ref, url) from err
+        _detach_at(runner, f"{ref}^{{commit}}")
         return
     if is_short_sha(ref):
         _full_fetch(runner)
@@ -417,7 +444,7 @@ def _check_out(runner: _Runner, ref: str, refs: dict[str, str]) -> None:
             full = runner.run("rev-parse", "--verify", "--quiet", f"{ref}^{{commit}}").strip()
         except _GitFailed as err:
             raise _ref_not_found(ref, url) from err
-        runner.run("checkout", "--quiet", "--detach", full)
+        _detach_at(runner, full)
         return
     if not refs:
         raise FetchError("ref_not_found", f"repository {url} is empty; push a commit to it")

@@ -36,6 +36,7 @@ import numpy as np
 
 from trifinger_cluster.policy_interface.policy_host import STAGE_INVALID_ACTION
 from trifinger_cluster.policy_interface.tasks import N_JOINTS, Task
+from trifinger_cluster.policy_interface.untrusted_text import safe_text
 from trifinger_cluster.policy_interface.wire import (
     FLAG_IMAGES,
     FLAG_WARM_UP,
@@ -59,6 +60,10 @@ DEFAULT_STEP_TIMEOUT_S = 10.0
 #: first-action timeout; the RRC runner allowed 120 s). A model may compile on it.
 DEFAULT_FIRST_ACTION_TIMEOUT_S = 120.0
 _SHUTDOWN_GRACE_S = 2.0
+#: How much of a policy's error message a job keeps (a traceback's last lines fit; the
+#: whole of it is in user_stderr.txt), and of the stage it names.
+MAX_POLICY_MESSAGE_CHARS = 4_000
+MAX_STAGE_CHARS = 100
 #: The SHUTDOWN frame goes to a policy that read everything sent so far: it fits at once.
 _SHUTDOWN_SEND_S = 0.5
 #: How long a vanished pipe end waits for the process's exit status (to name a signal).
@@ -283,9 +288,11 @@ class PolicyProcess:
             document = self._control_json(payload, stage)
             # the policy host sends ERROR on its way out: let it flush and exit
             self._peer = "exiting"
-            failed_stage = str(document.get("stage", stage))
+            # the policy's own words: made safe here, once, for every report they reach
+            failed_stage = safe_text(str(document.get("stage", stage)), MAX_STAGE_CHARS)
+            message = safe_text(str(document.get("message", "")), MAX_POLICY_MESSAGE_CHARS)
             failure_kind = "invalid_action" if failed_stage == STAGE_INVALID_ACTION else "error"
-            raise PolicyFailure(failed_stage, str(document.get("message", "")), failure_kind)
+            raise PolicyFailure(failed_stage, message, failure_kind)
         raise PolicyFailure(
             "protocol", f"the policy process sent {kind.name} during {stage}", "error"
         )

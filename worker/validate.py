@@ -23,6 +23,7 @@ from trifinger_cluster.policy_interface.experiment_config import (
 )
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.policy_interface.tasks import TICKS_PER_SECOND, Task
+from trifinger_cluster.policy_interface.untrusted_text import safe_text
 
 from .control_loop import ClockMode
 from .job import EPISODES_FILE, USER_STDERR_FILE, JobOrder
@@ -116,7 +117,8 @@ def _run_checks(
 ) -> None:
     outcome = run_repository_job(request, job_dir, settings)
     out = outcome.out_dir
-    build_log = (out / "build_output.txt").read_text(errors="replace")
+    # the repository's build and the policy wrote these: shown safe on the terminal
+    build_log = safe_text((out / "build_output.txt").read_text(errors="replace"))
     message = outcome.message
     if outcome.status is JobStatus.SUCCEEDED:
         built = (
@@ -143,7 +145,7 @@ def _run_checks(
 
 def _tail(path: Path, lines: int) -> str:
     try:
-        text = path.read_text(errors="replace")
+        text = safe_text(path.read_text(errors="replace"))
     except OSError:
         return ""
     return "\n".join(text.rstrip("\n").splitlines()[-lines:])

@@ -17,6 +17,7 @@ from typing import Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
+from ..untrusted_text import safe_text
 from .job_options import ActionNoise
 from .names import ClockMode, JobStatus, RobotState, TaskName, VideoState
 
@@ -33,10 +34,12 @@ def _no_nul(value: str) -> str:
 #: A string stored in a text column: PostgreSQL refuses NUL characters in text. Also
 #: used by the researcher-facing requests (:mod:`.researcher_api`).
 StoredText = Annotated[str, AfterValidator(_no_nul)]
-#: A worker's diagnostic text (an error message, a self-test summary): its NULs are
-#: shown as U+FFFD rather than refused, so that a job's final report is never lost for
-#: a NUL in a policy's exception message.
-ReportText = Annotated[str, AfterValidator(lambda value: value.replace("\x00", "\ufffd"))]
+#: A worker's diagnostic text (an error message, a log line, a self-test summary): the
+#: worker makes a policy's and a repository's text safe where it enters
+#: (:func:`~trifinger_cluster.policy_interface.untrusted_text.safe_text`); the server does
+#: it again, so that no robot's text, also not a stolen token's, reaches a terminal, a
+#: page or a webhook with control characters, and a NUL never loses a final report.
+ReportText = Annotated[str, AfterValidator(safe_text)]
 
 
 class _Request(BaseModel):
@@ -84,7 +87,7 @@ class ProgressReport(_Request):
 class LogReport(_Request):
     """``POST /internal/jobs/{id}/logs``: lines of the job's log, in order."""
 
-    lines: list[str] = Field(max_length=1000)
+    lines: list[ReportText] = Field(max_length=1000)
 
 
 class SelfTestReportIn(_Request):
