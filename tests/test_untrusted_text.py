@@ -182,3 +182,45 @@ def test_a_file_name_too_long_for_the_file_system_is_the_users_failure(tmp_path:
     assert "rename or remove that file" in outcome.message
     encodable_everywhere(outcome.message)
     assert not (_job(tmp_path) / "sandbox").exists()
+
+
+# -- a robot token's reports ---------------------------------------------------------------
+
+
+def _nested(depth: int) -> dict[str, object]:
+    value: dict[str, object] = {"leaf": 1}
+    for _ in range(depth):
+        value = {"deeper": value}
+    return value
+
+
+def test_a_self_test_nested_900_levels_deep_is_refused(make_cluster: ClusterFactory) -> None:
+    """Accepted before (``checks: list[dict]``), it made the fleet's pages answer 500
+    ("Maximum serialization depth exceeded") from then on."""
+    cluster = make_cluster()
+    olga = cluster.user("olga", Role.OPERATOR)
+    r1 = cluster.robot("r1")
+    deep = {"name": "reach_pose_0", "passed": True, "detail": _nested(900)}
+    refused = r1._post(
+        "/robots/self-test", json={"passed": True, "summary": "ok", "checks": [deep]}
+    )
+    assert refused.status_code == 422, refused.text
+    extra = {"name": "reach_pose_0", "passed": True, "more": _nested(3)}
+    refused = r1._post(
+        "/robots/self-test", json={"passed": True, "summary": "ok", "checks": [extra]}
+    )
+    assert refused.status_code == 422, refused.text
+    # a real check is kept as sent, and every page of the fleet still answers
+    check = {"name": "reach_pose_0", "passed": True, "value": 0.01, "threshold": 0.2,
+             "bound": "max", "detail": f"error {TERMINAL_TRICKS}"}  # fmt: skip
+    stored = r1._post(
+        "/robots/self-test", json={"passed": True, "summary": "ok", "checks": [check]}
+    )
+    assert stored.status_code == 204, stored.text
+    for path in ("/operators/robots", "/robots/r1/self-tests"):
+        response = cluster.client.get(f"{API}{path}", headers=olga.headers)
+        assert response.status_code == 200, (path, response.text)
+    (kept,) = cluster.client.get(f"{API}/robots/r1/self-tests", headers=olga.headers).json()[
+        "data"
+    ][0]["checks"]
+    assert kept == {**check, "detail": safe_text(check["detail"])}

@@ -13,7 +13,7 @@ would refuse.
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
@@ -90,12 +90,31 @@ class LogReport(_Request):
     lines: list[ReportText] = Field(max_length=1000)
 
 
+#: More checks than any self-test has (the seed's has about 30).
+MAX_SELF_TEST_CHECKS = 500
+
+
+class SelfTestCheck(_Request):
+    """One check of a self-test, flat: the fields the worker's ``self_test.Check`` has.
+    A robot's report is as strictly shaped as a researcher's request: no nesting that
+    the pages, the fleet snapshot or the alerts could choke on."""
+
+    name: ReportText = Field(min_length=1, max_length=200)
+    passed: bool | None = None
+    #: None where the value was not a finite number (the worker's ``json_safe``)
+    value: float | None = None
+    threshold: float | None = None
+    #: "max": the value must stay at or below the threshold; "min": at or above
+    bound: Literal["max", "min"] | None = None
+    detail: ReportText = Field(default="", max_length=2_000)
+
+
 class SelfTestReportIn(_Request):
     """``POST /internal/robots/self-test``: after a job, or for an operator's command."""
 
     passed: bool
     summary: ReportText = Field(max_length=20_000)
-    checks: list[dict[str, Any]]
+    checks: list[SelfTestCheck] = Field(max_length=MAX_SELF_TEST_CHECKS)
 
 
 # -- answers (server -> worker) -----------------------------------------------------

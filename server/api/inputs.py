@@ -212,10 +212,19 @@ class StrictJSONRoute(APIRoute):
 # -- validation errors --------------------------------------------------------------------
 
 
-def json_safe(value: Any) -> Any:
+#: How deep a 422 echoes the refused input: a body nested thousands of levels deep (JSON
+#: allows it) must not overflow the stack of the answer that refuses it.
+MAX_ECHO_DEPTH = 20
+#: What stands for the input below that depth.
+ECHO_CUT = "…"
+
+
+def json_safe(value: Any, depth: int = 0) -> Any:
     """``value`` with everything a JSON response cannot hold made printable: non-finite
     floats as text, lone surrogates and undecodable bytes as escapes, other objects as
-    their ``str``."""
+    their ``str``, and nothing below :data:`MAX_ECHO_DEPTH` levels."""
+    if depth > MAX_ECHO_DEPTH:
+        return ECHO_CUT
     if value is None or isinstance(value, bool | int):
         return value
     if isinstance(value, float):
@@ -227,11 +236,11 @@ def json_safe(value: Any) -> Any:
     if isinstance(value, bytes | bytearray):
         return bytes(value).decode("utf-8", "backslashreplace")
     if isinstance(value, Mapping):
-        return {str(json_safe(k)): json_safe(v) for k, v in value.items()}
+        return {str(json_safe(k)): json_safe(v, depth + 1) for k, v in value.items()}
     if isinstance(value, list | tuple | set | frozenset):
-        return [json_safe(v) for v in value]
+        return [json_safe(v, depth + 1) for v in value]
     try:
-        return json_safe(jsonable_encoder(value))
+        return json_safe(jsonable_encoder(value), depth + 1)
     except Exception:
         return str(value)
 

@@ -268,7 +268,7 @@ def report_self_test(
         job_id,
         body.passed,
         body.summary,
-        body.checks,
+        [check.model_dump(exclude_unset=True) for check in body.checks],
         settings=settings,
         command_id=command_id,
     )
