@@ -17,6 +17,7 @@ episode (3,840 Push episodes are a few hundred kB).
 
 from __future__ import annotations
 
+import html
 import json
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -285,8 +286,11 @@ class DatasetCard:
 
 
 def _cell(value: Any) -> str:
+    """A metadata value in a table cell of the card, shown as text wherever Markdown is
+    rendered: a git ref or a name is the user's, and may be HTML (``<img onerror=...>``)."""
     text = value if isinstance(value, str) else json.dumps(value)
-    return text.replace("|", "\\|")
+    one_line = " ".join(text.splitlines())
+    return html.escape(one_line, quote=False).replace("|", "\\|")
 
 
 def _mean(values: list[bool] | list[float]) -> float | None:

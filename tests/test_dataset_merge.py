@@ -439,6 +439,19 @@ def test_sources_with_and_without_images_are_refused(
     assert list(out.iterdir()) == []
 
 
+def test_the_card_shows_a_users_html_as_text(
+    image_sources: list[EpisodeSource], tmp_path: Path
+) -> None:
+    """A git ref is the user's text; git allows ``<``, ``>`` and ``=`` in it."""
+    ref = "<img/src=x/onerror=alert(document.domain)>"
+    metadata = {**METADATA, "ref": ref, "label": "a | b\n# heading"}
+    merge(image_sources, tmp_path / "out", "lift-html", minari=False, metadata=metadata)
+    readme = (tmp_path / "out" / "card" / "README.md").read_text()
+    assert "<img" not in readme
+    assert "| ref | &lt;img/src=x/onerror=alert(document.domain)&gt; |" in readme
+    assert "| label | a \\| b # heading |" in readme
+
+
 def test_the_card_and_minari_carry_the_metadata_and_self_tests(
     image_sources: list[EpisodeSource], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
