@@ -7,6 +7,7 @@ process counts are its own even while other sandboxes run on this host."""
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import os
@@ -364,6 +365,30 @@ def test_capabilities_dropped_and_unprivileged(tmp_path: Path) -> None:
     assert res["NoNewPrivs"] == "1"
     assert res["uid"] == res["euid"] == SANDBOX.uid
     assert res["groups"] in ([], [SANDBOX.gid])
+
+
+#: what the sandboxed code tries: the issue's ``unshare(CLONE_NEWUSER | CLONE_NEWNS)``,
+#: then a thread and a child process (clone3 falls back to clone), and ``unshare -U``
+USER_NAMESPACE_PROBE = """
+import ctypes, json, os, subprocess, threading
+libc = ctypes.CDLL(None, use_errno=True)
+result = libc.unshare(0x10000000 | 0x00020000)
+errno = ctypes.get_errno()
+threads = []
+thread = threading.Thread(target=lambda: threads.append(1))
+thread.start()
+thread.join()
+child = subprocess.run(["unshare", "-U", "-r", "true"], capture_output=True, text=True)
+print(json.dumps({"result": result, "errno": errno, "thread": threads == [1],
+                  "unshare_cmd": child.returncode, "stderr": child.stderr.strip()}))
+"""
+
+
+def test_the_sandboxed_code_cannot_make_a_user_namespace(tmp_path: Path) -> None:
+    res = out_json(run_in_sandbox(tmp_path, USER_NAMESPACE_PROBE))
+    assert (res["result"], res["errno"]) == (-1, errno.EPERM), res
+    assert res["thread"], res  # threads (clone3 refused, clone allowed) still start
+    assert res["unshare_cmd"] != 0 and "Operation not permitted" in res["stderr"], res
 
 
 def test_address_space_limit(tmp_path: Path) -> None:

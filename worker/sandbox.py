@@ -106,8 +106,10 @@ the worker's ``work_dir`` root-owned and mode 0700 so other host processes runni
 ``UID`` cannot reach job folders from outside. ``RLIMIT_NPROC`` counts *all* host
 processes of ``UID``: concurrent sandboxes run under distinct uids (see above). Because
 there is no user namespace in this mode, the sandboxed code could create one of its own
-(the kernel allows unprivileged user namespaces); set ``user.max_user_namespaces=0`` on
-robot hosts to close that (bwrap as root does not need them).
+where the kernel allows unprivileged user namespaces: a seccomp filter loaded before bwrap
+starts refuses that to everything in the sandbox (:mod:`.no_user_namespaces`).
+``user.max_user_namespaces=0`` on robot hosts closes it a second time (bwrap as root does
+not need them).
 
 When the worker does not run as root, bwrap uses an unprivileged user namespace
 (``--unshare-user --disable-userns``), no ``setpriv`` step and no chown; the process limit
@@ -129,6 +131,7 @@ against that statement in one read.
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import resource
@@ -141,6 +144,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .cgroups import JobCgroup
+from .no_user_namespaces import FilterUnavailable, UserNamespaceFilter
 
 log = logging.getLogger(__name__)
 
@@ -273,6 +277,25 @@ def rlimit_preexec(limits: SandboxLimits, cgroup: JobCgroup | None = None) -> Ca
             resource.setrlimit(which, (value, value))
 
     return apply
+
+
+@functools.cache
+def _user_namespace_filter() -> Callable[[], None]:
+    """Loads :mod:`.no_user_namespaces`' filter (built once); a no-op, said once, on an
+    architecture it does not know."""
+    try:
+        return UserNamespaceFilter.build().load
+    except FilterUnavailable as error:
+        log.warning("event=sandbox_userns_filter_unavailable %s", error)
+        return lambda: None
+
+
+def _and_then(first: Callable[[], None], then: Callable[[], None]) -> Callable[[], None]:
+    def both() -> None:
+        first()
+        then()
+
+    return both
 
 
 def _abs(path: Path | str, what: str) -> Path:
@@ -413,6 +436,8 @@ class Sandbox:
         job_dir = _abs(spec.job_dir, "job_dir")
         cwd = _abs(spec.cwd, "cwd") if spec.cwd is not None else job_dir
         preexec = rlimit_preexec(spec.limits, spec.cgroup)
+        if self.drops_uid and not self.unsandboxed:
+            preexec = _and_then(preexec, _user_namespace_filter())
         if self.unsandboxed:
             log.warning(
                 "event=sandbox_disabled running %r WITHOUT sandbox (allow_unsandboxed)",
