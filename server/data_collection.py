@@ -68,7 +68,8 @@ from .settings import ServerSettings
 
 #: goals per collection job on the robot's goal sequence (the most episodes a job has)
 GOAL_STRIDE = 100
-#: failed jobs in a row without a completed episode that stop a collection
+#: failed jobs in a row without a completed episode, or ended in host errors, that stop a
+#: collection
 MAX_EMPTY_FAILURES_IN_A_ROW = 3
 #: job states that may still record episodes (``host_error`` is retried)
 _PENDING_STATES = frozenset({JobStatus.QUEUED, JobStatus.HOST_ERROR, *ACTIVE_STATES})
@@ -238,17 +239,30 @@ def _pending_episodes(jobs: list[CollectedJob]) -> int:
 
 
 def failure_reason(jobs: list[CollectedJob]) -> str | None:
-    """Why the collection must stop on its own: its last jobs all failed empty."""
+    """Why the collection must stop on its own: its last jobs all failed empty, or all
+    ended in host errors. A host error is the robots' fault, not the policy's, but a job
+    of a collection is not retried: without this rule, robots that fail every job would
+    get a new one in every dispatcher round, hundreds a minute."""
     ended = [j for j in jobs if j.use is not CollectionJobUse.PENDING]
     last = ended[-MAX_EMPTY_FAILURES_IN_A_ROW:]
-    if len(last) < MAX_EMPTY_FAILURES_IN_A_ROW or not all(
+    if len(last) < MAX_EMPTY_FAILURES_IN_A_ROW:
+        return None
+    final = f"the last one (job {last[-1].job.id}): {last[-1].job.error or 'no error'}"
+    if all(j.use is CollectionJobUse.HOST_ERROR for j in last):
+        robots = ", ".join(sorted({j.robot or "?" for j in last}))
+        return (
+            f"the last {MAX_EMPTY_FAILURES_IN_A_ROW} jobs ended in host errors (robots "
+            f"{robots}): the robots' fault, not the policy's, and the operators are alerted; "
+            f"create the collection again once they are fixed; {final}"
+        )
+    if all(
         j.use is CollectionJobUse.EMPTY and j.job.state is not JobStatus.CANCELLED for j in last
     ):
-        return None
-    return (
-        f"the policy's last {MAX_EMPTY_FAILURES_IN_A_ROW} jobs ended without a completed "
-        f"episode; the last one (job {last[-1].job.id}): {last[-1].job.error or 'no error'}"
-    )
+        return (
+            f"the policy's last {MAX_EMPTY_FAILURES_IN_A_ROW} jobs ended without a completed "
+            f"episode; {final}"
+        )
+    return None
 
 
 def collection_state(collection: Collection) -> CollectionState:

@@ -554,6 +554,27 @@ def test_three_failed_empty_jobs_in_a_row_fail_the_collection(cluster: Cluster) 
     assert len(get(cluster, alice, "broken")["jobs"]) == 6
 
 
+def test_three_host_error_jobs_in_a_row_stop_the_collection(cluster: Cluster) -> None:
+    """A policy whose every job the robots fail (a hostile exception message made each a
+    host error once): the collection stops, instead of a new job every round."""
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    create_ok(cluster, alice, "doomed", target_episodes=2, robots=["r1"])
+    job_ids = []
+    for _ in range(3):
+        assert get(cluster, alice, "doomed")["state"] == "running"
+        (job_id,) = dispatched(cluster).values()
+        assert r1.claim(job_id).status_code == 200
+        assert r1.report(job_id, JobStatus.HOST_ERROR, message="glitch").status_code == 204
+        job_ids.append(job_id)
+    assert dispatched(cluster) == {}
+    stopped = get(cluster, alice, "doomed")
+    assert stopped["state"] == "failed", stopped
+    assert "ended in host errors (robots r1)" in stopped["reason"]
+    assert "not the policy's" in stopped["reason"] and f"job {job_ids[-1]}" in stopped["reason"]
+    assert len(stopped["jobs"]) == 3
+
+
 def test_a_failed_collection_stays_failed_when_an_older_job_ends_later(
     cluster: Cluster,
 ) -> None:
