@@ -55,6 +55,36 @@ def pytest_configure(config: pytest.Config) -> None:
     os.sched_setaffinity(0, {allowed[int(worker.removeprefix("gw")) % len(allowed)]})
 
 
+#: The modules that take longest (seconds of a serial run, BENCHMARKS.md "Issue 27"),
+#: longest first. They are collected first, so that pytest-xdist, which hands out whole
+#: modules in collection order, starts them early instead of ending the run on them. A
+#: stale list only costs time: every module runs either way.
+SLOWEST_MODULES = (
+    "test_api_outage.py",
+    "test_hostile_policies.py",
+    "test_collection_live.py",
+    "test_broker_outage.py",
+    "test_api_fuzz.py",
+    "test_video_live.py",
+    "test_campaign_live.py",
+    "test_run_job.py",
+    "test_cluster_faults.py",
+    "test_job_order.py",
+    "test_policy_pipes.py",
+    "test_robot_worker.py",
+    "test_submit_cli.py",
+    "test_claim_ahead_worker.py",
+    "test_cluster_up.py",
+    "test_db_backup.py",
+    "test_api_jobs.py",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(SLOWEST_MODULES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order kept
+
+
 @pytest.fixture
 def make_robot() -> Iterator[RobotFactory]:
     """``make_robot(robot_id=1, render_cameras=False, faults=(), reset_ticks=500)`` gives a
