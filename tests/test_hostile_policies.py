@@ -379,7 +379,15 @@ def test_fork_bomb_is_bounded_and_cleaned_up(tmp_path: Path) -> None:
     limit = 48
     # counts only this job's processes: those of its uid, which no other job shares
     with HostSampler(tmp_path, job_dir) as host:
-        outcome = run_repo(repo.url, job_dir, step_timeout_s=3.0, sandbox_max_processes=limit)
+        # the bomb goes off in step 0, whose first action is awaited first_action_timeout_s
+        # (120 s by default, a model may compile then): as short as the step timeout here
+        outcome = run_repo(
+            repo.url,
+            job_dir,
+            step_timeout_s=3.0,
+            first_action_timeout_s=3.0,
+            sandbox_max_processes=limit,
+        )
     (uid,) = host.uids
     assert uid in _SANDBOX_UIDS
     # the bomb ran, and the job's pids.max bounded it (bwrap's processes count too)
