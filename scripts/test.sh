@@ -9,9 +9,9 @@
 # The tests run in two phases, and both always run:
 #   1. the tests that measure real time (marker "serial"), alone on the machine;
 #   2. all others on every CPU (pytest-xdist), a test module per worker process, so that
-#      a module's shared cluster or build is set up once; one and a half worker processes
-#      per CPU, each kept to one CPU (tests/conftest.py), since the live clusters' tests
-#      spend about a third of their time waiting on outages and timers.
+#      a module's shared cluster or build is set up once; a worker process per CPU, each
+#      kept to its CPU (tests/conftest.py). (Three on two CPUs were no faster and made
+#      live-cluster tests fail for want of CPU.)
 # Each phase writes where its time went (test-times-serial.json, test-times.json) and
 # lists its skipped tests. With CI=true a test whose host part is missing fails.
 set -euo pipefail
@@ -39,9 +39,8 @@ run_phase() {
 failed=0
 TRIFINGER_TEST_TIMES=test-times-serial.json \
     run_phase .venv/bin/pytest -q -m "serial and not stress" "$@" || failed=1
-workers=$(( $(nproc) * 3 / 2 ))
 # the slowest tests are listed at the end, so that the suite's time has no surprises
 TRIFINGER_TEST_TIMES=test-times.json \
-    run_phase .venv/bin/pytest -q -n "$workers" --dist loadfile --durations=25 \
+    run_phase .venv/bin/pytest -q -n auto --dist loadfile --durations=25 \
     -m "not serial and not stress" "$@" || failed=1
 exit "$failed"

@@ -56,9 +56,10 @@ def pytest_configure(config: pytest.Config) -> None:
 
 
 #: The modules that take longest (seconds of a serial run, BENCHMARKS.md "Issue 27"),
-#: longest first. They are collected first, so that pytest-xdist, which hands out whole
-#: modules in collection order, starts them early instead of ending the run on them. A
-#: stale list only costs time: every module runs either way.
+#: longest first. pytest-xdist hands each worker process a first batch of modules in
+#: collection order, then one at a time: these are spread evenly over the first three
+#: quarters of the order, so that no first batch holds several of them and the short
+#: modules at the end fill the last minutes. A stale list only costs time.
 SLOWEST_MODULES = (
     "test_api_outage.py",
     "test_hostile_policies.py",
@@ -80,9 +81,20 @@ SLOWEST_MODULES = (
 )
 
 
+def spread_slowest(modules: list[str]) -> list[str]:
+    """``modules`` with :data:`SLOWEST_MODULES` spread over its first three quarters."""
+    slow = [name for name in SLOWEST_MODULES if name in modules]
+    order = [name for name in modules if name not in slow]
+    span = len(order) * 3 // 4
+    for i, name in enumerate(slow):
+        order.insert(i * span // len(slow) + i, name)
+    return order
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    rank = {name: i for i, name in enumerate(SLOWEST_MODULES)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order kept
+    modules = spread_slowest(list(dict.fromkeys(item.path.name for item in items)))
+    rank = {name: i for i, name in enumerate(modules)}
+    items.sort(key=lambda item: rank[item.path.name])  # stable: a module's order is kept
 
 
 @pytest.fixture
