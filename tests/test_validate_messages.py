@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from hostile_repos import GitRepo, policy_files
 
 CLI = Path(sys.executable).with_name("trifinger-worker")
@@ -43,6 +44,8 @@ def write_repo(path: Path, get_action: str, **kwargs: str) -> Path:
     return path
 
 
+# validate judges the policy's real compute time against the step budget: alone on the machine
+@pytest.mark.serial
 def test_a_policy_that_compiles_on_its_first_calls_is_ready(tmp_path: Path) -> None:
     repo = write_repo(
         tmp_path / "jit",
