@@ -84,7 +84,7 @@ import numpy as np
 
 from trifinger_cluster.policy_interface.tasks import N_JOINTS, TICKS_PER_STEP, Task
 
-from . import camera_images
+from . import camera_images, hdf5_safety
 from .records import CameraRecording, EpisodeEnd, EpisodeRecord, Goal
 
 LAYOUT_VERSION = 2
@@ -597,6 +597,8 @@ def _plain(value: Any) -> Any:
 
 
 def _check_format(path: Path, f: h5py.File) -> dict[str, Any]:
+    """The file's attributes, once the file is known to be a log of a readable layout that
+    reads nothing but itself (:func:`check_layout`); ValueError says what is wrong."""
     attrs = {key: _plain(value) for key, value in f.attrs.items()}
     if attrs.get("format") != FORMAT:
         raise ValueError(f"{path} is not a {FORMAT} file (format={attrs.get('format')!r})")
@@ -606,7 +608,114 @@ def _check_format(path: Path, f: h5py.File) -> dict[str, Any]:
             f"{path} has layout_version {version!r}; this reader knows "
             f"{', '.join(map(str, READABLE_LAYOUT_VERSIONS))}"
         )
+    problems = _layout_problems(f, attrs)
+    if problems:
+        raise ValueError(f"{path} is not a readable episode log: " + "; ".join(problems[:10]))
     return attrs
+
+
+#: per-episode rows a log may have: far above a job's episodes (at most 100), far below
+#: what would exhaust a reader's memory
+MAX_LOG_EPISODES = 10_000
+_GROUPS = {"timing", "episodes"}
+_IMAGE_COLUMNS = (_OBS_TO_IMAGE, _FIRST_IMAGE, _N_IMAGES)
+
+
+def _schema(obs_size: int) -> dict[str, _Column]:
+    columns = (*_step_columns(obs_size), *_EPISODE_COLUMNS, _POLICY_ACTIONS, *_IMAGE_COLUMNS)
+    return {col.name: col for col in columns}
+
+
+def _dtype_problem(col: _Column, dataset: h5py.Dataset) -> str | None:
+    if col.dtype is _STRING:
+        dtype_ok, wanted = h5py.check_string_dtype(dataset.dtype) is not None, "str"
+    else:
+        dtype_ok, wanted = dataset.dtype == np.dtype(col.dtype), str(np.dtype(col.dtype))
+    if dtype_ok and dataset.ndim == 1 + len(col.inner) and dataset.shape[1:] == col.inner:
+        return None
+    return (
+        f"{col.name} is {dataset.dtype} of shape {dataset.shape}, expected {wanted} rows "
+        f"of shape {col.inner}"
+    )
+
+
+def _layout_problems(f: h5py.File, attrs: dict[str, Any]) -> list[str]:
+    """What in ``f`` is not this layout: a link, external data or a filter
+    (``hdf5_safety``), an object the layout does not have, a dtype or row shape that is
+    not the layout's, a required dataset missing. Empty when ``f`` can be read.
+
+    A log comes from a robot, and the server reads it (the dataset merge, the robot's
+    video download): it is checked before any of its data is read."""
+    found = hdf5_safety.refusals(f)
+    if found:
+        return found
+    obs_size = attrs.get("obs_size")
+    if not isinstance(obs_size, int) or not 0 < obs_size <= 10_000:
+        return [f"attribute obs_size is {obs_size!r}, not a number of observation values"]
+    schema = _schema(obs_size)
+    for path, item in hdf5_safety.objects(f):
+        if isinstance(item, h5py.Group):
+            if path not in _GROUPS:
+                found.append(f"{path} is a group the layout does not have")
+        elif path == _IMAGES:
+            if h5py.check_vlen_dtype(item.dtype) != np.dtype(np.uint8) or item.ndim != 1:
+                found.append(f"{_IMAGES} is {item.dtype} {item.shape}, not encoded images")
+        elif path not in schema:
+            found.append(f"{path} is a dataset the layout does not have")
+        else:
+            problem = _dtype_problem(schema[path], item)
+            if problem:
+                found.append(problem)
+    optional = {_POLICY_ACTIONS.name, _IMAGES, *(col.name for col in _IMAGE_COLUMNS)}
+    missing = sorted(name for name in schema if name not in optional and name not in f)
+    found += [f"{name} is missing" for name in missing]
+    image_parts = [name in f for name in (_IMAGES, *(col.name for col in _IMAGE_COLUMNS))]
+    if any(image_parts) and not all(image_parts):
+        found.append(f"{_IMAGES} and its index datasets come together or not at all")
+    if "episode_ends" in f and f["episode_ends"].shape[0] > MAX_LOG_EPISODES:
+        found.append(f"episode_ends has {f['episode_ends'].shape[0]} rows")
+    return found
+
+
+def _consecutive(first: np.ndarray, counts: np.ndarray) -> bool:
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]) if len(counts) else counts
+    return bool(np.all(counts >= 0) and np.all(first == starts))
+
+
+def _row_problems(f: h5py.File, attrs: dict[str, Any], n_episodes: int) -> list[str]:
+    """Whether the rows are where the layout puts them, before they are read: every
+    per-episode dataset has the episodes, each episode starts where the one before ended
+    and is at most an episode long (its images at most its steps' frames), and every step
+    dataset has the steps. A log that claims more would make its reader allocate what
+    it claims."""
+    per_episode = [col.name for col in _EPISODE_COLUMNS]
+    if _IMAGES in f:
+        per_episode += [_FIRST_IMAGE.name, _N_IMAGES.name]
+    short = [name for name in per_episode if f[name].shape[0] < n_episodes]
+    if short:
+        return [f"{', '.join(short)} have fewer rows than episode_ends"]
+    length = attrs.get("episode_length")
+    if not isinstance(length, int) or length <= 0:
+        return [f"attribute episode_length is {length!r}, not a number of steps"]
+    first = np.asarray(f["episodes/first_step"][:n_episodes], dtype=np.int64)
+    counts = np.asarray(f["episodes/n_steps"][:n_episodes], dtype=np.int64)
+    if not _consecutive(first, counts) or np.any(counts > length):
+        return ["episodes/first_step and episodes/n_steps are not consecutive episodes"]
+    n_total = int(counts.sum())
+    steps = [col.name for col in _step_columns(1)]
+    steps += [name for name in (_POLICY_ACTIONS.name, _OBS_TO_IMAGE.name) if name in f]
+    short = [name for name in steps if f[name].shape[0] < n_total]
+    if short:
+        return [f"{', '.join(short)} have fewer rows than the episodes' steps"]
+    if _IMAGES in f:
+        first_image = np.asarray(f[_FIRST_IMAGE.name][:n_episodes], dtype=np.int64)
+        n_images = np.asarray(f[_N_IMAGES.name][:n_episodes], dtype=np.int64)
+        frames_ok = np.all(n_images <= counts * camera_images.N_CAMERAS)
+        if not _consecutive(first_image, n_images) or not frames_ok:
+            return ["episodes/first_image and episodes/n_images are not the episodes' images"]
+        if f[_IMAGES].shape[0] < int(n_images.sum()):
+            return [f"{_IMAGES} has fewer rows than the episodes' images"]
+    return []
 
 
 def _encoded(rows: np.ndarray) -> list[bytes]:
@@ -643,6 +752,21 @@ class LogImages:
         self._file.close()
 
 
+def check_log_file(path: Path, label: str | None = None) -> None:
+    """ValueError unless ``path`` is an episode log :func:`read_episodes` reads, with
+    nothing in it that reads another file; the message names the file ``label``
+    (default: its path)."""
+    name = Path(label or str(path))
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = _check_format(name, f)
+            problems = _row_problems(f, attrs, int(f["episode_ends"].shape[0]))
+    except OSError as error:
+        raise ValueError(f"{name} is not an HDF5 file ({error})") from None
+    if problems:
+        raise ValueError(f"{name} is not a readable episode log: " + "; ".join(problems))
+
+
 def read_episodes(path: Path, images: bool = True) -> EpisodesLog:
     """Read a whole log, also one whose writer died: only fully written episodes appear.
 
@@ -652,6 +776,9 @@ def read_episodes(path: Path, images: bool = True) -> EpisodesLog:
         attrs = _check_format(Path(path), f)
         # episode_ends is grown last, so its length counts the episodes written completely.
         n_episodes = int(f["episode_ends"].shape[0])
+        problems = _row_problems(f, attrs, n_episodes)
+        if problems:
+            raise ValueError(f"{path} is not a readable episode log: " + "; ".join(problems))
         first = np.asarray(f["episodes/first_step"][:n_episodes], dtype=np.int64)
         counts = np.asarray(f["episodes/n_steps"][:n_episodes], dtype=np.int64)
         n_total = int(first[-1] + counts[-1]) if n_episodes else 0

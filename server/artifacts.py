@@ -11,6 +11,11 @@ sender keeps its copy and tries again later (the worker does, with backoff). So 
 database with no room left for the row (``up`` keeps both in one folder). A temporary
 file a killed server left behind is removed by the next upload of its name.
 
+An upload comes from a robot, whose token can be stolen: a file the server itself reads
+later is checked before it is kept (:data:`CONTENT_CHECKS`: the episode log, which the
+dataset merge reads, must be an episode log that reads nothing but itself), and one that
+fails is refused (422) and not stored.
+
 One robot uploads a name of an attempt, one request at a time, and a retry sends the same
 bytes: so a listed row and the file it names always agree.
 """
@@ -23,15 +28,21 @@ import os
 import re
 import tempfile
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
+from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE, check_log_file
+
 from .errors import Invalid, NotFound, ServiceError
 from .models import Artifact, Job
+
+#: artifacts the server reads, by name, and the check an upload of it must pass (raises
+#: ValueError saying what is wrong) before it is kept
+CONTENT_CHECKS: dict[str, Callable[[Path, str], None]] = {EPISODE_LOG_FILE: check_log_file}
 
 #: errors that say the file system has no room (blocks, inodes, or the user's quota)
 _NO_ROOM = frozenset({errno.ENOSPC, errno.EDQUOT})
@@ -192,6 +203,12 @@ class ArtifactStore:
                     f"artifact {name}: checksum mismatch (sent {expected_sha256}, got {sha256})"
                 )
             assert tmp_name is not None
+            check = CONTENT_CHECKS.get(name)
+            if check is not None:
+                try:
+                    await run_in_threadpool(check, Path(tmp_name), name)
+                except ValueError as error:
+                    raise Invalid(f"artifact {name} refused: {error}") from None
             handed, fd = fd, -1
             await run_in_threadpool(self._commit, handed, tmp_name, target, sha256)
         except BaseException:

@@ -43,6 +43,9 @@ from trifinger_cluster.server.dispatcher import Dispatcher
 from trifinger_cluster.server.migrate import upgrade
 from trifinger_cluster.server.models import Robot, RobotState, Role
 
+#: a big file the server stores and never reads (an episode log must be a real one)
+BIG_ARTIFACT = "episode-000.mp4"
+
 API = "/api/v1"
 CLI = str(Path(sys.executable).parent / "trifinger-cluster")
 DISK_BYTES = 8 * 1024 * 1024
@@ -293,17 +296,17 @@ def test_a_database_on_the_same_full_disk_is_507_too(tmp_path: Path, small_disk:
         sha256 = hashlib.sha256(content).hexdigest()
         filler = small_disk / "filler"
         fill(filler, leave=len(content))
-        failed = live.upload("episodes.hdf5", content, sha256)
+        failed = live.upload(BIG_ARTIFACT, content, sha256)
         assert failed.status_code == 507, failed.text
         assert "database has no room" in failed.json()["detail"], failed.text
-        assert "episodes.hdf5" not in live.listing()
-        assert live.download("episodes.hdf5").status_code == 404
+        assert BIG_ARTIFACT not in live.listing()
+        assert live.download(BIG_ARTIFACT).status_code == 404
         filler.unlink()
-        done = live.upload("episodes.hdf5", content, sha256)
+        done = live.upload(BIG_ARTIFACT, content, sha256)
         assert done.status_code == 200, done.text
-        listed = live.listing()["episodes.hdf5"]
+        listed = live.listing()[BIG_ARTIFACT]
         assert (listed["size"], listed["sha256"]) == (len(content), sha256)
-        assert hashlib.sha256(live.download("episodes.hdf5").content).hexdigest() == sha256
+        assert hashlib.sha256(live.download(BIG_ARTIFACT).content).hexdigest() == sha256
 
 
 class ApiProcess:
@@ -369,7 +372,7 @@ def test_an_upload_cut_by_a_killed_server_takes_no_room_for_good(
         def cut_upload() -> None:
             with contextlib.suppress(httpx.HTTPError):
                 httpx.put(
-                    f"{api.url}{API}/internal/jobs/{job_id}/artifacts/episodes.hdf5",
+                    f"{api.url}{API}/internal/jobs/{job_id}/artifacts/{BIG_ARTIFACT}",
                     params={"attempt": 1},
                     content=stalling(),
                     headers={**world.robot_headers, "X-Checksum-Sha256": sha256},
@@ -393,12 +396,12 @@ def test_an_upload_cut_by_a_killed_server_takes_no_room_for_good(
         api.start()
         with httpx.Client(base_url=api.url, timeout=60) as http:
             live = Live(http, world.user_headers, world.robot_headers, job_id, small_disk)
-            assert "episodes.hdf5" not in live.listing()
-            done = live.upload("episodes.hdf5", content, sha256)
+            assert BIG_ARTIFACT not in live.listing()
+            done = live.upload(BIG_ARTIFACT, content, sha256)
             assert done.status_code == 200, done.text
-            listed = live.listing()["episodes.hdf5"]
+            listed = live.listing()[BIG_ARTIFACT]
             assert (listed["size"], listed["sha256"]) == (len(content), sha256)
-        assert [p.name for p in folder.iterdir()] == ["episodes.hdf5"]
+        assert [p.name for p in folder.iterdir()] == [BIG_ARTIFACT]
     finally:
         api.kill()
         world.db.dispose()

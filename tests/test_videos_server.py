@@ -11,12 +11,16 @@ from __future__ import annotations
 
 import hashlib
 from datetime import timedelta
+from pathlib import Path
 from typing import Any
 
 import server_fixtures as sf
+from _collection_logs import write_job_log
 from httpx import Response
 from server_fixtures import API, Cluster, Worker
 
+from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE
+from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.protocol.job_options import VIDEO_DEFAULT_MAX_EPISODES
 from trifinger_cluster.policy_interface.protocol.names import VideoState
 from trifinger_cluster.server import videos
@@ -226,7 +230,9 @@ def test_the_timeline_has_every_state_with_its_duration_then_the_videos(
     assert hidden.status_code == 404
 
 
-def test_an_old_jobs_videos_are_asked_of_the_robot_that_ran_it(cluster: Cluster) -> None:
+def test_an_old_jobs_videos_are_asked_of_the_robot_that_ran_it(
+    cluster: Cluster, tmp_path: Path
+) -> None:
     alice = cluster.user("alice")
     worker = cluster.robot("r1")
     other = cluster.robot("r2")
@@ -240,8 +246,8 @@ def test_an_old_jobs_videos_are_asked_of_the_robot_that_ran_it(cluster: Cluster)
     worker.finish(job_id)
     no_log = ask()
     assert no_log.status_code == 409 and "no episode log" in no_log.json()["detail"]
-    log = b"\x89HDF\r\n\x1a\n not a real log"
-    assert worker.upload(job_id, "episodes.hdf5", log).is_success
+    log = write_job_log(tmp_path / "log.hdf5", 1, [EpisodeEnd.COMPLETED], 10)
+    assert worker.upload(job_id, EPISODE_LOG_FILE, log).is_success
 
     bob = cluster.user("bob")
     assert ask(bob).status_code == 404
@@ -275,7 +281,7 @@ def test_an_old_jobs_videos_are_asked_of_the_robot_that_ran_it(cluster: Cluster)
 
 
 def test_videos_without_news_are_unavailable_after_the_wait_and_a_late_delivery_counts(
-    cluster: Cluster,
+    cluster: Cluster, tmp_path: Path
 ) -> None:
     alice = cluster.user("alice")
     worker = cluster.robot("r1")
@@ -313,7 +319,8 @@ def test_videos_without_news_are_unavailable_after_the_wait_and_a_late_delivery_
     assert report_video(worker, rendering, "ready", message="1 episode video").status_code == 204
     assert cluster.get_job(alice, rendering)["video_state"] == "ready"
     # and the researcher may ask again for the silent one
-    assert worker.upload(silent, "episodes.hdf5", b"\x89HDF\r\n\x1a\n").is_success
+    log = write_job_log(tmp_path / "log.hdf5", 1, [EpisodeEnd.COMPLETED], 10)
+    assert worker.upload(silent, EPISODE_LOG_FILE, log).is_success
     again = cluster.client.post(f"{API}/jobs/{silent}/videos", headers=alice.headers)
     assert again.status_code == 202 and again.json()["video_state"] == "pending"
 
