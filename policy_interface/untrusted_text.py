@@ -49,4 +49,3 @@ def safe_text(text: str, limit: int | None = None) -> str:
 def is_safe_text(text: str) -> bool:
     """True if :func:`safe_text` would leave ``text`` (uncut) as it is."""
     return _UNSAFE.search(text) is None
-

@@ -16,8 +16,12 @@ later is checked before it is kept (:data:`CONTENT_CHECKS`: the episode log, whi
 dataset merge reads, must be an episode log that reads nothing but itself), and one that
 fails is refused (422) and not stored.
 
-One robot uploads a name of an attempt, one request at a time, and a retry sends the same
-bytes: so a listed row and the file it names always agree.
+A stored artifact is never replaced: a robot's retry sends the same bytes (kept as they
+are), and other bytes under a stored name are refused (409), also while the job runs. Once
+the attempt is over (the job left its active states) a robot may upload only what the
+job still waits for, its episode videos (:func:`check_upload`): results, logs and
+reports of an ended job stay what its owner was shown. So a listed row and the file it
+names always agree.
 """
 
 from __future__ import annotations
@@ -36,8 +40,10 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE, check_log_file
+from trifinger_cluster.policy_interface.protocol.job_options import is_video_name
+from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES, VideoState
 
-from .errors import Invalid, NotFound, ServiceError
+from .errors import Conflict, Invalid, NotFound, ServiceError
 from .models import Artifact, Job
 
 #: artifacts the server reads, by name, and the check an upload of it must pass (raises
@@ -157,12 +163,15 @@ class ArtifactStore:
         max_bytes: int,
         expected_sha256: str | None = None,
         expected_size: int | None = None,
+        stored_sha256: str | None = None,
     ) -> tuple[int, str]:
         """Stream an upload to disk; returns (size, sha256). Atomic: a broken upload, one
         whose sha256 is not ``expected_sha256``, or one the disk has no room for
         (:class:`InsufficientStorage`) leaves the previous file (if any) in place and no
         other file behind. ``expected_size`` (the request's Content-Length) lets an upload
-        the file system cannot hold fail before a byte is written."""
+        the file system cannot hold fail before a byte is written. With ``stored_sha256`` (the
+        file is stored already) the upload must be those bytes (else :class:`Conflict`),
+        and the stored file is left as it is."""
         target = self.path(job_id, attempt, name)
         digest = hashlib.sha256()
         size = 0
@@ -203,6 +212,16 @@ class ArtifactStore:
                     f"artifact {name}: checksum mismatch (sent {expected_sha256}, got {sha256})"
                 )
             assert tmp_name is not None
+            if stored_sha256 is not None:
+                if sha256 != stored_sha256:
+                    raise Conflict(
+                        f"artifact {name} is stored already (sha256 {stored_sha256}, sent "
+                        f"{sha256}); a stored artifact is never replaced"
+                    )
+                os.close(fd)
+                fd = -1
+                Path(tmp_name).unlink()
+                return size, sha256
             check = CONTENT_CHECKS.get(name)
             if check is not None:
                 try:
@@ -241,20 +260,48 @@ class ArtifactStore:
             raise _storage_error(name, error) from None
 
 
-def record_artifact(
-    session: Session, job: Job, attempt: int, name: str, size: int, sha256: str
-) -> Artifact:
-    artifact = session.scalar(
+#: where a job's videos stand while its robot may still upload them (a late delivery after
+#: the server gave up waiting still counts)
+_VIDEOS_AWAITED = frozenset({VideoState.PENDING, VideoState.RENDERING, VideoState.UNAVAILABLE})
+
+
+def stored_artifact(session: Session, job: Job, attempt: int, name: str) -> Artifact | None:
+    return session.scalar(
         select(Artifact).where(
             Artifact.job_id == job.id, Artifact.attempt == attempt, Artifact.name == name
         )
     )
+
+
+def check_upload(job: Job, name: str, stored: Artifact | None, declared_sha256: str | None) -> None:
+    """Conflict unless a robot may upload ``name`` to the job's current attempt now: a
+    stored artifact only again with its own bytes, a new one while the attempt runs, and
+    after it only a video the job still waits for."""
+    if stored is not None:
+        if declared_sha256 is not None and declared_sha256.lower() != stored.sha256:
+            raise Conflict(
+                f"artifact {name} of job {job.id} is stored already (sha256 {stored.sha256}); "
+                "a stored artifact is never replaced"
+            )
+        return
+    if job.state in ACTIVE_STATES:
+        return
+    if is_video_name(name) and VideoState(job.video_state) in _VIDEOS_AWAITED:
+        return
+    raise Conflict(
+        f"job {job.id} is {job.state.value}: after its end a robot uploads only the videos "
+        f"the job waits for, not {name}"
+    )
+
+
+def record_artifact(
+    session: Session, job: Job, attempt: int, name: str, size: int, sha256: str
+) -> Artifact:
+    """The artifact's row, made when it is new (a stored one has these very bytes)."""
+    artifact = stored_artifact(session, job, attempt, name)
     if artifact is None:
         artifact = Artifact(job_id=job.id, attempt=attempt, name=name, size=size, sha256=sha256)
         session.add(artifact)
-    else:
-        artifact.size = size
-        artifact.sha256 = sha256
     return artifact
 
 

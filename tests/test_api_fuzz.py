@@ -62,8 +62,9 @@ def _seed(cluster: sf.Cluster) -> dict[str, dict[str, str]]:
     robot = cluster.robot("sim-0")
     job_id = cluster.submit_ok(researcher)
     assert [a.job_id for a in cluster.dispatch()] == [job_id]
-    robot.run_to(job_id, results={"success": 0.5})
+    assert robot.claim(job_id).status_code == 200
     assert robot.upload(job_id, "report.json", b"{}").status_code == 200
+    robot.finish(job_id, results={"success": 0.5})
     queued = cluster.submit_ok(researcher)
     assert cluster.cancel(researcher, queued).status_code == 200
     command = cluster.client.post(f"{sf.API}/robots/sim-0/selftest", headers=admin.headers)

@@ -6,11 +6,13 @@ from __future__ import annotations
 import hashlib
 from datetime import datetime
 from pathlib import Path
+from typing import Any
 
 import pytest
 import server_fixtures as sf
 from server_fixtures import API, REPOSITORY, Cluster
 
+from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.models import Role
 
 
@@ -133,8 +135,9 @@ def test_researcher_sees_only_own_jobs_and_artifacts(cluster: Cluster) -> None:
     worker = cluster.robot("r1")
     job_id = cluster.submit_ok(alice)
     cluster.dispatch()
-    worker.run_to(job_id)
+    assert worker.claim(job_id).status_code == 200
     assert worker.upload(job_id, "results.json", b'{"ok": true}').status_code == 200
+    worker.finish(job_id)
 
     for method, path in [
         ("GET", f"/jobs/{job_id}"),
@@ -304,17 +307,19 @@ def test_request_body_over_the_limit_is_413(cluster: Cluster) -> None:
 # -- artifacts -------------------------------------------------------------------------
 
 
-def _finished_job(cluster: Cluster) -> tuple[sf.UserHandle, sf.Worker, int]:
+def _running_job(cluster: Cluster, **submitted: Any) -> tuple[sf.UserHandle, sf.Worker, int]:
+    """A job its robot runs: the robot uploads its files before it reports the end."""
     alice = cluster.user("alice")
     worker = cluster.robot("r1")
-    job_id = cluster.submit_ok(alice)
+    job_id = cluster.submit_ok(alice, **submitted)
     cluster.dispatch()
-    worker.run_to(job_id)
+    assert worker.claim(job_id).status_code == 200
+    assert worker.report(job_id, JobStatus.RUNNING).status_code == 204
     return alice, worker, job_id
 
 
 def test_artifact_upload_list_download_and_range(cluster: Cluster) -> None:
-    alice, worker, job_id = _finished_job(cluster)
+    alice, worker, job_id = _running_job(cluster)
     content = bytes(range(256)) * 40
     stored = worker.upload(job_id, "episode-0.h5", content)
     assert stored.status_code == 200, stored.text
@@ -344,9 +349,13 @@ def test_artifact_upload_list_download_and_range(cluster: Cluster) -> None:
 
 
 def test_artifact_checksum_mismatch_is_422_and_keeps_the_stored_file(cluster: Cluster) -> None:
-    alice, worker, job_id = _finished_job(cluster)
+    alice, worker, job_id = _running_job(cluster)
     assert worker.upload(job_id, "results.json", b"good").status_code == 200
     bad = worker.upload(job_id, "results.json", b"tampered", checksum="0" * 64)
+    assert bad.status_code == 409  # declared other bytes than the stored: never replaced
+    bad = worker.upload(
+        job_id, "results.json", b"tampered", checksum=hashlib.sha256(b"good").hexdigest()
+    )
     assert bad.status_code == 422
     assert "checksum mismatch" in bad.json()["detail"]
     download = cluster.client.get(
@@ -360,8 +369,48 @@ def test_artifact_checksum_mismatch_is_422_and_keeps_the_stored_file(cluster: Cl
     assert [a["name"] for a in listed["data"]] == ["results.json"]
 
 
+def test_a_stored_artifact_is_never_replaced_and_an_ended_job_takes_only_its_videos(
+    cluster: Cluster,
+) -> None:
+    """A stolen robot token cannot rewrite what a job's owner was shown: a stored file
+    takes only its own bytes again (a retry), and once the job has ended only the videos
+    it waits for are taken."""
+    alice, worker, job_id = _running_job(cluster, n_episodes=1)
+    results = b'{"aggregate": {"n_completed": 1}}'
+    assert worker.upload(job_id, "results.json", results).status_code == 200
+    forged = b'{"aggregate": {"n_completed": 100}}'
+    for checksum in ("auto", None):  # refused on the declared sum, and on the bytes' own
+        replaced = worker.upload(job_id, "results.json", forged, checksum=checksum)
+        assert replaced.status_code == 409, replaced.text
+        assert "never replaced" in replaced.json()["detail"]
+    assert worker.upload(job_id, "results.json", results).status_code == 200  # a retry
+    worker.finish(job_id)
+
+    assert worker.upload(job_id, "results.json", results).status_code == 200  # a late retry
+    for name, content in (("results.json", forged), ("report.json", b"{}")):
+        after = worker.upload(job_id, name, content)
+        assert after.status_code == 409, after.text
+    assert "only the videos the job waits for, not report.json" in after.json()["detail"]
+    assert cluster.job_row(job_id).video_state == "pending"
+    assert worker.upload(job_id, "episode-000.mp4", b"\x00\x00\x00\x18ftypmp42").is_success
+    download = cluster.client.get(
+        f"{API}/jobs/{job_id}/artifacts/results.json", headers=alice.headers
+    )
+    assert download.content == results
+    assert download.headers["x-checksum-sha256"] == hashlib.sha256(results).hexdigest()
+    listed = cluster.client.get(f"{API}/jobs/{job_id}/artifacts", headers=alice.headers).json()
+    assert [a["name"] for a in listed["data"]] == ["episode-000.mp4", "results.json"]
+
+
+def test_an_ended_job_without_videos_takes_no_upload(cluster: Cluster) -> None:
+    _alice, worker, job_id = _running_job(cluster, n_episodes=1, video=False)
+    worker.finish(job_id)
+    refused = worker.upload(job_id, "episode-000.mp4", b"\x00\x00\x00\x18ftypmp42")
+    assert refused.status_code == 409, refused.text
+
+
 def test_robot_cannot_upload_for_a_job_not_assigned_to_it(cluster: Cluster) -> None:
-    alice, _worker, job_id = _finished_job(cluster)
+    alice, _worker, job_id = _running_job(cluster)
     other = cluster.robot("r2")
     response = other.upload(job_id, "results.json", b"forged")
     assert response.status_code == 404
@@ -389,7 +438,7 @@ def test_robot_cannot_upload_for_a_job_not_assigned_to_it(cluster: Cluster) -> N
     ],
 )
 def test_artifact_names_never_escape_the_store(cluster: Cluster, name: str) -> None:
-    alice, worker, job_id = _finished_job(cluster)
+    alice, worker, job_id = _running_job(cluster)
     store = cluster.settings.artifact_dir
     secret = store.parent / "secret.txt"
     store.mkdir(parents=True, exist_ok=True)

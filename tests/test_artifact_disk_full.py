@@ -207,9 +207,10 @@ def test_full_disk_upload_is_507_leaves_nothing_and_succeeds_once_freed(
         assert again.status_code == 507, again.text
     assert live.files_on_disk() == ["1", "1/1", "1/1/report.json"]
 
-    # 3. replacing a stored file on a full disk keeps the stored one, listed and served
+    # 3. other bytes under a stored name are refused (never replaced), on a full disk as
+    #    anywhere: the stored one stays listed and served
     replaced = live.upload("report.json", content, sha256)
-    assert replaced.status_code == 507, replaced.text
+    assert replaced.status_code == 409, replaced.text
     listed = live.listing()["report.json"]
     assert (listed["size"], listed["sha256"]) == (len(earlier), hashlib.sha256(earlier).hexdigest())
     assert live.download("report.json").content == earlier

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import pytest
 import server_fixtures as sf
+from _collection_logs import write_job_log
 from served_app import serve_in_thread
 from server_fixtures import Cluster, UserHandle, Worker
 from typer.testing import CliRunner, Result
@@ -32,6 +33,8 @@ from typer.testing import CliRunner, Result
 from trifinger_cluster.client import api as client_api
 from trifinger_cluster.client.cli import app
 from trifinger_cluster.client.exit_codes import ExitCode
+from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE
+from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.protocol.job_options import VIDEO_DEFAULT_MAX_EPISODES
 from trifinger_cluster.server.app import create_app
 from trifinger_cluster.worker.results import latency_histogram, merged_latency_histogram
@@ -90,12 +93,15 @@ def page_of(served: str, job_id: int) -> str:
 def finished_job(
     cluster: Cluster, alice: UserHandle, robot: Worker, files: dict[str, bytes], **submit: Any
 ) -> int:
-    """A job the robot ran to success, with ``files`` uploaded; its videos pending."""
+    """A job the robot ran to success, with ``files`` uploaded (before its end, as a
+    worker does); its videos pending."""
     job_id = cluster.submit_ok(alice, **{"n_episodes": 2, **submit})
     assert [a.job_id for a in cluster.dispatch()] == [job_id]
-    robot.run_to(job_id, results={"n_episodes": 2})
+    assert robot.claim(job_id).status_code == 200
+    assert robot.report(job_id, "running").status_code == 204
     for name, content in files.items():
         assert robot.upload(job_id, name, content).status_code == 200
+    robot.finish(job_id, results={"n_episodes": 2})
     return job_id
 
 
@@ -327,7 +333,8 @@ def test_results_written_before_the_latency_figures_still_show(
 def test_download_fetches_the_videos_or_says_they_are_still_rendering(
     cluster: Cluster, served: str, alice: UserHandle, robot: Worker, tmp_path: Path
 ) -> None:
-    files = {"results.json": results_json(True), "episodes.hdf5": b"h5" * 1000}
+    log = write_job_log(tmp_path / "log.hdf5", 1, [EpisodeEnd.COMPLETED] * 2, 10)
+    files = {"results.json": results_json(True), EPISODE_LOG_FILE: log}
     job_id = finished_job(cluster, alice, robot, files)
     out = tmp_path / "out"
     early = run(["download", str(job_id), "--to", str(out)], served, alice)

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from _collection_logs import write_job_log
 from browser_harness import (  # noqa: F401 (the fixtures browser, live)
     API,
     TIMEOUT_MS,
@@ -35,6 +36,8 @@ from playwright.sync_api import Browser, ConsoleMessage, Page, expect
 from policies import run_scripted_push
 from server_fixtures import REPOSITORY
 
+from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE
+from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.dispatcher import Dispatcher
 
@@ -420,11 +423,16 @@ def test_the_job_page_says_why_a_job_has_no_videos_and_asks_for_them(
     expect(page.locator("#self-test")).to_contain_text("no self-test ran")
     expect(page.locator("#downloads tbody")).to_contain_text("no artifacts yet")
     assert page.locator("#videos > *").count() == 0
+    expect(page.locator("#render-videos")).to_be_hidden()  # no episode log to render from
 
     Dispatcher(live.db, live.settings, live.sent.append).run_once()
     robot = Robot(live, robot_token, unrendered)
     robot.post("claim")
-    for state in (JobStatus.RUNNING, JobStatus.SELF_TEST, JobStatus.SUCCEEDED):
+    robot.state(JobStatus.RUNNING)
+    log = tmp_path / EPISODE_LOG_FILE
+    write_job_log(log, 1, [EpisodeEnd.COMPLETED] * 2, 10)
+    robot.upload(log)
+    for state in (JobStatus.SELF_TEST, JobStatus.SUCCEEDED):
         robot.state(state)
     page.goto(f"{live.base}/dashboard/jobs/{unrendered}")
     expect(status).to_have_attribute("data-video-state", "pending")
@@ -438,10 +446,6 @@ def test_the_job_page_says_why_a_job_has_no_videos_and_asks_for_them(
 
     # asked for again from the page: the robot that ran the job is told to render them
     button = page.locator("#render-videos")
-    expect(button).to_be_hidden()  # no episode log to render from
-    log = tmp_path / "episodes.hdf5"
-    log.write_bytes(b"\x89HDF\r\n\x1a\n")
-    robot.upload(log)
     page.reload()
     expect(button).to_be_visible()
     button.click()

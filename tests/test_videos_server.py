@@ -236,6 +236,11 @@ def test_an_old_jobs_videos_are_asked_of_the_robot_that_ran_it(
     alice = cluster.user("alice")
     worker = cluster.robot("r1")
     other = cluster.robot("r2")
+    without_log = cluster.submit_ok(alice, n_episodes=1, video=False, robot="r1")
+    claimed(cluster, worker, without_log)
+    worker.finish(without_log)
+    no_log = cluster.client.post(f"{API}/jobs/{without_log}/videos", headers=alice.headers)
+    assert no_log.status_code == 409 and "no episode log" in no_log.json()["detail"]
     job_id = cluster.submit_ok(alice, n_episodes=1, video=False, robot="r1")
 
     def ask(user: sf.UserHandle = alice) -> Response:
@@ -243,11 +248,9 @@ def test_an_old_jobs_videos_are_asked_of_the_robot_that_ran_it(
 
     assert "after its end" in ask().json()["detail"]  # queued
     claimed(cluster, worker, job_id)
-    worker.finish(job_id)
-    no_log = ask()
-    assert no_log.status_code == 409 and "no episode log" in no_log.json()["detail"]
     log = write_job_log(tmp_path / "log.hdf5", 1, [EpisodeEnd.COMPLETED], 10)
     assert worker.upload(job_id, EPISODE_LOG_FILE, log).is_success
+    worker.finish(job_id)
 
     bob = cluster.user("bob")
     assert ask(bob).status_code == 404
@@ -287,6 +290,8 @@ def test_videos_without_news_are_unavailable_after_the_wait_and_a_late_delivery_
     worker = cluster.robot("r1")
     silent = cluster.submit_ok(alice, n_episodes=1, robot="r1")
     claimed(cluster, worker, silent)
+    log = write_job_log(tmp_path / "log.hdf5", 1, [EpisodeEnd.COMPLETED], 10)
+    assert worker.upload(silent, EPISODE_LOG_FILE, log).is_success
     worker.finish(silent)
     rendering = cluster.submit_ok(alice, n_episodes=1, robot="r1")
     claimed(cluster, worker, rendering)
@@ -319,8 +324,6 @@ def test_videos_without_news_are_unavailable_after_the_wait_and_a_late_delivery_
     assert report_video(worker, rendering, "ready", message="1 episode video").status_code == 204
     assert cluster.get_job(alice, rendering)["video_state"] == "ready"
     # and the researcher may ask again for the silent one
-    log = write_job_log(tmp_path / "log.hdf5", 1, [EpisodeEnd.COMPLETED], 10)
-    assert worker.upload(silent, EPISODE_LOG_FILE, log).is_success
     again = cluster.client.post(f"{API}/jobs/{silent}/videos", headers=alice.headers)
     assert again.status_code == 202 and again.json()["video_state"] == "pending"
 

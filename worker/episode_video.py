@@ -57,6 +57,7 @@ from trifinger_simulation.sim_finger import SimFinger
 
 from trifinger_cluster.datasets.camera_images import CAMERA_NAMES
 from trifinger_cluster.datasets.episode_log import EpisodesLog, read_episodes
+from trifinger_cluster.policy_interface.protocol.job_options import video_name
 from trifinger_cluster.policy_interface.spaces import ObservationCodec
 from trifinger_cluster.policy_interface.tasks import (
     CUBE_WIDTH_M,
@@ -74,7 +75,6 @@ DEFAULT_FPS = 10.0
 TILE_SIZE = 270
 HEADER_HEIGHT = 48
 FINGER_TYPE = "trifingerpro"
-VIDEO_NAME_PATTERN = "episode-{index:03d}.mp4"
 
 # colours are RGB
 _HEADER_BACKGROUND = (24, 24, 28)
@@ -87,11 +87,6 @@ _GOAL_FILL_ALPHA = 0.35
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _SUCCESS_TEXT = "SUCCESS"
 _SUCCESS_BOX_WIDTH = 110
-
-
-def video_name(episode_index: int) -> str:
-    """The file name of an episode's video (by the job's episode index)."""
-    return VIDEO_NAME_PATTERN.format(index=episode_index)
 
 
 def _fps_fraction(fps: float) -> Fraction:

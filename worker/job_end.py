@@ -18,7 +18,7 @@ from trifinger_cluster.client.http import ApiError
 from trifinger_cluster.client.robot_client import RobotClient
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 
-from .delivery import deliver, is_lost_job
+from .delivery import deliver, is_lost_job, is_transient
 from .final_report import FinalReport
 
 log = logging.getLogger(__name__)
@@ -106,7 +106,8 @@ class JobEndSender:
             log.warning("event=final_report_kept %s folder=%s", context, job_dir)
 
     def _upload_files(self, report: FinalReport) -> bool:
-        """Upload each of the report's files; True when the server has them all."""
+        """Upload each of the report's files; True unless one failed in a way worth
+        resending (the server was unreachable or failed)."""
         if report.out_dir is None:
             return True
         context = self._context(report.job_id)
@@ -123,7 +124,9 @@ class JobEndSender:
                 context,
             )
             if isinstance(result, ApiError):
-                ok = False
+                # a refusal (422, 409) will be refused again: resending at every start
+                # would keep the folder forever
+                ok = ok and not is_transient(result)
                 log.error("event=artifact_lost %s name=%s error=%r", context, name, str(result))
             else:
                 log.info(

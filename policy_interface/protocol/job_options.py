@@ -11,6 +11,8 @@ both the applied and the policy's actions.
 
 from __future__ import annotations
 
+import re
+
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..tasks import TORQUE_LIMIT_NM
@@ -21,6 +23,20 @@ MAX_NOISE_PERIOD_STEPS = 1500
 #: debugging run, not a campaign's or a collection's bulk (rendering takes ~25 s of a
 #: robot PC's idle time per Push episode, BENCHMARKS.md)
 VIDEO_DEFAULT_MAX_EPISODES = 8
+
+
+#: an episode video's artifact name, by the job's episode index: ``episode-000.mp4``
+_VIDEO_NAME = "episode-{index:03d}.mp4"
+_VIDEO_NAME_RE = re.compile(r"^episode-[0-9]{3,}\.mp4$")
+
+
+def video_name(episode_index: int) -> str:
+    """The artifact name of an episode's video (by the job's episode index)."""
+    return _VIDEO_NAME.format(index=episode_index)
+
+
+def is_video_name(name: str) -> bool:
+    return bool(_VIDEO_NAME_RE.match(name))
 
 
 def wants_videos(requested: bool | None, n_episodes: int) -> bool:

@@ -25,10 +25,12 @@ from .. import claim_ahead, prefetch, videos
 from .. import robots as robot_service
 from ..artifacts import (
     check_artifact_name,
+    check_upload,
     database_full_error,
     get_artifact,
     record_artifact,
     storage_full,
+    stored_artifact,
 )
 from ..data_collection import goal_offset
 from ..errors import Forbidden, Invalid, refusals
@@ -323,7 +325,7 @@ def robot_download_artifact(
     response_model=ArtifactStored,
     operation_id="upload_artifact",
     responses={
-        **refusals(404, 422),
+        **refusals(404, 409, 422),
         507: {
             "description": "The artifact store is full (or its disk failed): "
             "nothing was kept; send the file again later."
@@ -341,17 +343,24 @@ async def upload_artifact(
     settings: SettingsDep,
     x_checksum_sha256: str | None = Header(default=None),
 ) -> ArtifactStored:
+    """A file of the job's current attempt, checked against its sha256. Once stored it is
+    never replaced (the same bytes again are a no-op, other bytes 409); after the attempt
+    is over, only the videos the job waits for are taken (409)."""
     check_artifact_name(name)
 
     # The database work runs in the thread pool, never on the event loop: a write waits
     # for SQLite's lock (up to its busy timeout), and the transaction holding it may need
     # the loop to finish (its request commits after the response is sent): a deadlock
     # that froze the whole API for the busy timeout.
-    def check_attempt() -> None:
+    def check_attempt() -> str | None:
+        """The stored artifact's sha256, if it is stored already."""
         with db.read() as session:
             job = robot_service.own_job(session, session.get(Robot, robot.id) or robot, job_id)
             if attempt != job.attempt:
                 raise Invalid(f"job {job_id} is at attempt {job.attempt}, not {attempt}")
+            stored = stored_artifact(session, job, attempt, name)
+            check_upload(job, name, stored, x_checksum_sha256)
+            return None if stored is None else stored.sha256
 
     def record(size: int, sha256: str) -> None:
         try:
@@ -363,7 +372,7 @@ async def upload_artifact(
                 raise database_full_error(name) from None
             raise
 
-    await run_in_threadpool(check_attempt)
+    stored_sha256 = await run_in_threadpool(check_attempt)
     declared = request.headers.get("content-length", "")
     # checked before the file replaces a stored one (a mismatch keeps the old file); a full
     # disk is a 507 (retry later) and leaves nothing behind; listed only once complete
@@ -375,6 +384,7 @@ async def upload_artifact(
         settings.max_artifact_bytes,
         x_checksum_sha256,
         expected_size=int(declared) if declared.isdigit() and len(declared) < 19 else None,
+        stored_sha256=stored_sha256,
     )
     await run_in_threadpool(record, size, sha256)
     return ArtifactStored(name=name, size=size, sha256=sha256)
