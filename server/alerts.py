@@ -26,13 +26,14 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from .errors import Conflict, NotFound
-from .models import Alert, AlertDelivery, Robot, utcnow
+from .models import Alert, AlertDelivery, Job, Robot, utcnow
 from .settings import ServerSettings
 
 SELF_TEST_FAILED = "self_test_failed"
 ROBOT_OFFLINE = "robot_offline"
 HOST_ERRORS = "host_errors"
-KINDS = (SELF_TEST_FAILED, ROBOT_OFFLINE, HOST_ERRORS)
+JOB_OVERDUE = "job_overdue"
+KINDS = (SELF_TEST_FAILED, ROBOT_OFFLINE, HOST_ERRORS, JOB_OVERDUE)
 
 EMAIL = "email"
 WEBHOOK = "webhook"
@@ -214,6 +215,30 @@ def robot_offline(
             "job_id": job_id,
         },
         job_id,
+        settings,
+    )
+
+
+def job_overdue(
+    session: Session, robot: Robot, job: Job, reason: str, settings: ServerSettings
+) -> Alert:
+    message = (
+        f"Robot {robot.name} still heartbeats but {reason}. The job is ended as a host "
+        f"error (retried on another robot), and the robot takes no new job until an "
+        f"operator resumes it: look at its worker's log and its work folder first."
+    )
+    return raise_alert(
+        session,
+        robot,
+        JOB_OVERDUE,
+        f"robot {robot.name}: job {job.id} sent no end",
+        message,
+        {
+            "job_id": job.id,
+            "wall_time_s": job.wall_time_s,
+            "job_end_grace_s": settings.job_end_grace_s,
+        },
+        job.id,
         settings,
     )
 

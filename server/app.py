@@ -26,7 +26,7 @@ from .errors import ServiceError
 from .event_hub import JobEventHub
 from .favicon import favicon_ico
 from .job_states import IllegalTransition
-from .metrics import registry
+from .metrics import registry, scrape_refusal
 from .notify import Notifier
 from .robot_states import IllegalRobotTransition
 from .settings import ServerSettings
@@ -157,8 +157,12 @@ def create_app(settings: ServerSettings | None = None, db: Database | None = Non
         return JSONResponse(status_code=409, content={"detail": str(error)})
 
     @app.get("/metrics", include_in_schema=False)
-    def metrics() -> Response:
-        """Prometheus text format, read from the database now (no authentication)."""
+    def metrics(request: Request) -> Response:
+        """Prometheus text format, read from the database now; for the scrape token only
+        (the metrics name users and robots)."""
+        refusal = scrape_refusal(settings.metrics_token, request.headers.get("authorization"))
+        if refusal is not None:
+            return refusal
         return Response(generate_latest(metrics_registry), media_type=CONTENT_TYPE_LATEST)
 
     @app.get("/favicon.ico", include_in_schema=False)

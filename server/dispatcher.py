@@ -29,6 +29,7 @@ from .dispatch import (
     lock_round,
     unclaimed,
 )
+from .overdue_jobs import end_overdue
 from .robots import reap
 from .settings import ServerSettings
 
@@ -149,6 +150,8 @@ class Dispatcher:
                 log.warning(
                     "event=robot_wait_expired job=%s evaluation=%s", job.id, job.evaluation_id
                 )
+            for job in end_overdue(session, self.settings):
+                log.warning("event=job_overdue job=%s robot=%s", job.id, job.robot_id)
             for job in videos.expire_overdue(session, self.settings):
                 log.warning("event=videos_overdue job=%s", job.id)
             for job in top_up(session, self.settings):

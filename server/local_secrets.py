@@ -21,19 +21,21 @@ import stat
 from collections.abc import Callable
 from pathlib import Path
 
-from .settings import pepper_problem
+from .settings import metrics_token_problem, pepper_problem
 
 SECRETS_FILE = "secrets.env"
 
 #: every secret the server has, with how to make one and how to check it
 SECRET_SETTINGS: dict[str, tuple[Callable[[], str], Callable[[str], str | None]]] = {
     "TRIFINGER_TOKEN_PEPPER": (lambda: secrets.token_urlsafe(32), pepper_problem),
+    "TRIFINGER_METRICS_TOKEN": (lambda: secrets.token_urlsafe(32), metrics_token_problem),
 }
 
 _HEADER = (
     "# The secrets of this trifinger-cluster data folder, made by `trifinger-cluster up` and\n"
     "# reused by every later `up` of the folder. Keep it (mode 0600): the tokens issued for\n"
     "# this folder's database are hashed with TRIFINGER_TOKEN_PEPPER, a new one voids them.\n"
+    "# Prometheus scrapes /metrics with TRIFINGER_METRICS_TOKEN as its bearer token.\n"
 )
 
 

@@ -1,5 +1,9 @@
 """Prometheus metrics, computed from the database at scrape time (``GET /metrics``).
 
+They name users (the queue per user) and robots, so only the scraper reads them: a
+request must carry the server's ``metrics_token`` as its bearer token (Prometheus's
+``authorization: {credentials: ...}``), and without a token set ``/metrics`` is closed.
+
 A custom collector reads the database on every scrape, so every API process answers the
 same numbers and nothing is lost on a restart. What comes from where:
 
@@ -29,10 +33,12 @@ state}``                                    jobs finished within ``metrics_windo
 from __future__ import annotations
 
 import bisect
+import hmac
 from collections import defaultdict
 from collections.abc import Iterable, Iterator, Sequence
 from datetime import timedelta
 
+from fastapi.responses import PlainTextResponse, Response
 from prometheus_client.core import (
     CounterMetricFamily,
     GaugeMetricFamily,
@@ -49,6 +55,25 @@ from .db import Database
 from .job_states import FINAL_STATES
 from .models import Alert, Job, JobEvent, Robot, RobotState, SelfTestRecord, User, utcnow
 from .settings import ServerSettings
+
+
+def scrape_refusal(token: str, authorization: str | None) -> Response | None:
+    """The answer to a scrape without the right token (None: it has it)."""
+    if not token:
+        return PlainTextResponse(
+            "/metrics is closed: set TRIFINGER_METRICS_TOKEN on the server and scrape with "
+            "it as the bearer token",
+            status_code=403,
+        )
+    scheme, _, given = (authorization or "").partition(" ")
+    if scheme.lower() != "bearer" or not hmac.compare_digest(given.encode(), token.encode()):
+        return PlainTextResponse(
+            "/metrics needs the scrape token (TRIFINGER_METRICS_TOKEN) as its bearer token",
+            status_code=401,
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    return None
+
 
 #: seconds: a job takes minutes (a Push episode is 15 s, 8 of them plus build and checks)
 DURATION_BUCKETS = (1, 5, 15, 30, 60, 120, 300, 600, 1200, 1800, 3600, 7200)

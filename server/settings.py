@@ -99,6 +99,23 @@ def pepper_problem(pepper: str) -> str | None:
     return None
 
 
+def metrics_token_problem(token: str) -> str | None:
+    """Why ``token`` is not a usable scrape token for ``/metrics``, or None."""
+    if not token:
+        return "TRIFINGER_METRICS_TOKEN is not set"
+    if (
+        is_known_weak(token)
+        or len(token) < MIN_PEPPER_LENGTH
+        or len(set(token)) < MIN_PEPPER_DISTINCT
+    ):
+        return (
+            f"TRIFINGER_METRICS_TOKEN is too weak (at least {MIN_PEPPER_LENGTH} characters, "
+            f"{MIN_PEPPER_DISTINCT} of them different, no placeholder); set it to a long "
+            f"random secret, made with {GENERATE_HINT}"
+        )
+    return None
+
+
 def url_password(url: str) -> str | None:
     """The password in a database or broker URL, if it has one."""
     try:
@@ -131,6 +148,9 @@ class ServerSettings(BaseSettings):
     max_running_jobs_per_user: int = 4
     #: Whole job, from claim to final state; then timed_out.
     job_wall_time_s: float = 3600.0
+    #: after a job's wall time, how long its worker has to stop it, self-test and send
+    #: the end; then the server ends it as a host error and alerts (``overdue_jobs.py``)
+    job_end_grace_s: float = 900.0
     #: A robot silent this long is offline; its running job is re-queued.
     heartbeat_timeout_s: float = 30.0
     #: A job at most this many host errors before it counts as failed.
@@ -189,12 +209,18 @@ class ServerSettings(BaseSettings):
     alert_delivery_interval_s: float = 2.0
     #: how far back /metrics looks at finished jobs for the duration/latency histograms
     metrics_window_s: float = 7 * 24 * 3600.0
+    #: the bearer token Prometheus scrapes ``/metrics`` with (the metrics name users and
+    #: robots); empty: ``/metrics`` is closed (403). ``trifinger-cluster up`` makes one per
+    #: data folder.
+    metrics_token: str = ""
 
     @model_validator(mode="after")
     def _refuse_weak_secrets(self) -> ServerSettings:
         # In every mode: a development cluster listens on a port too, and a known pepper
         # lets anyone sign a dashboard ticket (server/api/dashboard.py).
         problems = [pepper_problem(self.token_pepper)]
+        if self.metrics_token:
+            problems.append(metrics_token_problem(self.metrics_token))
         for field in ("database_url", "broker_url"):
             password = url_password(getattr(self, field))
             if password is not None and is_known_weak(password):

@@ -598,6 +598,7 @@ def start_cluster(
         "dispatch_interval_s": 0.2,
         # random per cluster, as `trifinger-cluster up` makes one per data folder
         "token_pepper": secrets.token_urlsafe(32),
+        "metrics_token": secrets.token_urlsafe(32),
         **settings,
     }
     server_settings = ServerSettings(**values)

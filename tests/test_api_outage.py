@@ -14,19 +14,23 @@ progress, log lines) after 2 s, as it does 60 s into an outage of minutes; its l
 reports (states, files, self-test, final state) wait for the API. One test keeps the
 default heartbeat timeout (30 s) and stays down 35 s.
 
-The phases run on SQLite and PostgreSQL. The 35 s outage and the restarted worker run
-on SQLite only, to spare the suite's time: the reaper and the worker do the same on both.
+The phases run on SQLite and PostgreSQL, side by side (a cluster each, at the same
+time). The 35 s outage, the restarted worker and the outage longer than the worker's
+patience run on SQLite only, to spare the suite's time: the reaper and the worker do the
+same on both.
 """
 
 from __future__ import annotations
 
 import contextlib
 import re
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import pg
 import pytest
 from live_cluster import KINEMATIC, Cluster, RedisServer, start_cluster, wait_for
 from policies import scripted_push_repo
@@ -55,8 +59,9 @@ PHASE_LOG_LINES = {
     # all reported: the robot is idle when the API dies, and must not be blamed
     "ended": r"event=job_done job={job} ",
 }
-#: the robot each phase is tried on (only the simulated robot has a self-test)
-PHASE_ROBOT = {phase: SIM_ROBOT if phase == "self_test" else KIN_ROBOT for phase in PHASE_LOG_LINES}
+#: whether each phase is tried on the simulated robot (only it has a self-test) or on
+#: the kinematic one
+PHASE_ON_SIM = {phase: phase == "self_test" for phase in PHASE_LOG_LINES}
 
 
 @pytest.fixture
@@ -130,23 +135,61 @@ def _times_offline(cluster: Cluster) -> int:
         return sum(1 for event in events if event.data.get("to") == "offline")
 
 
-@pytest.mark.timeout(900)
-def test_api_killed_in_every_phase_of_a_job_changes_no_outcome(
-    tmp_path: Path, redis: RedisServer, cluster_database_url: str | None
+def _phases_on(
+    label: str, folder: Path, redis: RedisServer, repo: Path, database_url: str | None
 ) -> None:
-    repo = scripted_push_repo(tmp_path / "repo")
-    with _outage_cluster(
-        tmp_path,
-        redis,
+    """Every phase on one database's cluster, its own robots (``*-<label>``) and API."""
+    sim, kin = f"sim-outage-{label}", f"kin-outage-{label}"
+    with start_cluster(
+        folder,
+        redis.url,
+        robots=[sim, kin],
+        start_workers=False,
+        api_process=True,
+        heartbeat_timeout_s=SHORT_HEARTBEAT_TIMEOUT_S,
         worker_env=SHORT_LIVE_REPORT_PATIENCE,
-        database_url=cluster_database_url,
+        database_url=database_url,
     ) as cluster:
-        _start_workers(cluster, SHORT_LIVE_REPORT_PATIENCE)
-        for phase, robot in PHASE_ROBOT.items():
+        cluster.start_worker(sim, env=SHORT_LIVE_REPORT_PATIENCE, wait=False)
+        cluster.start_worker(kin, env={**KINEMATIC, **SHORT_LIVE_REPORT_PATIENCE}, wait=False)
+        for robot in (sim, kin):
+            cluster.wait_worker_ready(robot)
+        for phase, on_sim in PHASE_ON_SIM.items():
+            robot = sim if on_sim else kin
             job_id = cluster.submit(f"file://{repo}", episode_length=30, robot=robot)
             _kill_api_at(cluster, job_id, robot, phase, SHORT_OUTAGE_S)
             _assert_one_attempt_succeeded(cluster, job_id, robot)
         assert _times_offline(cluster) == 0, "the robot was blamed for the API's outage"
+
+
+@pytest.mark.timeout(900)
+def test_api_killed_in_every_phase_of_a_job_changes_no_outcome(
+    tmp_path: Path, redis: RedisServer, postgres_server: pg.PostgresServer
+) -> None:
+    """On SQLite and on PostgreSQL side by side: a cluster each (its database, API
+    process and robots; one redis-server), each running the phases one after the other
+    in a thread of its own. Their outages overlap, which they spend waiting; the checks
+    are each cluster's."""
+    repo = scripted_push_repo(tmp_path / "repo")
+    databases = {"sqlite": None, "postgresql": pg.fresh_database_url(postgres_server)}
+    failures: dict[str, BaseException] = {}
+
+    def run(label: str, database_url: str | None) -> None:
+        try:
+            _phases_on(label, tmp_path / label, redis, repo, database_url)
+        except BaseException as error:  # reported below, with the database's name
+            failures[label] = error
+
+    threads = [
+        threading.Thread(target=run, args=item, name=f"phases-{item[0]}")
+        for item in databases.items()
+    ]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    for label, error in failures.items():
+        raise AssertionError(f"on {label}: {error}") from error
 
 
 @pytest.mark.timeout(600)
@@ -194,3 +237,44 @@ def test_worker_restarted_during_the_outage_sends_the_report_it_kept(
         assert "event=final_report_resumed" in cluster.worker_log_text(SIM_ROBOT)
         leftovers = list(cluster.work_dir(SIM_ROBOT).glob(f"job-{job_id}-*"))
         assert leftovers == [], "the job's folder was left behind"
+
+
+@pytest.mark.timeout(600)
+def test_an_outage_longer_than_the_report_patience_ends_the_job_without_a_restart(
+    tmp_path: Path, redis: RedisServer
+) -> None:
+    """The worker gives up sending the job's end 3 s into the outage and keeps it; it
+    is not restarted. Once the API is back, the next heartbeat says the server still
+    counts the job as the robot's, and the worker sends the kept end then: the job
+    succeeds on its one attempt. Before, it stayed ``running`` until someone restarted
+    the worker."""
+    repo = scripted_push_repo(tmp_path / "repo")
+    patience = {**SHORT_LIVE_REPORT_PATIENCE, "TRIFINGER_WORKER_REPORT_PATIENCE_S": "3"}
+    with _outage_cluster(tmp_path, redis, worker_env=patience) as cluster:
+        assert cluster.api is not None
+        cluster.start_worker(KIN_ROBOT, env={**KINEMATIC, **patience})
+        job_id = cluster.submit(f"file://{repo}", episode_length=30, robot=KIN_ROBOT)
+        running = PHASE_LOG_LINES["running"].format(job=job_id)
+        _wait_log(cluster, KIN_ROBOT, running, f"job {job_id} to run")
+        cluster.api.kill()
+        _wait_log(
+            cluster,
+            KIN_ROBOT,
+            rf"event=final_state_lost job={job_id} ",
+            "the worker to give up sending the job's end",
+        )
+        cluster.api.start()
+        job = cluster.wait_state(job_id, {"succeeded"}, timeout=120)
+        assert (job["attempt"], job["robot"]) == (1, KIN_ROBOT), job
+        assert job["results"] is not None
+        log = cluster.worker_log_text(KIN_ROBOT)
+        assert "event=final_report_resumed" in log
+        assert len(re.findall(rf"event=claimed job={job_id} ", log)) == 1, "the job ran twice"
+        assert len(re.findall(r"event=registered ", log)) == 1, "the worker registered again"
+        assert {"report.json", "results.json"} <= {a["name"] for a in cluster.artifacts(job_id)}
+        wait_for(
+            lambda: not list(cluster.work_dir(KIN_ROBOT).glob(f"job-{job_id}-*")),
+            30,
+            "the job's folder to go once the server has the end",
+            0.1,
+        )

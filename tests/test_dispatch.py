@@ -6,12 +6,14 @@ would have gone to each robot's queue. Robots are workers talking to the interna
 
 from __future__ import annotations
 
+from datetime import timedelta
+
 import server_fixtures as sf
 from server_fixtures import API, Cluster, ClusterFactory, UserHandle, Worker
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.dispatch import RESEND_AFTER_S, Assignment
-from trifinger_cluster.server.models import RobotState, Role, User
+from trifinger_cluster.server.models import Job, RobotState, Role, User, utcnow
 
 
 def _owners(cluster: Cluster, sent: list[Assignment]) -> list[str]:
@@ -207,6 +209,64 @@ def test_reaper_takes_silent_robots_offline_and_requeues_their_jobs(cluster: Clu
     assert cluster.dispatch() == [Assignment(running, "r1")]
     # the old run, back from a power cut, may still report: the job is a new attempt now
     assert r1.report(running, "succeeded").status_code == 409
+
+
+def _age_start(cluster: Cluster, job_id: int, seconds: float) -> None:
+    with cluster.db.write() as session:
+        job = session.get(Job, job_id)
+        assert job is not None and job.started_at is not None
+        job.started_at = utcnow() - timedelta(seconds=seconds)
+
+
+def test_a_job_whose_robot_sends_no_end_is_ended_by_the_servers_clock(cluster: Cluster) -> None:
+    """The robot heartbeats, but its job's end never comes (lost with the PC's disk, a
+    wedged worker): past its wall time and the grace, the server ends it as a host error,
+    retries it elsewhere, takes the robot out of service and tells the operators."""
+    alice = cluster.user("alice")
+    operator = cluster.user("olga", Role.OPERATOR)
+    r1, r2 = cluster.robot("r1"), cluster.robot("r2")
+    job_id = cluster.submit_ok(alice)
+    (sent,) = cluster.dispatch()
+    worker, other = (r1, r2) if sent.robot_name == "r1" else (r2, r1)
+    assert worker.claim(job_id).status_code == 200
+    assert worker.report(job_id, "running").status_code == 204
+    wall_s, grace_s = cluster.job_row(job_id).wall_time_s, cluster.settings.job_end_grace_s
+    cluster.age_api(wall_s + 2 * grace_s)
+    _age_start(cluster, job_id, wall_s + grace_s - 30)
+    worker.heartbeat()
+    cluster.dispatch()
+    assert cluster.job_row(job_id).state is JobStatus.RUNNING  # still within the grace
+
+    _age_start(cluster, job_id, wall_s + grace_s + 30)
+    worker.heartbeat()  # alive: it is the job's end that is missing
+    assert [a.job_id for a in cluster.dispatch()] == [job_id]
+    job = cluster.job_row(job_id)
+    assert (job.state, job.attempt, job.robot_id) == (JobStatus.QUEUED, 2, other.id)
+    assert "sent no end of the job within its wall time" in (job.error or "")
+    robot = cluster.robot_row(worker.id)
+    assert robot.state is RobotState.DEACTIVATED and robot.current_job_id is None
+    alerts = cluster.client.get(f"{API}/alerts", headers=operator.headers).json()["data"]
+    (overdue,) = [a for a in alerts if a["kind"] == "job_overdue"]
+    assert overdue["robot"] == worker.name and overdue["job_id"] == job_id
+    assert "takes no new job until an operator resumes it" in overdue["message"]
+    # the late end, should it come, is refused: the job is the other robot's now
+    assert worker.report(job_id, "succeeded").status_code == 404
+
+
+def test_no_job_is_ended_for_the_time_no_api_served(cluster: Cluster) -> None:
+    """A worker cannot send an end while no API serves: after an outage it has the whole
+    grace again."""
+    alice = cluster.user("alice")
+    worker = cluster.robot("r1")
+    job_id = cluster.submit_ok(alice, robot="r1")
+    cluster.dispatch()
+    assert worker.claim(job_id).status_code == 200
+    wall_s, grace_s = cluster.job_row(job_id).wall_time_s, cluster.settings.job_end_grace_s
+    _age_start(cluster, job_id, wall_s + 10 * grace_s)
+    cluster.age_api(grace_s - 60)  # serving again for less than the grace
+    cluster.dispatch()
+    assert cluster.job_row(job_id).state is JobStatus.PREPARING
+    assert cluster.robot_row(worker.id).state is RobotState.BUSY
 
 
 def test_reaper_releases_dispatched_jobs_of_a_silent_robot(cluster: Cluster) -> None:

@@ -3,6 +3,7 @@ prometheus_client's own parser."""
 
 from __future__ import annotations
 
+import secrets
 from collections.abc import Iterator
 from typing import Any
 
@@ -15,16 +16,20 @@ from server_fixtures import Cluster, ClusterFactory
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server.app import create_app
 
+#: the scraper's token (Prometheus sends it as its bearer token)
+SCRAPE_TOKEN = secrets.token_urlsafe(32)
+SCRAPER = {"Authorization": f"Bearer {SCRAPE_TOKEN}"}
+
 
 @pytest.fixture
 def served(make_cluster: ClusterFactory) -> Iterator[tuple[Cluster, str]]:
-    cluster = make_cluster(alert_delivery_interval_s=0)
+    cluster = make_cluster(alert_delivery_interval_s=0, metrics_token=SCRAPE_TOKEN)
     with serve_in_thread(create_app(cluster.settings, cluster.db)) as url:
         yield cluster, url
 
 
 def scrape(url: str) -> dict[str, list[Any]]:
-    response = httpx.get(f"{url}/metrics", timeout=10)  # no token: unauthenticated
+    response = httpx.get(f"{url}/metrics", headers=SCRAPER, timeout=10)
     assert response.status_code == 200, response.text
     assert response.headers["content-type"].startswith("text/plain")
     samples: dict[str, list[Any]] = {}
@@ -39,6 +44,31 @@ def value(samples: dict[str, list[Any]], name: str, **labels: str) -> float:
     assert len(found) == 1, (name, labels, samples.get(name))
     result: float = found[0]
     return result
+
+
+def test_only_the_scraper_reads_the_metrics(served: tuple[Cluster, str]) -> None:
+    """The metrics name users (their queues) and robots: without the scrape token, or
+    with a user's own token, nothing is told."""
+    cluster, url = served
+    alice = cluster.user("alice")
+    cluster.submit_ok(alice)
+    unscheme = {"Authorization": SCRAPE_TOKEN}
+    for headers in ({}, {"Authorization": "Bearer wrong"}, alice.headers, unscheme):
+        refused = httpx.get(f"{url}/metrics", headers=headers, timeout=10)
+        assert refused.status_code == 401, refused.text
+        assert refused.headers["www-authenticate"] == "Bearer"
+        assert "alice" not in refused.text and "needs the scrape token" in refused.text
+    assert 'user="alice"' in httpx.get(f"{url}/metrics", headers=SCRAPER, timeout=10).text
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_without_a_scrape_token_the_metrics_are_closed(make_cluster: ClusterFactory) -> None:
+    cluster = make_cluster(alert_delivery_interval_s=0)
+    cluster.submit_ok(cluster.user("alice"))
+    with serve_in_thread(create_app(cluster.settings, cluster.db)) as url:
+        closed = httpx.get(f"{url}/metrics", headers=SCRAPER, timeout=10)
+    assert closed.status_code == 403
+    assert "set TRIFINGER_METRICS_TOKEN" in closed.text and "alice" not in closed.text
 
 
 def test_metrics_from_the_database(served: tuple[Cluster, str]) -> None:

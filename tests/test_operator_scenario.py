@@ -185,7 +185,9 @@ def test_fault_self_test_alert_requeue_resume_offline(tmp_path: Path, redis: Red
         assert "offline" in mailbox.messages[1]["Subject"]
 
         # 6. metrics, scraped over HTTP
-        text = httpx.get(f"{cluster.base_url}/metrics", timeout=10).text
+        scraper = {"Authorization": f"Bearer {cluster.settings.metrics_token}"}
+        assert httpx.get(f"{cluster.base_url}/metrics", timeout=10).status_code == 401
+        text = httpx.get(f"{cluster.base_url}/metrics", headers=scraper, timeout=10).text
         failures = {
             s.labels["robot"]: s.value
             for family in text_string_to_metric_families(text)

@@ -128,6 +128,9 @@ def test_weak_passwords_in_urls_and_smtp_are_refused_in_every_mode() -> None:
         assert "TRIFINGER_BROKER_URL" in message
         message = _refusal(environment=mode, token_pepper=pepper, smtp_password="password")
         assert "TRIFINGER_SMTP_PASSWORD" in message
+        for weak in ("changeme", "short-but-random-7Qz", "a" * 50):
+            message = _refusal(environment=mode, token_pepper=pepper, metrics_token=weak)
+            assert "TRIFINGER_METRICS_TOKEN is too weak" in message, weak
         # all problems at once, each saying what to set
         message = _refusal(
             environment=mode,
@@ -153,7 +156,9 @@ def test_secrets_file_is_made_once_private_and_reused(tmp_path: Path) -> None:
     assert stat.S_IMODE(path.stat().st_mode) == 0o600
     pepper = first["TRIFINGER_TOKEN_PEPPER"]
     assert len(pepper) >= 40
-    ServerSettings(token_pepper=pepper)  # accepted
+    # and the scraper's token for /metrics, another secret
+    assert first["TRIFINGER_METRICS_TOKEN"] not in ("", pepper)
+    ServerSettings(token_pepper=pepper, metrics_token=first["TRIFINGER_METRICS_TOKEN"])
     inode, text = path.stat().st_ino, path.read_text()
     again, made = load_or_create(tmp_path)
     assert again == first and not made

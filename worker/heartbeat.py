@@ -38,6 +38,7 @@ class Heartbeat:
         timeout_s: float,
         on_registered: Callable[[HeartbeatAnswer], None] | None = None,
         on_commands: Callable[[list[dict[str, Any]]], None] | None = None,
+        on_answer: Callable[[HeartbeatAnswer], None] | None = None,
     ) -> None:
         self.client = client
         self.backend = backend
@@ -46,6 +47,8 @@ class Heartbeat:
         self.on_registered = on_registered
         #: gets the operator commands of every answer (repeated until acknowledged)
         self.on_commands = on_commands
+        #: gets every answer after the registration's (which goes to ``on_registered``)
+        self.on_answer = on_answer
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._last: HeartbeatAnswer | None = None
@@ -98,6 +101,11 @@ class Heartbeat:
             log.warning("event=heartbeat_failed robot=%s error=%r", self.robot_name, str(error))
             return None
         self._record(answer)
+        if self.on_answer is not None:
+            try:
+                self.on_answer(answer)
+            except Exception:
+                log.exception("event=on_answer_failed robot=%s", answer.robot)
         return answer
 
     def _register(self) -> None:

@@ -148,6 +148,9 @@ class RobotWorker:
         self._cpus = os.sched_getaffinity(0)
         #: held while a job or an operator's self-test uses the robot
         self.robot_lock = threading.Lock()
+        #: jobs whose kept end a thread is sending again, under its lock
+        self._resending: set[int] = set()
+        self._resending_lock = threading.Lock()
         self.videos = VideoSpool(client, settings, lambda: self.robot)
         self.commands = CommandHandler(client, settings, self.robot_lock, videos=self.videos)
         self.heartbeat = Heartbeat(
@@ -157,6 +160,7 @@ class RobotWorker:
             settings.heartbeat_timeout_s,
             on_registered=self._on_registered,
             on_commands=self.commands.submit,
+            on_answer=self._resend_kept_ends,
         )
         self.prefetcher = Prefetcher(client, settings, lambda: self.robot)
 
@@ -202,16 +206,7 @@ class RobotWorker:
         """``stale``: a job the server counts as this robot's that this process does not
         run: ended (a host error: ``reason``, by default a restarted worker), or sent
         again when its end was kept on this PC."""
-        pending = find_pending(self.settings.work_dir, stale)
-        if pending is not None:
-            job_dir, report = pending
-            log.warning("event=final_report_resumed job=%s robot=%s", stale, robot)
-            threading.Thread(
-                target=self.job_end.send,
-                args=(report, job_dir),
-                name=f"trifinger-final-report-{stale}",
-                daemon=True,
-            ).start()
+        if self._resend_kept_end(stale):
             return
         log.warning("event=stale_job job=%s robot=%s", stale, robot)
         result = deliver(
@@ -227,6 +222,37 @@ class RobotWorker:
         )
         if not isinstance(result, ApiError):
             log.info("event=stale_job_handed_back job=%s robot=%s", stale, robot)
+
+    def _resend_kept_ends(self, answer: HeartbeatAnswer) -> None:
+        """The server still counts a job as this robot's that ended here and whose end
+        is kept (the server did not take it within the patience, e.g. an API outage longer
+        than it): sent again now, while the worker runs, not only at its next start."""
+        for job_id in (answer.job_id, answer.next_job_id):
+            if job_id is not None and job_id not in self.running_jobs:
+                self._resend_kept_end(job_id)
+
+    def _resend_kept_end(self, job_id: int) -> bool:
+        """Send the kept end of ``job_id`` again in a thread (one at a time per job);
+        False when none is kept."""
+        with self._resending_lock:
+            if job_id in self._resending:
+                return True
+            pending = find_pending(self.settings.work_dir, job_id)
+            if pending is None:
+                return False
+            self._resending.add(job_id)
+        job_dir, report = pending
+        log.warning("event=final_report_resumed job=%s robot=%s", job_id, self.robot)
+
+        def send() -> None:
+            try:
+                self.job_end.send(report, job_dir)
+            finally:
+                with self._resending_lock:
+                    self._resending.discard(job_id)
+
+        threading.Thread(target=send, name=f"trifinger-final-report-{job_id}", daemon=True).start()
+        return True
 
     # -- one job ---------------------------------------------------------------------
     def run_claimed_job(self, job_id: int) -> JobStatus | None:
