@@ -38,7 +38,7 @@ from trifinger_cluster.policy_interface.tasks import PUSH
 from trifinger_cluster.worker.control_loop import ClockMode
 from trifinger_cluster.worker.job import JobRunner, JobSpec, PolicyLaunch
 
-_POLICIES = '''
+_POLICIES = """
 import time
 from pathlib import Path
 
@@ -83,7 +83,7 @@ class HangingStep(Base):
 class HangingStartup(Base):
     def __init__(self, action_space, observation_space, episode_length):
         time.sleep(HANG_S)
-'''
+"""
 
 
 def _policy_children() -> list[int]:
@@ -199,9 +199,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--hog", action="store_true", help="keep one core busy meanwhile")
-    parser.add_argument(
-        "--cases", nargs="+", default=["reset", "step", "startup", "wall_time"]
-    )
+    parser.add_argument("--cases", nargs="+", default=["reset", "step", "startup", "wall_time"])
     args = parser.parse_args()
 
     root = Path(tempfile.mkdtemp(prefix="bench-stop-"))
@@ -223,8 +221,7 @@ def main() -> None:
                 seconds, outcome = run_case(case, root, root / f"out-{case}-{rep}")
                 latencies.append(seconds)
             print(
-                f"{case:<10} {statistics.median(latencies):7.3f} {max(latencies):7.3f}  "
-                f"{outcome}"
+                f"{case:<10} {statistics.median(latencies):7.3f} {max(latencies):7.3f}  {outcome}"
             )
         print("target: each stop acts within 1 s of being due (the worker's aim)")
         print(load.report())
