@@ -82,7 +82,12 @@ from typing import Any
 import h5py
 import numpy as np
 
-from trifinger_cluster.policy_interface.tasks import N_JOINTS, TICKS_PER_STEP, Task
+from trifinger_cluster.policy_interface.tasks import (
+    MAX_EPISODE_STEPS,
+    N_JOINTS,
+    TICKS_PER_STEP,
+    Task,
+)
 
 from . import camera_images, hdf5_safety
 from .records import CameraRecording, EpisodeEnd, EpisodeRecord, Goal
@@ -682,10 +687,10 @@ def _consecutive(first: np.ndarray, counts: np.ndarray) -> bool:
     return bool(np.all(counts >= 0) and np.all(first == starts))
 
 
-def _row_problems(f: h5py.File, attrs: dict[str, Any], n_episodes: int) -> list[str]:
+def _row_problems(f: h5py.File, n_episodes: int) -> list[str]:
     """Whether the rows are where the layout puts them, before they are read: every
     per-episode dataset has the episodes, each episode starts where the one before ended
-    and is at most an episode long (its images at most its steps' frames), and every step
+    and is at most as long as a job's may be (its images at most its steps' frames), and every step
     dataset has the steps. A log that claims more would make its reader allocate what
     it claims."""
     per_episode = [col.name for col in _EPISODE_COLUMNS]
@@ -694,12 +699,11 @@ def _row_problems(f: h5py.File, attrs: dict[str, Any], n_episodes: int) -> list[
     short = [name for name in per_episode if f[name].shape[0] < n_episodes]
     if short:
         return [f"{', '.join(short)} have fewer rows than episode_ends"]
-    length = attrs.get("episode_length")
-    if not isinstance(length, int) or length <= 0:
-        return [f"attribute episode_length is {length!r}, not a number of steps"]
     first = np.asarray(f["episodes/first_step"][:n_episodes], dtype=np.int64)
     counts = np.asarray(f["episodes/n_steps"][:n_episodes], dtype=np.int64)
-    if not _consecutive(first, counts) or np.any(counts > length):
+    # a job's episodes may be longer than its task's (``episode_length``), never longer
+    # than any job may ask for
+    if not _consecutive(first, counts) or np.any(counts > MAX_EPISODE_STEPS):
         return ["episodes/first_step and episodes/n_steps are not consecutive episodes"]
     n_total = int(counts.sum())
     steps = [col.name for col in _step_columns(1)]
@@ -759,8 +763,8 @@ def check_log_file(path: Path, label: str | None = None) -> None:
     name = Path(label or str(path))
     try:
         with h5py.File(path, "r") as f:
-            attrs = _check_format(name, f)
-            problems = _row_problems(f, attrs, int(f["episode_ends"].shape[0]))
+            _check_format(name, f)
+            problems = _row_problems(f, int(f["episode_ends"].shape[0]))
     except OSError as error:
         raise ValueError(f"{name} is not an HDF5 file ({error})") from None
     if problems:
@@ -776,7 +780,7 @@ def read_episodes(path: Path, images: bool = True) -> EpisodesLog:
         attrs = _check_format(Path(path), f)
         # episode_ends is grown last, so its length counts the episodes written completely.
         n_episodes = int(f["episode_ends"].shape[0])
-        problems = _row_problems(f, attrs, n_episodes)
+        problems = _row_problems(f, n_episodes)
         if problems:
             raise ValueError(f"{path} is not a readable episode log: " + "; ".join(problems))
         first = np.asarray(f["episodes/first_step"][:n_episodes], dtype=np.int64)

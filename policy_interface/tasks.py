@@ -87,6 +87,10 @@ class UnknownTaskError(ValueError):
     pass
 
 
+#: the longest episode a job may ask for (``episode_length``): a Lift episode
+MAX_EPISODE_STEPS = max(PUSH.episode_length, LIFT.episode_length)
+
+
 def get_task(name: str | TaskName) -> Task:
     """Return the task called ``name`` ("push" or "lift")."""
     try:

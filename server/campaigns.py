@@ -357,6 +357,10 @@ def resume_campaign(session: Session, user: User, name: str, settings: ServerSet
     A failed trial is the policy's own result and is not run again; a robot still out of
     service makes its trial wait again, for another ``evaluation_robot_wait_s``."""
     campaign = get_campaign(session, user, name)
+    # locked: of resumes at the same moment one queues the new jobs, and the others see
+    # them (a trial gets one new job, not one per request)
+    session.execute(select(Campaign.id).where(Campaign.id == campaign.id).with_for_update())
+    session.refresh(campaign)
     trials = campaign_trials(session, [campaign]).get(campaign.id, [])
     rerun = [t for t in trials if t.status in RERUN_ON_RESUME or _stopping(t.job)]
     if campaign.cancelled_at is None and not rerun:

@@ -11,7 +11,9 @@ not waited for. The previous build stays downloadable until the next one is read
 
 The download is a tar stream of the build's folder, written file by file as it is sent
 (no second copy on disk, memory bounded); the build's file list carries each file's size
-and SHA-256, which the client checks after unpacking.
+and SHA-256, which the client checks after unpacking. A download opens every file of its
+build when it starts (``open_build``), so a build removed meanwhile (two newer builds
+finished) is still sent whole: its files live on until the download closes them.
 """
 
 from __future__ import annotations
@@ -19,13 +21,14 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 import shutil
 import tarfile
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -204,6 +207,7 @@ def run_build(db: Database, settings: ServerSettings, collection_id: int) -> Non
     """Merge the episodes into the build's folder and record the result; never raises."""
     store = ArtifactStore(settings.artifact_dir)
     number: int | None = None
+    folder: Path | None = None
     try:
         with db.read() as session:
             collection = session.get(Collection, collection_id)
@@ -235,7 +239,7 @@ def run_build(db: Database, settings: ServerSettings, collection_id: int) -> Non
     except Exception as error:
         log.exception("event=dataset_build_failed collection=%s", collection_id)
         _finish(db, collection_id, number, error=str(error) or type(error).__name__)
-        if number is not None:
+        if folder is not None:  # a failure before the merge made none
             shutil.rmtree(folder, ignore_errors=True)
         return
     previous = _finish(
@@ -246,7 +250,8 @@ def run_build(db: Database, settings: ServerSettings, collection_id: int) -> Non
         counts=(stats.n_episodes, stats.n_transitions),
         statistics=statistics,
     )
-    # the build before stays (a download of it may still be under way); older ones go
+    # the build before stays (a download may start from it yet); older ones go, and a
+    # download of them under way reads the files it opened
     keep = {folder.name, f"build-{previous}"}
     for old in folder.parent.glob("build-*"):
         if old.name not in keep:
@@ -317,17 +322,38 @@ def ready_dataset(
     return ReadyDataset(collection.name, folder, list(build.files))
 
 
-def tar_stream(folder: Path, files: list[dict[str, Any]]) -> Iterator[bytes]:
-    """The build's files as an uncompressed tar, file by file in bounded chunks."""
-    for entry in files:
-        path = folder / entry["name"]
-        info = tarfile.TarInfo(entry["name"])
-        info.size = int(entry["size"])
-        info.mode = 0o644
-        info.mtime = int(path.stat().st_mtime)
-        yield info.tobuf(format=tarfile.PAX_FORMAT)
-        with path.open("rb") as file:
+def open_build(ready: ReadyDataset) -> list[tuple[dict[str, Any], BinaryIO]]:
+    """Every file of the build, opened now: a download reads what it opened, so a
+    rebuild that removes the build's folder meanwhile (two more builds) cannot cut it
+    short. Conflict when the folder went before the files were opened."""
+    opened: list[tuple[dict[str, Any], BinaryIO]] = []
+    try:
+        for entry in ready.files:
+            opened.append((entry, (ready.folder / entry["name"]).open("rb")))
+    except FileNotFoundError:
+        for _, file in opened:
+            file.close()
+        raise Conflict(
+            f"the dataset of {ready.name!r} was rebuilt during the request; ask again"
+        ) from None
+    return opened
+
+
+def tar_stream(opened: list[tuple[dict[str, Any], BinaryIO]]) -> Iterator[bytes]:
+    """The opened build's files as an uncompressed tar, file by file in bounded chunks;
+    each file is closed once sent (all of them when the download stops early)."""
+    try:
+        for entry, file in opened:
+            info = tarfile.TarInfo(entry["name"])
+            info.size = int(entry["size"])
+            info.mode = 0o644
+            info.mtime = int(os.fstat(file.fileno()).st_mtime)
+            yield info.tobuf(format=tarfile.PAX_FORMAT)
             while chunk := file.read(_READ_CHUNK):
                 yield chunk
-        yield b"\0" * (-info.size % _TAR_BLOCK)
-    yield b"\0" * (2 * _TAR_BLOCK)
+            file.close()
+            yield b"\0" * (-info.size % _TAR_BLOCK)
+        yield b"\0" * (2 * _TAR_BLOCK)
+    finally:
+        for _, file in opened:
+            file.close()

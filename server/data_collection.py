@@ -6,7 +6,9 @@ service. Here a collection keeps at most one job queued or running per robot; ea
 dispatcher round (``top_up``, called under the round's lock) submits a job for every
 robot of the collection that is in service and has none, until the episodes recorded
 and pending reach the target. The jobs are ordinary jobs of the owner, pinned to their
-robot, so the dispatcher's fair share between users applies to them.
+robot, so the dispatcher's fair share between users applies to them, and so does the
+owner's queue quota (``max_queued_jobs_per_user``): a collection whose owner's queue is
+full submits nothing that round, so several collections never queue past it.
 
 What a job contributes (``CollectionJobUse``):
 
@@ -60,7 +62,7 @@ from .auth import owned_by_name, owned_rows
 from .dispatch import lock_round
 from .errors import Conflict, Invalid
 from .evaluations import ended_by_host_errors, robots_in_service
-from .jobs import RECORD_IMAGES_NEEDS_FAST_CLOCK, cancel_job, submit_job
+from .jobs import RECORD_IMAGES_NEEDS_FAST_CLOCK, cancel_job, queue_room, submit_job
 from .models import Collection, Job, Robot, SelfTestRecord, User, utcnow
 from .robot_states import UNAVAILABLE
 from .schemas import JobCreate
@@ -389,10 +391,13 @@ def top_up_one(session: Session, collection: Collection, settings: ServerSetting
         return []
     needed = collection.target_episodes - recorded - _pending_episodes(jobs)
     busy = {j.robot for j in pending_jobs}
-    submitted = []
+    # the owner's queue quota holds for a collection's jobs as for any: the collection
+    # waits for room, it does not queue past it
+    room = queue_room(session, owner, settings)
+    submitted: list[Job] = []
     for name in collection.robots:
         robot = robots.get(name)
-        if needed <= 0:
+        if needed <= 0 or len(submitted) >= room:
             break
         if robot is None or robot.state in UNAVAILABLE or name in busy:
             continue

@@ -44,7 +44,7 @@ _WHY = {
     413: "The request body is over the server's limit",
     422: "The input is not valid: `detail` says what to fix (a list of field errors, or one "
     "message)",
-    429: "A quota is reached: wait until one of your jobs ends",
+    429: "A quota is reached: wait until one of your jobs ends (or its videos are done)",
     503: "Not ready: the reason is in `detail`",
 }
 

@@ -95,7 +95,7 @@ def submit_job(
     return job
 
 
-def enforce_quota(session: Session, user: User, settings: ServerSettings) -> None:
+def _queued_and_running(session: Session, user: User) -> tuple[int, int]:
     counts: dict[JobStatus, int] = dict(
         session.execute(
             select(Job.state, func.count())
@@ -103,8 +103,18 @@ def enforce_quota(session: Session, user: User, settings: ServerSettings) -> Non
             .group_by(Job.state)
         ).all()
     )
-    queued = counts.get(JobStatus.QUEUED, 0)
-    running = sum(counts.get(s, 0) for s in ACTIVE_STATES)
+    return counts.get(JobStatus.QUEUED, 0), sum(counts.get(s, 0) for s in ACTIVE_STATES)
+
+
+def queue_room(session: Session, user: User, settings: ServerSettings) -> int:
+    """How many more jobs ``user`` may have queued now (``max_queued_jobs_per_user``); a
+    collection's jobs count as the user's own."""
+    queued, _ = _queued_and_running(session, user)
+    return max(0, settings.max_queued_jobs_per_user - queued)
+
+
+def enforce_quota(session: Session, user: User, settings: ServerSettings) -> None:
+    queued, running = _queued_and_running(session, user)
     if queued >= settings.max_queued_jobs_per_user:
         raise QuotaExceeded(
             f"you have {queued} queued jobs, the limit is {settings.max_queued_jobs_per_user} "

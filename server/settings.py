@@ -177,6 +177,12 @@ class ServerSettings(BaseSettings):
     #: after the job's end before they are unavailable (the robot renders at idle
     #: priority, between realtime jobs: a day leaves it room). A late delivery still counts.
     video_wait_s: float = 24 * 3600.0
+    #: a user's ended jobs whose videos are still to come (asked for or by default):
+    #: beyond this, a request for an old job's videos is refused until some are done
+    max_video_requests_per_user: int = 4
+    #: a robot's ended jobs whose videos it still has to render: beyond this, requests
+    #: for its old jobs' videos are refused (its spool is bounded too, on the robot PC)
+    max_video_backlog_per_robot: int = 8
 
     # -- alerts (server/alerts.py, server/notify.py) --------------------------------------
     #: SMTP server for alert mails; no mail is sent while it is empty

@@ -38,7 +38,12 @@ from trifinger_cluster.datasets.merge import STEP_ARRAYS
 from trifinger_cluster.datasets.records import EpisodeEnd
 from trifinger_cluster.policy_interface.protocol.collection_api import DatasetBuildRequest
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
-from trifinger_cluster.server.collection_dataset import request_build
+from trifinger_cluster.server.collection_dataset import (
+    open_build,
+    ready_dataset,
+    request_build,
+    tar_stream,
+)
 from trifinger_cluster.server.data_collection import top_up
 from trifinger_cluster.server.dispatch import lock_round
 from trifinger_cluster.server.models import Collection, DatasetBuild, Job, Role, User
@@ -175,8 +180,10 @@ def host_error(cluster: Cluster, worker: Worker, job_id: int, completed: int) ->
 
 
 def test_default_robots_are_those_in_service_with_the_tasks_episodes_per_job(
-    cluster: Cluster,
+    make_cluster: sf.ClusterFactory,
 ) -> None:
+    # room for both collections' jobs in alice's queue (the quota holds for them too)
+    cluster = make_cluster(max_queued_jobs_per_user=10)
     alice = cluster.user("alice")
     olga = cluster.user("olga", Role.OPERATOR)
     for name in ("r1", "r2", "r3", "r4"):
@@ -788,6 +795,41 @@ def test_only_the_owner_and_operators_see_a_collection(cluster: Cluster) -> None
 # -- cancel -------------------------------------------------------------------------------
 
 
+def test_collections_keep_to_the_owners_queue_quota(
+    make_cluster: sf.ClusterFactory, tmp_path: Path
+) -> None:
+    """A collection's jobs are the owner's: three collections on two robots queue at most
+    ``max_queued_jobs_per_user`` jobs together, and the room a job leaves is filled once,
+    in the next round."""
+    cluster = make_cluster(max_queued_jobs_per_user=3)
+    alice = cluster.user("alice")
+    workers = {w.id: w for w in (cluster.robot("r1"), cluster.robot("r2"))}
+    for name in ("one", "two", "three"):
+        create_ok(cluster, alice, name, target_episodes=4, robots=["r1", "r2"])
+        cluster.dispatch()
+
+    def queued() -> list[tuple[int, int | None]]:
+        with cluster.db.read() as session:
+            rows = session.execute(
+                select(Job.id, Job.robot_id).where(
+                    Job.user_id == alice.id, Job.state == JobStatus.QUEUED
+                )
+            ).all()
+            return [(job_id, robot_id) for job_id, robot_id in rows]
+
+    assert len(queued()) == 3  # not 3 collections x 2 robots
+    refused = cluster.submit(alice)
+    assert refused.status_code == 429, refused.text
+    job_id, robot_id = next(row for row in queued() if row[1] is not None)
+    assert robot_id is not None
+    log = write_job_log(tmp_path / "log.hdf5", 1, [COMPLETED, COMPLETED], STEPS)
+    run_job(workers[robot_id], job_id, 2, log=log)
+    cluster.dispatch()
+    assert len(queued()) == 3
+    cluster.dispatch()
+    assert len(queued()) == 3
+
+
 def test_cancel_ends_queued_jobs_and_stops_running_ones(make_cluster: sf.ClusterFactory) -> None:
     cluster = make_cluster(max_running_jobs_per_user=2)
     alice = cluster.user("alice")
@@ -986,6 +1028,23 @@ def test_a_collections_dataset_built_on_the_server_and_downloaded(
         ).content
         == members["push-data.hdf5"]
     )
+
+    # a download under way when two rebuilds replace its build (its folder removed) still
+    # sends that build whole: what the route streams, opened as the route opens it
+    with cluster.db.read() as session:
+        owner = session.get(User, alice.id)
+        assert owner is not None
+        serving = ready_dataset(session, owner, "push-data", cluster.settings)
+    stream = tar_stream(open_build(serving))
+    started = next(stream)
+    for _ in range(2):
+        assert built(cluster, alice, "push-data")["state"] == "ready"
+    assert not serving.folder.exists()
+    with tarfile.open(fileobj=io.BytesIO(started + b"".join(stream)), mode="r:") as tar:
+        sent = {m.name: tar.extractfile(m).read() for m in tar.getmembers()}  # type: ignore[union-attr]
+    assert {name: hashlib.sha256(data).hexdigest() for name, data in sent.items()} == {
+        entry["name"]: entry["sha256"] for entry in flagged["files"]
+    }
 
 
 def test_dataset_build_refusals_and_failures(cluster: Cluster, tmp_path: Path) -> None:

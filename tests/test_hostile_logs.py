@@ -21,7 +21,7 @@ import pytest
 from _collection_logs import OBS_SIZE, write_job_log
 from server_fixtures import API, Cluster
 
-from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE, read_episodes
+from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE, check_log_file, read_episodes
 from trifinger_cluster.datasets.merge import EpisodeSource, merge
 from trifinger_cluster.datasets.records import EpisodeEnd
 
@@ -180,3 +180,12 @@ def test_the_merge_refuses_a_hostile_log_already_on_disk(
         merge([source], out, "push-hostile", minari=False)
     written = b"".join(p.read_bytes() for p in out.rglob("*") if p.is_file())
     assert b"k" * 43 not in written
+
+
+def test_a_job_longer_than_its_tasks_episodes_passes(tmp_path: Path) -> None:
+    """A job may ask for longer episodes than its task's (a 1,450-step Push episode, as
+    the broker-outage test's long job has): its log is the worker's own, and passes."""
+    path = tmp_path / "long.hdf5"
+    write_job_log(path, 1, [EpisodeEnd.COMPLETED], 1450)
+    check_log_file(path)
+    assert read_episodes(path).n_steps.tolist() == [1450]

@@ -339,3 +339,40 @@ def test_the_dispatcher_settles_overdue_videos(make_cluster: sf.ClusterFactory) 
     worker.finish(job_id)
     cluster.dispatch()
     assert cluster.get_job(alice, job_id)["video_state"] == "unavailable"
+
+
+def test_video_requests_are_bounded_per_user_and_per_robot(
+    make_cluster: sf.ClusterFactory, tmp_path: Path
+) -> None:
+    """Rendering takes a robot PC's idle time, and the next user's videos wait behind:
+    a user may have 2 ended jobs' videos to come here, a robot 3 to render."""
+    cluster = make_cluster(max_video_requests_per_user=2, max_video_backlog_per_robot=3)
+    worker = cluster.robot("r1")
+    log = write_job_log(tmp_path / "log.hdf5", 1, [EpisodeEnd.COMPLETED], 10)
+
+    def ended_job(user: sf.UserHandle) -> int:
+        job_id = cluster.submit_ok(user, n_episodes=1, video=False, robot="r1")
+        claimed(cluster, worker, job_id)
+        assert worker.upload(job_id, EPISODE_LOG_FILE, log).is_success
+        worker.finish(job_id)
+        return job_id
+
+    def ask(user: sf.UserHandle, job_id: int) -> Response:
+        return cluster.client.post(f"{API}/jobs/{job_id}/videos", headers=user.headers)
+
+    alice, bob = cluster.user("alice"), cluster.user("bob")
+    mine = [ended_job(alice) for _ in range(3)]
+    theirs = [ended_job(bob) for _ in range(2)]
+    assert [ask(alice, job_id).status_code for job_id in mine[:2]] == [202, 202]
+    over = ask(alice, mine[2])
+    assert over.status_code == 429, over.text
+    assert "2 of your jobs' videos are still to come (at most 2)" in over.json()["detail"]
+    assert ask(bob, theirs[0]).status_code == 202
+    busy = ask(bob, theirs[1])
+    assert busy.status_code == 429, busy.text
+    assert "robot r1 has 3 jobs' videos to render already" in busy.json()["detail"]
+
+    # the robot delivers one of alice's: there is room again, for her and on the robot
+    assert report_video(worker, mine[0], "ready", message="1 episode video").status_code == 204
+    assert ask(alice, mine[2]).status_code == 202
+    assert cluster.get_job(alice, mine[2])["video_state"] == "pending"

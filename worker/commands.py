@@ -38,7 +38,7 @@ from .results import json_safe
 from .self_test import run_self_test
 from .settings import WorkerSettings
 from .sim_backend import SimRobot
-from .video_spool import VideoSpool
+from .video_spool import SpoolFull, VideoSpool
 
 log = logging.getLogger(__name__)
 
@@ -191,6 +191,11 @@ class CommandHandler:
             if self.videos is not None:
                 self.videos.report_unavailable(job_id, attempt, why)
             return self._ack(command, {"error": why})
+        try:
+            self.videos.check_room()  # the log is not even downloaded without room
+        except SpoolFull as full:
+            self.videos.report_unavailable(job_id, attempt, str(full))
+            return self._ack(command, {"error": str(full)})
         folder = self.settings.work_dir / f"render-{job_id}-attempt-{attempt}"
         folder.mkdir(parents=True, exist_ok=True)
         try:
@@ -211,7 +216,11 @@ class CommandHandler:
                     job_id, attempt, f"the robot could not download the log: {downloaded}"
                 )
                 return self._ack(command, {"error": str(downloaded)})
-            order = self.videos.take(job_id, attempt, downloaded)
+            try:
+                order = self.videos.take(job_id, attempt, downloaded)
+            except SpoolFull as full:
+                self.videos.report_unavailable(job_id, attempt, str(full))
+                return self._ack(command, {"error": str(full)})
         finally:
             shutil.rmtree(folder, ignore_errors=True)
         if order is None:

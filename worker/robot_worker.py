@@ -58,7 +58,7 @@ from .reporting import ApiObserver, JobReporter
 from .repository_job import RepositoryJobRequest, run_repository_job
 from .robot_token import ConfigurationError
 from .settings import WorkerSettings
-from .video_spool import VideoOrder, VideoSpool
+from .video_spool import SpoolFull, VideoOrder, VideoSpool
 
 log = logging.getLogger(__name__)
 
@@ -474,7 +474,7 @@ class RobotWorker:
         if report.states != unsent:
             report = dataclasses.replace(report, states=unsent)
             job_end.keep(report, job_dir)
-        video = self._take_videos(claim, status, outcome)
+        video, no_video = self._take_videos(claim, status, outcome)
         if reporter.lost:
             log.warning("event=job_not_reported %s reason=lost_to_server", context)
             shutil.rmtree(job_dir, ignore_errors=True)
@@ -485,23 +485,28 @@ class RobotWorker:
         log.info("event=job_end_sent %s t=%.3f", context, time.time())
         if video is not None:
             self.videos.release(video)
-        elif claim.render_videos and status.is_final:
-            why = (
-                f"robot {self.robot} renders no videos (its worker's render_videos setting)"
-                if not self.settings.render_videos
-                else "the job ran no episode to show"
-            )
-            self.videos.report_unavailable(claim.id, claim.attempt, why)
+        elif no_video is not None:
+            self.videos.report_unavailable(claim.id, claim.attempt, no_video)
         return status
 
     def _take_videos(
         self, claim: JobClaimed, status: JobStatus, outcome: JobOutcome | None
-    ) -> VideoOrder | None:
-        """The job's log kept for its videos, before its folder goes; None when it asked
-        for none, will be retried (a host error: the next attempt's log gets them), or
-        this robot renders none."""
-        if not (claim.render_videos and self.settings.render_videos and status.is_final):
-            return None
+    ) -> tuple[VideoOrder | None, str | None]:
+        """The job's log kept for its videos, before its folder goes; or None and why the
+        job gets none (None too when it asked for none, or will be retried: a host
+        error's next attempt gets them)."""
+        if not (claim.render_videos and status.is_final):
+            return None, None
+        if not self.settings.render_videos:
+            return (
+                None,
+                f"robot {self.robot} renders no videos (its worker's render_videos setting)",
+            )
+        no_episode = "the job ran no episode to show"
         if outcome is None:
-            return None
-        return self.videos.take(claim.id, claim.attempt, outcome.out_dir / EPISODES_FILE)
+            return None, no_episode
+        try:
+            order = self.videos.take(claim.id, claim.attempt, outcome.out_dir / EPISODES_FILE)
+        except SpoolFull as full:
+            return None, str(full)
+        return order, None if order is not None else no_episode

@@ -144,6 +144,12 @@ class WorkerSettings(BaseSettings):
     video_fps: float = Field(default=10.0, ge=1.0, le=50.0)
     #: One job's videos may take this long to render (a stuck renderer is stopped).
     video_render_timeout_s: float = Field(default=4 * 3600.0, gt=0)
+    #: The video spool's episode logs and rendered videos together stay below this: a
+    #: log that would pass it is not spooled, and its videos are reported unavailable.
+    video_spool_max_bytes: int = Field(default=4 * 1024**3, gt=0)
+    #: Free disk the spool leaves to the robot's next job: no log is spooled (nor
+    #: downloaded for an old job's videos) that would leave less.
+    video_disk_reserve_bytes: int = Field(default=2 * 1024**3, ge=0)
     #: The host's realtime gate, shared by every worker of this PC (realtime_gate.py):
     #: held by realtime episodes, it pauses the renderers.
     realtime_gate_file: Path = Path(tempfile.gettempdir()) / "trifinger-cluster-realtime.lock"

@@ -58,6 +58,21 @@ _IDLE_WAIT_S = 30.0
 _NOT_ENDED_RETRY_S = 30.0
 
 
+class SpoolFull(Exception):
+    """The spool has no room for another job's log; the message says whose limit."""
+
+
+def _bytes_under(folder: Path) -> int:
+    total = 0
+    for path in folder.rglob("*"):
+        try:
+            if path.is_file():
+                total += path.stat().st_size
+        except OSError:  # removed meanwhile by the renderer
+            continue
+    return total
+
+
 @dataclass(frozen=True)
 class VideoOrder:
     job_id: int
@@ -101,9 +116,30 @@ class VideoSpool:
         self._renderer: subprocess.Popen[str] | None = None
 
     # -- the job's side ----------------------------------------------------------------
+    def check_room(self, log_bytes: int = 0) -> None:
+        """:class:`SpoolFull` unless a log of ``log_bytes`` fits: the spool stays below
+        ``video_spool_max_bytes`` and the disk keeps ``video_disk_reserve_bytes`` free for
+        the robot's next job (videos wait; a job that cannot run is a host error)."""
+        spooled = _bytes_under(self.root) if self.root.is_dir() else 0
+        limit = self.settings.video_spool_max_bytes
+        if spooled + log_bytes > limit:
+            raise SpoolFull(
+                f"the robot's video spool is full ({spooled / 1e6:.0f} MB of "
+                f"{limit / 1e6:.0f} MB spooled); ask again once its videos are done"
+            )
+        disk = os.statvfs(self.settings.work_dir)
+        free = disk.f_bavail * disk.f_frsize
+        reserve = self.settings.video_disk_reserve_bytes
+        if free - log_bytes < reserve:
+            raise SpoolFull(
+                f"the robot PC keeps its last {reserve / 1e6:.0f} MB of disk for the next "
+                f"job ({free / 1e6:.0f} MB free); ask again later"
+            )
+
     def take(self, job_id: int, attempt: int, log_path: Path) -> VideoOrder | None:
         """Keep ``log_path`` for rendering before the job's folder is removed; None when
-        there is no log (no episode ran) or it cannot be kept (a full disk: logged)."""
+        there is no log (no episode ran) or it cannot be kept (a full disk: logged).
+        :class:`SpoolFull` when the spool has no room for it (:meth:`check_room`)."""
         if not log_path.is_file():
             return None
         folder = self.root / f"job-{job_id}-attempt-{attempt}"
@@ -116,6 +152,9 @@ class VideoSpool:
             with self._lock:
                 self._held.add(folder)
             return order
+        # a hard link costs no blocks while the job's folder holds the file, but the job's
+        # folder goes once its end is sent: the log is then the spool's to keep
+        self.check_room(log_path.stat().st_size)
         try:
             shutil.rmtree(folder, ignore_errors=True)
             folder.mkdir(parents=True, mode=0o700)

@@ -18,6 +18,7 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
+from ..tasks import MAX_EPISODE_STEPS
 from .names import ClockMode, TaskName
 from .researcher_api import TrialStatus
 from .robot_api import StoredText
@@ -72,7 +73,7 @@ class CampaignCreate(_Request):
     #: (the paper's 8 for Push, 6 for Lift)
     n_episodes: int | None = Field(default=None, ge=1, le=100)
     #: steps per episode (short drills); None is the task's
-    episode_length: int | None = Field(default=None, ge=1, le=1500)
+    episode_length: int | None = Field(default=None, ge=1, le=MAX_EPISODE_STEPS)
     clock: ClockMode = ClockMode.REALTIME
 
 

@@ -15,6 +15,7 @@ from datetime import datetime
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ..tasks import MAX_EPISODE_STEPS
 from .benchmark_api import Label
 from .job_options import ActionNoise
 from .names import ClockMode, JobStatus, TaskName
@@ -48,7 +49,7 @@ class CollectionCreate(_Request):
     #: episodes per job; None is the task's (the paper's 8 for Push, 6 for Lift)
     episodes_per_job: int | None = Field(default=None, ge=1, le=100)
     #: steps per episode (short drills); None is the task's
-    episode_length: int | None = Field(default=None, ge=1, le=1500)
+    episode_length: int | None = Field(default=None, ge=1, le=MAX_EPISODE_STEPS)
     clock: ClockMode = ClockMode.REALTIME
     action_noise: ActionNoise | None = None
     #: record the cameras' images too (fast clock only)

@@ -15,10 +15,10 @@ import re
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..tasks import TORQUE_LIMIT_NM
+from ..tasks import MAX_EPISODE_STEPS, TORQUE_LIMIT_NM
 
-#: the longest noise period: a Lift episode
-MAX_NOISE_PERIOD_STEPS = 1500
+#: the longest noise period: the longest episode
+MAX_NOISE_PERIOD_STEPS = MAX_EPISODE_STEPS
 #: a job of at most this many episodes gets episode videos unless it asks not to: a
 #: debugging run, not a campaign's or a collection's bulk (rendering takes ~25 s of a
 #: robot PC's idle time per Push episode, BENCHMARKS.md)

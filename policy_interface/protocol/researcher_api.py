@@ -16,6 +16,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from ..tasks import MAX_EPISODE_STEPS
 from .job_options import ActionNoise
 from .names import ClockMode, JobStatus, RobotState, TaskName, VideoState
 from .robot_api import StoredText
@@ -41,7 +42,7 @@ class JobCreate(_Request):
     n_episodes: int | None = Field(default=None, ge=1, le=100)
     robot: StoredText | None = Field(default=None, max_length=64, description="Run on this robot")
     #: steps per episode (short drills); None is the task's
-    episode_length: int | None = Field(default=None, ge=1, le=1500)
+    episode_length: int | None = Field(default=None, ge=1, le=MAX_EPISODE_STEPS)
     clock: ClockMode = ClockMode.REALTIME
     #: Gaussian noise the robot's worker adds to the policy's actions (weak datasets)
     action_noise: ActionNoise | None = None
@@ -60,7 +61,7 @@ class EvaluationCreate(_Request):
     ref: StoredText = Field(min_length=1, max_length=255)
     task: TaskName
     n_robots: int = Field(default=6, ge=1, le=32)
-    episode_length: int | None = Field(default=None, ge=1, le=1500)
+    episode_length: int | None = Field(default=None, ge=1, le=MAX_EPISODE_STEPS)
     clock: ClockMode = ClockMode.REALTIME
 
 

@@ -142,7 +142,7 @@ def get_dataset(name: LabelPath, session: SessionDep, user: CurrentUser) -> Data
     operation_id="download_dataset",
     response_class=StreamingResponse,
     responses={
-        **refusals(404, 422),
+        **refusals(404, 409, 422),
         200: {"content": {"application/x-tar": {}}, "description": "the dataset as a tar"},
     },
 )
@@ -152,7 +152,7 @@ def download_dataset(
     ready = datasets.ready_dataset(session, user, name, settings)
     size = sum(int(f["size"]) for f in ready.files)
     return StreamingResponse(
-        datasets.tar_stream(ready.folder, ready.files),
+        datasets.tar_stream(datasets.open_build(ready)),
         media_type="application/x-tar",
         headers={
             "Content-Disposition": f'attachment; filename="{ready.name}.tar"',

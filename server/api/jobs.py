@@ -130,13 +130,16 @@ def get_job_timeline(job_id: Id, session: SessionDep, user: CurrentUser) -> JobT
     status_code=status.HTTP_202_ACCEPTED,
     response_model=JobPublic,
     operation_id="request_job_videos",
-    responses=refusals(404, 409, 422),
+    responses=refusals(404, 409, 422, 429),
 )
-def request_job_videos(job_id: Id, session: WriteSessionDep, user: CurrentUser) -> JobPublic:
+def request_job_videos(
+    job_id: Id, session: WriteSessionDep, user: CurrentUser, settings: SettingsDep
+) -> JobPublic:
     """Render an ended job's episode videos now (it had none: too many episodes,
-    ``--no-video``, or they failed): the robot that ran it renders them from its log."""
+    ``--no-video``, or they failed): the robot that ran it renders them from its log.
+    429 while too many of the user's or the robot's videos are still to come."""
     job = job_service.get_job(session, _user_in(session, user), job_id)
-    request_videos(session, job, user)
+    request_videos(session, job, user, settings)
     return job_service.job_public(job)
 
 
