@@ -15,7 +15,7 @@ worker cannot deliver while no API is up, and after an outage it gets the whole 
 
 from __future__ import annotations
 
-from datetime import datetime, timedelta
+from datetime import timedelta
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -27,12 +27,6 @@ from .models import Job, Robot, utcnow
 from .robot_states import set_state
 from .robots import record_host_error
 from .settings import ServerSettings
-
-
-def _due(job: Job, settings: ServerSettings) -> datetime | None:
-    if job.started_at is None:
-        return None
-    return job.started_at + timedelta(seconds=job.wall_time_s + settings.job_end_grace_s)
 
 
 def end_overdue(session: Session, settings: ServerSettings) -> list[Job]:
@@ -47,8 +41,9 @@ def end_overdue(session: Session, settings: ServerSettings) -> list[Job]:
     ).all()
     ended = []
     for job in active:
-        due = _due(job, settings)
-        if due is None or due > now:
+        assert job.started_at is not None
+        grace = timedelta(seconds=job.wall_time_s + settings.job_end_grace_s)
+        if job.started_at + grace > now:
             continue
         robot = None if job.robot_id is None else session.get(Robot, job.robot_id)
         name = "its robot" if robot is None else f"robot {robot.name}"

@@ -111,6 +111,13 @@ def _kill_api_at(cluster: Cluster, job_id: int, robot: str, phase: str, down_s: 
     cluster.api.start()
 
 
+def _kill_api_once_running(cluster: Cluster, robot: str, job_id: int) -> None:
+    assert cluster.api is not None
+    running = PHASE_LOG_LINES["running"].format(job=job_id)
+    _wait_log(cluster, robot, running, f"job {job_id} to run")
+    cluster.api.kill()
+
+
 def _assert_one_attempt_succeeded(cluster: Cluster, job_id: int, robot_name: str) -> None:
     job = cluster.wait_state(job_id, {"succeeded"}, timeout=300)
     assert job["robot"] == robot_name, job
@@ -220,9 +227,7 @@ def test_worker_restarted_during_the_outage_sends_the_report_it_kept(
         assert cluster.api is not None
         _start_workers(cluster)
         job_id = cluster.submit(f"file://{repo}", episode_length=30, robot=SIM_ROBOT)
-        running = PHASE_LOG_LINES["running"].format(job=job_id)
-        _wait_log(cluster, SIM_ROBOT, running, f"job {job_id} to run")
-        cluster.api.kill()
+        _kill_api_once_running(cluster, SIM_ROBOT, job_id)
         _wait_log(
             cluster,
             SIM_ROBOT,
@@ -254,9 +259,7 @@ def test_an_outage_longer_than_the_report_patience_ends_the_job_without_a_restar
         assert cluster.api is not None
         cluster.start_worker(KIN_ROBOT, env={**KINEMATIC, **patience})
         job_id = cluster.submit(f"file://{repo}", episode_length=30, robot=KIN_ROBOT)
-        running = PHASE_LOG_LINES["running"].format(job=job_id)
-        _wait_log(cluster, KIN_ROBOT, running, f"job {job_id} to run")
-        cluster.api.kill()
+        _kill_api_once_running(cluster, KIN_ROBOT, job_id)
         _wait_log(
             cluster,
             KIN_ROBOT,

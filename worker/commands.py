@@ -187,15 +187,13 @@ class CommandHandler:
         job's own videos are."""
         job_id, attempt = int(command["job_id"]), int(command["attempt"])
         if self.videos is None or not self.settings.render_videos:
-            why = "this robot renders no videos (its worker's render_videos setting)"
-            if self.videos is not None:
-                self.videos.report_unavailable(job_id, attempt, why)
-            return self._ack(command, {"error": why})
+            return self._no_videos(
+                command, "this robot renders no videos (its worker's render_videos setting)"
+            )
         try:
             self.videos.check_room()  # the log is not even downloaded without room
         except SpoolFull as full:
-            self.videos.report_unavailable(job_id, attempt, str(full))
-            return self._ack(command, {"error": str(full)})
+            return self._no_videos(command, str(full))
         folder = self.settings.work_dir / f"render-{job_id}-attempt-{attempt}"
         folder.mkdir(parents=True, exist_ok=True)
         try:
@@ -219,14 +217,19 @@ class CommandHandler:
             try:
                 order = self.videos.take(job_id, attempt, downloaded)
             except SpoolFull as full:
-                self.videos.report_unavailable(job_id, attempt, str(full))
-                return self._ack(command, {"error": str(full)})
+                return self._no_videos(command, str(full))
         finally:
             shutil.rmtree(folder, ignore_errors=True)
         if order is None:
             return self._ack(command, {"error": "the log could not be kept for rendering"})
         self.videos.release(order)
         return self._ack(command, {"spooled": True})
+
+    def _no_videos(self, command: dict[str, Any], why: str) -> bool:
+        """The command's job gets no videos from this robot: said to the job, then acked."""
+        if self.videos is not None:
+            self.videos.report_unavailable(int(command["job_id"]), int(command["attempt"]), why)
+        return self._ack(command, {"error": why})
 
     def _ack(self, command: dict[str, Any], result: dict[str, Any]) -> bool:
         command_id = int(command["id"])
