@@ -98,15 +98,20 @@ def test_a_robot_not_handed_over_is_never_touched(tmp_path: Path) -> None:
     assert robots == [] and runner.self_test is None and runner.records == []
 
 
+#: the job's wall time in the test below: room for the reset and a 60-step episode after
+#: the wait also on a loaded machine (8 s was too little once, a CI run in four)
+AHEAD_WALL_TIME_S = 15.0
+
+
 def test_the_wait_for_the_robot_is_not_wall_time(tmp_path: Path) -> None:
     waited = threading.Event()
 
     def await_robot() -> bool:
-        waited.wait(9.0)  # longer than the job's whole wall time
+        waited.wait(AHEAD_WALL_TIME_S + 1.0)  # longer than the job's whole wall time
         return True
 
     runner = JobRunner(
-        _spec(wall_time_s=8.0),
+        _spec(wall_time_s=AHEAD_WALL_TIME_S),
         tmp_path / "out",
         launch=PolicyLaunch(python_path=[SCRIPTED_PUSH_DIR]),
         await_robot=await_robot,
