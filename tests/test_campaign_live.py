@@ -3,13 +3,19 @@ researcher would: two algorithms (the bundled scripted Push policy and a zero-to
 policy) x 2 seeds x 2 robots x 2 episodes, then the leaderboard and its exports.
 
 Real parts only: redis-server, the API under uvicorn, the dispatcher, two
-``trifinger-worker serve`` processes on the simulator (fast clock, full-length Push
-episodes), seeds as two commits of a git repository each.
+``trifinger-worker serve`` processes on the simulator (fast clock, Push
+episodes of 250 steps), seeds as two commits of a git repository each.
+
+The episodes are a third of Push's 750 steps: the scripted policy has reached the cube
+by then (its return was twice the zero-torque policy's when measured), and the
+leaderboard's statistics do not depend on the length. Full-length Push episodes are run
+in ``test_run_job`` and ``test_job``.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,9 +27,13 @@ from policies import ZERO_TORQUE, scripted_push_repo
 from typer.testing import CliRunner, Result
 
 from trifinger_cluster.client.cli import app
+from trifinger_cluster.policy_interface.tasks import STEP_SECONDS
+from trifinger_cluster.worker.results import CURVE_BIN_STEPS
 
 ROBOTS = ["sim-camp-1", "sim-camp-2"]
 EPISODES_PER_TRIAL = 2
+#: steps per episode: long enough for the scripted policy to push the cube
+EPISODE_STEPS = 250
 
 
 @pytest.fixture(autouse=True)
@@ -70,7 +80,7 @@ def create(cluster: Cluster, name: str, algorithm: str, repo: Path) -> dict[str,
         "--task", "push", "--dataset", "sim-expert", "--algorithm", algorithm,
         "--seed-repo", seeds[0], "--seed-repo", seeds[1],
         "--robots", ",".join(ROBOTS), "--episodes", str(EPISODES_PER_TRIAL),
-        "--clock", "fast", "--json",
+        "--clock", "fast", "--episode-length", str(EPISODE_STEPS), "--json",
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     campaign: dict[str, Any] = json.loads(result.stdout)
@@ -128,9 +138,12 @@ def test_a_small_campaign_makes_a_leaderboard_the_scripted_policy_wins(
     by_return = {r["algorithm"]: r["cell"]["mean"] for r in returns["rows"]}
     assert by_return["scripted"] > by_return["zero-torque"]
     assert returns["rows"][0]["algorithm"] == "scripted" and returns["rows"][0]["cell"]["bold"]
-    # the momentary success curve: 750 steps in 0.2 s bins, a fraction of episodes each
+    # the momentary success curve: the episode's steps in bins of 0.2 s, a fraction of
+    # episodes each
     curve = rows["scripted"]["momentary_success"]
-    assert len(curve) == 75 and all(0 <= value <= 1 for value in curve)
+    assert board["curve_bin_s"] == pytest.approx(CURVE_BIN_STEPS * STEP_SECONDS)
+    assert len(curve) == math.ceil(EPISODE_STEPS / CURVE_BIN_STEPS)
+    assert all(0 <= value <= 1 for value in curve)
 
     # each seed's value is its trials' episodes, from the jobs' own results
     for name, algorithm in (("scripted-sim", "scripted"), ("zero-sim", "zero-torque")):
