@@ -4,8 +4,10 @@ the field's own loader on the result, compared with every job's own ``episodes.h
 
 Real parts only: redis-server, the API under uvicorn, the dispatcher, two
 ``trifinger-worker serve`` processes on the simulator (fast clock), the bundled scripted
-policy in a git repository. Push: 3 jobs x 2 full-length episodes with the paper's weak
-noise (0.2 Nm every 8 steps). Lift: 3 jobs x 2 short episodes with camera images.
+policy in a git repository. Push: 3 jobs x 2 episodes of a third of the full length with the
+paper's weak noise (0.2 Nm every 8 steps). Lift: 3 jobs x 2 short episodes with camera
+images. (Full-length episodes are run in ``test_run_job`` and ``test_job``; a dataset's
+layout does not depend on the length.)
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from trifinger_cluster.client.cli import app
 from trifinger_cluster.datasets import camera_images
 from trifinger_cluster.datasets.episode_log import EpisodesLog, read_episodes
 from trifinger_cluster.datasets.records import EpisodeEnd
-from trifinger_cluster.policy_interface.tasks import TORQUE_LIMIT_NM
+from trifinger_cluster.policy_interface.tasks import STEP_SECONDS, TORQUE_LIMIT_NM
 
 #: the reward (1 at the goal, ~0.18 at 10 cm, the paper's kernel) rose this much over an
 #: episode: the cube was pushed a few cm towards its goal
@@ -36,8 +38,12 @@ ROBOTS = ["sim-coll-1", "sim-coll-2"]
 EPISODES_PER_JOB = 2
 TARGET = 6  # 3 jobs
 PUSH_NOISE = (0.2, 8)
-# rendering the cameras is slow (~0.3 s a frame, 10 frames a second of episode)
-LIFT_STEPS = 100
+#: a third of a Push episode: the scripted policy reaches the cube and pushes it by then
+PUSH_STEPS = 250
+# rendering the cameras is slow (~0.4 s a camera, 3 cameras at 10 Hz: a 100-step episode
+# took 26-30 s): a second of Lift, 10 frames and the 2 before the first step, is enough to
+# check how steps map to frames
+LIFT_STEPS = 50
 
 
 @pytest.fixture(autouse=True)
@@ -125,12 +131,14 @@ def test_a_push_collection_with_weak_noise_is_read_by_the_fields_loader(
 ) -> None:
     repo = scripted_push_repo(tmp_path / "scripted-push")
     status = collect(
-        cluster, "push-sim-weak", repo, "--task", "push", "--noise", "{:g}:{:d}".format(*PUSH_NOISE)
-    )
+        cluster, "push-sim-weak", repo,
+        "--task", "push", "--noise", "{:g}:{:d}".format(*PUSH_NOISE),
+        "--episode-length", str(PUSH_STEPS),
+    )  # fmt: skip
     assert status["action_noise"] == {"std_nm": 0.2, "period_steps": 8}
     progress = status["progress"]
-    assert (progress["episodes"], progress["transitions"]) == (TARGET, TARGET * 750)
-    assert progress["hours"] == pytest.approx(TARGET * 750 * 0.02 / 3600)
+    assert (progress["episodes"], progress["transitions"]) == (TARGET, TARGET * PUSH_STEPS)
+    assert progress["hours"] == pytest.approx(TARGET * PUSH_STEPS * STEP_SECONDS / 3600)
     logs = job_logs(cluster, status, tmp_path / "jobs")
 
     # the noise came from the worker: applied = clip(policy + noise), noise held 8 steps
@@ -147,8 +155,9 @@ def test_a_push_collection_with_weak_noise_is_read_by_the_fields_loader(
             spread = np.nanmax(blocks, axis=1) - np.nanmin(blocks, axis=1)
             assert np.all(np.nan_to_num(spread) < 1e-5), "the noise changed within a block"
             noise_values.append(noise[inside])
-    # ~1,700 independent draws: the sample std is within 10 % of 0.2 Nm with a margin of
-    # about 4 standard errors (clipping trims only the tails a little)
+    # 6 episodes x 32 blocks x 9 joints = 1,728 independent draws: the sample std's
+    # standard error is ~0.2 / sqrt(2 * 1728) = 0.0034 Nm, so 10 % of 0.2 Nm is ~6 of
+    # them (clipping trims only the tails a little)
     assert np.std(np.concatenate(noise_values)) == pytest.approx(amplitude, rel=0.1)
 
     # every job meets fresh goals, also on the same robot
@@ -157,7 +166,7 @@ def test_a_push_collection_with_weak_noise_is_read_by_the_fields_loader(
 
     out = tmp_path / "dataset"
     dataset = build(cluster, "push-sim-weak", out)
-    assert (dataset["episodes"], dataset["transitions"]) == (TARGET, TARGET * 750)
+    assert (dataset["episodes"], dataset["transitions"]) == (TARGET, TARGET * PUSH_STEPS)
     env = gym.make(
         "trifinger-cube-push-sim-weak-n-expert-v0",
         disable_env_checker=True,
@@ -168,14 +177,14 @@ def test_a_push_collection_with_weak_noise_is_read_by_the_fields_loader(
     for name in ("observations", "actions", "rewards", "timeouts"):
         np.testing.assert_array_equal(merged[name], concatenated(logs, name), err_msg=name)
     assert env.get_dataset_stats(zarr_path=zarr_path) == {
-        "n_timesteps": TARGET * 750,
+        "n_timesteps": TARGET * PUSH_STEPS,
         "obs_size": logs[0].observations.shape[1],
         "action_size": 9,
     }
     # the cube really moved: in some episode the policy brought it closer to its goal
     # than it started (by how much, and in how many episodes, a contact-rich push
     # decides differently on another CPU or BLAS kernel)
-    rewards = merged["rewards"].reshape(TARGET, 750)
+    rewards = merged["rewards"].reshape(TARGET, PUSH_STEPS)
     rose = rewards.max(axis=1) - rewards[:, 0]
     assert rose.max() > PUSHED_CLOSER, rose
 
