@@ -36,9 +36,14 @@ from trifinger_cluster.worker.episode_video import (
 )
 
 ROBOT = "sim-video-1"
-N_EPISODES = 8
-STEPS = 150
-FPS = 10.0
+#: a third of a Push episode each: in how many of them the cube moves more than its
+#: width differs with the CPU's BLAS kernel (3 of 6 here), so there are six
+N_EPISODES = 6
+STEPS = 250
+#: half the default frame rate: the renderer's time goes into frames (~0.5 s each on 2
+#: cores), and what the test checks (codec, size, frame count, the cube leaving its
+#: place) does not depend on the rate
+FPS = 5.0
 
 
 @pytest.fixture(autouse=True)
