@@ -214,6 +214,52 @@ def test_deliver_gets_through_once_the_server_is_back(server: SocketServer) -> N
     assert server.requests == 3  # at 0 s, 1 s (503) and 3 s
 
 
+class _WaitLogged(logging.Handler):
+    """Set once ``deliver`` logs a wait of ``seconds`` before its next try."""
+
+    def __init__(self, seconds: int) -> None:
+        super().__init__(logging.INFO)
+        self.text = f" wait_s={seconds} "
+        self.seen = threading.Event()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if "event=report_retry" in record.getMessage() and self.text in record.getMessage():
+            self.seen.set()
+
+
+def test_an_answer_to_another_call_ends_the_wait_at_once(server: SocketServer) -> None:
+    """After an outage, the first call the server answers (here a heartbeat) wakes the
+    calls waiting to try again: the robot does not wait out a backoff of up to 10 s
+    before its job, or its next claim, goes on."""
+    server.status, server.body = 503, {"detail": "down for a moment"}
+    logged = _WaitLogged(4)  # the third wait: 1 s, 2 s, then 4 s
+    logger = logging.getLogger(deliver.__module__)
+    logger.addHandler(logged)
+    previous_level = logger.level
+    logger.setLevel(logging.INFO)
+    results: list[object] = []
+    try:
+        with RobotClient(server.url, "tfr_x") as client:
+            waiting = threading.Thread(
+                target=lambda: results.append(
+                    deliver("state", lambda: client.report_state(7, JobStatus.RUNNING), 60, "")
+                )
+            )
+            waiting.start()
+            assert logged.seen.wait(30), "deliver never reached its third wait"
+            server.status, server.body = 200, REGISTERED
+            heartbeat = Heartbeat(client, backend="sim", interval_s=60, timeout_s=5)
+            assert heartbeat.beat() is not None  # a registration, answered
+            woken_at = time.monotonic()
+            waiting.join(30)
+    finally:
+        logger.removeHandler(logged)
+        logger.setLevel(previous_level)
+    # the wait had 4 s to go; woken, the call went out at once and was answered
+    assert time.monotonic() - woken_at < 3.0
+    assert results and not isinstance(results[0], ApiError), results
+
+
 def test_deliver_stops_waiting_when_told(server: SocketServer) -> None:
     server.status, server.body = 503, {"detail": "down"}
     stop = threading.Event()

@@ -7,7 +7,10 @@
   to ``REPORT_RETRY_MAX_WAIT_S``, while the next try still starts within the call's
   patience; past it the last error is returned;
 - a refusal (any 4xx) is returned at once: repeating it would get the same answer;
-- ``stop`` (an event) ends the waiting early, returning the last error.
+- ``stop`` (an event) ends the waiting early, returning the last error;
+- an answer from the server to any call of this process (a heartbeat, another report)
+  ends every wait at once: the server is back, so nothing waits out its backoff (up to
+  ``REPORT_RETRY_MAX_WAIT_S``) before the job, or the robot's next claim, goes on.
 
 The patience is the caller's, from :class:`~.settings.WorkerSettings`:
 ``report_patience_s`` for what must reach the server (a job's states, episode summaries,
@@ -42,7 +45,49 @@ log = logging.getLogger(__name__)
 #: server is back.
 REPORT_RETRY_MAX_WAIT_S = 10.0
 
+#: How often a wait between tries looks at its ``stop`` event: a wait sleeps on the
+#: server's answers (:class:`_ServerAnswers`), and Python cannot wait on two events.
+STOP_LOOK_S = 0.1
+
 T = TypeVar("T")
+
+
+class _ServerAnswers:
+    """Counts the server's answers in this process, and wakes the waits between tries."""
+
+    def __init__(self) -> None:
+        self._answered = threading.Condition()
+        self._count = 0
+
+    def mark(self) -> None:
+        with self._answered:
+            self._count += 1
+            self._answered.notify_all()
+
+    def wait(self, seconds: float, stop: threading.Event | None) -> bool:
+        """Sleep ``seconds``, or less once the server answers anyone; True if ``stop``
+        was set meanwhile."""
+        deadline = time.monotonic() + seconds
+        with self._answered:
+            seen = self._count
+            while self._count == seen:
+                if stop is not None and stop.is_set():
+                    return True
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._answered.wait(left if stop is None else min(left, STOP_LOOK_S))
+        return stop is not None and stop.is_set()
+
+
+_server_answers = _ServerAnswers()
+
+
+def server_answered() -> None:
+    """The server answered a call of this process, or refused it (a 4xx): it is back,
+    so the calls waiting to try again do so now. (Not on a 5xx: the waits would wake
+    each other into a server that fails.)"""
+    _server_answers.mark()
 
 
 def is_transient(error: BaseException) -> bool:
@@ -72,9 +117,7 @@ def deliver(
     :class:`ApiError` (a refusal at once, or a transient failure past the patience)."""
 
     def sleep(seconds: float) -> None:
-        if stop is None:
-            time.sleep(seconds)
-        elif stop.wait(seconds):
+        if _server_answers.wait(seconds, stop):
             raise _Stopped
 
     def before_sleep(state: RetryCallState) -> None:
@@ -97,10 +140,14 @@ def deliver(
     def attempt() -> T:
         nonlocal last
         try:
-            return call()
+            result = call()
         except ApiError as error:
             last = error
+            if not is_transient(error):
+                server_answered()
             raise
+        server_answered()
+        return result
 
     try:
         return retrying(attempt)

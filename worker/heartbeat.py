@@ -20,6 +20,8 @@ from trifinger_cluster.client.http import ApiError
 from trifinger_cluster.client.robot_client import RobotClient
 from trifinger_cluster.policy_interface.protocol.robot_api import HeartbeatAnswer
 
+from .delivery import server_answered
+
 log = logging.getLogger(__name__)
 
 
@@ -100,6 +102,7 @@ class Heartbeat:
         except ApiError as error:
             log.warning("event=heartbeat_failed robot=%s error=%r", self.robot_name, str(error))
             return None
+        server_answered()
         self._record(answer)
         if self.on_answer is not None:
             try:
@@ -115,6 +118,7 @@ class Heartbeat:
             log.warning("event=register_failed url=%s error=%r", self.client.base_url, str(error))
             return
         self._registered = True
+        server_answered()
         self._record(answer)
         log.info(
             "event=registered robot=%s state=%s job=%s backend=%s",
