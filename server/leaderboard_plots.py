@@ -11,10 +11,7 @@ from __future__ import annotations
 import io
 import threading
 from collections.abc import Callable
-
-from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
+from typing import TYPE_CHECKING
 
 from trifinger_cluster.policy_interface.protocol.benchmark_api import (
     LeaderboardCell,
@@ -24,6 +21,9 @@ from trifinger_cluster.policy_interface.protocol.benchmark_api import (
 )
 
 from .leaderboard_export import NORMALISED_DECIMALS
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
 
 #: every figure's size: FIGURE_SIZE_IN * DPI pixels
 FIGURE_SIZE_IN = (6.4, 4.0)
@@ -41,6 +41,11 @@ _METRIC_LABELS = {LeaderboardMetric.SUCCESS: "success rate", LeaderboardMetric.R
 def _render(title: str, draw: Callable[[Axes], bool]) -> bytes:
     """A figure of one axes titled ``title`` as PNG bytes; ``draw`` fills the axes and
     says whether it had anything to draw (if not, the axes say "no data")."""
+    # imported here: matplotlib takes ~0.6 s to import, which every start of the API
+    # would pay for the first figure's sake
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     # matplotlib is not thread-safe even without pyplot (its font and text caches are
     # shared): the server's threads draw one figure at a time
     with _RENDER_LOCK:

@@ -14,7 +14,6 @@ import warnings
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from scipy import stats
 
 from trifinger_cluster.policy_interface.protocol.benchmark_api import (
     DEFAULT_DDOF,
@@ -74,6 +73,10 @@ def welch_p_values(best: Sequence[float], others: Sequence[Sequence[float]]) -> 
         # succeeding is common), and its answer is still right; the warning would only
         # fill the server's log. catch_warnings is process-wide: a concurrent caller may
         # at worst keep this filter, which hides RuntimeWarnings only.
+        # imported here: scipy.stats takes ~1.2 s to import, which every start of the
+        # API would pay (a restart after a crash too) for the first leaderboard's sake
+        from scipy import stats
+
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             result = stats.ttest_ind(best_row, batch, axis=1, equal_var=False)
