@@ -28,13 +28,13 @@ import numpy as np
 import pytest
 import server_fixtures as sf
 from matplotlib.image import imread
+from migrated_db import migrate
 from served_app import serve_in_thread
 
 from trifinger_cluster.server import auth
 from trifinger_cluster.server.app import create_app
 from trifinger_cluster.server.db import Database
 from trifinger_cluster.server.dispatch import Assignment
-from trifinger_cluster.server.migrate import upgrade
 from trifinger_cluster.server.models import Robot, RobotState, Role
 
 CHROMIUM = Path(os.environ.get("TRIFINGER_CHROMIUM", "/usr/bin/chromium"))
@@ -118,7 +118,7 @@ class Live:
 def live(tmp_path: Path) -> Iterator[Live]:
     url = f"sqlite:///{tmp_path / 'server.db'}"
     settings = sf.test_settings(url, tmp_path / "artifacts", max_request_bytes=1024 * 1024)
-    upgrade(url)
+    migrate(url)
     db = Database(url)
     with (
         serve_in_thread(create_app(settings, db)) as base,

@@ -38,6 +38,7 @@ from typing import Any
 
 import httpx
 from hostile_repos import GitRepo, git_repo, policy_repo
+from migrated_db import migrate
 from served_app import free_port, serve_in_thread
 from sqlalchemy import select
 
@@ -46,7 +47,7 @@ from trifinger_cluster.server import auth
 from trifinger_cluster.server.app import create_app
 from trifinger_cluster.server.db import Database
 from trifinger_cluster.server.dispatcher import Dispatcher, celery_sender
-from trifinger_cluster.server.models import Base, JobEvent, Robot, Role
+from trifinger_cluster.server.models import JobEvent, Robot, Role
 from trifinger_cluster.server.settings import ServerSettings
 
 __all__ = [
@@ -180,12 +181,8 @@ class RedisServer:
 
 
 def create_schema(url: str, db: Database) -> None:
-    try:
-        from trifinger_cluster.server.migrate import upgrade
-    except ImportError:
-        Base.metadata.create_all(db.engine)
-    else:
-        upgrade(url)
+    """The newest schema in the cluster's database (see ``migrated_db``)."""
+    migrate(url)
 
 
 def settings_env(settings: ServerSettings) -> dict[str, str]:

@@ -30,6 +30,7 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 from httpx import Response
+from migrated_db import migrate
 from sqlalchemy import select
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
@@ -38,7 +39,6 @@ from trifinger_cluster.server.app import create_app
 from trifinger_cluster.server.db import Database
 from trifinger_cluster.server.dispatch import Assignment
 from trifinger_cluster.server.dispatcher import Dispatcher
-from trifinger_cluster.server.migrate import upgrade
 from trifinger_cluster.server.models import (
     ApiInstance,
     Job,
@@ -305,7 +305,7 @@ def make_cluster(database_url: str, tmp_path: Path) -> Iterator[ClusterFactory]:
     def make(**overrides: Any) -> Cluster:
         assert not made, "one cluster per test (one database)"
         settings = test_settings(database_url, tmp_path / "srv" / "artifacts", **overrides)
-        upgrade(database_url)
+        migrate(database_url)
         db = Database(database_url)
         client = TestClient(create_app(settings, db))
         client.__enter__()

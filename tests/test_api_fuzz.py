@@ -30,12 +30,12 @@ import pg
 import pytest
 import server_fixtures as sf
 from fastapi.testclient import TestClient
+from migrated_db import migrate
 from served_app import serve_in_thread
 
 from trifinger_cluster.server import alerts
 from trifinger_cluster.server.app import create_app
 from trifinger_cluster.server.db import Database
-from trifinger_cluster.server.migrate import upgrade
 from trifinger_cluster.server.models import Robot, Role
 
 #: Generated cases per route and phase, for each of the three callers.
@@ -96,7 +96,7 @@ def served(
     else:
         url = pg.fresh_database_url(request.getfixturevalue("postgres_server"))
     server_settings = sf.test_settings(url, folder / "artifacts", max_queued_jobs_per_user=50)
-    upgrade(url)
+    migrate(url)
     db = Database(url)
     with TestClient(create_app(server_settings, db)) as client:
         callers = _seed(sf.Cluster(server_settings, db, client))

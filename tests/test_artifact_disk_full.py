@@ -33,6 +33,7 @@ from live_cluster import (
     start_cluster,
     wait_for,
 )
+from migrated_db import migrate
 from served_app import serve_in_thread
 from small_disk import fill, tmpfs
 
@@ -40,7 +41,6 @@ from trifinger_cluster.server import auth
 from trifinger_cluster.server.app import create_app
 from trifinger_cluster.server.db import Database
 from trifinger_cluster.server.dispatcher import Dispatcher
-from trifinger_cluster.server.migrate import upgrade
 from trifinger_cluster.server.models import Robot, RobotState, Role
 
 #: a big file the server stores and never reads (an episode log must be a real one)
@@ -107,7 +107,7 @@ class World:
 def make_world(database: Path, artifact_dir: Path) -> World:
     url = f"sqlite:///{database}"
     settings = sf.test_settings(url, artifact_dir, max_queued_jobs_per_user=5)
-    upgrade(url)
+    migrate(url)
     db = Database(url)
     with db.write() as session:
         user = auth.create_user(session, "alice", Role.RESEARCHER)

@@ -21,6 +21,7 @@ from browser_harness import (  # noqa: F401 (the fixtures browser, live)
     browser,
     live,
 )
+from migrated_db import migrate
 from playwright.sync_api import Browser
 from served_app import serve_in_thread
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -28,7 +29,6 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from trifinger_cluster.server.app import create_app
 from trifinger_cluster.server.db import Database
 from trifinger_cluster.server.favicon import SIZE
-from trifinger_cluster.server.migrate import upgrade
 
 
 def _png_pixels(png: bytes) -> tuple[int, int, bytes]:
@@ -107,7 +107,7 @@ def logged_server(tmp_path: Path) -> Iterator[tuple[str, RequestLog]]:
     """The API server as ``browser_harness.live`` starts it, with a RequestLog."""
     url = f"sqlite:///{tmp_path / 'server.db'}"
     settings = sf.test_settings(url, tmp_path / "artifacts")
-    upgrade(url)
+    migrate(url)
     db = Database(url)
     log = RequestLog(create_app(settings, db))
     with serve_in_thread(log) as url:
