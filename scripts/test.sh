@@ -11,7 +11,9 @@
 #   2. all others on every CPU (pytest-xdist), a test module per worker process, so that
 #      a module's shared cluster or build is set up once; a worker process per CPU, each
 #      kept to its CPU (tests/conftest.py). (Three on two CPUs were no faster and made
-#      live-cluster tests fail for want of CPU.)
+#      live-cluster tests fail for want of CPU.) The modules go out in the order
+#      tests/conftest.py gives them, slowest first (--no-loadscope-reorder: pytest-xdist
+#      would otherwise send the modules with most tests first).
 # Each phase writes where its time went (test-times-serial.json, test-times.json) and
 # lists its skipped tests. With CI=true a test whose host part is missing fails.
 set -euo pipefail
@@ -21,7 +23,7 @@ bash scripts/install.sh "test,torch"   # on top of "all"
 
 if [ "${1:-}" = "--stress" ]; then
     shift
-    exec .venv/bin/pytest -q -n auto --dist loadfile -m stress "$@"
+    exec .venv/bin/pytest -q -n auto --dist loadfile --no-loadscope-reorder -m stress "$@"
 fi
 
 .venv/bin/ruff check .
@@ -41,6 +43,6 @@ TRIFINGER_TEST_TIMES=test-times-serial.json \
     run_phase .venv/bin/pytest -q -m "serial and not stress" "$@" || failed=1
 # the slowest tests are listed at the end, so that the suite's time has no surprises
 TRIFINGER_TEST_TIMES=test-times.json \
-    run_phase .venv/bin/pytest -q -n auto --dist loadfile --durations=25 \
+    run_phase .venv/bin/pytest -q -n auto --dist loadfile --no-loadscope-reorder --durations=25 \
     -m "not serial and not stress" "$@" || failed=1
 exit "$failed"

@@ -55,44 +55,42 @@ def pytest_configure(config: pytest.Config) -> None:
     os.sched_setaffinity(0, {allowed[int(worker.removeprefix("gw")) % len(allowed)]})
 
 
-#: The modules that take longest (seconds of a serial run, BENCHMARKS.md "Issue 27"),
-#: longest first. pytest-xdist hands each worker process a first batch of modules in
-#: collection order, then one at a time: these are spread evenly over the first three
-#: quarters of the order, so that no first batch holds several of them and the short
-#: modules at the end fill the last minutes. A stale list only costs time.
+#: The modules that take longest (module seconds of the parallel phase, BENCHMARKS.md
+#: "Issue 27"), longest first. pytest-xdist hands each worker process modules in
+#: collection order as it finishes others: these come first, longest first, so that the
+#: short modules at the end fill the last minutes of both workers (longest processing
+#: time first). Spread over the run instead, one of them started 28 minutes in and kept
+#: one worker busy 72 s after the other had finished. A stale list only costs time.
 SLOWEST_MODULES = (
     "test_api_outage.py",
-    "test_hostile_policies.py",
-    "test_collection_live.py",
-    "test_broker_outage.py",
     "test_api_fuzz.py",
-    "test_video_live.py",
-    "test_campaign_live.py",
+    "test_collection_live.py",
     "test_run_job.py",
+    "test_campaign_live.py",
+    "test_broker_outage.py",
+    "test_video_live.py",
     "test_cluster_faults.py",
+    "test_hostile_policies.py",
     "test_job_order.py",
-    "test_policy_pipes.py",
-    "test_robot_worker.py",
-    "test_submit_cli.py",
     "test_claim_ahead_worker.py",
-    "test_cluster_up.py",
+    "test_robot_worker.py",
+    "test_policy_pipes.py",
     "test_db_backup.py",
-    "test_api_jobs.py",
+    "test_submit_cli.py",
+    "test_cluster_up.py",
+    "test_user_mistakes.py",
+    "test_collections_server.py",
 )
 
 
-def spread_slowest(modules: list[str]) -> list[str]:
-    """``modules`` with :data:`SLOWEST_MODULES` spread over its first three quarters."""
+def slowest_first(modules: list[str]) -> list[str]:
+    """``modules`` with :data:`SLOWEST_MODULES` first, in that order."""
     slow = [name for name in SLOWEST_MODULES if name in modules]
-    order = [name for name in modules if name not in slow]
-    span = len(order) * 3 // 4
-    for i, name in enumerate(slow):
-        order.insert(i * span // len(slow) + i, name)
-    return order
+    return slow + [name for name in modules if name not in slow]
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    modules = spread_slowest(list(dict.fromkeys(item.path.name for item in items)))
+    modules = slowest_first(list(dict.fromkeys(item.path.name for item in items)))
     rank = {name: i for i, name in enumerate(modules)}
     items.sort(key=lambda item: rank[item.path.name])  # stable: a module's order is kept
 
