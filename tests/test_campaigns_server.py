@@ -295,8 +295,12 @@ def test_names_repositories_and_quota(cluster: Cluster) -> None:
     assert with_no_robot.status_code == 422 and "no robot is in service" in detail(with_no_robot)
     cluster.robot("r1")
     create_ok(cluster, alice, "crr-push", n_seeds=1)
-    duplicate = create(cluster, bob, "crr-push", n_seeds=1)  # names are global
+    # names are global: the refusal says a name is taken, and nothing of whose or what
+    duplicate = create(cluster, bob, "crr-push", n_seeds=1)
     assert duplicate.status_code == 409 and "'crr-push'" in detail(duplicate)
+    assert "alice" not in duplicate.text
+    hidden = cluster.client.get(f"{API}/campaigns/crr-push", headers=bob.headers)
+    assert hidden.status_code == 404 and "alice" not in hidden.text
 
     for bad in ("-leading-dash", "has space", "x" * 65, "", "semi;colon", "ümlaut"):
         response = create(cluster, bob, bad, n_seeds=1)

@@ -281,8 +281,12 @@ def test_named_robots_and_the_refusals(cluster: Cluster) -> None:
     assert bad_noise.status_code == 422
     elsewhere = create(cluster, alice, "elsewhere", repository="https://evil.example.org/p")
     assert elsewhere.status_code == 422
-    duplicate = create(cluster, bob, "named")  # names are global
+    # names are global: the refusal says a name is taken, and nothing of whose or what
+    duplicate = create(cluster, bob, "named")
     assert duplicate.status_code == 409 and "'named'" in detail(duplicate)
+    assert "alice" not in duplicate.text
+    hidden = cluster.client.get(f"{API}/collections/named", headers=bob.headers)
+    assert hidden.status_code == 404 and "alice" not in hidden.text
 
     # nothing was created by a refusal: alice has her one collection and its two jobs
     listed = cluster.client.get(f"{API}/collections", headers=alice.headers).json()
