@@ -45,7 +45,7 @@ from trifinger_cluster.policy_interface.tasks import get_task
 
 from .auth import owned_by_name, owned_rows
 from .errors import Conflict, Invalid
-from .evaluations import robots_in_service, submit_trial, trial_status
+from .evaluations import ended_by_host_errors, robots_in_service, submit_trial, trial_status
 from .jobs import cancel_job, enforce_quota, robot_wait
 from .models import Campaign, Evaluation, Job, Robot, RobotSet, User, utcnow
 from .schemas import JobCreate, TrialStatus
@@ -176,9 +176,18 @@ def list_campaigns(session: Session, user: User) -> list[Campaign]:
     return owned_rows(session, user, Campaign)
 
 
+def decides_its_trial(job: Job) -> bool:
+    """A trial's first run that started (its robot claimed it) decides the trial, unless
+    host errors ended it (the robot's fault, not the policy's): no later run replaces it.
+    So a run cancelled once its first episodes were seen cannot be re-rolled; it counts
+    as the trial's result (failed, without values)."""
+    return job.started_at is not None and not ended_by_host_errors(job)
+
+
 @dataclass(frozen=True)
 class Trial:
-    """One seed on one robot, with its current (newest) job."""
+    """One seed on one robot, with the job that decides it (:func:`decides_its_trial`),
+    or, before any job did, the newest."""
 
     evaluation: Evaluation
     robot: str
@@ -197,21 +206,24 @@ def campaign_trials(session: Session, campaigns: list[Campaign]) -> dict[int, li
         .where(Evaluation.campaign_id.in_(by_id))
         .order_by(Evaluation.campaign_id, Evaluation.seed)
     ).all()
-    newest: dict[tuple[int, str], Job] = {}
+    chosen: dict[tuple[int, str], Job] = {}
     jobs = session.execute(
         select(Job, Robot.name)
         .join(Robot, Job.requested_robot_id == Robot.id)
         .where(Job.evaluation_id.in_([e.id for e in evaluations]))
         .order_by(Job.id)
     ).all()
-    for job, robot_name in jobs:
+    for job, robot_name in jobs:  # oldest first
         assert job.evaluation_id is not None
-        newest[(job.evaluation_id, robot_name)] = job
+        key = (job.evaluation_id, robot_name)
+        kept = chosen.get(key)
+        if kept is None or not decides_its_trial(kept):
+            chosen[key] = job
     trials: dict[int, list[Trial]] = defaultdict(list)
     for evaluation in evaluations:
         assert evaluation.campaign_id is not None
         for robot in by_id[evaluation.campaign_id].robots:
-            current = newest.get((evaluation.id, robot))
+            current = chosen.get((evaluation.id, robot))
             if current is not None:
                 trials[evaluation.campaign_id].append(Trial(evaluation, robot, current))
     return trials
@@ -344,17 +356,12 @@ def cancel_campaign(session: Session, user: User, name: str) -> Campaign:
     return campaign
 
 
-def _stopping(job: Job) -> bool:
-    """A trial cancelled while it ran: its worker is still stopping it."""
-    return job.cancel_requested and job.state in ACTIVE_STATES
-
-
 def resume_campaign(session: Session, user: User, name: str, settings: ServerSettings) -> Campaign:
-    """Queue a new job for every cancelled or missing trial, and every trial that host
-    errors ended, on the trial's own robot (also for a trial still stopping after the
-    cancel: its new job runs after it).
+    """Queue a new job for every trial cancelled before its run started, every missing
+    trial, and every trial that host errors ended, on the trial's own robot.
 
-    A failed trial is the policy's own result and is not run again; a robot still out of
+    A failed trial is the policy's own result and is not run again, nor is a trial whose
+    run started and was then cancelled (:func:`decides_its_trial`); a robot still out of
     service makes its trial wait again, for another ``evaluation_robot_wait_s``."""
     campaign = get_campaign(session, user, name)
     # locked: of resumes at the same moment one queues the new jobs, and the others see
@@ -362,10 +369,12 @@ def resume_campaign(session: Session, user: User, name: str, settings: ServerSet
     session.execute(select(Campaign.id).where(Campaign.id == campaign.id).with_for_update())
     session.refresh(campaign)
     trials = campaign_trials(session, [campaign]).get(campaign.id, [])
-    rerun = [t for t in trials if t.status in RERUN_ON_RESUME or _stopping(t.job)]
+    rerun = [t for t in trials if t.status in RERUN_ON_RESUME and not decides_its_trial(t.job)]
     if campaign.cancelled_at is None and not rerun:
         raise Conflict(
-            f"campaign {name!r} has no cancelled, missing or host-error trial to run again"
+            f"campaign {name!r} has no trial to run again: none is missing, ended in host "
+            "errors or was cancelled before its run started (a run that started is its "
+            "trial's result)"
         )
     owner = session.get(User, campaign.user_id)
     assert owner is not None

@@ -4,7 +4,8 @@ Each algorithm's row comes from its owner's newest campaign of it that is not ca
 two researchers' campaigns of one algorithm label are two rows, "CRR (alice)" and
 "CRR (bob)", so that nobody replaces another's entry. A seed's value
 is the metric over the episodes of its counted trials (those whose job succeeded;
-failed and missing trials are counted beside, never as zeros); the row is mean ± std over
+failed and missing trials are counted beside, never as zeros; a trial is decided by its
+first run that started, ``campaigns.decides_its_trial``); the row is mean ± std over
 seeds (``leaderboard_stats.score_group``). The per-robot view does the same with each
 robot's trials alone. The statistics, exports and plots are pure functions of the
 answer models (``leaderboard_stats``, ``leaderboard_export``, ``leaderboard_plots``);
@@ -33,7 +34,7 @@ from trifinger_cluster.policy_interface.protocol.benchmark_api import (
 from trifinger_cluster.policy_interface.protocol.names import TaskName
 from trifinger_cluster.policy_interface.tasks import TICKS_PER_SECOND, TICKS_PER_STEP
 
-from .campaigns import Trial, campaign_trials, trial_episodes, trial_metric
+from .campaigns import Trial, campaign_trials, decides_its_trial, trial_episodes, trial_metric
 from .dataset_references import reference_for
 from .leaderboard_stats import average_normalised, normalise, pool_curves, score_group
 from .models import Campaign
@@ -78,7 +79,10 @@ def algorithm_results(campaign: Campaign, trials: list[Trial], metric: str) -> A
     per_robot: dict[str, dict[int, float]] = defaultdict(dict)
     for trial in trials:
         status = trial.status
-        if status is TrialStatus.FAILED:
+        if status is TrialStatus.FAILED or (
+            # its run started, so it is the trial's result: no re-roll hides it
+            status is TrialStatus.CANCELLED and decides_its_trial(trial.job)
+        ):
             results.n_failed += 1
         elif status in (TrialStatus.MISSING, TrialStatus.HOST_ERROR):
             results.n_missing += 1

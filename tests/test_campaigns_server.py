@@ -515,7 +515,7 @@ def test_progress_from_queued_to_finished(cluster: Cluster) -> None:
 # -- cancel and resume ------------------------------------------------------------------
 
 
-def test_cancel_keeps_results_and_resume_reruns_on_the_same_robots(cluster: Cluster) -> None:
+def test_cancel_keeps_results_and_resume_reruns_what_never_started(cluster: Cluster) -> None:
     alice = cluster.user("alice")
     workers = {name: cluster.robot(name) for name in ("r1", "r2")}
     campaign = create_ok(cluster, alice, "crr-push", n_seeds=2)
@@ -554,26 +554,61 @@ def test_cancel_keeps_results_and_resume_reruns_on_the_same_robots(cluster: Clus
     assert (kept["success"], kept["job_id"]) == (0.75, jobs[(0, "r1")])
     assert cluster.dispatch() == []
 
+    # the trials that never started run again; seed 0 on r2 had started: its run is the
+    # trial's result, and no new run replaces it
     resumed = action(cluster, alice, "crr-push", "resume")
     assert resumed.status_code == 200, resumed.text
     body = resumed.json()
     assert body["state"] == "running" and body["cancelled_at"] is None
     new_jobs = trial_jobs(body)
     assert new_jobs[(0, "r1")] == jobs[(0, "r1")]
-    for key in ((0, "r2"), (1, "r1"), (1, "r2")):
+    assert new_jobs[(0, "r2")] == jobs[(0, "r2")]
+    for key in ((1, "r1"), (1, "r2")):
         assert new_jobs[key] not in jobs.values()
         job = cluster.get_job(alice, new_jobs[key])
         assert (job["requested_robot"], job["ref"]) == (key[1], f"seed-{key[0]}")
         assert cluster.get_job(alice, jobs[key])["state"] == "cancelled"  # history kept
-    assert body["progress"]["queued"] == 3 and body["progress"]["succeeded"] == 1
+    assert body["progress"]["queued"] == 2 and body["progress"]["cancelled"] == 1
     nothing = action(cluster, alice, "crr-push", "resume")
     assert nothing.status_code == 409, nothing.text
+    assert "a run that started is its trial's result" in detail(nothing)
 
     outcome: dict[tuple[int, str], dict[str, Any] | JobStatus] = {
         key: results(0.5) for key in new_jobs
     }
     finished = run_campaign(cluster, alice, "crr-push", workers, outcome)
-    assert finished["state"] == "finished" and finished["progress"]["succeeded"] == 4
+    assert finished["state"] == "finished" and finished["progress"]["succeeded"] == 3
+    (row,) = cluster.client.get(
+        f"{API}/leaderboards/push/real-expert", headers=alice.headers
+    ).json()["rows"]
+    # the cancelled run counts beside, as failed: not as a zero, and not hidden
+    assert (row["n_counted"], row["n_failed"], row["n_missing"]) == (3, 1, 0)
+
+
+def test_a_trial_seen_and_cancelled_cannot_be_rerolled(cluster: Cluster) -> None:
+    """The owner sees a trial's first episodes, cancels its job and resumes: the trial
+    keeps that run, and the leaderboard says it failed. Before, resume gave it a fresh
+    job, the board counted only the newest, and the discarded run left no trace."""
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    campaign = create_ok(cluster, alice, "picky", n_seeds=1, robots=["r1"])
+    (job_id,) = trial_jobs(campaign).values()
+    assert [a.job_id for a in cluster.dispatch()] == [job_id]
+    assert r1.claim(job_id).status_code == 200
+    assert r1.report(job_id, JobStatus.RUNNING).status_code == 204
+    stopped = cluster.cancel(alice, job_id)
+    assert stopped.status_code == 200, stopped.text
+    assert r1.report(job_id, JobStatus.CANCELLED).status_code == 204
+
+    refused = action(cluster, alice, "picky", "resume")
+    assert refused.status_code == 409, refused.text
+    assert "a run that started is its trial's result" in detail(refused)
+    (trial,) = get_campaign(cluster, alice, "picky")["trials"]
+    assert (trial["job_id"], trial["status"]) == (job_id, "cancelled")
+    (row,) = cluster.client.get(
+        f"{API}/leaderboards/push/real-expert", headers=alice.headers
+    ).json()["rows"]
+    assert (row["n_counted"], row["n_failed"]) == (0, 1)
 
 
 def test_only_the_owner_and_admins_see_and_control_a_campaign(cluster: Cluster) -> None:
