@@ -301,7 +301,10 @@ def cancel(
     token: TokenOption = None,
     as_json: JsonOption = False,
 ) -> None:
-    """Cancel the trials that have not ended; the succeeded ones keep their results."""
+    """Cancel the trials that have not ended; the succeeded ones keep their results.
+
+    A trial whose run had started is decided by that run: it ends cancelled, counts as
+    failed on the leaderboard, and resume does not run it again."""
     _act(name, url, token, as_json, resume=False)
 
 
@@ -312,5 +315,6 @@ def resume(
     token: TokenOption = None,
     as_json: JsonOption = False,
 ) -> None:
-    """Queue the cancelled and missing trials again, each on its own robot."""
+    """Queue again, each on its own robot, the trials cancelled before their run
+    started, the missing ones and those host errors ended."""
     _act(name, url, token, as_json, resume=True)

@@ -702,7 +702,10 @@ def test_a_bad_ref_names_its_seed(cluster: Cluster) -> None:
     assert detail(response).startswith("seed 1: ")
 
 
-def test_resume_while_a_trial_is_still_stopping_runs_it(cluster: Cluster) -> None:
+def test_resume_while_a_trial_is_still_stopping_keeps_its_run(cluster: Cluster) -> None:
+    """The owner cancels the campaign and resumes it before the worker's next heartbeat:
+    the trial that was running had started, so its run stays the trial's (it is not run
+    again), and the resume only lifts the campaign's cancel."""
     alice = cluster.user("alice")
     workers = {"r1": cluster.robot("r1")}
     campaign = create_ok(cluster, alice, "crr-push", n_seeds=1, robots=["r1"])
@@ -711,18 +714,16 @@ def test_resume_while_a_trial_is_still_stopping_runs_it(cluster: Cluster) -> Non
     assert workers["r1"].claim(job_id).status_code == 200
     assert workers["r1"].report(job_id, JobStatus.RUNNING).status_code == 204
     assert action(cluster, alice, "crr-push", "cancel").status_code == 200
-    # the owner changes their mind before the worker's next heartbeat
-    assert action(cluster, alice, "crr-push", "resume").status_code == 200
-    # the worker does what its heartbeat says, and runs whatever it is sent
-    if workers["r1"].heartbeat()["cancel_requested"]:
-        assert workers["r1"].report(job_id, JobStatus.CANCELLED).status_code == 204
-    else:
-        workers["r1"].finish(job_id, results=results(1.0))
-    for assignment in cluster.dispatch():
-        workers["r1"].run_to(assignment.job_id, results=results(1.0))
+    resumed = action(cluster, alice, "crr-push", "resume")
+    assert resumed.status_code == 200, resumed.text
+    assert trial_jobs(resumed.json()) == {(0, "r1"): job_id}
+    # the worker does what its heartbeat says
+    assert workers["r1"].heartbeat()["cancel_requested"] is True
+    assert workers["r1"].report(job_id, JobStatus.CANCELLED).status_code == 204
+    assert cluster.dispatch() == []
     finished = get_campaign(cluster, alice, "crr-push")
     assert finished["state"] == "finished"
-    assert statuses(finished) == {(0, "r1"): "succeeded"}
+    assert statuses(finished) == {(0, "r1"): "cancelled"}
 
 
 def test_trials_waiting_for_their_robots_do_not_hold_up_the_owners_other_trials(
