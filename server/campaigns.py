@@ -45,7 +45,13 @@ from trifinger_cluster.policy_interface.tasks import get_task
 
 from .auth import owned_by_name, owned_rows
 from .errors import Conflict, Invalid
-from .evaluations import ended_by_host_errors, robots_in_service, submit_trial, trial_status
+from .evaluations import (
+    ended_by_host_errors,
+    measuring_robots_in_service,
+    refuse_kinematic,
+    submit_trial,
+    trial_status,
+)
 from .jobs import cancel_job, enforce_quota, robot_wait
 from .models import Campaign, Evaluation, Job, Robot, RobotSet, User, utcnow
 from .schemas import JobCreate, TrialStatus
@@ -78,9 +84,12 @@ def _campaign_robots(session: Session, request: CampaignCreate) -> tuple[str, li
     elif request.robots is not None:
         names = list(request.robots)
     else:
-        robots = robots_in_service(session)
+        robots = measuring_robots_in_service(session)
         if not robots:
-            raise Invalid("no robot is in service: a campaign needs at least one")
+            raise Invalid(
+                "no robot is in service (but for kinematic ones, which measure nothing): "
+                "a campaign needs at least one"
+            )
         return label, robots
     if len(set(names)) != len(names):
         raise Invalid(f"a robot is named twice in {names}: each robot is one trial per seed")
@@ -91,6 +100,7 @@ def _campaign_robots(session: Session, request: CampaignCreate) -> tuple[str, li
             f"robot {', '.join(map(repr, unknown))} does not exist; "
             f"GET {API_PREFIX}/robots lists them"
         )
+    refuse_kinematic(list(found.values()), "campaign")
     return label, sorted((found[n] for n in names), key=lambda r: r.name)
 
 

@@ -61,7 +61,7 @@ from trifinger_cluster.policy_interface.tasks import STEP_SECONDS, get_task
 from .auth import owned_by_name, owned_rows
 from .dispatch import lock_round
 from .errors import Conflict, Invalid
-from .evaluations import ended_by_host_errors, robots_in_service
+from .evaluations import ended_by_host_errors, measuring_robots_in_service, refuse_kinematic
 from .jobs import RECORD_IMAGES_NEEDS_FAST_CLOCK, cancel_job, queue_room, submit_job
 from .models import Collection, Job, Robot, SelfTestRecord, User, utcnow
 from .robot_states import UNAVAILABLE
@@ -87,9 +87,12 @@ def goal_offset(job: Job) -> int:
 
 def _collection_robots(session: Session, names: list[str] | None) -> list[Robot]:
     if names is None:
-        robots = robots_in_service(session)
+        robots = measuring_robots_in_service(session)
         if not robots:
-            raise Invalid("no robot is in service: a collection needs at least one")
+            raise Invalid(
+                "no robot is in service (but for kinematic ones, which measure nothing): "
+                "a collection needs at least one"
+            )
         return robots
     if len(set(names)) != len(names):
         raise Invalid(f"a robot is named twice in {names}")
@@ -100,6 +103,7 @@ def _collection_robots(session: Session, names: list[str] | None) -> list[Robot]
             f"robot {', '.join(map(repr, unknown))} does not exist; "
             f"GET {API_PREFIX}/robots lists them"
         )
+    refuse_kinematic(list(found.values()), "collection")
     return sorted(found.values(), key=lambda r: r.name)
 
 

@@ -8,7 +8,7 @@ import statistics
 from sqlalchemy import Select, select
 from sqlalchemy.orm import Session
 
-from trifinger_cluster.policy_interface.protocol.names import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus, RobotBackendName
 from trifinger_cluster.policy_interface.repository_url import (
     RepositoryUrlError,
     check_repository_url,
@@ -44,6 +44,23 @@ def robots_in_service(session: Session) -> list[Robot]:
     return list(
         session.scalars(select(Robot).where(Robot.state.in_(IN_SERVICE)).order_by(Robot.name)).all()
     )
+
+
+def measuring_robots_in_service(session: Session) -> list[Robot]:
+    """The robots in service whose results say something about a policy: every one but
+    the kinematic backend's (no physics), for a campaign or a collection by default."""
+    return [r for r in robots_in_service(session) if r.backend != RobotBackendName.KINEMATIC]
+
+
+def refuse_kinematic(robots: list[Robot], what: str) -> None:
+    """A campaign's or a collection's robots must measure: refuse kinematic ones."""
+    kinematic = [r.name for r in robots if r.backend == RobotBackendName.KINEMATIC]
+    if kinematic:
+        raise Invalid(
+            f"robot {', '.join(map(repr, kinematic))} runs the kinematic backend (no physics, "
+            f"no self-test): its results say nothing about a policy, so no {what} may use "
+            "it; name robots on the simulator or real ones"
+        )
 
 
 def create_evaluation(

@@ -115,7 +115,7 @@ class Robot(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(64), unique=True)
-    #: "sim", "real" or "kinematic"
+    #: a ``RobotBackendName`` value, as the robot registered
     backend: Mapped[str] = mapped_column(String(16), default="sim")
     state: Mapped[RobotState] = mapped_column(
         _enum(RobotState, "robot_state"), default=RobotState.OFFLINE, index=True

@@ -205,10 +205,10 @@ class Cluster:
             token = auth.issue_user_token(session, user, self.settings.token_pepper)
             return UserHandle(user.id, name, role, token)
 
-    def robot(self, name: str, online: bool = True) -> Worker:
+    def robot(self, name: str, online: bool = True, backend: str = "sim") -> Worker:
         """A robot and its token; ``online`` sends a first heartbeat (offline -> idle)."""
         with self.db.write() as session:
-            robot = Robot(name=name, backend="sim", state=RobotState.OFFLINE)
+            robot = Robot(name=name, backend=backend, state=RobotState.OFFLINE)
             session.add(robot)
             session.flush()
             token = auth.issue_robot_token(session, robot, self.settings.token_pepper)

@@ -288,6 +288,22 @@ def test_named_robot_set_is_an_operators_and_runs_exactly_its_robots(cluster: Cl
     assert other_set.status_code == 422 and "holdout" in detail(other_set)
 
 
+def test_a_kinematic_robot_is_no_campaigns(cluster: Cluster) -> None:
+    """A kinematic robot has no physics and no self-test: its results say nothing about a
+    policy, so a campaign never takes it, by default or by name."""
+    alice = cluster.user("alice")
+    cluster.robot("kin-1", backend="kinematic")
+    alone = create(cluster, alice, "on-kinematic")
+    assert alone.status_code == 422
+    assert "but for kinematic ones" in detail(alone)
+    cluster.robot("r1")
+    default = create_ok(cluster, alice, "by-default", n_seeds=1)
+    assert default["robots"] == ["r1"]
+    named = create(cluster, alice, "named", n_seeds=1, robots=["r1", "kin-1"])
+    assert named.status_code == 422
+    assert "'kin-1' runs the kinematic backend" in detail(named) and "'r1'" not in detail(named)
+
+
 def test_names_repositories_and_quota(cluster: Cluster) -> None:
     alice = cluster.user("alice")
     bob = cluster.user("bob")

@@ -296,6 +296,20 @@ def test_named_robots_and_the_refusals(cluster: Cluster) -> None:
         assert session.scalar(text("SELECT count(*) FROM jobs")) == 2
 
 
+def test_a_kinematic_robot_records_no_collection(cluster: Cluster) -> None:
+    """No dataset gets episodes without physics: a collection refuses a kinematic robot
+    by name and leaves it out by default."""
+    alice = cluster.user("alice")
+    cluster.robot("kin-1", backend="kinematic")
+    alone = create(cluster, alice, "on-kinematic")
+    assert alone.status_code == 422 and "but for kinematic ones" in detail(alone)
+    cluster.robot("r1")
+    assert create_ok(cluster, alice, "by-default")["robots"] == ["r1"]
+    named = create(cluster, alice, "named", robots=["kin-1"])
+    assert named.status_code == 422
+    assert "'kin-1' runs the kinematic backend" in detail(named)
+
+
 def test_noise_and_images_reach_the_job_and_the_robots_claim(cluster: Cluster) -> None:
     alice = cluster.user("alice")
     r1 = cluster.robot("r1")

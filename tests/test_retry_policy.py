@@ -134,7 +134,7 @@ def test_a_heartbeat_to_a_server_that_never_answers_gives_up_within_the_bound(
     with RobotClient(server.url, "tfr_x") as client:
         heartbeat = Heartbeat(
             client,
-            settings.backend,
+            settings.robot_backend,
             settings.heartbeat_interval_s,
             settings.heartbeat_timeout_s,
         )

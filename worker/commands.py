@@ -29,6 +29,7 @@ from typing import Any
 
 from trifinger_cluster.client.http import ApiError
 from trifinger_cluster.client.robot_client import RobotClient
+from trifinger_cluster.policy_interface.protocol.names import RobotBackendName
 
 from .backend import RobotBackend
 from .delivery import deliver
@@ -41,6 +42,10 @@ from .sim_backend import SimRobot
 from .video_spool import SpoolFull, VideoSpool
 
 log = logging.getLogger(__name__)
+
+#: What a kinematic robot's self-test reports: there is nothing physical to test, so it
+#: cannot fail, and it says it was skipped rather than that anything passed.
+KINEMATIC_SELF_TEST = "skipped: the kinematic backend has no physics to test"
 
 RobotFactory = Callable[[int, Sequence[Fault]], RobotBackend]
 
@@ -156,8 +161,8 @@ class CommandHandler:
         command_id = int(command["id"])
         robot_id = int(command.get("robot_id", 0))
         with self.robot_lock:  # never during a job
-            if self.settings.robot_backend == "kinematic":
-                passed, summary, checks = True, "kinematic backend: no physics to test", []
+            if self.settings.robot_backend == RobotBackendName.KINEMATIC:
+                passed, summary, checks = True, KINEMATIC_SELF_TEST, []
             else:
                 robot = self.robot_factory(robot_id, self.faults)
                 try:

@@ -35,7 +35,7 @@ from trifinger_cluster.policy_interface.experiment_config import (
     ExperimentConfigError,
     load_experiment_config,
 )
-from trifinger_cluster.policy_interface.protocol.names import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus, RobotBackendName
 from trifinger_cluster.policy_interface.repository_url import (
     RepositoryUrlError,
     check_ref,
@@ -349,7 +349,8 @@ def run_repository_job(
         startup_timeout_s=settings.startup_timeout_s,
         step_timeout_s=settings.step_timeout_s,
         first_action_timeout_s=settings.first_action_timeout_s,
-        post_job_checks=request.order.post_job_checks and settings.robot_backend != "kinematic",
+        post_job_checks=request.order.post_job_checks
+        and settings.robot_backend != RobotBackendName.KINEMATIC,
     )
     request = dataclasses.replace(request, order=order)
     limits: JobLimits | None = None
@@ -381,7 +382,7 @@ def run_repository_job(
 
         preparer = refuse
     robot_factory = None
-    if settings.robot_backend == "kinematic":
+    if settings.robot_backend == RobotBackendName.KINEMATIC:
 
         def robot_factory(robot_id: int, _render_cameras: bool) -> RobotBackend:
             return KinematicRobot(robot_id)

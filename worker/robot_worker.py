@@ -155,7 +155,7 @@ class RobotWorker:
         self.commands = CommandHandler(client, settings, self.robot_lock, videos=self.videos)
         self.heartbeat = Heartbeat(
             client,
-            settings.backend,
+            settings.robot_backend,
             settings.heartbeat_interval_s,
             settings.heartbeat_timeout_s,
             on_registered=self._on_registered,

@@ -49,9 +49,6 @@ class WorkerSettings(BaseSettings):
     broker_url: str = Field(default=DEFAULT_BROKER_URL, validation_alias="TRIFINGER_BROKER_URL")
     #: The robot's queue, ``robot.NAME``.
     queue: str = ""
-    #: What the robot registers as; the server injects faults only into "sim" robots.
-    #: (Not the robot the jobs run on: that is ``robot_backend``.)
-    backend: str = "sim"
     #: A heartbeat every this many seconds, idle or busy; its answer carries the cancel
     #: flag and the operators' commands.
     heartbeat_interval_s: float = Field(default=2.0, gt=0)
@@ -154,7 +151,9 @@ class WorkerSettings(BaseSettings):
     #: held by realtime episodes, it pauses the renderers.
     realtime_gate_file: Path = Path(tempfile.gettempdir()) / "trifinger-cluster-realtime.lock"
     #: "sim" (PyBullet TriFingerPro) or "kinematic" (no physics, no self-test: for
-    #: scale tests of the queue only; its results mean nothing about a policy)
+    #: scale tests of the queue only; its results mean nothing about a policy). The
+    #: robot registers as what it is: the server injects faults only into "sim" robots,
+    #: and no campaign or collection takes a "kinematic" one.
     robot_backend: Literal["sim", "kinematic"] = "sim"
 
     @field_validator("work_dir")

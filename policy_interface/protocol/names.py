@@ -74,6 +74,18 @@ class RobotState(enum.StrEnum):
     OFFLINE = "offline"
 
 
+class RobotBackendName(enum.StrEnum):
+    """What a robot runs its jobs on; its worker registers it (``robot_backend``)."""
+
+    #: the PyBullet TriFingerPro, paced by the worker
+    SIM = "sim"
+    #: no physics and no self-test: for scale tests of the queue; its results say nothing
+    #: about a policy, so no campaign or collection takes such a robot
+    KINEMATIC = "kinematic"
+    #: a TriFingerPro (named by operators for robots that are; no worker runs one yet)
+    REAL = "real"
+
+
 class TaskName(enum.StrEnum):
     PUSH = "push"
     LIFT = "lift"
