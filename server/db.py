@@ -149,10 +149,15 @@ class Database:
                 step = what
                 session.execute(text(sql))
         except Exception as error:
-            reason = f"{step} failed: {error_text(error)}"
-            if is_sqlite(self.url) and any(sign in reason for sign in _CORRUPT):
-                reason += f"; the SQLite file is corrupt: {_RESTORE}"
-            return reason
+            failure = f"{step} failed: {error_text(error)}"
+            if not (is_sqlite(self.url) and any(sign in failure for sign in _CORRUPT)):
+                return failure
+            # Remembered as the integrity verdict: the next probe may be served by a
+            # pooled connection whose cache still holds the old pages and pass, and
+            # readiness must not flap back to ready. Only a later quick_check on a
+            # fresh connection (a restored file) clears it.
+            self._integrity = (time.monotonic(), [failure])
+            return f"{failure}; the SQLite file is corrupt: {_RESTORE}"
         finally:
             session.rollback()
             session.close()

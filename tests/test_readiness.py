@@ -121,6 +121,30 @@ def test_readyz_is_503_when_pages_of_the_sqlite_file_are_garbage(sqlite_cluster:
         cluster.db.dispose()
 
 
+def test_a_corruption_a_probe_saw_is_not_forgotten_while_a_good_check_is_fresh(
+    sqlite_cluster: Cluster,
+) -> None:
+    """Seen on a CI machine: /readyz said 503 (a probe read a garbage page), then 200 on
+    the next call, whose probes a pooled connection with the old pages in its cache
+    served, while the quick_check from before the damage was still fresh."""
+    cluster = sqlite_cluster
+    with cluster.client:
+        alice = cluster.user("alice")
+        fill(cluster.db, alice.id)
+        checkpoint(sqlite_path(cluster))
+        cluster.db.integrity_max_age_s = 3600.0  # the good verdict below stays fresh
+        assert cluster.db.not_ready() is None
+        corrupt_pages(sqlite_path(cluster))
+        first = cluster.db.not_ready()
+        assert first is not None and "malformed" in first, first
+        # whatever the next probes are served from, the verdict now holds the corruption
+        problems = cluster.db.integrity_problems()
+        assert problems and "malformed" in problems[0], problems
+        second = cluster.db.not_ready()
+        assert second is not None and "restore it from a backup" in second, second
+        cluster.db.dispose()
+
+
 def test_the_app_refuses_a_corrupt_sqlite_file_on_start(sqlite_cluster: Cluster) -> None:
     cluster = sqlite_cluster
     alice = cluster.user("alice")
