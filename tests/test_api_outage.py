@@ -38,6 +38,9 @@ from sqlalchemy import select
 
 from trifinger_cluster.server.models import RobotEvent
 
+#: the API stays down for real, up to 35 s at a time (scripts/test.sh runs it beside the others)
+pytestmark = pytest.mark.waits
+
 #: the simulated robot (with its self-test), and one on the kinematic backend, which
 #: has no self-test and no physics but the same reports: quicker for the other phases
 SIM_ROBOT, KIN_ROBOT = "sim-outage-1", "kin-outage-1"

@@ -181,12 +181,15 @@ def _info(out_dir: Path) -> dict[str, object]:
 
 #: the cube carried this far in one episode at least: pushed, not brushed or at rest
 PUSHED_M = 0.03
+FULL_JOB_EPISODES = 3
 
 
 @pytest.mark.slow
-def test_scripted_push_runs_8_full_episodes_sandboxed_and_succeeds(tmp_path: Path) -> None:
+def test_scripted_push_runs_full_episodes_sandboxed_and_succeeds(tmp_path: Path) -> None:
     """A policy that really pushes the cube, as the public example policies do: the whole
-    job (8 Push episodes of 15 s, resets, self-test) succeeds and the robot stays healthy."""
+    job (full Push episodes of 15 s, the resets between and after them, the self-test)
+    succeeds and the robot stays healthy. Three episodes, not the default eight: the
+    first, one between and the last are what differ (each further one cost ~11 s)."""
     repo = scripted_push_repo(tmp_path / "scripted-push")
     out = tmp_path / "out"
     result = run_cli(
@@ -199,6 +202,8 @@ def test_scripted_push_runs_8_full_episodes_sandboxed_and_succeeds(tmp_path: Pat
         "push",
         "--robot-id",
         "3",
+        "--episodes",
+        str(FULL_JOB_EPISODES),
         "--clock",
         "fast",
         "--allow-local-repositories",
@@ -210,12 +215,12 @@ def test_scripted_push_runs_8_full_episodes_sandboxed_and_succeeds(tmp_path: Pat
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads((out / "report.json").read_text())
     assert report["status"] == "succeeded", report["message"]
-    assert report["episodes_completed"] == 8
+    assert report["episodes_completed"] == FULL_JOB_EPISODES
     assert report["self_test"]["passed"], report["self_test"]["summary"]
     # it pushes the cube, unlike a policy that never touches it (< 1 mm). How far and how
     # often varies with the CPU's BLAS kernel: the first episode carried the cube 14.5 cm
-    # with both OpenBLAS kernels, the other seven differed (2 or 3 episodes past 3 cm,
-    # transient success 0.125 or 0.25), so success and return are not asserted here.
+    # with both OpenBLAS kernels, the later ones differed, so success and return are not
+    # asserted here.
     travel = cube_travel_m(out / "episodes.hdf5")
     assert max(travel) > PUSHED_M, travel
 
