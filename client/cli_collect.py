@@ -18,6 +18,7 @@ from rich.console import Group, RenderableType
 from rich.table import Table
 
 from trifinger_cluster.policy_interface.protocol.collection_api import (
+    CollectionJob,
     CollectionPublic,
     CollectionState,
     CollectionSummary,
@@ -104,17 +105,9 @@ def progress_text(collection: CollectionSummary | CollectionPublic) -> str:
     return ", ".join(parts)
 
 
-def collection_view(collection: CollectionPublic) -> Group:
-    noise = "none" if collection.action_noise is None else f"{collection.action_noise} (Nm:steps)"
-    head = (
-        f"collection [bold]{escape(collection.name)}[/bold] ({collection.state}): "
-        f"{collection.task}, {escape(collection.repository)}@{escape(collection.ref)}\n"
-        f"robots {', '.join(collection.robots)}; {collection.episodes_per_job} episodes per "
-        f"job; clock {collection.clock}; action noise {noise}; "
-        f"images {'yes' if collection.record_images else 'no'}"
-    )
+def jobs_table(jobs: list[CollectionJob]) -> Table:
     table = Table("job", "robot", "state", "use", "completed", "self-test", "error")
-    for job in collection.jobs:
+    for job in jobs:
         self_test = {None: "-", True: "passed", False: "[red]failed[/red]"}[job.self_test_passed]
         table.add_row(
             str(job.job_id),
@@ -125,7 +118,26 @@ def collection_view(collection: CollectionPublic) -> Group:
             self_test,
             escape(job.error or ""),
         )
+    return table
+
+
+def collection_view(collection: CollectionPublic) -> Group:
+    noise = "none" if collection.action_noise is None else f"{collection.action_noise} (Nm:steps)"
+    head = (
+        f"collection [bold]{escape(collection.name)}[/bold] ({collection.state}): "
+        f"{collection.task}, {escape(collection.repository)}@{escape(collection.ref)}\n"
+        f"robots {', '.join(collection.robots)}; {collection.episodes_per_job} episodes per "
+        f"job; clock {collection.clock}; action noise {noise}; "
+        f"images {'yes' if collection.record_images else 'no'}"
+    )
+    table = jobs_table(collection.jobs)
     lines: list[RenderableType] = [head, progress_text(collection), table]
+    hidden = collection.jobs_total - len(collection.jobs)
+    if hidden > 0:
+        lines.append(
+            f"the newest {len(collection.jobs)} of its {collection.jobs_total} jobs; "
+            f"`trifinger-submit collect jobs {collection.name}` lists all of them"
+        )
     if collection.reason:
         lines.append(f"[red]{escape(collection.reason)}[/red]")
     return Group(*lines)
@@ -246,6 +258,22 @@ def status(
         )
         show(collection)
     raise typer.Exit(_exit_code(collection) if wait else ExitCode.OK)
+
+
+@app.command("jobs")
+def jobs_command(
+    name: NameArgument,
+    url: UrlOption = None,
+    token: TokenOption = None,
+    as_json: JsonOption = False,
+) -> None:
+    """Every job of the collection, newest first (status shows the newest 100)."""
+    with session(url, token, as_json) as cli:
+        jobs = cli.client.all_collection_jobs(name)
+        if as_json:
+            print_json(jobs)
+            return
+        cli.out.print(jobs_table(jobs))
 
 
 @app.command("cancel")

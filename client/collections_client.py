@@ -17,6 +17,7 @@ from urllib.parse import quote
 import httpx
 
 from trifinger_cluster.policy_interface.protocol.collection_api import (
+    CollectionJob,
     CollectionPublic,
     CollectionSummary,
     DatasetBuildState,
@@ -111,6 +112,24 @@ class CollectionsClient:
     def get_collection(self, name: str) -> CollectionPublic:
         response = self.http.request("GET", _path(name))
         return CollectionPublic.model_validate(response.json())
+
+    def collection_jobs(
+        self, name: str, before_id: int | None = None, limit: int = 100
+    ) -> list[CollectionJob]:
+        """A page of the collection's jobs, newest first; the next page: ``before_id`` =
+        the last one's ``job_id``."""
+        params: dict[str, int] = {"limit": limit}
+        if before_id is not None:
+            params["before_id"] = before_id
+        response = self.http.request("GET", _path(name, "/jobs"), params=params)
+        return [CollectionJob.model_validate(j) for j in response.json()]
+
+    def all_collection_jobs(self, name: str) -> list[CollectionJob]:
+        """Every job of the collection, newest first, page by page."""
+        found: list[CollectionJob] = []
+        while page := self.collection_jobs(name, found[-1].job_id if found else None):
+            found += page
+        return found
 
     def cancel_collection(self, name: str) -> CollectionPublic:
         response = self.http.request("POST", _path(name, "/cancel"))

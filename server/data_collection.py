@@ -21,6 +21,10 @@ What a job contributes (``CollectionJobUse``):
 - a job that completed nothing is *empty*. After ``MAX_EMPTY_FAILURES_IN_A_ROW`` failed
   empty jobs in a row the collection stops as *failed*: that policy records nothing.
 
+A round reads what is active, not what is past: the sums of what the ended jobs
+contributed (``collection_tally.py``), the pending jobs and the last few that ended;
+``GET /collections/{name}`` shows the newest jobs and pages the rest.
+
 Every collection job meets fresh goals: job ``j`` starts at goal ``j × GOAL_STRIDE`` of
 its robot's goal sequence, where a benchmark starts at 0.
 """
@@ -29,8 +33,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from datetime import datetime
 
-from sqlalchemy import select
+from sqlalchemy import Select, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, joinedload
 
@@ -47,7 +52,6 @@ from trifinger_cluster.policy_interface.protocol.job_options import ActionNoise
 from trifinger_cluster.policy_interface.protocol.names import (
     ACTIVE_STATES,
     API_PREFIX,
-    FINAL_STATES,
     ClockMode,
     JobStatus,
 )
@@ -59,9 +63,10 @@ from trifinger_cluster.policy_interface.repository_url import (
 from trifinger_cluster.policy_interface.tasks import STEP_SECONDS, get_task
 
 from .auth import owned_by_name, owned_rows
+from .collection_tally import PENDING_STATES, Tally, completed_episodes, job_use
 from .dispatch import lock_round
 from .errors import Conflict, Invalid
-from .evaluations import ended_by_host_errors, measuring_robots_in_service, refuse_kinematic
+from .evaluations import measuring_robots_in_service, refuse_kinematic
 from .jobs import RECORD_IMAGES_NEEDS_FAST_CLOCK, cancel_job, queue_room, submit_job
 from .models import Collection, Job, Robot, SelfTestRecord, User, utcnow
 from .robot_states import UNAVAILABLE
@@ -73,8 +78,9 @@ GOAL_STRIDE = 100
 #: failed jobs in a row without a completed episode, or ended in host errors, that stop a
 #: collection
 MAX_EMPTY_FAILURES_IN_A_ROW = 3
-#: job states that may still record episodes (``host_error`` is retried)
-_PENDING_STATES = frozenset({JobStatus.QUEUED, JobStatus.HOST_ERROR, *ACTIVE_STATES})
+#: the newest jobs ``GET /collections/{name}`` shows; older ones are paged
+#: (``GET /collections/{name}/jobs?before_id=``)
+COLLECTION_JOBS_SHOWN = 100
 
 
 def goal_offset(job: Job) -> int:
@@ -178,26 +184,14 @@ class CollectedJob:
     job: Job
     robot: str | None
     self_test_passed: bool | None
-    episode_steps: int
 
     @property
     def n_completed(self) -> int:
-        if self.job.state not in FINAL_STATES:
-            return 0
-        return int((self.job.results_summary or {}).get("n_completed", 0))
+        return completed_episodes(self.job)
 
     @property
     def use(self) -> CollectionJobUse:
-        if self.job.state in _PENDING_STATES:
-            return CollectionJobUse.PENDING
-        # before host errors: the worker reports a failed post-job self-test as one
-        if self.self_test_passed is False and self.n_completed > 0:
-            return CollectionJobUse.SELF_TEST_FAILED
-        if ended_by_host_errors(self.job):
-            return CollectionJobUse.HOST_ERROR
-        if self.n_completed == 0:
-            return CollectionJobUse.EMPTY
-        return CollectionJobUse.COUNTED
+        return job_use(self.job, self.self_test_passed)
 
     def public(self) -> CollectionJob:
         return CollectionJob(
@@ -212,19 +206,14 @@ class CollectedJob:
         )
 
 
-def collected_jobs(session: Session, collection: Collection) -> list[CollectedJob]:
-    """The collection's jobs, oldest first, each with its robot's self-test after it."""
-    rows = session.execute(
-        select(Job, Robot.name)
-        .outerjoin(Robot, Job.requested_robot_id == Robot.id)
-        .where(Job.collection_id == collection.id)
-        .order_by(Job.id)
-    ).all()
+def _collected(session: Session, query: Select[Job, str]) -> list[CollectedJob]:
+    """The jobs ``query`` selects (with their robot's name), each with its robot's
+    self-test after it: the newest one recorded for the job (a later operator self-test
+    has no job)."""
+    rows = session.execute(query).all()
     passed: dict[int, bool] = {}
     job_ids = [job.id for job, _ in rows]
     if job_ids:
-        # the newest self-test of each job: the post-job one (a later operator
-        # self-test has no job)
         for job_id, result in session.execute(
             select(SelfTestRecord.job_id, SelfTestRecord.passed)
             .where(SelfTestRecord.job_id.in_(job_ids))
@@ -232,25 +221,74 @@ def collected_jobs(session: Session, collection: Collection) -> list[CollectedJo
         ).all():
             if job_id is not None:
                 passed[job_id] = result
-    steps = collection.episode_length or get_task(collection.task).episode_length
-    return [CollectedJob(job, robot, passed.get(job.id), steps) for job, robot in rows]
+    return [CollectedJob(job, robot, passed.get(job.id)) for job, robot in rows]
 
 
-def _episodes(jobs: list[CollectedJob], use: CollectionJobUse) -> int:
-    return sum(j.n_completed for j in jobs if j.use is use)
+def _jobs_of(collection: Collection) -> Select[Job, str]:
+    return (
+        select(Job, Robot.name)
+        .outerjoin(Robot, Job.requested_robot_id == Robot.id)
+        .where(Job.collection_id == collection.id)
+    )
+
+
+def collected_jobs(session: Session, collection: Collection) -> list[CollectedJob]:
+    """All the collection's jobs, oldest first. O(its history): for building its dataset,
+    not for a dispatcher round or a listing."""
+    return _collected(session, _jobs_of(collection).order_by(Job.id))
+
+
+def pending_jobs(session: Session, collection: Collection) -> list[CollectedJob]:
+    """Its queued and running jobs (at most one per robot), oldest first."""
+    query = _jobs_of(collection).where(Job.state.in_(PENDING_STATES)).order_by(Job.id)
+    return _collected(session, query)
+
+
+def newest_jobs(
+    session: Session, collection: Collection, limit: int, before_id: int | None = None
+) -> list[CollectedJob]:
+    """Its newest ``limit`` jobs (older than job ``before_id``), newest first."""
+    query = _jobs_of(collection)
+    if before_id is not None:
+        query = query.where(Job.id < before_id)
+    return _collected(session, query.order_by(Job.id.desc()).limit(limit))
+
+
+def _last_ended(session: Session, collection: Collection, count: int) -> list[CollectedJob]:
+    """Its last ``count`` jobs that ended (by job id), oldest first."""
+    query = (
+        _jobs_of(collection)
+        .where(Job.state.not_in(PENDING_STATES))
+        .order_by(Job.id.desc())
+        .limit(count)
+    )
+    return list(reversed(_collected(session, query)))
+
+
+def _jobs_total(session: Session, collection: Collection) -> int:
+    return session.scalar(select(func.count(Job.id)).where(Job.collection_id == collection.id)) or 0
+
+
+def _first_started_at(session: Session, collection: Collection) -> datetime | None:
+    """When its first job started (the rate of its episodes is taken since then)."""
+    return session.scalar(
+        select(Job.started_at)
+        .where(Job.collection_id == collection.id, Job.started_at.is_not(None))
+        .order_by(Job.id)
+        .limit(1)
+    )
 
 
 def _pending_episodes(jobs: list[CollectedJob]) -> int:
     return sum(j.job.n_episodes for j in jobs if j.use is CollectionJobUse.PENDING)
 
 
-def failure_reason(jobs: list[CollectedJob]) -> str | None:
+def failure_reason(session: Session, collection: Collection) -> str | None:
     """Why the collection must stop on its own: its last jobs all failed empty, or all
     ended in host errors. A host error is the robots' fault, not the policy's, but a job
     of a collection is not retried: without this rule, robots that fail every job would
     get a new one in every dispatcher round, hundreds a minute."""
-    ended = [j for j in jobs if j.use is not CollectionJobUse.PENDING]
-    last = ended[-MAX_EMPTY_FAILURES_IN_A_ROW:]
+    last = _last_ended(session, collection, MAX_EMPTY_FAILURES_IN_A_ROW)
     if len(last) < MAX_EMPTY_FAILURES_IN_A_ROW:
         return None
     final = f"the last one (job {last[-1].job.id}): {last[-1].job.error or 'no error'}"
@@ -281,53 +319,57 @@ def collection_state(collection: Collection) -> CollectionState:
     return CollectionState.RUNNING
 
 
-def _eta_s(collection: Collection, jobs: list[CollectedJob], episodes: int) -> float | None:
+def _episode_steps(collection: Collection) -> int:
+    return collection.episode_length or get_task(collection.task).episode_length
+
+
+def _eta_s(collection: Collection, first_started: datetime | None, episodes: int) -> float | None:
     """The rest of the target at the rate of episodes recorded since the first job
     started; None before an episode was recorded, and once the collection stopped."""
     remaining = collection.target_episodes - episodes
-    started = [j.job.started_at for j in jobs if j.job.started_at is not None]
-    if remaining <= 0 or episodes == 0 or not started:
+    if remaining <= 0 or episodes == 0 or first_started is None:
         return None
     if collection_state(collection) is not CollectionState.RUNNING:
         return None
-    elapsed = (utcnow() - min(started)).total_seconds()
+    elapsed = (utcnow() - first_started).total_seconds()
     return remaining * elapsed / episodes if elapsed > 0 else None
 
 
-def progress(collection: Collection, jobs: list[CollectedJob]) -> CollectionProgress:
-    counted = [j for j in jobs if j.use is CollectionJobUse.COUNTED]
-    episodes = sum(j.n_completed for j in counted)
-    transitions = sum(j.n_completed * j.episode_steps for j in counted)
+def progress(session: Session, collection: Collection) -> CollectionProgress:
+    """From its sums (``collection_tally.py``) and its pending jobs: O(active work)."""
+    tally = Tally.of(collection)
+    pending = pending_jobs(session, collection)
+    transitions = tally.episodes_counted * _episode_steps(collection)
     return CollectionProgress(
         target_episodes=collection.target_episodes,
-        episodes=episodes,
+        episodes=tally.episodes_counted,
         transitions=transitions,
         hours=transitions * STEP_SECONDS / 3600.0,
-        episodes_pending=_pending_episodes(jobs),
-        episodes_host_error=_episodes(jobs, CollectionJobUse.HOST_ERROR),
-        episodes_self_test_failed=_episodes(jobs, CollectionJobUse.SELF_TEST_FAILED),
-        jobs_counted=len(counted),
-        jobs_pending=sum(1 for j in jobs if j.use is CollectionJobUse.PENDING),
-        eta_s=_eta_s(collection, jobs, episodes),
+        episodes_pending=_pending_episodes(pending),
+        episodes_host_error=tally.episodes_host_error,
+        episodes_self_test_failed=tally.episodes_self_test_failed,
+        jobs_counted=tally.jobs_counted,
+        jobs_pending=len(pending),
+        eta_s=_eta_s(collection, _first_started_at(session, collection), tally.episodes_counted),
     )
 
 
-def collection_summary(collection: Collection, jobs: list[CollectedJob]) -> CollectionSummary:
+def collection_summary(session: Session, collection: Collection) -> CollectionSummary:
     return CollectionSummary(
         name=collection.name,
         owner=collection.user.name,
         task=collection.task,
         state=collection_state(collection),
         created_at=collection.created_at,
-        progress=progress(collection, jobs),
+        progress=progress(session, collection),
     )
 
 
 def collection_public(session: Session, collection: Collection) -> CollectionPublic:
-    jobs = collected_jobs(session, collection)
     noise = collection.action_noise
+    shown = newest_jobs(session, collection, COLLECTION_JOBS_SHOWN)
     return CollectionPublic(
-        **collection_summary(collection, jobs).model_dump(),
+        **collection_summary(session, collection).model_dump(),
         repository=collection.repository,
         ref=collection.ref,
         robots=list(collection.robots),
@@ -340,7 +382,8 @@ def collection_public(session: Session, collection: Collection) -> CollectionPub
         finished_at=collection.finished_at,
         cancelled_at=collection.cancelled_at,
         reason=collection.failure,
-        jobs=[j.public() for j in jobs],
+        jobs=[j.public() for j in reversed(shown)],
+        jobs_total=_jobs_total(session, collection),
     )
 
 
@@ -365,11 +408,11 @@ def _job_request(collection: Collection, n_episodes: int) -> JobCreate:
 
 def top_up_one(session: Session, collection: Collection, settings: ServerSettings) -> list[Job]:
     """Submit the jobs one collection needs now; mark it finished once its target is
-    recorded and nothing is pending. Returns the new jobs."""
+    recorded and nothing is pending. Returns the new jobs. Reads its sums, its pending
+    jobs and its last ended ones: O(active work), whatever its history."""
     if collection_state(collection) is not CollectionState.RUNNING:
         return []
-    jobs = collected_jobs(session, collection)
-    failure = failure_reason(jobs)
+    failure = failure_reason(session, collection)
     if failure is not None:
         # final: a job of it that ends well later does not bring it back
         collection.failure = failure
@@ -378,7 +421,7 @@ def top_up_one(session: Session, collection: Collection, settings: ServerSetting
         r.name: r for r in session.scalars(select(Robot).where(Robot.name.in_(collection.robots)))
     }
     owner = collection.user
-    for pending in (j for j in jobs if j.use is CollectionJobUse.PENDING):
+    for pending in pending_jobs(session, collection):
         robot = robots.get(pending.robot or "")
         # a job not started on a robot that went out of service is recorded elsewhere
         if pending.job.state is JobStatus.QUEUED and (robot is None or robot.state in UNAVAILABLE):
@@ -387,14 +430,14 @@ def top_up_one(session: Session, collection: Collection, settings: ServerSetting
                 f"robot {pending.robot} went out of service before the job started; "
                 "its episodes are collected on the collection's other robots"
             )
-    jobs = collected_jobs(session, collection)
-    recorded = sum(j.n_completed for j in jobs if j.use is CollectionJobUse.COUNTED)
-    pending_jobs = [j for j in jobs if j.use is CollectionJobUse.PENDING]
-    if recorded >= collection.target_episodes and not pending_jobs:
+    session.flush()
+    pending_now = pending_jobs(session, collection)
+    recorded = Tally.of(collection).episodes_counted
+    if recorded >= collection.target_episodes and not pending_now:
         collection.finished_at = utcnow()
         return []
-    needed = collection.target_episodes - recorded - _pending_episodes(jobs)
-    busy = {j.robot for j in pending_jobs}
+    needed = collection.target_episodes - recorded - _pending_episodes(pending_now)
+    busy = {j.robot for j in pending_now}
     # the owner's queue quota holds for a collection's jobs as for any: the collection
     # waits for room, it does not queue past it
     room = queue_room(session, owner, settings)
@@ -447,7 +490,7 @@ def cancel_collection(session: Session, user: User, name: str) -> Collection:
     if collection.finished_at is not None:
         raise Conflict(f"collection {name!r} has finished: its target is recorded")
     collection.cancelled_at = utcnow()
-    for collected in collected_jobs(session, collection):
+    for collected in pending_jobs(session, collection):
         job = collected.job
         if job.state is JobStatus.QUEUED or (
             job.state in ACTIVE_STATES and not job.cancel_requested

@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.protocol.names import ACTIVE_STATES, FINAL_STATES, JobStatus
 
-from . import videos
+from . import collection_tally, videos
 from .models import Job, JobEvent, utcnow
 
 S = JobStatus
@@ -87,3 +87,5 @@ def transition(
     if data:
         event.update(data)
     session.add(JobEvent(job_id=job.id, kind="state", data=event))
+    if target in FINAL_STATES:
+        collection_tally.count_job(session, job)

@@ -193,6 +193,13 @@ class Collection(Base):
     cancelled_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     #: why it stopped on its own (its policy recorded nothing, job after job); final
     failure: Mapped[str | None] = mapped_column(Text)
+    #: sums over its ended jobs, by use (``collection_tally.py``)
+    tally_episodes_counted: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    tally_jobs_counted: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    tally_episodes_host_error: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    tally_episodes_self_test_failed: Mapped[int] = mapped_column(
+        Integer, default=0, server_default="0"
+    )
 
     user: Mapped[User] = relationship()
 
@@ -273,6 +280,9 @@ class Job(Base):
     __table_args__ = (
         Index("ix_jobs_state_created", "state", "created_at"),
         Index("ix_jobs_user_state", "user_id", "state"),
+        # a collection's pending jobs, and its newest ones, without reading its history
+        Index("ix_jobs_collection_state", "collection_id", "state"),
+        Index("ix_jobs_collection_newest", "collection_id", "id"),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -319,7 +329,9 @@ class Job(Base):
     # a server default: the migration adds the column to a table that has rows
     record_images: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     #: the data-collection campaign it collects episodes for (``data_collection.py``)
-    collection_id: Mapped[int | None] = mapped_column(ForeignKey("collections.id"), index=True)
+    collection_id: Mapped[int | None] = mapped_column(ForeignKey("collections.id"))
+    #: the ``CollectionJobUse`` its collection's sums count it with; None until it ended
+    collection_use: Mapped[str | None] = mapped_column(String(32))
     #: ``VideoState``: the episode videos the robot renders after the job (``videos.py``)
     video_state: Mapped[str] = mapped_column(
         String(16), default=VideoState.OFF.value, server_default=VideoState.OFF.value

@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session
 
 from trifinger_cluster.policy_interface.protocol.names import JobStatus
 
-from . import alerts, api_liveness, claim_ahead, videos
+from . import alerts, api_liveness, claim_ahead, collection_tally, videos
 from .errors import Conflict, Invalid, NotFound
 from .job_states import ACTIVE_STATES, FINAL_STATES, transition
 from .models import (
@@ -228,6 +228,11 @@ def record_self_test(
         robot_id=robot.id, job_id=job_id, passed=passed, summary=summary, checks=checks
     )
     session.add(record)
+    if job_id is not None:
+        # a self-test that comes after its job ended may change what the job contributes
+        ended = session.get(Job, job_id)
+        if ended is not None:
+            collection_tally.count_job(session, ended)
     if command is not None and command.acked_at is None:
         command.acked_at = utcnow()
         command.result = {"passed": passed, "summary": summary}

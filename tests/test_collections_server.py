@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import math
 import tarfile
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
@@ -30,9 +31,12 @@ import pytest
 import server_fixtures as sf
 from _collection_logs import completed_steps, write_job_log
 from httpx import Response
+from served_app import serve_in_thread
 from server_fixtures import API, Cluster, UserHandle, Worker
-from sqlalchemy import select, text
+from sqlalchemy import event, select, text
+from typer.testing import CliRunner
 
+from trifinger_cluster.client.cli import app as cli_app
 from trifinger_cluster.datasets.episode_log import EPISODE_LOG_FILE
 from trifinger_cluster.datasets.merge import STEP_ARRAYS
 from trifinger_cluster.datasets.records import EpisodeEnd
@@ -44,7 +48,8 @@ from trifinger_cluster.server.collection_dataset import (
     request_build,
     tar_stream,
 )
-from trifinger_cluster.server.data_collection import top_up
+from trifinger_cluster.server.collection_tally import Tally, recount
+from trifinger_cluster.server.data_collection import MAX_EMPTY_FAILURES_IN_A_ROW, top_up
 from trifinger_cluster.server.dispatch import lock_round
 from trifinger_cluster.server.models import Collection, DatasetBuild, Job, Role, User
 
@@ -1286,3 +1291,183 @@ def test_any_collection_name_builds_its_default_dataset(cluster: Cluster, tmp_pa
     recorded(cluster, alice, tmp_path, "push.sim+noise")
     ready = built(cluster, alice, "push.sim+noise", minari=True)  # the request's default
     assert ready["state"] == "ready", ready["error"]
+
+
+# -- a long history (issue 31, finding 9) --------------------------------------------------
+
+
+def _add_history(cluster: Cluster, name: str, n_jobs: int) -> None:
+    """``n_jobs`` ended jobs of one completed episode each, as if the collection had run
+    for months: written to the database (through the robot API each takes a claim and
+    three reports), its sums then counted again as the migration that made them did."""
+    with cluster.db.write() as session:
+        collection = session.scalar(select(Collection).where(Collection.name == name))
+        assert collection is not None
+        robot_id = session.scalar(
+            select(Job.requested_robot_id).where(Job.collection_id == collection.id)
+        )
+        for _ in range(n_jobs):
+            session.add(
+                Job(
+                    user_id=collection.user_id,
+                    state=JobStatus.SUCCEEDED,
+                    task=collection.task,
+                    repository=collection.repository,
+                    ref=collection.ref,
+                    n_episodes=1,
+                    episode_length=collection.episode_length,
+                    clock=collection.clock,
+                    requested_robot_id=robot_id,
+                    robot_id=robot_id,
+                    collection_id=collection.id,
+                    results_summary=results(1),
+                )
+            )
+        session.flush()
+        recount(session, collection)
+
+
+def _jobs_loaded(cluster: Cluster, act: Callable[[], object]) -> int:
+    """How many job rows ``act`` read from the database into objects."""
+    loaded = 0
+
+    def count(target: object, _context: object) -> None:
+        nonlocal loaded
+        loaded += isinstance(target, Job)
+
+    event.listen(Job, "load", count)
+    try:
+        act()
+    finally:
+        event.remove(Job, "load", count)
+    return loaded
+
+
+def _round(cluster: Cluster) -> None:
+    with cluster.db.write() as session:
+        lock_round(session)
+        top_up(session, cluster.settings)
+
+
+def test_a_round_and_a_listing_read_the_active_jobs_not_the_history(cluster: Cluster) -> None:
+    """Reproduction: every round loaded every job the collection ever had, twice, and
+    ``GET /collections/NAME`` listed them all (2.6 MB at 20,000 jobs). Now a round reads
+    the sums, the pending jobs and the last few that ended, and the listing shows the
+    newest 100 (``bench/collection_history.py`` measures 20,000)."""
+    alice = cluster.user("alice")
+    cluster.robot("r1")
+    cluster.robot("r2")
+    create_ok(cluster, alice, "months", target_episodes=100_000)
+    _add_history(cluster, "months", 200)
+    after_200 = _jobs_loaded(cluster, lambda: _round(cluster))
+    _add_history(cluster, "months", 200)
+    after_400 = _jobs_loaded(cluster, lambda: _round(cluster))
+    # the two pending jobs (read twice: before and after cancelling stale ones, the same
+    # rows) and the last three that ended, whatever the history
+    assert after_400 == after_200 <= 2 + MAX_EMPTY_FAILURES_IN_A_ROW + 1, (after_200, after_400)
+    shown: dict[str, Any] = {}
+    listed = _jobs_loaded(cluster, lambda: shown.update(get(cluster, alice, "months")))
+    assert listed <= 100 + 2 + 3, listed
+    assert (len(shown["jobs"]), shown["jobs_total"]) == (100, 402)
+    assert shown["progress"]["episodes"] == 400 and shown["progress"]["jobs_counted"] == 400
+    assert shown["progress"]["jobs_pending"] == 2
+    summaries = cluster.client.get(f"{API}/collections", headers=alice.headers).json()
+    assert [s["progress"]["episodes"] for s in summaries] == [400]
+
+
+def test_a_collections_jobs_are_paged_newest_first_each_once(cluster: Cluster) -> None:
+    alice = cluster.user("alice")
+    cluster.robot("r1")
+    create_ok(cluster, alice, "paged", target_episodes=100_000)
+    _add_history(cluster, "paged", 230)
+    shown = get(cluster, alice, "paged")
+    ids = [j["job_id"] for j in shown["jobs"]]
+    assert ids == sorted(ids) and len(ids) == 100  # the newest, oldest first as before
+    seen: list[int] = []
+    before: int | None = None
+    while True:
+        params = {"limit": 100} if before is None else {"limit": 100, "before_id": before}
+        page = cluster.client.get(
+            f"{API}/collections/paged/jobs", params=params, headers=alice.headers
+        )
+        assert page.status_code == 200, page.text
+        rows = [j["job_id"] for j in page.json()]
+        if not rows:
+            break
+        assert rows == sorted(rows, reverse=True)
+        seen += rows
+        before = rows[-1]
+    assert len(seen) == len(set(seen)) == shown["jobs_total"] == 231
+    assert seen[:100] == list(reversed(ids))
+    other = cluster.user("bob")
+    hidden = cluster.client.get(f"{API}/collections/paged/jobs", headers=other.headers)
+    assert hidden.status_code == 404, hidden.text
+
+
+def test_the_sums_follow_each_end_and_a_self_test_that_comes_after_it(cluster: Cluster) -> None:
+    """The sums a round reads are kept as jobs end (``collection_tally.py``); a failed
+    self-test that arrives after its job's end (a report the worker kept and resent)
+    moves that job's episodes from counted to flagged. A recount of the whole history
+    agrees with them at every step."""
+    alice = cluster.user("alice")
+    r1 = cluster.robot("r1")
+    r2 = cluster.robot("r2")
+    create_ok(cluster, alice, "sums", target_episodes=40, episodes_per_job=2)
+
+    def progress_and_recount() -> dict[str, Any]:
+        with cluster.db.write() as session:
+            collection = session.scalar(select(Collection).where(Collection.name == "sums"))
+            assert collection is not None
+            kept = Tally.of(collection)
+            assert recount(session, collection) == kept
+        found: dict[str, Any] = get(cluster, alice, "sums")["progress"]
+        del found["eta_s"]  # moves with the clock
+        return found
+
+    first = dispatched(cluster)
+    run_job(r1, first["r1"], completed=2, self_test_passed=True)
+    assert r2.claim(first["r2"]).status_code == 200
+    response = r2.report(first["r2"], JobStatus.HOST_ERROR, message="glitch", results=results(1, 2))
+    assert response.status_code == 204, response.text
+    p = progress_and_recount()
+    assert (p["episodes"], p["jobs_counted"], p["episodes_host_error"]) == (2, 1, 1)
+
+    _round(cluster)
+    again = dispatched(cluster)
+    run_job(r1, again["r1"], completed=2)  # no self-test yet: counted
+    p = progress_and_recount()
+    assert (p["episodes"], p["jobs_counted"], p["episodes_self_test_failed"]) == (4, 2, 0)
+    late = r1.self_test(False, "joint 4 stuck", job_id=again["r1"])
+    assert late.status_code == 204, late.text
+    p = progress_and_recount()
+    assert (p["episodes"], p["jobs_counted"], p["episodes_self_test_failed"]) == (2, 1, 2)
+    # the same report again changes nothing
+    assert r1.self_test(False, "joint 4 stuck", job_id=again["r1"]).status_code == 204
+    assert progress_and_recount() == p
+    uses = {j["job_id"]: j["use"] for j in get(cluster, alice, "sums")["jobs"]}
+    assert uses[again["r1"]] == "self_test_failed" and uses[first["r2"]] == "host_error"
+
+
+def test_status_says_which_jobs_it_shows_and_collect_jobs_lists_them_all(
+    cluster: Cluster, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The CLI as a researcher runs it against a served app: ``collect status`` says it
+    shows the newest 100 of 131 jobs and how to see the rest; ``collect jobs`` pages
+    through all of them."""
+    alice = cluster.user("alice")
+    cluster.robot("r1")
+    create_ok(cluster, alice, "long-run", target_episodes=100_000)
+    _add_history(cluster, "long-run", 130)
+    monkeypatch.setenv("TRIFINGER_SUBMIT_CONFIG", str(tmp_path / "config.toml"))
+    monkeypatch.setenv("COLUMNS", "200")
+    with serve_in_thread(cluster.client.app) as base:
+        env = {"TRIFINGER_URL": base, "TRIFINGER_TOKEN": alice.token}
+        status = CliRunner().invoke(cli_app, ["collect", "status", "long-run"], env=env)
+        assert status.exit_code == 0, status.output
+        text = " ".join(status.output.split())
+        assert "the newest 100 of its 131 jobs" in text, text
+        assert "trifinger-submit collect jobs long-run" in text, text
+        listed = CliRunner().invoke(cli_app, ["collect", "jobs", "long-run", "--json"], env=env)
+    assert listed.exit_code == 0, listed.output
+    ids = [job["job_id"] for job in json.loads(listed.stdout)]
+    assert len(ids) == len(set(ids)) == 131 and ids == sorted(ids, reverse=True)

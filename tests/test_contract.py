@@ -223,6 +223,7 @@ def test_every_request_body_the_server_reads_is_the_contracts(
 UNPAGED_LISTS: dict[tuple[str, str], Callable[..., Any]] = {
     ("get", "/campaigns"): TrifingerClient.list_campaigns,
     ("get", "/collections"): TrifingerClient.list_collections,
+    ("get", "/collections/{name}/jobs"): TrifingerClient.collection_jobs,
     ("get", "/leaderboards"): TrifingerClient.list_leaderboards,
 }
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -25,7 +26,7 @@ from trifinger_cluster.server.models import Base, Job, Robot, Role, User
 
 # The session-scoped server and a fresh database per test (see tests/pg.py).
 
-HEAD = "0008_videos"
+HEAD = "0009_collection_tallies"
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
@@ -246,3 +247,81 @@ def test_finds_the_installed_binaries() -> None:
     bin_dir = pg.find_postgres_bin()
     assert (bin_dir / "initdb").exists()
     assert (bin_dir / "postgres").exists()
+
+
+def test_0009_counts_the_sums_of_existing_collections(database_url: str, engine: Engine) -> None:
+    """A database of 0008 with a collection's history: the upgrade counts its sums by the
+    rule the server keeps them by (``collection_tally.use_of``)."""
+    upgrade(database_url, "0008_videos")
+    now = "2026-12-20 10:00:00"
+    done = {"n_episodes": 2, "n_completed": 2}
+    with engine.begin() as connection:
+        connection.execute(
+            text(
+                "INSERT INTO users (id, name, role, created_at) VALUES (1, 'ann', 'researcher', :t)"
+            ),
+            {"t": now},
+        )
+        connection.execute(
+            text(
+                "INSERT INTO robots (id, name, backend, state, state_changed_at) "
+                "VALUES (1, 'r1', 'sim', 'idle', :t)"
+            ),
+            {"t": now},
+        )
+        connection.execute(
+            text(
+                "INSERT INTO collections (id, name, user_id, task, repository, ref, "
+                "target_episodes, robots, episodes_per_job, clock, record_images, created_at) "
+                "VALUES (1, 'old', 1, 'push', 'https://example.org/p', 'main', 100, '[\"r1\"]', "
+                "2, 'fast', false, :t)"
+            ),
+            {"t": now},
+        )
+        # counted, counted then a failed self-test, ended by a host error, empty, running
+        jobs = [
+            (1, "succeeded", done, 0),
+            (2, "succeeded", done, 0),
+            (3, "failed", {"n_episodes": 2, "n_completed": 1}, 1),
+            (4, "failed", {"n_episodes": 2, "n_completed": 0}, 0),
+            (5, "running", None, 0),
+        ]
+        for job_id, state, results, host_errors in jobs:
+            connection.execute(
+                text(
+                    "INSERT INTO jobs (id, user_id, state, task, repository, ref, n_episodes, "
+                    "clock, excluded_robot_ids, attempt, host_errors, cancel_requested, "
+                    "progress_episode, progress_step, progress_episode_length, created_at, "
+                    "state_changed_at, wall_time_s, collection_id, results_summary) VALUES "
+                    "(:id, 1, :state, 'push', 'https://example.org/p', 'main', 2, 'fast', '[]', "
+                    "1, :host_errors, false, 0, 0, 0, :t, :t, 3600, 1, :results)"
+                ),
+                {
+                    "id": job_id,
+                    "state": state,
+                    "host_errors": host_errors,
+                    "t": now,
+                    "results": None if results is None else json.dumps(results),
+                },
+            )
+        for job_id, passed in ((1, True), (2, True), (2, False)):
+            connection.execute(
+                text(
+                    "INSERT INTO self_tests (robot_id, job_id, created_at, passed, summary, "
+                    "checks) VALUES (1, :job, :t, :passed, 's', '[]')"
+                ),
+                {"job": job_id, "t": now, "passed": passed},
+            )
+
+    upgrade(database_url)
+
+    with engine.connect() as connection:
+        sums = connection.execute(
+            text(
+                "SELECT tally_episodes_counted, tally_jobs_counted, tally_episodes_host_error, "
+                "tally_episodes_self_test_failed FROM collections WHERE id = 1"
+            )
+        ).one()
+        uses = dict(connection.execute(text("SELECT id, collection_use FROM jobs")).all())
+    assert tuple(sums) == (2, 1, 1, 2)
+    assert uses == {1: "counted", 2: "self_test_failed", 3: "host_error", 4: "empty", 5: None}

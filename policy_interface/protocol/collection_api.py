@@ -145,7 +145,11 @@ class CollectionPublic(CollectionSummary):
     cancelled_at: datetime | None
     #: why it stopped (failed), or why its jobs wait
     reason: str | None
+    #: its newest jobs (at most 100), oldest first; older ones are paged with
+    #: ``GET /collections/{name}/jobs?before_id=``
     jobs: list[CollectionJob]
+    #: all its jobs, shown or not
+    jobs_total: int
 
 
 # -- its dataset ----------------------------------------------------------------------

@@ -5,11 +5,12 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Request, status
+from fastapi import APIRouter, Depends, Query, Request, status
 from fastapi.responses import FileResponse, StreamingResponse
 
 from trifinger_cluster.policy_interface.protocol.collection_api import (
     CollectionCreate,
+    CollectionJob,
     CollectionPublic,
     CollectionSummary,
     DatasetBuildRequest,
@@ -22,7 +23,7 @@ from ..dispatch import lock_round
 from ..errors import NotFound, refusals
 from ..models import DatasetBuild, User
 from .deps import CurrentUser, DatabaseDep, SessionDep, SettingsDep, WriteSessionDep
-from .inputs import LabelPath, StrictJSONRoute
+from .inputs import BeforeId, LabelPath, StrictJSONRoute
 
 router = APIRouter(
     prefix="/collections",
@@ -68,10 +69,7 @@ def create_collection(
 
 @router.get("", response_model=list[CollectionSummary], operation_id="list_collections")
 def list_collections(session: SessionDep, user: CurrentUser) -> list[CollectionSummary]:
-    return [
-        service.collection_summary(c, service.collected_jobs(session, c))
-        for c in service.list_collections(session, user)
-    ]
+    return [service.collection_summary(session, c) for c in service.list_collections(session, user)]
 
 
 @router.get(
@@ -82,6 +80,27 @@ def list_collections(session: SessionDep, user: CurrentUser) -> list[CollectionS
 )
 def get_collection(name: LabelPath, session: SessionDep, user: CurrentUser) -> CollectionPublic:
     return service.collection_public(session, service.get_collection(session, user, name))
+
+
+@router.get(
+    "/{name}/jobs",
+    response_model=list[CollectionJob],
+    operation_id="list_collection_jobs",
+    responses=refusals(404, 422),
+)
+def list_collection_jobs(
+    name: LabelPath,
+    session: SessionDep,
+    user: CurrentUser,
+    before_id: BeforeId = None,
+    limit: Annotated[int, Query(ge=1, le=service.COLLECTION_JOBS_SHOWN)] = (
+        service.COLLECTION_JOBS_SHOWN
+    ),
+) -> list[CollectionJob]:
+    """The collection's jobs, newest first, a page at a time: pass the last ``job_id``
+    of a page as ``before_id`` for the next."""
+    collection = service.get_collection(session, user, name)
+    return [j.public() for j in service.newest_jobs(session, collection, limit, before_id)]
 
 
 @router.post(

@@ -258,7 +258,7 @@ function renderCollection(c) {
   const cancel = $("cancel");
   cancel.classList.toggle("hidden", c.state !== "running");
   cancel.disabled = false;
-  renderJobs(c.jobs);
+  renderJobs(c.jobs, c.jobs_total);
   $("detail-section").classList.remove("hidden");
 }
 
@@ -267,8 +267,9 @@ function selfTestText(passed) {
   return passed ? h("span", { class: "passed" }, "passed") : h("span", { class: "failed" }, "failed");
 }
 
-function renderJobs(jobs) {
-  $("jobs-count").textContent = `(${jobs.length})`;
+function renderJobs(jobs, total) {
+  // the API shows the newest jobs of a long collection; the count says how many exist
+  $("jobs-count").textContent = total > jobs.length ? `(the newest ${jobs.length} of ${total})` : `(${jobs.length})`;
   $("no-jobs").classList.toggle("hidden", jobs.length > 0);
   fill(
     document.querySelector("#jobs tbody"),
