@@ -13,7 +13,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from trifinger_cluster.policy_interface.protocol.names import JobStatus
+from trifinger_cluster.policy_interface.protocol.names import JobStatus, RobotBackendName
 
 from . import alerts, api_liveness, claim_ahead, collection_tally, videos
 from .errors import Conflict, Invalid, NotFound
@@ -317,10 +317,10 @@ def inject_fault(
     session: Session, robot: Robot, by: str, fault: str | None, clear: bool
 ) -> RobotCommand:
     """Drills and tests: sim robots only."""
-    if robot.backend != "sim":
+    if robot.backend != RobotBackendName.SIM:
         raise Conflict(
             f"robot {robot.name} has backend {robot.backend!r}; faults can be injected "
-            "only into simulated robots (backend 'sim')"
+            f"only into simulated robots (backend {RobotBackendName.SIM.value!r})"
         )
     if clear:
         return add_command(session, robot, CLEAR_FAULTS, {}, by)

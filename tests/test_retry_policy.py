@@ -263,6 +263,36 @@ def test_an_answer_to_another_call_ends_the_wait_at_once(server: SocketServer) -
     assert results and not isinstance(results[0], ApiError), results
 
 
+def test_an_answer_while_the_failed_try_was_out_ends_the_wait_too(server: SocketServer) -> None:
+    """The heartbeat is answered while the report is still failing (the API came back
+    between the two): the report goes out again at once. Before, the wait counted only
+    answers from when it began to sleep, and sat out its backoff (1 s here, up to 10 s)."""
+    server.status, server.body = 503, {"detail": "down for a moment"}
+    other = SocketServer()  # the API the heartbeat reaches, back already
+    other.status, other.body = 200, REGISTERED
+    tries: list[float] = []
+    try:
+        with RobotClient(server.url, "tfr_x") as client, RobotClient(other.url, "tfr_x") as hb:
+
+            def report() -> None:
+                tries.append(time.monotonic())
+                try:
+                    client.report_state(7, JobStatus.RUNNING)
+                finally:
+                    if len(tries) == 1:
+                        server.status, server.body = 204, None
+                        beat = Heartbeat(hb, backend="sim", interval_s=60, timeout_s=5).beat()
+                        assert beat is not None  # answered, after the report had failed
+                        tries.append(time.monotonic())
+
+            result = deliver("state", report, 60, "")
+    finally:
+        other.close()
+    assert not isinstance(result, ApiError), result
+    first_failed, second = tries[1], tries[2]
+    assert second - first_failed < 0.8, tries  # not the 1 s backoff
+
+
 def test_deliver_stops_waiting_when_told(server: SocketServer) -> None:
     server.status, server.body = 503, {"detail": "down"}
     stop = threading.Event()

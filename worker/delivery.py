@@ -64,13 +64,17 @@ class _ServerAnswers:
             self._count += 1
             self._answered.notify_all()
 
-    def wait(self, seconds: float, stop: threading.Event | None) -> bool:
-        """Sleep ``seconds``, or less once the server answers anyone; True if ``stop``
-        was set meanwhile."""
+    def count(self) -> int:
+        with self._answered:
+            return self._count
+
+    def wait(self, seconds: float, stop: threading.Event | None, since: int) -> bool:
+        """Sleep ``seconds``, or less once the server has answered anyone since the
+        count was ``since`` (taken when the failed try began: an answer during that try
+        counts too); True if ``stop`` was set meanwhile."""
         deadline = time.monotonic() + seconds
         with self._answered:
-            seen = self._count
-            while self._count == seen:
+            while self._count == since:
                 if stop is not None and stop.is_set():
                     return True
                 left = deadline - time.monotonic()
@@ -116,8 +120,10 @@ def deliver(
     """Call ``call`` under the retry policy above; returns its result, or the last
     :class:`ApiError` (a refusal at once, or a transient failure past the patience)."""
 
+    answers_before_try = _server_answers.count()
+
     def sleep(seconds: float) -> None:
-        if _server_answers.wait(seconds, stop):
+        if _server_answers.wait(seconds, stop, answers_before_try):
             raise _Stopped
 
     def before_sleep(state: RetryCallState) -> None:
@@ -138,7 +144,8 @@ def deliver(
     last: ApiError | None = None
 
     def attempt() -> T:
-        nonlocal last
+        nonlocal last, answers_before_try
+        answers_before_try = _server_answers.count()
         try:
             result = call()
         except ApiError as error:
