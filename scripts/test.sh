@@ -14,9 +14,6 @@
 #      live-cluster tests fail for want of CPU.) The modules go out in the order
 #      tests/conftest.py gives them, slowest first (--no-loadscope-reorder: pytest-xdist
 #      would otherwise send the modules with most tests first).
-#      Beside them, in a process of its own, the modules that mostly wait (marker
-#      "waits": a broker or API kept down for real minutes, their CPU idle meanwhile);
-#      its output follows theirs.
 # Each phase writes where its time went (test-times-serial.json, test-times.json) and
 # lists its skipped tests. With CI=true a test whose host part is missing fails.
 set -euo pipefail
@@ -44,16 +41,8 @@ run_phase() {
 failed=0
 TRIFINGER_TEST_TIMES=test-times-serial.json \
     run_phase .venv/bin/pytest -q -m "serial and not stress" "$@" || failed=1
-waits_log=test-waits.log
-TRIFINGER_TEST_TIMES=test-times-waits.json \
-    run_phase .venv/bin/pytest -q -p no:xdist --durations=10 \
-    -m "waits and not serial and not stress" "$@" >"$waits_log" 2>&1 &
-waits_pid=$!
 # the slowest tests are listed at the end, so that the suite's time has no surprises
 TRIFINGER_TEST_TIMES=test-times.json \
     run_phase .venv/bin/pytest -q -n auto --dist loadfile --no-loadscope-reorder --durations=25 \
-    -m "not serial and not stress and not waits" "$@" || failed=1
-wait "$waits_pid" || failed=1
-echo "--- the modules that mostly wait (marker \"waits\"), run beside the others:"
-cat "$waits_log"
+    -m "not serial and not stress" "$@" || failed=1
 exit "$failed"

@@ -16,9 +16,6 @@ from server_fixtures import API, Cluster, ClusterFactory, Worker
 from trifinger_cluster.server.models import RobotState, Role
 from trifinger_cluster.server.notify import deliver_pending
 
-#: real retry and cooldown waits of the deliveries (scripts/test.sh runs it beside the others)
-pytestmark = pytest.mark.waits
-
 CHECKS = [
     {"name": "robot_driver", "passed": True, "value": 0.0, "threshold": 0.0, "bound": "max"},
     {

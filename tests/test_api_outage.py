@@ -9,7 +9,8 @@ no robot is blamed, no job is retried and none is run twice for an outage of the
 worker keeps its reports and files until the API is back.
 
 The short outages stand for long ones, with shortened timeouts: the heartbeat timeout is
-4 s (the API stays down three of them), and the worker gives up passing reports (step
+4 s (the API stays down twice as long: a reaper that counted the outage as
+silence would have taken the robot as lost), and the worker gives up passing reports (step
 progress, log lines) after 2 s, as it does 60 s into an outage of minutes; its lasting
 reports (states, files, self-test, final state) wait for the API. One test keeps the
 default heartbeat timeout (30 s) and stays down 35 s.
@@ -38,15 +39,12 @@ from sqlalchemy import select
 
 from trifinger_cluster.server.models import RobotEvent
 
-#: the API stays down for real, up to 35 s at a time (scripts/test.sh runs it beside the others)
-pytestmark = pytest.mark.waits
-
 #: the simulated robot (with its self-test), and one on the kinematic backend, which
 #: has no self-test and no physics but the same reports: quicker for the other phases
 SIM_ROBOT, KIN_ROBOT = "sim-outage-1", "kin-outage-1"
-#: a short heartbeat timeout, and an outage three times as long
+#: a short heartbeat timeout, and an outage twice as long
 SHORT_HEARTBEAT_TIMEOUT_S = 4.0
-SHORT_OUTAGE_S = 3 * SHORT_HEARTBEAT_TIMEOUT_S
+SHORT_OUTAGE_S = 2 * SHORT_HEARTBEAT_TIMEOUT_S
 #: passing reports given up long before the API is back (60 s by default)
 SHORT_LIVE_REPORT_PATIENCE = {"TRIFINGER_WORKER_LIVE_REPORT_PATIENCE_S": "2"}
 #: the report's reproduction: the default heartbeat timeout (30 s), down 35 s

@@ -47,9 +47,6 @@ from trifinger_cluster.server.models import RobotEvent
 from trifinger_cluster.server.settings import ServerSettings
 from trifinger_cluster.worker.celery_app import app as worker_app
 
-#: redis-server stays down two real minutes (scripts/test.sh runs it beside the others)
-pytestmark = pytest.mark.waits
-
 #: label -> that cluster's robots: both clusters share one redis-server, and a robot's
 #: Celery queue is ``robot.<name>``, so no name is in both
 CLUSTER_ROBOTS = {"sqlite": ("lite-1", "lite-2"), "postgresql": ("pg-1", "pg-2")}

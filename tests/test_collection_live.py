@@ -36,7 +36,9 @@ from trifinger_cluster.policy_interface.tasks import STEP_SECONDS, TORQUE_LIMIT_
 PUSHED_CLOSER = 0.05
 ROBOTS = ["sim-coll-1", "sim-coll-2"]
 EPISODES_PER_JOB = 2
-TARGET = 6  # 3 jobs
+TARGET = 6  # 3 jobs: the top-up gives one robot a second job
+#: one job per robot: the images of two jobs are merged (rendering is slow, see below)
+LIFT_TARGET = 4
 PUSH_NOISE = (0.2, 8)
 #: a third of a Push episode: the scripted policy reaches the cube and pushes it by then
 PUSH_STEPS = 250
@@ -79,12 +81,14 @@ def head_commit(repo: Path) -> str:
     return done.stdout.strip()
 
 
-def collect(cluster: Cluster, name: str, repo: Path, *options: str) -> dict[str, Any]:
+def collect(
+    cluster: Cluster, name: str, repo: Path, *options: str, target: int = TARGET
+) -> dict[str, Any]:
     """Create the collection, wait for it to finish, return its status."""
     created = run_json(
         cluster,
         "collect", "create", name, "--repo", f"file://{repo}@{head_commit(repo)}",
-        "--episodes", str(TARGET), "--episodes-per-job", str(EPISODES_PER_JOB),
+        "--episodes", str(target), "--episodes-per-job", str(EPISODES_PER_JOB),
         "--robots", ",".join(ROBOTS), "--clock", "fast", *options,
     )  # fmt: skip
     # one job per robot at a time
@@ -94,7 +98,7 @@ def collect(cluster: Cluster, name: str, repo: Path, *options: str) -> dict[str,
     assert waited.exit_code == 0, waited.output
     status: dict[str, Any] = run_json(cluster, "collect", "status", name)
     assert status["state"] == "finished", status
-    assert [j["use"] for j in status["jobs"]] == ["counted"] * (TARGET // EPISODES_PER_JOB)
+    assert [j["use"] for j in status["jobs"]] == ["counted"] * (target // EPISODES_PER_JOB)
     assert all(j["self_test_passed"] for j in status["jobs"])
     return status
 
@@ -213,6 +217,7 @@ def test_a_lift_collection_with_camera_images_is_read_by_the_fields_loader(
         "lift-sim-images",
         repo,
         "--task", "lift", "--images", "--episode-length", str(LIFT_STEPS),
+        target=LIFT_TARGET,
     )  # fmt: skip
     logs = job_logs(cluster, status, tmp_path / "jobs")
     assert all(log.has_images and log.images for log in logs)
@@ -241,9 +246,9 @@ def test_a_lift_collection_with_camera_images_is_read_by_the_fields_loader(
             )
         index.append(log.obs_to_image_index + len(all_images))
         all_images += log.images
-    assert merged["images"].shape == (TARGET * LIFT_STEPS, 3, 3, 270, 270)
+    assert merged["images"].shape == (LIFT_TARGET * LIFT_STEPS, 3, 3, 270, 270)
     np.testing.assert_array_equal(merged["images"], np.stack(frames))
-    steps = np.arange(TARGET * LIFT_STEPS)
+    steps = np.arange(LIFT_TARGET * LIFT_STEPS)
     np.testing.assert_array_equal(
         env.convert_timestep_to_image_index(steps, zarr_path=zarr_path), np.concatenate(index)
     )

@@ -23,9 +23,6 @@ from typer.testing import CliRunner, Result
 
 from trifinger_cluster.client.cli import app
 
-#: commands wait out their real timeouts (scripts/test.sh runs it beside the others)
-pytestmark = pytest.mark.waits
-
 ROBOTS = ["sim-a", "sim-b"]
 #: how long the first cluster's evaluations wait for a robot
 SHORT_WAIT_S = 3.0

@@ -28,9 +28,6 @@ from trifinger_cluster.worker.delivery import deliver
 from trifinger_cluster.worker.heartbeat import Heartbeat
 from trifinger_cluster.worker.settings import WorkerSettings
 
-#: real backoff waits between tries (scripts/test.sh runs it beside the others)
-pytestmark = pytest.mark.waits
-
 REGISTERED = {"robot": "sim-1", "state": "idle", "job_id": None, "cancel_requested": False}
 #: a heartbeat's timeout in the test of a registration to a silent server: the one wait
 #: (~3 s) is then 11 s below the worker's bound (``heartbeat_bound_s``, 14 s), a wide

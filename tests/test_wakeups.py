@@ -21,9 +21,6 @@ from trifinger_cluster.policy_interface.protocol.names import JobStatus
 from trifinger_cluster.server import wakeup
 from trifinger_cluster.server.app import create_app
 
-#: real waits for a wake-up that must not come (scripts/test.sh runs it beside the others)
-pytestmark = pytest.mark.waits
-
 #: far longer than any test waits: whatever arrives sooner came by a wake-up
 LONG_POLL_S = 30.0
 #: how long a wake-up may take here: a wide margin for a loaded machine, still far below
