@@ -69,6 +69,8 @@ def load_pg_helpers() -> tuple[Any, str | None]:
     path = _common.REPO / "tests" / "pg.py"
     if not path.exists():
         return None, f"{path} not found"
+    if str(path.parent) not in sys.path:
+        sys.path.append(str(path.parent))  # its own helpers (served_app) live beside it
     spec = importlib.util.spec_from_file_location("_bench_tests_pg", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)

@@ -75,7 +75,7 @@ def make_history(db: Database, settings: ServerSettings, n_jobs: int) -> None:
             repository="https://github.com/someone/expert-policy",
             ref="main",
             task="push",
-            target_episodes=10 * n_jobs * EPISODES_PER_JOB,
+            target_episodes=100_000,  # the most a collection may ask for: it keeps running
             episodes_per_job=EPISODES_PER_JOB,
             clock="fast",
         )
@@ -173,6 +173,10 @@ def main() -> None:
     start = time.perf_counter()
     make_history(db, settings, args.jobs)
     analyze(db)
+    if db.engine.dialect.name == "sqlite":
+        # as months of auto-checkpoints would have left it: not one -wal of the bulk insert
+        with db.engine.connect() as connection:
+            connection.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")
     print(f"history: {args.jobs} ended jobs, inserted in {time.perf_counter() - start:.1f} s")
     load = _common.MachineLoad()
 

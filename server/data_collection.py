@@ -240,8 +240,10 @@ def collected_jobs(session: Session, collection: Collection) -> list[CollectedJo
 
 def pending_jobs(session: Session, collection: Collection) -> list[CollectedJob]:
     """Its queued and running jobs (at most one per robot), oldest first."""
-    query = _jobs_of(collection).where(Job.state.in_(PENDING_STATES)).order_by(Job.id)
-    return _collected(session, query)
+    # sorted here, not by the query: an ORDER BY id would lead SQLite's planner to walk
+    # the collection's whole history in id order instead of its (collection, state) index
+    query = _jobs_of(collection).where(Job.state.in_(PENDING_STATES))
+    return sorted(_collected(session, query), key=lambda collected: collected.job.id)
 
 
 def newest_jobs(

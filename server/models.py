@@ -358,6 +358,8 @@ class JobEvent(Base):
 
 class SelfTestRecord(Base):
     __tablename__ = "self_tests"
+    #: a job's post-job self-test, the newest first, without reading every robot's
+    __table_args__ = (Index("ix_self_tests_job", "job_id", "id"),)
 
     id: Mapped[int] = mapped_column(primary_key=True)
     robot_id: Mapped[int] = mapped_column(ForeignKey("robots.id"), index=True)

@@ -1,4 +1,5 @@
-"""A collection's running totals, and indexes that find its active and newest jobs.
+"""A collection's running totals, and indexes that find its active and newest jobs and
+a job's self-tests.
 
 Revision ID: 0009_collection_tallies
 Revises: 0008_videos
@@ -38,6 +39,8 @@ def upgrade() -> None:
         batch_op.drop_index("ix_jobs_collection_id")
         batch_op.create_index("ix_jobs_collection_state", ["collection_id", "state"])
         batch_op.create_index("ix_jobs_collection_newest", ["collection_id", "id"])
+    with op.batch_alter_table("self_tests") as batch_op:
+        batch_op.create_index("ix_self_tests_job", ["job_id", "id"])
     _count_existing_collections()
 
 
@@ -95,6 +98,8 @@ def _count_existing_collections() -> None:
 
 
 def downgrade() -> None:
+    with op.batch_alter_table("self_tests") as batch_op:
+        batch_op.drop_index("ix_self_tests_job")
     with op.batch_alter_table("jobs") as batch_op:
         batch_op.drop_index("ix_jobs_collection_newest")
         batch_op.drop_index("ix_jobs_collection_state")
