@@ -150,6 +150,10 @@ def example_repo(tmp_path: Path) -> str:
     return git_repo(target, {}).url
 
 
+def _sigint_as_in_a_terminal() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.fixture
 def up_process(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], Path, int]]:
     port = free_port()
@@ -184,6 +188,10 @@ def up_process(tmp_path: Path) -> Iterator[tuple[subprocess.Popen[str], Path, in
         stderr=(tmp_path / "up.stderr").open("wb"),
         text=True,
         start_new_session=True,  # a signal to it is not a signal to the test's group
+        # Ctrl-C reaches `up` as it does in a terminal, however the suite was started: a
+        # shell's background job (`... &`) passes SIGINT on ignored, and a process
+        # started so keeps ignoring it (its SIGTERM is tested below)
+        preexec_fn=_sigint_as_in_a_terminal,
     )
     try:
         yield process, data_dir, port
