@@ -12,8 +12,8 @@ calling it twice counts nothing twice. The sums are changed with ``UPDATE ... SE
 + n``: two robots ending jobs of one collection at once both count.
 
 :func:`recount` sums a collection's whole history again, the way :func:`count_job` does
-one job; the migration that introduced the totals uses it, and a test checks that both
-agree.
+one job; the tests check that both agree. (Migration 0009 counts existing collections by
+the same :func:`use_of` and :func:`tally_changes`, in Core over its own revision's columns.)
 """
 
 from __future__ import annotations
@@ -157,7 +157,7 @@ def count_job(session: Session, job: Job) -> None:
 def recount(session: Session, collection: Collection) -> Tally:
     """Every ended job of the collection counted again, as :func:`count_job` counts one;
     sets each job's ``collection_use`` and the collection's sums. O(its history): for the
-    migration and the tests, not for a dispatcher round."""
+    tests and the benchmark, not for a dispatcher round."""
     newest = (
         select(SelfTestRecord.job_id, func.max(SelfTestRecord.id).label("id"))
         .where(SelfTestRecord.job_id.is_not(None))
